@@ -1,0 +1,103 @@
+"""Throughput of the synthetic data generator (``python -m deep6dpose.synth``) and of the renderer alone.
+
+Plain script, not a test: writes a JSON record and a Markdown table. The machine is shared, so the record holds
+the conditions (CPU count, load average before and after, renderer string) next to the numbers.
+
+    .venv/bin/python benchmarks/bench_synth.py --models assets/objects --num-images 300 --workers 2 \
+        --out-json out/bench_synth.json --out-md out/bench_synth.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def bench_generator(models: str, n: int) -> dict:
+    """In-process ``SceneGenerator.generate`` (render + masks + post-processing, no file writing)."""
+    import numpy as np
+
+    from deep6dpose.synth import SceneGenerator, SynthOptions
+
+    gen = SceneGenerator(models, SynthOptions(), seed=0)
+    gen.generate(0)  # context creation, model upload, JIT of the shaders
+    ts = []
+    for i in range(1, n + 1):
+        t = time.perf_counter()
+        gen.generate(i)
+        ts.append(time.perf_counter() - t)
+    renderer = gen._renderer.ctx.info["GL_RENDERER"]
+    gen.close()
+    return {"images": n, "median_ms": 1e3 * float(np.median(ts)), "min_ms": 1e3 * float(np.min(ts)),
+            "renderer": renderer}
+
+
+def bench_cli(models: str, n: int, workers: int) -> dict:
+    """The CLI end to end (spawned workers, JPEG + PNG masks + JSON); rate measured after the first 10% images."""
+    from deep6dpose.synth import generate_dataset
+
+    out = Path(tempfile.mkdtemp(prefix="bench_synth_"))
+    try:
+        warm = max(workers * 4, n // 10)
+        t0 = time.perf_counter()
+        generate_dataset(models, out, warm, seed=0, workers=workers, progress=False)
+        t1 = time.perf_counter()
+        generate_dataset(models, out, n, seed=0, workers=workers, progress=False)  # resumes after the warm-up
+        t2 = time.perf_counter()
+        size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    # The second call pays a pool start-up again; report both the steady rate and the whole-run rate.
+    return {"images": n, "workers": workers, "startup_and_first_s": t1 - t0, "rest_s": t2 - t1,
+            "images_per_s_rest": (n - warm) / (t2 - t1), "images_per_s_total": n / (t2 - t0),
+            "bytes_per_image": size / n}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", required=True, help="BOP models folder")
+    p.add_argument("--num-images", type=int, default=300)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--generator-images", type=int, default=30, help="images for the in-process measurement")
+    p.add_argument("--out-json", default="out/bench_synth.json")
+    p.add_argument("--out-md", default="out/bench_synth.md")
+    a = p.parse_args()
+
+    load_before = os.getloadavg()
+    gen = bench_generator(a.models, a.generator_images)
+    cli = bench_cli(a.models, a.num_images, a.workers)
+    rec = {"conditions": {"cpus": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+                          "python": platform.python_version(), "renderer": gen.pop("renderer"),
+                          "models": a.models, "image_size": "640x480"},
+           "generator_in_process": gen, "cli": cli}
+    Path(a.out_json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out_json).write_text(json.dumps(rec, indent=2) + "\n")
+    c = rec["conditions"]
+    md = [
+        f"Synthetic generator, 640x480, models `{a.models}`, {c['cpus']} CPUs, renderer {c['renderer']}, "
+        f"load average {c['loadavg_before'][0]:.2f} before / {c['loadavg_after'][0]:.2f} after (shared machine).",
+        "",
+        "| measurement | value |",
+        "|---|---|",
+        f"| generate() in process, median / min | {gen['median_ms']:.1f} / {gen['min_ms']:.1f} ms per image |",
+        f"| CLI, {cli['workers']} workers, steady rate | {cli['images_per_s_rest']:.1f} images/s |",
+        f"| CLI, {cli['workers']} workers, whole run incl. start-up ({cli['images']} images) | "
+        f"{cli['images_per_s_total']:.1f} images/s |",
+        f"| disk per image (JPEG + masks + JSON) | {cli['bytes_per_image'] / 1e3:.0f} kB |",
+    ]
+    Path(a.out_md).write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,392 @@
+"""The Streamlit app's logic, without Streamlit: decoding uploads, intrinsics, GT files, tables and downloads.
+
+The pages under ``pages/`` only lay out widgets; everything that can go wrong with a user's file happens here and
+raises :class:`deep6dpose.errors.InputError` (or ``BOPFormatError`` / ``CheckpointError``) with a message that
+names the file and the problem, which the pages show with ``st.error``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
+
+import numpy as np
+
+from .errors import BOPFormatError, Deep6DPoseError, InputError
+from .geometry import check_intrinsics, project_points, box3d_corners, scale_intrinsics, so3_log
+from .structures import Detection, GTInstance
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ASSETS = REPO_ROOT / "assets"
+CHECKPOINTS_DIR = ASSETS / "checkpoints"
+SAMPLES_DIR = ASSETS / "samples"
+OBJECTS_DIR = ASSETS / "objects"
+
+
+T = TypeVar("T")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Images
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
+    """Decode an uploaded image file to RGB with :func:`deep6dpose.images.read_image`, saying what was converted.
+
+    Args:
+        data: the file's bytes. name: its name, for messages.
+    Returns:
+        (image (H, W, 3) uint8 RGB, notes: human-readable conversion notes, e.g. "alpha channel ignored").
+    Raises:
+        InputError: empty, not an image, corrupt or truncated, too large (decompression-bomb guard) or too small.
+    """
+    from PIL import Image
+
+    from .images import read_image
+
+    rgb = read_image(bytes(data), name=name)
+    notes: list[str] = []
+    try:  # the header was already parsed once by read_image; this second look only names the conversion
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            im = Image.open(io.BytesIO(data))
+            mode, fmt, info = im.mode, im.format, im.info
+    except Exception:
+        return rgb, notes
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        notes.append(f"{name}: {'16-bit' if mode.startswith('I;16') else mode + '-mode'} grayscale image "
+                     "converted to 8-bit RGB")
+    elif mode in ("L", "1", "LA"):
+        notes.append(f"{name}: grayscale image converted to RGB")
+    elif mode == "CMYK":
+        notes.append(f"{name}: CMYK image converted to RGB")
+    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in info):
+        notes.append(f"{name}: transparency (alpha channel) ignored")
+    if fmt not in ("PNG", "JPEG", "MPO"):
+        notes.append(f"{name}: read as {fmt}")
+    return rgb, notes
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB to PNG bytes."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Intrinsics
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def default_intrinsics(default_K: np.ndarray, train_size: tuple[int, int], image_size: tuple[int, int]) -> np.ndarray:
+    """The checkpoint's default ``K`` (for its ``train_size`` = (h, w)) scaled to an image of ``image_size`` (h, w)."""
+    th, tw = train_size
+    h, w = image_size
+    return scale_intrinsics(np.asarray(default_K, np.float64), w / tw, h / th)
+
+
+def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Build and validate ``K`` from its four values (pixels); InputError names what is wrong."""
+    return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], image_size, name="intrinsics (fx, fy, cx, cy)")
+
+
+def _via_file(data: bytes, name: str, loader: Callable[[Path], T]) -> T:
+    """Run a path-based BOP loader on uploaded bytes; messages name the upload instead of the temporary file."""
+    with tempfile.TemporaryDirectory(prefix="deep6dpose_upload_") as d:
+        p = Path(d) / (Path(name).name or "upload.json")
+        p.write_bytes(data)
+        try:
+            return loader(p)
+        except Deep6DPoseError as e:
+            raise type(e)(str(e).replace(str(p), name)) from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise BOPFormatError(f"{name}: not valid JSON ({e})") from None
+
+
+def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
+                      image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, str]:
+    """Intrinsics from an uploaded BOP ``camera.json`` or ``scene_camera.json``.
+
+    Args:
+        data: file bytes. name: its name. im_id: which image of a ``scene_camera.json`` (default: the only or first
+            entry). image_size: (h, w) of the image it is used for; ``camera.json``'s K is scaled to it when its
+            width / height differ.
+    Returns:
+        (K (3, 3) pixels, a note saying where K came from).
+    Raises:
+        BOPFormatError / InputError: unparsable JSON, missing fields, invalid K.
+    """
+    from .data.bop import load_camera, load_scene_camera
+
+    try:
+        content = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BOPFormatError(f"{name}: not valid JSON ({e})") from None
+    if isinstance(content, dict) and "fx" in content:
+        cam = _via_file(data, name, load_camera)
+        K, note = cam["K"], f"{name}: camera.json ({cam['width']}x{cam['height']})"
+        if image_size is not None and (cam["height"], cam["width"]) != tuple(image_size):
+            K = default_intrinsics(K, (cam["height"], cam["width"]), image_size)
+            note += f", scaled to {image_size[1]}x{image_size[0]}"
+    else:
+        cams = _via_file(data, name, load_scene_camera)
+        if not cams:
+            raise BOPFormatError(f"{name}: no cameras in the file")
+        if im_id is None:
+            im_id = sorted(cams)[0]
+        if im_id not in cams:
+            raise BOPFormatError(f"{name}: no camera for im_id {im_id} (file has {sorted(cams)[:10]} ...)")
+        K, note = cams[im_id]["cam_K"], f"{name}: scene_camera.json, im_id {im_id}"
+    try:
+        return check_intrinsics(K, image_size, name=f"{name} cam_K"), note
+    except InputError as e:
+        raise InputError(str(e)) from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Ground truth from uploaded files
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def projected_box(info: Mapping[str, float] | None, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                  image_size: tuple[int, int]) -> np.ndarray:
+    """Box (4,) x1, y1, x2, y2 of the projected 3D box of a model, clipped to the image; zeros when unknown."""
+    if info is None or float(np.asarray(t).reshape(3)[2]) <= 0:
+        return np.zeros(4)
+    uv = project_points(box3d_corners(info), np.asarray(R, np.float64), np.asarray(t, np.float64), K)
+    h, w = image_size
+    x1, y1 = np.clip(uv.min(0), 0, [w - 1, h - 1])
+    x2, y2 = np.clip(uv.max(0), 0, [w - 1, h - 1])
+    return np.array([x1, y1, x2, y2], np.float64)
+
+
+def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mapping], K: np.ndarray,
+                        image_size: tuple[int, int], im_id: int | None = None) -> tuple[list[GTInstance], int]:
+    """Ground truth of one image from an uploaded ``scene_gt.json``.
+
+    Args:
+        data: file bytes. name: its name. models_info: {obj_id: info} of the objects the model knows; an
+            ``obj_id`` outside it is an error. K: (3, 3) of the image. image_size: (h, w).
+        im_id: which image; default the only or first entry.
+    Returns:
+        (GT instances with boxes from the projected 3D boxes and no masks, the im_id used).
+    Raises:
+        BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id.
+    """
+    from .data.bop import load_scene_gt
+
+    known = {int(k): v for k, v in models_info.items()}
+    gt = _via_file(data, name, lambda p: load_scene_gt(p, known))
+    if not gt:
+        raise BOPFormatError(f"{name}: no images in the file")
+    if im_id is None:
+        im_id = sorted(gt)[0]
+    if im_id not in gt:
+        raise BOPFormatError(f"{name}: no ground truth for im_id {im_id} (file has {sorted(gt)[:10]} ...)")
+    out = [GTInstance(obj_id=e["obj_id"], R=e["cam_R_m2c"], t=e["cam_t_m2c"],
+                      box=projected_box(known.get(e["obj_id"]), e["cam_R_m2c"], e["cam_t_m2c"], K, image_size),
+                      gt_id=i, extra={"im_id": im_id})
+           for i, e in enumerate(gt[im_id])]
+    return out, im_id
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Tables and downloads
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Rotation as axis-angle: ((3,) unit axis, angle in degrees); axis (0, 0, 1) for the identity."""
+    r = np.asarray(so3_log(np.asarray(R, np.float64).reshape(3, 3)), np.float64)
+    angle = float(np.linalg.norm(r))
+    axis = r / angle if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
+    return axis, math.degrees(angle)
+
+
+def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
+    """One table row per detection: object, score, rotation (axis-angle, degrees), t (mm), distance (mm)."""
+    rows = []
+    for i, d in enumerate(detections):
+        axis, angle = axis_angle_deg(d.R)
+        t = np.asarray(d.t, np.float64).reshape(3)
+        rows.append({
+            "#": i, "object": d.name, "obj_id": int(d.obj_id), "score": round(float(d.score), 3),
+            "rotation angle (deg)": round(angle, 1),
+            "rotation axis": f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})",
+            "t_x (mm)": round(float(t[0]), 1), "t_y (mm)": round(float(t[1]), 1), "t_z (mm)": round(float(t[2]), 1),
+            "distance (mm)": round(float(np.linalg.norm(t)), 1),
+        })
+    return rows
+
+
+def detections_json(detections: Sequence[Detection], K: np.ndarray, image_name: str,
+                    image_size: tuple[int, int], time_s: float | None = None) -> str:
+    """Detections as JSON with BOP field names (``cam_R_m2c`` row-major, ``cam_t_m2c`` mm, boxes x1 y1 x2 y2)."""
+    h, w = image_size
+    content = {
+        "image": image_name, "width": int(w), "height": int(h),
+        "cam_K": np.asarray(K, np.float64).reshape(9).tolist(), "time": time_s,
+        "detections": [{
+            "obj_id": int(d.obj_id), "name": d.name, "score": float(d.score),
+            "bbox": [float(v) for v in np.asarray(d.box).reshape(4)],
+            "cam_R_m2c": np.asarray(d.R, np.float64).reshape(9).tolist(),
+            "cam_t_m2c": np.asarray(d.t, np.float64).reshape(3).tolist(),
+            "mask_area_px": int(np.asarray(d.mask).sum()) if d.mask is not None else None,
+        } for d in detections],
+    }
+    return json.dumps(content, indent=2)
+
+
+def bop_results_csv(detections: Sequence[Detection], scene_id: int = 0, im_id: int = 0,
+                    time_s: float | None = None) -> str:
+    """Detections in the BOP results CSV format (``scene_id,im_id,obj_id,score,R,t,time``), as text."""
+    from .metrics import write_bop_csv
+
+    rows = [{"scene_id": scene_id, "im_id": im_id, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
+             "time": -1.0 if time_s is None else time_s} for d in detections]
+    with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
+        p = Path(tmp) / "results.csv"
+        write_bop_csv(p, rows)
+        return p.read_text()
+
+
+def _fmt(v: Any, nd: int = 1) -> Any:
+    if v is None:
+        return None
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (float, np.floating)):
+        return round(float(v), nd)
+    return v
+
+
+def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[dict[str, Any]]:
+    """Per-GT rows of a :class:`deep6dpose.metrics.ImageResult` for display: matched, IoUs, re, te, ADD(-S) + pass,
+    2D-pose, 5cm5deg."""
+    rows = []
+    for r in result.rows:
+        rows.append({
+            "gt": r.gt_id, "object": (names or {}).get(r.obj_id, f"obj {r.obj_id}"), "obj_id": r.obj_id,
+            "matched": bool(r.matched), "score": _fmt(r.score, 3),
+            "box IoU": _fmt(r.box_iou, 3), "mask IoU": _fmt(r.mask_iou, 3),
+            "re (deg)": _fmt(r.re), "te (mm)": _fmt(r.te),
+            f"ADD(-S) (mm)": _fmt(r.add_s), "metric": r.add_s_metric,
+            "threshold (mm)": _fmt(r.add_threshold), "ADD(-S) pass": bool(r.add_pass),
+            "2D-pose IoU": _fmt(r.pose2d_iou, 3), "2D-pose pass": bool(r.pose2d_pass),
+            "5cm5deg pass": bool(r.cm5deg5_pass),
+            "visib_fract": _fmt(r.visib_fract, 2),
+        })
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Files the app offers
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def bundled_checkpoints(folder: Path | None = None) -> list[Path]:
+    """The ``*.safetensors`` checkpoints in ``folder`` (default ``assets/checkpoints``), sorted by name."""
+    folder = Path(folder or CHECKPOINTS_DIR)
+    return sorted(folder.glob("*.safetensors")) if folder.is_dir() else []
+
+
+def store_upload(data: bytes, name: str, folder: str | os.PathLike | None = None) -> Path:
+    """Write an uploaded file to a content-addressed temporary path (same bytes -> same path, so model caches
+    keyed by path hit again), atomically. Returns the path."""
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    d = Path(folder or Path(tempfile.gettempdir()) / "deep6dpose_uploads")
+    d.mkdir(parents=True, exist_ok=True)
+    suffix = "".join(Path(name).suffixes[-1:]) or ".bin"
+    p = d / f"{digest}{suffix}"
+    if not p.is_file():
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".part")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, p)
+    return p
+
+
+def sample_datasets(folder: Path | None = None) -> list[Path]:
+    """Bundled BOP sample folders (default ``assets/samples``, those holding a split with scenes), for pickers."""
+    folder = Path(folder or SAMPLES_DIR)
+    if not Path(folder).is_dir():
+        return []
+    if (Path(folder) / "test").is_dir() or any(Path(folder).glob("*/00*/scene_gt.json")):
+        return [Path(folder)]
+    return sorted(p for p in Path(folder).iterdir() if p.is_dir() and any(p.glob("*/00*/scene_gt.json")))
+
+
+def model_points(meshes_or_dataset: Any, obj_ids: Iterable[int], max_points: int = 2000) -> dict[int, np.ndarray]:
+    """Model vertices (mm) per object for the ADD metrics, subsampled to at most ``max_points`` (deterministic)."""
+    out = {}
+    for oid in obj_ids:
+        mesh = meshes_or_dataset.model(oid) if hasattr(meshes_or_dataset, "model") else meshes_or_dataset[oid]
+        v = np.asarray(mesh.vertices, np.float64)
+        if len(v) > max_points:
+            v = v[np.linspace(0, len(v) - 1, max_points).astype(np.int64)]
+        out[int(oid)] = v
+    return out
+
+
+class ProgressDataset:
+    """Wrap a dataset so that reading image ``i`` reports progress: ``callback(done, total)``.
+
+    :func:`deep6dpose.evaluate.evaluate_dataset` reads every image once, in order, so this drives a progress bar
+    without changing the evaluation code.
+    """
+
+    def __init__(self, dataset: Any, callback: Callable[[int, int], None], total: int | None = None) -> None:
+        self._dataset = dataset
+        self._callback = callback
+        self._total = total if total is not None else len(dataset.images)
+
+    def rgb(self, i: int) -> np.ndarray:
+        self._callback(i, self._total)
+        return self._dataset.rgb(i)
+
+    def __getattr__(self, name: str) -> Any:  # everything else is the wrapped dataset's
+        return getattr(self._dataset, name)
+
+    def __len__(self) -> int:
+        return len(self._dataset.images)
+
+
+def sample_images(folder: Path | None = None, limit: int = 24) -> dict[str, Path]:
+    """Bundled sample images for the pickers: {"<split>/<scene_id>/<file>": path}, at most ``limit``."""
+    folder = Path(folder or SAMPLES_DIR)
+    out: dict[str, Path] = {}
+    if not Path(folder).is_dir():
+        return out
+    for p in sorted(Path(folder).glob("*/[0-9]*/rgb/*")):
+        if p.suffix.lower() in (".png", ".jpg", ".jpeg"):
+            out[f"{p.parents[2].name}/{p.parents[1].name}/{p.name}"] = p
+            if len(out) >= limit:
+                break
+    return out
+
+
+def im_id_from_name(name: str) -> int | None:
+    """BOP image files are named by their im_id (``000003.png`` -> 3); None for other names."""
+    stem = Path(name).stem
+    return int(stem) if stem.isdigit() else None
+
+
+def report_csv(report: Any) -> str:
+    """A :class:`deep6dpose.metrics.DatasetReport`'s estimates as BOP results CSV text."""
+    from .metrics import write_bop_csv
+
+    with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
+        p = Path(tmp) / "results.csv"
+        write_bop_csv(p, report.bop_rows())
+        return p.read_text()

@@ -1,0 +1,187 @@
+"""One configuration object per model, with the named presets ``paper`` and ``fast``.
+
+``paper`` is the network of Do et al. (2018) as printed: VGG16 up to conv5_3 (stride 16, no FPN), 15 anchors,
+RoIAlign 7x7 for every head, a class-agnostic 28x28 mask head of four 3x3 convs and one deconvolution, a pose head
+of four FC layers 4096 -> 4096 -> 384 -> 4 regressing so(3) + t_z, loss weights (1, 1, 2, 2), beta = 1.5,
+2000 / 1000 RoIs, score threshold 0.9, SGD at lr 1e-3.
+
+``fast`` is the CPU configuration this project ships: an ImageNet-pretrained MobileNetV2 with a 128-channel FPN on
+strides 8-32, lean proposal sampling (measured levers in ``shared/notes/environment.md``), and the pose options
+that go beyond the paper (6D rotation, allocentric frame, class-specific outputs, projected-centre offset,
+box-normalised depth, symmetry-aware loss). Every option is a named field, so any mix can be tried.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from .errors import CheckpointError
+
+Rotation = Literal["so3", "6d"]
+RotationFrame = Literal["egocentric", "allocentric"]
+Centre = Literal["box_centre", "offset"]
+Depth = Literal["focal", "box"]
+Symmetry = Literal["none", "min"]
+
+
+@dataclass
+class ModelConfig:
+    """Every architectural and loss setting of a Deep-6DPose network.
+
+    Pose options (each switchable; the paper's choice first):
+        rotation: ``"so3"`` (axis-angle r, R = exp(r), the paper) or ``"6d"`` (two columns + Gram-Schmidt).
+        rotation_frame: ``"egocentric"`` (regress ``cam_R_m2c`` directly, the paper) or ``"allocentric"`` (the
+            rotation relative to the viewing ray through the object centre, which is what the crop shows).
+        centre: ``"box_centre"`` (the projected origin is the box centre, the paper) or ``"offset"`` (regress the
+            offset of the projected origin from the box centre, in units of the box width / height).
+        depth: how t_z is normalised so that one model serves any camera:
+            ``"focal"``: the head regresses ``z = t_z[m] * f_ref / f`` with ``f = (f_x + f_y) / 2`` in the
+            network's input pixels: the depth the object would have seen by a camera of focal length ``f_ref``
+            (the paper's t_z with the camera divided out).
+            ``"box"``: the head regresses ``log(t_z * s / (f * 100 mm))`` with ``s = sqrt(w h)`` of the RoI box:
+            the object's apparent metric size, which is independent of both camera and image scale.
+        pose_class_specific: one pose output per class (pick the row of the predicted class) or one shared
+            (class-agnostic, the paper).
+        symmetry: ``"none"`` (the paper) or ``"min"``: the rotation loss is the minimum over the object's
+            declared symmetries (``models_info.json``), so symmetric objects get a well-defined target.
+    """
+
+    name: str = "custom"
+    # Backbone
+    backbone: Literal["vgg16", "mobilenet_v2"] = "mobilenet_v2"
+    backbone_weights: str | None = "imagenet"  # "imagenet" (offline wheel), None (random) or a local file path
+    fpn: bool = True
+    fpn_channels: int = 128
+    frozen_backbone_blocks: int = 4  # leading backbone blocks kept frozen (ImageNet features)
+    # Input (the network sees images at their native resolution; the Predictor rescales larger ones)
+    max_size: int = 640  # the longest image side the Predictor feeds the network
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # Anchors: one tuple of sizes per feature map; aspect ratios are h / w
+    anchor_sizes: tuple[tuple[int, ...], ...] = ((24, 32), (48, 64), (96, 128), (192, 256))
+    aspect_ratios: tuple[float, ...] = (0.5, 1.0, 2.0)
+    # RPN
+    rpn_pre_nms_top_n_train: int = 1000
+    rpn_post_nms_top_n_train: int = 500
+    rpn_pre_nms_top_n_test: int = 500
+    rpn_post_nms_top_n_test: int = 300
+    rpn_batch_size_per_image: int = 256
+    # RoI sampling and box head
+    roi_size: int = 7
+    box_batch_size_per_image: int = 128
+    box_positive_fraction: float = 0.25  # 1:3 positives to negatives
+    box_fg_iou_thresh: float = 0.5
+    box_bg_iou_thresh: float = 0.5
+    box_head_dim: int = 512
+    box_score_thresh: float = 0.5
+    box_nms_thresh: float = 0.5
+    box_detections_per_img: int = 30
+    # Mask head: RoIAlign size, conv widths, upsampling factor of the single deconvolution
+    mask_roi_size: int = 14
+    mask_layers: tuple[int, ...] = (128, 128, 128, 128)
+    mask_upsample: int = 2
+    mask_class_specific: bool = False
+    # Pose head: optional convs on a pose_roi_size RoI (pooled to 7x7 after them), then FC layers
+    pose_roi_size: int = 14
+    pose_convs: tuple[int, ...] = (128, 128)
+    pose_fc: tuple[int, ...] = (1024, 1024, 256)
+    pose_class_specific: bool = True
+    rotation: Rotation = "6d"
+    rotation_frame: RotationFrame = "allocentric"
+    centre: Centre = "offset"
+    depth: Depth = "box"
+    symmetry: Symmetry = "min"
+    f_ref: float = 572.0  # reference focal length (px) of the "focal" depth normalisation
+    # Loss: L = a1 L_cls + a2 L_box + a3 L_mask + a4 L_pose (RPN losses weight 1);
+    # L_pose = |rot - rot_gt|_1 + beta |z - z_gt|_1 (+ offset_weight |offset - offset_gt|_1)
+    loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 2.0, 2.0)
+    beta: float = 1.5
+    offset_weight: float = 1.0
+
+    @property
+    def pose_out_dim(self) -> int:
+        """Outputs per class of the pose predictor: rotation (3 or 6) + depth (1) + centre offset (0 or 2)."""
+        return (3 if self.rotation == "so3" else 6) + 1 + (2 if self.centre == "offset" else 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise :class:`CheckpointError` (a file from another version)."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise CheckpointError(f"config has unknown fields {unknown}: written by another deep6dpose version?")
+        kw: dict[str, Any] = {}
+        for k, v in d.items():
+            if isinstance(v, list):
+                v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+            kw[k] = v
+        return cls(**kw)
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+def paper_config() -> ModelConfig:
+    """The network exactly as the paper describes it (see the module docstring)."""
+    return ModelConfig(
+        name="paper",
+        backbone="vgg16",
+        backbone_weights=None,  # no VGG16 ImageNet weights exist offline; pass a local file to start from them
+        fpn=False,
+        frozen_backbone_blocks=0,
+        max_size=640,
+        anchor_sizes=((16, 32, 64, 128, 256),),
+        aspect_ratios=(0.5, 1.0, 2.0),
+        rpn_pre_nms_top_n_train=12000,
+        rpn_post_nms_top_n_train=2000,
+        rpn_pre_nms_top_n_test=6000,
+        rpn_post_nms_top_n_test=1000,
+        rpn_batch_size_per_image=256,
+        roi_size=7,
+        box_batch_size_per_image=2000,  # "the top 2000 RoIs ... (1:3 positive to negative) are used for the loss"
+        box_positive_fraction=0.25,
+        box_head_dim=1024,
+        box_score_thresh=0.9,
+        box_nms_thresh=0.5,
+        box_detections_per_img=100,
+        mask_roi_size=7,
+        mask_layers=(512, 512, 512, 512),
+        mask_upsample=4,
+        mask_class_specific=False,
+        pose_roi_size=7,
+        pose_convs=(),
+        pose_fc=(4096, 4096, 384),
+        pose_class_specific=False,
+        rotation="so3",
+        rotation_frame="egocentric",
+        centre="box_centre",
+        depth="focal",
+        symmetry="none",
+        loss_weights=(1.0, 1.0, 2.0, 2.0),
+        beta=1.5,
+    )
+
+
+def fast_config() -> ModelConfig:
+    """The CPU preset shipped with the project (see the module docstring)."""
+    return ModelConfig(name="fast")
+
+
+PRESETS = {"paper": paper_config, "fast": fast_config}
+
+
+def get_config(cfg: "ModelConfig | str") -> ModelConfig:
+    """A config object from a preset name (``"paper"``, ``"fast"``) or a config passed through."""
+    if isinstance(cfg, ModelConfig):
+        return cfg
+    try:
+        return PRESETS[cfg]()
+    except KeyError:
+        raise ValueError(f"unknown config preset {cfg!r}: expected one of {sorted(PRESETS)}") from None

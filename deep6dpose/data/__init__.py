@@ -1,0 +1,1 @@
+"""Data: BOP dataset I/O (:mod:`.bop`) and the torch training/evaluation Dataset (:mod:`.dataset`)."""

@@ -1,0 +1,259 @@
+"""Evaluate a trained Deep-6DPose checkpoint on a BOP dataset split (the paper's tables).
+
+Usage::
+
+    python -m deep6dpose.evaluate --checkpoint model.safetensors --data /path/to/lmo --split test \\
+        [--models DIR] [--out DIR] [--max-images N] [--score-threshold X] [--min-visib-fract F]
+
+Writes into ``--out`` (atomically): ``report.md`` (the table, one row per object plus "average"),
+``report.json`` (the same numbers, every GT row and false positive) and ``results.csv`` (every estimate in
+the BOP results format), and prints the Markdown table.
+
+The core, :func:`evaluate_dataset`, takes any predictor callable ``predictor(image, K=..., score_threshold=...)
+-> list[Detection]`` and any dataset with BOPDataset's interface, so it runs on an oracle built from GT as
+well as on a network.
+
+Segmentation: when the dataset has no GT visible masks (LM-O), segmentation F1 is reported as n/a. With
+``--render-masks`` the visible masks are rendered instead from the GT poses of the annotated objects with
+:mod:`deep6dpose.render`; occlusion by objects without a model (LM-O's unannotated clutter) is then missing,
+so these numbers are approximate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from .errors import Deep6DPoseError, InputError
+from .metrics import DatasetReport, evaluate_image, write_bop_csv, write_text_atomic
+from .structures import Detection, GTInstance
+
+
+class PredictorLike(Protocol):
+    """What :func:`evaluate_dataset` needs of a predictor (``deep6dpose.inference.Predictor`` is one)."""
+
+    def __call__(self, image: np.ndarray, K: np.ndarray | None = None, score_threshold: float | None = None) -> list[Detection]: ...
+
+
+class DatasetLike(Protocol):
+    """What :func:`evaluate_dataset` needs of a dataset (``deep6dpose.data.bop.BOPDataset`` is one)."""
+
+    images: list[tuple[int, int]]
+    models_info: Mapping[int, Mapping[str, Any]]
+
+    def rgb(self, i: int) -> np.ndarray: ...
+
+    def K(self, i: int) -> np.ndarray: ...
+
+    def gt(self, i: int) -> list[GTInstance]: ...
+
+
+def load_model_points(models_dir: str | Path, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
+    """Vertices of ``models_dir/obj_{obj_id:06d}.ply`` for each obj_id: ``{obj_id: (N, 3) float64 mm}``.
+
+    Raises:
+        BOPFormatError: a model file is missing or malformed (from :func:`deep6dpose.data.bop.load_ply`).
+    """
+    from .data.bop import load_ply
+
+    return {int(o): np.asarray(load_ply(Path(models_dir) / f"obj_{int(o):06d}.ply").vertices, np.float64) for o in obj_ids}
+
+
+def _dataset_model_points(dataset: Any, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
+    """Evaluation points of a dataset: ``<root>/models_eval`` (BOP's decimated eval models) when present, else its models."""
+    root = getattr(dataset, "root", None)
+    if root is not None and (Path(root) / "models_eval").is_dir():
+        return load_model_points(Path(root) / "models_eval", obj_ids)
+    if hasattr(dataset, "model"):
+        return {int(o): np.asarray(dataset.model(int(o)).vertices, np.float64) for o in obj_ids}
+    raise InputError("evaluate_dataset: no model_points given and the dataset has no models (pass models=)")
+
+
+def _best_per_object(dets: list[Detection]) -> list[Detection]:
+    """Keep the highest-scoring detection of each obj_id (the paper's single-instance LINEMOD protocol)."""
+    best: dict[int, Detection] = {}
+    for d in dets:
+        if d.obj_id not in best or d.score > best[d.obj_id].score:
+            best[d.obj_id] = d
+    return [d for d in dets if best[d.obj_id] is d]
+
+
+def evaluate_dataset(
+    predictor: Callable[..., list[Detection]],
+    dataset: Any,
+    *,
+    model_points: Mapping[int, np.ndarray] | None = None,
+    models_info: Mapping[int, Mapping[str, Any]] | None = None,
+    names: Mapping[int, str] | None = None,
+    score_threshold: float | None = None,
+    min_visib_fract: float = 0.1,
+    max_images: int | None = None,
+    iou_threshold: float = 0.5,
+    best_per_object: bool = False,
+    gt_masks: Callable[[int, list[GTInstance]], list[np.ndarray | None]] | None = None,
+    progress: bool = True,
+) -> DatasetReport:
+    """Run ``predictor`` over the images of ``dataset`` and accumulate the paper's metrics.
+
+    Args:
+        predictor: ``predictor(image (H, W, 3) uint8, K=(3, 3), score_threshold=float | None) -> list[Detection]``.
+        dataset: ``.images`` (list of (scene_id, im_id)), ``.rgb(i)``, ``.K(i)``, ``.gt(i)``, ``.models_info``
+            (a :class:`deep6dpose.data.bop.BOPDataset`, or anything alike).
+        model_points: obj_id -> (N, 3) model points, mm; default: ``<root>/models_eval`` of the dataset when it
+            exists, else its models' vertices.
+        models_info: obj_id -> BOP models_info entry (diameters, symmetries); default: the dataset's, else the
+            predictor's ``models_info``.
+        names: obj_id -> name for the table; default: the dataset's ``names``, where they are placeholders
+            (``obj_000001``) the predictor's ``classes``.
+        score_threshold: passed to the predictor (None: its default).
+        min_visib_fract: GT instances less visible than this are ignored (BOP19 targets use 0.1).
+        max_images: evaluate only the first N images.
+        iou_threshold: box IoU for a detection to count as a GT instance's estimate.
+        best_per_object: keep only the best detection of each object per image (single-instance LINEMOD).
+        gt_masks: optional ``(i, gts) -> masks`` supplying visible masks when the dataset has none.
+        progress: show a tqdm bar on stderr.
+    Returns:
+        The :class:`DatasetReport`; its image results carry the per-image prediction time (s).
+    """
+    from tqdm import tqdm
+
+    if models_info is None:
+        models_info = getattr(dataset, "models_info", None) or getattr(predictor, "models_info", None)
+    if not models_info:
+        raise InputError("evaluate_dataset: no models_info (diameters) from the dataset or the predictor")
+    # The dataset names its own objects; the checkpoint's names fill in where the dataset only has placeholders.
+    table: dict[int, str] = {int(o): str(n) for o, n in (getattr(predictor, "classes", None) or [])}
+    for k, v in (getattr(dataset, "names", None) or {}).items():
+        if not str(v).startswith("obj_") or int(k) not in table:
+            table[int(k)] = str(v)
+    table.update({int(k): str(v) for k, v in (names or {}).items()})
+
+    n = len(dataset.images) if max_images is None else min(int(max_images), len(dataset.images))
+    points: dict[int, np.ndarray] = {int(k): np.asarray(v, np.float64) for k, v in (model_points or {}).items()}
+    report = DatasetReport(names=table)
+    for i in tqdm(range(n), desc="evaluate", unit="img", disable=not progress, file=sys.stderr):
+        scene_id, im_id = dataset.images[i]
+        image, K, gts = dataset.rgb(i), np.asarray(dataset.K(i), np.float64), list(dataset.gt(i))
+        if gt_masks is not None and gts and any(g.mask_visib is None for g in gts):
+            for g, m in zip(gts, gt_masks(i, gts)):
+                g.mask_visib = m
+        t0 = time.perf_counter()
+        dets = list(predictor(image, K=K, score_threshold=score_threshold))
+        elapsed = time.perf_counter() - t0
+        if best_per_object:
+            dets = _best_per_object(dets)
+        missing = sorted({g.obj_id for g in gts} - set(points))
+        if missing:
+            points.update(_dataset_model_points(dataset, missing))
+        res = evaluate_image(
+            dets, gts, K, models_info, points, iou_threshold=iou_threshold, min_visib_fract=min_visib_fract,
+            scene_id=int(scene_id), im_id=int(im_id),
+        )
+        res.time = elapsed
+        report.add_image(res)
+    return report
+
+
+def write_report(report: DatasetReport, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``report.md``, ``report.json`` and ``results.csv`` (BOP format) into ``out_dir``, atomically."""
+    out = Path(out_dir)
+    paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "results.csv"}
+    write_text_atomic(paths["markdown"], report.to_markdown())
+    write_text_atomic(paths["json"], report.to_json())
+    write_bop_csv(paths["csv"], report.bop_rows())
+    return paths
+
+
+class _RenderedMasks:
+    """Visible GT masks rendered from the GT poses (``--render-masks``); one renderer, in this thread."""
+
+    def __init__(self, dataset: Any) -> None:
+        from .render import Renderer
+
+        self.dataset = dataset
+        self.renderer: Any = None
+        self._Renderer = Renderer
+
+    def __call__(self, i: int, gts: list[GTInstance]) -> list[np.ndarray]:
+        h, w = self.dataset.rgb(i).shape[:2]
+        if self.renderer is None or (self.renderer.width, self.renderer.height) != (w, h):
+            self.renderer = self._Renderer(w, h)
+        for g in gts:
+            if g.obj_id not in self.renderer.mesh_keys:
+                self.renderer.add_mesh(g.obj_id, self.dataset.model(g.obj_id))
+        inst = self.renderer.render([(g.obj_id, g.R, g.t) for g in gts], self.dataset.K(i)).instance
+        return [inst == k for k in range(len(gts))]
+
+
+def _load_predictor(path: str, device: str) -> Any:
+    from .inference import Predictor
+
+    return Predictor.from_checkpoint(path, device=device)
+
+
+def _load_dataset(data: str, split: str | None, models: str | None) -> Any:
+    from .data.bop import BOPDataset
+
+    return BOPDataset(data, split=split, models=models)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m deep6dpose.evaluate",
+        description="Evaluate a Deep-6DPose checkpoint on a BOP dataset: detection / segmentation F1, 2D-pose, "
+        "5cm5deg, ADD(-S). Writes report.md, report.json and results.csv (BOP format) into --out.",
+    )
+    p.add_argument("--checkpoint", required=True, help="checkpoint file (.safetensors) written by deep6dpose.train")
+    p.add_argument("--data", required=True, help="BOP dataset root (e.g. lmo/) or a split folder (lmo/test)")
+    p.add_argument("--split", default=None, help="split folder under --data (default: the only one)")
+    p.add_argument("--models", default=None, help="models folder with models_info.json (default: <data>/models); "
+                   "ADD uses <data>/models_eval when present")
+    p.add_argument("--out", default="eval", help="output folder (default: ./eval)")
+    p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
+    p.add_argument("--score-threshold", type=float, default=None, help="detection score threshold (default: the checkpoint's)")
+    p.add_argument("--min-visib-fract", type=float, default=0.1, help="ignore GT instances less visible than this (default 0.1, as BOP19)")
+    p.add_argument("--iou-threshold", type=float, default=0.5, help="box IoU matching a detection to a GT instance for the pose metrics")
+    p.add_argument("--best-per-object", action="store_true", help="keep only the best detection per object and image (single-instance LINEMOD)")
+    p.add_argument("--render-masks", action="store_true", help="render GT visible masks when the dataset has none (approximate)")
+    p.add_argument("--device", default="auto", help="torch device for the network (default: auto)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status (0 ok, 2 user error)."""
+    args = build_parser().parse_args(argv)
+    try:
+        if not Path(args.checkpoint).is_file():
+            raise InputError(f"--checkpoint {args.checkpoint}: file not found")
+        if not Path(args.data).is_dir():
+            raise InputError(f"--data {args.data}: folder not found")
+        if args.max_images is not None and args.max_images < 1:
+            raise InputError(f"--max-images must be >= 1, got {args.max_images}")
+        if not 0.0 <= args.min_visib_fract <= 1.0:
+            raise InputError(f"--min-visib-fract must be in [0, 1], got {args.min_visib_fract}")
+        dataset = _load_dataset(args.data, args.split, args.models)
+        if not dataset.images:
+            raise InputError(f"--data {args.data}: the split has no images")
+        predictor = _load_predictor(args.checkpoint, args.device)
+        report = evaluate_dataset(
+            predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
+            max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,
+            gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
+        )
+        paths = write_report(report, args.out)
+    except (Deep6DPoseError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(report.to_markdown(), end="")
+    print(f"wrote {paths['markdown']}, {paths['json']}, {paths['csv']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""Reading user images safely: any common file becomes an (H, W, 3) uint8 RGB array, or a clear InputError.
+
+Handles grayscale, palette, RGBA (alpha dropped), CMYK, 16-bit and float images, EXIF orientation, and refuses
+empty, corrupt, truncated and oversized files (Pillow's decompression-bomb guard, with a project limit).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from .errors import InputError
+
+MAX_PIXELS = 50_000_000  # ~8660 x 5770; larger images are refused before they are decoded
+MIN_SIDE = 32  # smaller images cannot hold an object the network can see
+
+
+def _describe(source: Any, name: str | None) -> str:
+    if name:
+        return name
+    if isinstance(source, (str, os.PathLike)):
+        return str(source)
+    return "the image"
+
+
+def _to_rgb8(img: Image.Image) -> np.ndarray:
+    if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+        a = np.asarray(img, dtype=np.float64)
+        hi = 65535.0 if img.mode.startswith("I;16") or a.max() > 255 else 255.0
+        a = np.clip(a / hi * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.repeat(a[:, :, None], 3, axis=2)
+    if img.mode != "RGB":
+        img = img.convert("RGB")
+    return np.asarray(img, dtype=np.uint8).copy()
+
+
+def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, name: str | None = None) -> np.ndarray:
+    """Decode an image into an (H, W, 3) uint8 RGB array.
+
+    Args:
+        source: a file path, the file's bytes, a PIL image, or an array: (H, W, 3) uint8 is returned as is;
+            (H, W) uint8 grayscale and (H, W, 4) uint8 RGBA are converted.
+        name: what to call the image in error messages (e.g. the uploaded file's name).
+    Raises:
+        InputError: empty, not an image, corrupt or truncated, more than ``MAX_PIXELS`` pixels, smaller than
+            ``MIN_SIDE`` on a side, or an array of the wrong dtype or shape.
+    """
+    what = _describe(source, name)
+    if isinstance(source, np.ndarray):
+        a = source
+        if a.dtype != np.uint8:
+            raise InputError(f"{what}: expected a uint8 RGB array, got dtype {a.dtype}")
+        if a.ndim == 2:
+            a = np.repeat(a[:, :, None], 3, axis=2)
+        elif a.ndim == 3 and a.shape[2] == 4:
+            a = a[:, :, :3]
+        if a.ndim != 3 or a.shape[2] != 3:
+            raise InputError(f"{what}: expected an HxWx3 RGB array, got shape {source.shape}")
+        rgb = np.ascontiguousarray(a)
+    else:
+        if isinstance(source, Image.Image):
+            img = source
+        else:
+            if isinstance(source, (bytes, bytearray)):
+                data = bytes(source)
+            else:
+                p = Path(source)
+                if not p.is_file():
+                    raise InputError(f"{what}: no such file")
+                data = p.read_bytes()
+            if not data:
+                raise InputError(f"{what}: the file is empty")
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error", Image.DecompressionBombWarning)
+                    img = Image.open(io.BytesIO(data))
+            except (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+                if isinstance(e, UnidentifiedImageError):
+                    raise InputError(f"{what}: not an image file Pillow can read (PNG, JPEG, BMP, TIFF, WebP ...)") from None
+                raise InputError(f"{what}: refused as a possible decompression bomb ({e})") from None
+        w, h = img.size
+        if w * h > MAX_PIXELS:
+            raise InputError(f"{what}: {w}x{h} pixels is too large (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+        try:
+            img.load()
+            img = ImageOps.exif_transpose(img)
+            rgb = _to_rgb8(img)
+        except (OSError, SyntaxError, ValueError) as e:
+            raise InputError(f"{what}: corrupt or truncated image ({e})") from None
+    h, w = rgb.shape[:2]
+    if min(h, w) < MIN_SIDE:
+        raise InputError(f"{what}: {w}x{h} pixels is too small (at least {MIN_SIDE} pixels on each side)")
+    return rgb

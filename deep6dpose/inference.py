@@ -1,0 +1,149 @@
+"""Inference API: ``Predictor.from_checkpoint(path)(image, K) -> list[Detection]``.
+
+The network sees images at native resolution up to ``config.max_size`` on the long side; larger images are
+resized here, with ``K`` scaled to match, and boxes and masks mapped back to the caller's pixels. Poses are
+physical (mm), so they need no mapping. One Predictor may be shared between threads: calls are serialised.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from . import geometry
+from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
+from .errors import InputError
+from .images import read_image
+from .structures import Detection
+
+__all__ = ["Predictor", "Detection"]
+
+
+def _pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class Predictor:
+    """A loaded Deep-6DPose network ready for images.
+
+    Attributes:
+        classes: ``[(obj_id, name), ...]`` of the checkpoint.
+        models_info: obj_id -> BOP models_info entry (mm).
+        default_K: (3, 3) intrinsics the checkpoint was trained with; image_size: their (height, width).
+        config: the :class:`~deep6dpose.config.ModelConfig`; summary: the training summary.
+        score_threshold: detections below it are dropped (default: the config's ``box_score_thresh``).
+        last_timing: seconds spent in the last call (``total``, ``network``).
+    """
+
+    def __init__(self, ckpt: Checkpoint, device: str = "auto") -> None:
+        self.device = _pick_device(device)
+        self.model = model_from_checkpoint(ckpt).to(self.device).eval()
+        self.config = ckpt.config
+        self.classes = list(ckpt.classes)
+        self.models_info = dict(ckpt.models_info)
+        self.default_K = np.asarray(ckpt.K, dtype=np.float64)
+        self.image_size = ckpt.image_size
+        self.summary = ckpt.summary
+        self.score_threshold = float(ckpt.config.box_score_thresh)
+        self.last_timing: dict[str, float] = {}
+        self._lock = threading.Lock()
+        # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default
+        self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto") -> "Predictor":
+        """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
+        return cls(load_checkpoint(path), device=device)
+
+    @property
+    def names(self) -> dict[int, str]:
+        """obj_id -> object name."""
+        return dict(self.classes)
+
+    def intrinsics_for(self, image_hw: tuple[int, int]) -> np.ndarray:
+        """The checkpoint's default K scaled to an image of (height, width)."""
+        h0, w0 = self.image_size
+        h, w = image_hw
+        return geometry.scale_intrinsics(self.default_K, w / w0, h / h0)
+
+    def __call__(self, image: Any, K: Any = None, score_threshold: float | None = None) -> list[Detection]:
+        """Detect objects and their 6D poses in one image.
+
+        Args:
+            image: (H, W, 3) uint8 RGB array, a PIL image, or a path / bytes of an image file; any size.
+            K: (3, 3) intrinsics of ``image`` in its own pixels; None uses the checkpoint's K scaled to the size.
+            score_threshold: minimum score (default ``self.score_threshold``).
+        Returns:
+            detections sorted by descending score.
+        Raises:
+            InputError: not an image, wrong dtype / shape, or K not a valid intrinsic matrix.
+        """
+        return self.predict_batch([image], None if K is None else [K], score_threshold)[0]
+
+    def predict_batch(
+        self, images: Sequence[Any], Ks: Sequence[Any] | None = None, score_threshold: float | None = None
+    ) -> list[list[Detection]]:
+        """:meth:`__call__` over several images in one network pass. ``Ks``: one K (or None) per image."""
+        t0 = time.perf_counter()
+        thr = self.score_threshold if score_threshold is None else float(score_threshold)
+        if not 0.0 <= thr <= 1.0:
+            raise InputError(f"score_threshold must be in [0, 1], got {thr}")
+        if Ks is not None and len(Ks) != len(images):
+            raise InputError(f"got {len(images)} images but {len(Ks)} intrinsic matrices")
+        rgbs = [read_image(im) for im in images]
+        tensors, K_net, scales = [], [], []
+        for i, rgb in enumerate(rgbs):
+            h, w = rgb.shape[:2]
+            K = self.intrinsics_for((h, w)) if Ks is None or Ks[i] is None else Ks[i]
+            K = geometry.check_intrinsics(K, (h, w))
+            s = min(1.0, self.config.max_size / max(h, w))
+            if s < 1.0:
+                nw, nh = max(1, round(w * s)), max(1, round(h * s))
+                rgb = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA)
+                sx, sy = nw / w, nh / h
+            else:
+                sx = sy = 1.0
+            scales.append((sx, sy, h, w))
+            K_net.append(torch.as_tensor(geometry.scale_intrinsics(K, sx, sy), dtype=torch.float32))
+            tensors.append(torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0).to(self.device))
+        t1 = time.perf_counter()
+        with self._lock, torch.inference_mode():
+            outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
+        t2 = time.perf_counter()
+        results = [self._to_detections(o, sc, thr) for o, sc in zip(outs, scales)]
+        self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1}
+        return results
+
+    def _to_detections(self, out: dict[str, torch.Tensor], scale: tuple[float, float, int, int], thr: float) -> list[Detection]:
+        sx, sy, h, w = scale
+        keep = out["scores"] >= thr
+        boxes = out["boxes"][keep].cpu().numpy().astype(np.float64)
+        boxes[:, [0, 2]] /= sx
+        boxes[:, [1, 3]] /= sy
+        masks = out["masks"][keep, 0].cpu().numpy()
+        dets = []
+        for j, (lab, score) in enumerate(zip(out["labels"][keep].tolist(), out["scores"][keep].tolist())):
+            m = masks[j]
+            if m.shape != (h, w):
+                m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+            obj_id, name = self.classes[lab - 1]
+            dets.append(
+                Detection(
+                    obj_id=obj_id,
+                    name=name,
+                    score=float(score),
+                    box=boxes[j],
+                    mask=m >= 0.5,
+                    R=out["R"][keep][j].cpu().numpy().astype(np.float64),
+                    t=out["t"][keep][j].cpu().numpy().astype(np.float64),
+                )
+            )
+        return dets

@@ -1,0 +1,787 @@
+"""Synthetic training scenes: BOP models rendered over photos and procedural backgrounds, with exact ground truth.
+
+CLI (writes a complete, self-contained BOP dataset root; resumable)::
+
+    python -m deep6dpose.synth --models assets/objects --out out/synth --num-images 20000 --seed 0
+
+writes ``OUT/camera.json``, ``OUT/models/`` (a copy of ``--models``), ``OUT/<split>/<scene_id:06d>/`` with
+``rgb/*.jpg``, ``mask/``, ``mask_visib/``, ``scene_gt.json``, ``scene_camera.json``, ``scene_gt_info.json`` and
+``OUT/synth_<split>.json`` (the options and seed, checked when a run resumes).
+
+In memory, for on-the-fly training::
+
+    gen = SceneGenerator("assets/objects", SynthOptions(width=320, height=240), seed=0)
+    sample = gen.generate(17)   # the same image and ground truth as image 17 of the CLI with --seed 0
+
+What a scene holds (what the network must survive on real photos): several target objects (several instances of
+one object where allowed), mutual occlusions, objects partly leaving the frame, distractors (coloured primitives
+and random blob meshes that are no target), random directional light + ambient, a photo (random crop, flip and
+colour shift of scikit-image's bundled photos) or procedural background (noise, gradients, random shapes), then
+colour jitter, blur, sensor noise and JPEG compression.
+
+Pose convention: an object's view is sampled in its allocentric frame (as if it sat on the optical axis) and then
+rotated onto its viewing ray, so the sampled view angle is what the camera sees wherever the object lands in the
+image. The view direction has elevation ``e`` above the model's xy-plane (``e = 90``: looking down the model's
+-z axis from +z, ``e = 0``: from the side, ``e < 0``: from below; ``--elevation -90 90`` is the full sphere;
+``sin e`` is uniform, so views are uniform on the sphere's band), a uniform azimuth and a uniform in-plane
+rotation about the optical axis. ``--distance`` bounds ``t_z`` (mm), the depth of the model origin.
+
+Determinism: image ``g`` (global index: ``scene_id * images_per_scene + im_id``) depends only on ``(seed, g)``
+and the options, never on ``--workers`` or on resuming.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from .errors import InputError
+from .render import Background, Light, Renderer
+
+LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / LINEMOD (640 x 480)
+
+# scikit-image's wheel ships these photos (no download); the gray ones are tinted at random.
+_PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry", "retina",
+               "stereo_motorcycle", "cat")
+_PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
+_DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
+_N_DISTRACTOR_MESHES = 16
+
+
+@dataclass
+class SynthOptions:
+    """Scene and image options of the generator (the CLI flags of the same names).
+
+    Attributes:
+        width, height: image size, pixels. K: fx, fy, cx, cy in pixels (OpenCV convention).
+        objects_per_image: (min, max) target instances per image. max_instances_per_object: at most this many
+            instances of one obj_id in an image (1 = LM-O's convention).
+        distance: (min, max) ``t_z`` of target objects, mm. elevation: (min, max) view elevation, degrees.
+        distractors: (min, max) distractor objects per image.
+        truncation: fraction of the image size by which object centres may lie outside the frame.
+        photo_background: probability of a photo background (else procedural).
+        blur, noise: probabilities of a Gaussian blur and of sensor noise. jpg_quality: JPEG quality of the CLI.
+        max_faces: meshes with more triangles are decimated to this many for rendering (their silhouettes move
+            by well under a millimetre on LM-O; rendering cost on a CPU rasteriser grows with triangle count).
+        images_per_scene: images per BOP scene folder (CLI).
+    """
+
+    width: int = 640
+    height: int = 480
+    K: tuple[float, float, float, float] = LMO_K
+    objects_per_image: tuple[int, int] = (3, 8)
+    max_instances_per_object: int = 2
+    distance: tuple[float, float] = (400.0, 1500.0)
+    elevation: tuple[float, float] = (0.0, 90.0)
+    distractors: tuple[int, int] = (1, 4)
+    truncation: float = 0.1
+    photo_background: float = 0.6
+    blur: float = 0.4
+    noise: float = 0.6
+    jpg_quality: int = 90
+    max_faces: int = 4000
+    images_per_scene: int = 1000
+
+    def __post_init__(self) -> None:
+        def pair(name: str, lo_min: float | None = None, hi_max: float | None = None) -> None:
+            v = getattr(self, name)
+            if len(v) != 2 or v[0] > v[1] or (lo_min is not None and v[0] < lo_min) or (hi_max is not None and v[1] > hi_max):
+                raise InputError(f"SynthOptions.{name} must be (min, max) with min <= max"
+                                 f"{f', min >= {lo_min}' if lo_min is not None else ''}"
+                                 f"{f', max <= {hi_max}' if hi_max is not None else ''}; got {tuple(v)}")
+            setattr(self, name, tuple(v))
+
+        if self.width <= 0 or self.height <= 0:
+            raise InputError(f"SynthOptions: width and height must be positive, got {self.width}x{self.height}")
+        if len(self.K) != 4 or min(self.K[0], self.K[1]) <= 0:
+            raise InputError(f"SynthOptions.K must be fx,fy,cx,cy with positive focal lengths, got {self.K}")
+        self.K = tuple(float(k) for k in self.K)
+        pair("objects_per_image", 0)
+        pair("distance", 1e-3)
+        pair("elevation", -90, 90)
+        pair("distractors", 0)
+        if self.max_instances_per_object < 1:
+            raise InputError(f"SynthOptions.max_instances_per_object must be >= 1, got {self.max_instances_per_object}")
+        if not 1 <= self.jpg_quality <= 100:
+            raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
+        if self.images_per_scene < 1:
+            raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
+
+    @property
+    def K_matrix(self) -> np.ndarray:
+        """(3, 3) float64 intrinsics."""
+        fx, fy, cx, cy = self.K
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class SampleInstance:
+    """One target instance of a generated image.
+
+    Attributes:
+        obj_id: BOP object id. R: (3, 3) ``cam_R_m2c``. t: (3,) ``cam_t_m2c``, mm.
+        mask: (H, W) bool full (unoccluded) silhouette inside the frame (BOP ``mask``).
+        mask_visib: (H, W) bool visible part (BOP ``mask_visib``).
+        gt_info: BOP ``scene_gt_info`` entry: ``bbox_obj`` (x, y, w, h of the whole silhouette, also outside the
+            frame), ``bbox_visib``, ``px_count_all`` (whole silhouette), ``px_count_valid`` (inside the frame),
+            ``px_count_visib``, ``visib_fract``. Boxes use ``w = x_max - x_min + 1`` (as ``data/bop.py``).
+    """
+
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+    mask: np.ndarray
+    mask_visib: np.ndarray
+    gt_info: dict
+
+
+@dataclass
+class Sample:
+    """One generated image with its ground truth.
+
+    Attributes:
+        index: global image index. rgb: (H, W, 3) uint8. K: (3, 3) intrinsics, pixels.
+        instances: target instances (distractors are not listed), in ``gt_id`` order.
+    """
+
+    index: int
+    rgb: np.ndarray
+    K: np.ndarray
+    instances: list[SampleInstance] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Random geometry
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def view_rotation(elevation: float, azimuth: float, inplane: float) -> np.ndarray:
+    """Allocentric ``cam_R_m2c`` of a camera on the optical axis looking at the model origin.
+
+    Args:
+        elevation: radians above the model's xy-plane (pi/2: camera on the model's +z axis).
+        azimuth: radians about the model's z axis. inplane: radians about the camera's optical axis.
+    Returns:
+        (3, 3) rotation model -> camera (camera axes: x right, y down, z forward).
+    """
+    ce = math.cos(elevation)
+    eye = np.array([ce * math.cos(azimuth), ce * math.sin(azimuth), math.sin(elevation)])  # camera position
+    z = -eye
+    up = np.array([0.0, 0.0, 1.0]) if abs(eye[2]) < 0.999 else np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+    x = np.cross(z, up)  # with y = z x x pointing "down" in the image, model +z appears up
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return _rot_z(inplane) @ np.stack([x, y, z])
+
+
+def ray_rotation(t: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation taking the optical axis (0, 0, 1) onto the ray through ``t`` (the smallest such rotation)."""
+    d = t / np.linalg.norm(t)
+    a = np.cross([0.0, 0.0, 1.0], d)
+    s, c = np.linalg.norm(a), d[2]
+    if s < 1e-12:
+        return np.eye(3)
+    k = a / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass
+class _Mesh:
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+
+def decimate(mesh: Any, max_faces: int) -> Any:
+    """A mesh with at most ``max_faces`` triangles (quadric decimation), vertex colours carried over.
+
+    Args:
+        mesh: with ``vertices`` (N, 3) mm, ``faces`` (M, 3), optional ``colors`` (N, 3) uint8.
+        max_faces: target triangle count; meshes already below it are returned unchanged.
+    Returns:
+        The mesh (decimated copy, normals recomputed by the renderer) or ``mesh`` itself.
+    """
+    if max_faces <= 0 or len(mesh.faces) <= max_faces:
+        return mesh
+    import fast_simplification
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(mesh.vertices, np.float32)
+    v2, f2 = fast_simplification.simplify(v, np.asarray(mesh.faces, np.int32), 1.0 - max_faces / len(mesh.faces))
+    colors = None
+    if getattr(mesh, "colors", None) is not None:
+        _, nn = cKDTree(v).query(v2)  # decimated vertices lie on the surface: take the nearest original colour
+        colors = np.asarray(mesh.colors)[nn]
+    return _Mesh(np.asarray(v2, np.float32), np.asarray(f2, np.int32), colors)
+
+
+def _distractor_bank(n: int) -> list[_Mesh]:
+    """Distractor meshes of unit size (largest extent 1): primitives and random blobs, vertex-coloured."""
+    import trimesh
+
+    rng = np.random.default_rng(_DISTRACTOR_SEED)
+    out = []
+    makers = [
+        lambda: trimesh.creation.box(extents=rng.uniform(0.2, 1.0, 3)),
+        lambda: trimesh.creation.icosphere(subdivisions=2),
+        lambda: trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.5), height=1.0, sections=24),
+        lambda: trimesh.creation.cone(radius=rng.uniform(0.2, 0.5), height=1.0, sections=24),
+        lambda: trimesh.creation.capsule(height=rng.uniform(0.3, 1.0), radius=rng.uniform(0.1, 0.3), count=[16, 16]),
+        lambda: trimesh.creation.annulus(r_min=rng.uniform(0.1, 0.3), r_max=0.5, height=rng.uniform(0.1, 0.4)),
+        lambda: trimesh.convex.convex_hull(rng.standard_normal((12, 3))),
+        None,  # a smooth random blob
+    ]
+    for i in range(n):
+        make = makers[i % len(makers)]
+        if make is None:
+            m = trimesh.creation.icosphere(subdivisions=3)
+            d = m.vertices
+            freq = rng.normal(size=(3, 3)) * 2.0
+            phase = rng.uniform(0, 2 * np.pi, 3)
+            bump = 1.0 + 0.35 * np.sin(d @ freq + phase).sum(1) / 3.0
+            m = trimesh.Trimesh(d * bump[:, None] * rng.uniform(0.4, 1.0, 3), m.faces, process=False)
+        else:
+            m = make()
+        v = np.asarray(m.vertices, np.float64)
+        v = (v - (v.max(0) + v.min(0)) / 2) / (v.max(0) - v.min(0)).max()
+        # Two-tone or textured-looking colours so distractors are not flat blobs the detector learns to ignore.
+        c1, c2 = rng.integers(40, 256, 3), rng.integers(40, 256, 3)
+        w = (np.sin(v @ rng.normal(size=3) * rng.uniform(3, 15)) > 0)[:, None]
+        colors = np.where(w, c1, c2).astype(np.uint8) if rng.random() < 0.6 else np.tile(c1.astype(np.uint8), (len(v), 1))
+        out.append(_Mesh(v.astype(np.float32), np.asarray(m.faces, np.int32), colors))
+    return out
+
+
+def _load_photos() -> list[np.ndarray]:
+    import skimage.data
+
+    photos = []
+    for name in _PHOTOS_RGB + _PHOTOS_GRAY:
+        try:
+            im = getattr(skimage.data, name)()
+        except Exception:  # an image that would need a download in this scikit-image version: skip it
+            continue
+        if isinstance(im, tuple):  # stereo pairs
+            im = im[0]
+        im = np.asarray(im)
+        if im.dtype != np.uint8:
+            im = (np.clip(im, 0, 1) * 255).astype(np.uint8) if im.dtype.kind == "f" else im.astype(np.uint8)
+        if im.ndim == 2:
+            im = np.repeat(im[:, :, None], 3, axis=2)
+        photos.append(np.ascontiguousarray(im[:, :, :3]))
+    return photos
+
+
+def _procedural_background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8: smooth noise, a gradient or a flat colour, often with random shapes on top."""
+    import cv2
+
+    kind = rng.integers(3)
+    if kind == 0:  # smooth coloured noise at a random scale
+        gh, gw = int(rng.integers(2, 40)), int(rng.integers(2, 40))
+        img = cv2.resize(rng.integers(0, 256, (gh, gw, 3), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
+    elif kind == 1:  # linear gradient between two colours
+        a = rng.uniform(0, 2 * np.pi)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        s = xx * math.cos(a) / w + yy * math.sin(a) / h
+        s = (s - s.min()) / max(s.max() - s.min(), 1e-6)
+        c1, c2 = rng.uniform(0, 255, 3).astype(np.float32), rng.uniform(0, 255, 3).astype(np.float32)
+        img = (c1 + s[..., None] * (c2 - c1)).astype(np.uint8)
+    else:
+        img = np.empty((h, w, 3), np.uint8)
+        img[:] = rng.integers(0, 256, 3)
+    if kind == 2 or rng.random() < 0.6:
+        for _ in range(int(rng.integers(5, 40))):
+            color = tuple(int(c) for c in rng.integers(0, 256, 3))
+            shape = rng.integers(4)
+            p = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            r = int(rng.integers(3, max(4, w // 4)))
+            if shape == 0:
+                cv2.circle(img, p, r, color, -1 if rng.random() < 0.7 else int(rng.integers(1, 6)))
+            elif shape == 1:
+                cv2.rectangle(img, p, (p[0] + int(rng.integers(-r, r)), p[1] + int(rng.integers(-r, r))), color, -1)
+            elif shape == 2:
+                pts = (np.array(p) + rng.integers(-r, r + 1, (int(rng.integers(3, 7)), 2))).astype(np.int32)
+                cv2.fillPoly(img, [pts], color)
+            else:
+                q = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+                cv2.line(img, p, q, color, int(rng.integers(1, 8)))
+    return img
+
+
+def _bbox_xywh(mask_u8: np.ndarray, dx: int = 0, dy: int = 0) -> list[int]:
+    """BOP box of a uint8 mask (``w = x_max - x_min + 1``, as ``data/bop.mask_to_bbox_xywh``); -1s when empty."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask_u8)
+    if w == 0 or h == 0:
+        return [-1, -1, -1, -1]
+    return [int(x + dx), int(y + dy), int(w), int(h)]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The generator
+# --------------------------------------------------------------------------------------------------------------
+
+
+class SceneGenerator:
+    """Generates synthetic images with BOP ground truth, one per global index, deterministically.
+
+    The OpenGL renderer is created on the first :meth:`generate` call, in the calling thread (contexts are
+    thread-bound), so a generator may be built in one process and handed to data-loader workers before use.
+
+    Args:
+        models_dir: BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``).
+        options: :class:`SynthOptions` (defaults: 640 x 480, LM-O intrinsics).
+        seed: base seed; image ``index`` uses ``SeedSequence([seed, index])``.
+        obj_ids: restrict to these object ids (default: all models of the folder).
+    Raises:
+        InputError: the folder has no ``obj_*.ply`` models or lacks a requested obj_id.
+    """
+
+    def __init__(self, models_dir: str | os.PathLike, options: SynthOptions | None = None, seed: int = 0,
+                 obj_ids: Sequence[int] | None = None) -> None:
+        self.models_dir = Path(models_dir)
+        self.options = options or SynthOptions()
+        self.seed = int(seed)
+        found = {int(p.stem.split("_")[1]): p for p in sorted(self.models_dir.glob("obj_*.ply"))
+                 if p.stem.split("_")[-1].isdigit()}
+        if not found:
+            raise InputError(f"{self.models_dir}: no BOP models (obj_XXXXXX.ply) found")
+        if obj_ids is not None:
+            missing = sorted(set(int(o) for o in obj_ids) - set(found))
+            if missing:
+                raise InputError(f"{self.models_dir}: no model for obj_id {missing}; found {sorted(found)}")
+            found = {o: found[o] for o in sorted(set(int(o) for o in obj_ids))}
+        self.model_paths = found
+        self.obj_ids = sorted(found)
+        self._renderer: Renderer | None = None
+        self._radius: dict[Any, float] = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # GL contexts cannot cross processes; the receiver makes its own
+        state["_radius"] = {}
+        return state
+
+    def close(self) -> None:
+        """Release the renderer (a later :meth:`generate` creates a new one)."""
+        if self._renderer is not None:
+            self._renderer.release()
+            self._renderer = None
+
+    def _setup(self) -> Renderer:
+        from .data.bop import load_ply
+
+        o = self.options
+        r = Renderer(o.width, o.height, near=10.0, far=max(10000.0, 4 * o.distance[1]))
+        for obj_id, path in self.model_paths.items():
+            mesh = load_ply(path)
+            v = np.asarray(mesh.vertices, np.float64)
+            self._radius[obj_id] = float(np.linalg.norm(v - (v.max(0) + v.min(0)) / 2, axis=1).max())
+            r.add_mesh(obj_id, decimate(mesh, o.max_faces))
+        self._distractors = _distractor_bank(_N_DISTRACTOR_MESHES)
+        for i, m in enumerate(self._distractors):
+            r.add_mesh(("distractor", i), m)
+            self._radius[("distractor", i)] = float(np.linalg.norm(m.vertices, axis=1).max())
+        self._photos = _load_photos()
+        for i, p in enumerate(self._photos):
+            r.add_texture(("photo", i), p)
+        self._renderer = r
+        return r
+
+    # ----------------------------------------------------------------------------------------------------------
+    def _place(self, rng: np.random.Generator, radius: float, placed: list[tuple[np.ndarray, float]],
+               distance: tuple[float, float]) -> np.ndarray | None:
+        """A translation (mm) whose projection lies in the (slightly enlarged) frame, away from placed objects."""
+        o = self.options
+        Kinv = np.linalg.inv(o.K_matrix)
+        m = o.truncation
+        for _ in range(30):
+            u = rng.uniform(-m * o.width, (1 + m) * o.width)
+            v = rng.uniform(-m * o.height, (1 + m) * o.height)
+            tz = rng.uniform(*distance)
+            t = Kinv @ np.array([u, v, 1.0]) * tz
+            # Interpenetrating objects would look impossible; 0.8 x the bounding spheres still allows close contact.
+            if all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed):
+                return t
+        return None
+
+    def generate(self, index: int) -> Sample:
+        """The image of global index ``index`` with its ground truth.
+
+        Returns:
+            :class:`Sample`: rgb (H, W, 3) uint8, K (3, 3), and per target instance obj_id, R, t (mm), full and
+            visible masks and the BOP ``scene_gt_info`` entry.
+        """
+        import cv2
+
+        r = self._renderer or self._setup()
+        o = self.options
+        W, H = o.width, o.height
+        K = o.K_matrix
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(index)]))
+
+        # Targets: obj_ids with replacement, at most max_instances_per_object of each.
+        n_max = len(self.obj_ids) * o.max_instances_per_object
+        n = min(int(rng.integers(o.objects_per_image[0], o.objects_per_image[1] + 1)), n_max)
+        pool = np.repeat(self.obj_ids, o.max_instances_per_object)
+        chosen = [int(x) for x in rng.choice(pool, size=n, replace=False)] if n else []
+        placed: list[tuple[np.ndarray, float]] = []
+        targets = []
+        s_lo, s_hi = (math.sin(math.radians(e)) for e in o.elevation)
+        for obj_id in chosen:
+            t = self._place(rng, self._radius[obj_id], placed, o.distance)
+            elev = math.asin(rng.uniform(s_lo, s_hi))
+            R_allo = view_rotation(elev, rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi))
+            tint = rng.uniform(0.9, 1.1, 3)  # per-instance albedo jitter: real objects never match their scan
+            if t is None:
+                continue
+            placed.append((t, self._radius[obj_id]))
+            targets.append((obj_id, ray_rotation(t) @ R_allo, t, tint))
+
+        distractors = []
+        for _ in range(int(rng.integers(o.distractors[0], o.distractors[1] + 1))):
+            k = int(rng.integers(len(self._distractors)))
+            size = rng.uniform(40.0, 220.0)  # mm, the size range of LINEMOD objects
+            t = self._place(rng, 0.6 * size, placed, (o.distance[0], o.distance[1] * 1.2))
+            R = _random_rotation(rng) * size
+            tint = rng.uniform(0.6, 1.2, 3)
+            if t is None:
+                continue
+            placed.append((t, 0.6 * size))
+            distractors.append((("distractor", k), R, t, tint))
+
+        d = rng.normal(size=3)
+        d[2] = -abs(d[2]) - 0.3  # light on the camera's side of the scene
+        light = Light(direction=d, color=rng.uniform(0.85, 1.15, 3), ambient=rng.uniform(0.15, 0.5),
+                      diffuse=rng.uniform(0.5, 0.95), specular=rng.uniform(0.0, 0.5), shininess=rng.uniform(4, 64))
+
+        if self._photos and rng.random() < o.photo_background:
+            k = int(rng.integers(len(self._photos)))
+            ph, pw = self._photos[k].shape[:2]
+            scale = rng.uniform(0.35, 1.0)
+            cw = min(pw, ph * W / H) * scale
+            ch = cw * H / W
+            x0, y0 = rng.uniform(0, pw - cw), rng.uniform(0, ph - ch)
+            crop = [x0, y0, x0 + cw, y0 + ch]
+            if rng.random() < 0.5:
+                crop[0], crop[2] = crop[2], crop[0]
+            if rng.random() < 0.2:
+                crop[1], crop[3] = crop[3], crop[1]
+            bg = Background(("photo", k), crop=crop, gain=rng.uniform(0.6, 1.3, 3), bias=rng.uniform(-0.1, 0.1, 3))
+        else:
+            # Half resolution: the GPU stretches it (cheaper to draw, and the blur hides the upscaling).
+            bg = Background(_procedural_background(rng, H // 2, W // 2))
+
+        objects = targets + distractors
+        out = r.render(objects, K, background=bg, light=light)
+        full = r.render_masks_full([tg[:3] for tg in targets], K) if targets else np.zeros((0, H, W), bool)
+
+        instances = []
+        for i, (obj_id, R, t, _) in enumerate(targets):
+            visib = out.instance == i
+            m_u8 = full[i].view(np.uint8)
+            v_u8 = visib.view(np.uint8)
+            n_valid = int(cv2.countNonZero(m_u8))
+            bbox_obj = _bbox_xywh(m_u8)
+            n_all = n_valid
+            x, y, bw, bh = bbox_obj
+            if n_valid == 0 or x == 0 or y == 0 or x + bw == W or y + bh == H:
+                # Touches the border (or is outside): count the whole silhouette as BOP does (px_count_all).
+                sil, (x0, y0) = r.render_silhouette_full(obj_id, R, t, K)
+                su8 = sil.view(np.uint8)
+                n_all = int(cv2.countNonZero(su8))
+                bbox_obj = _bbox_xywh(su8, x0, y0)
+            n_visib = int(cv2.countNonZero(v_u8))
+            gt_info = {"bbox_obj": bbox_obj, "bbox_visib": _bbox_xywh(v_u8), "px_count_all": n_all,
+                       "px_count_valid": n_valid, "px_count_visib": n_visib,
+                       "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0}
+            instances.append(SampleInstance(obj_id, R, t, full[i], visib, gt_info))
+
+        rgb = self._post_process(out.rgb, rng)
+        return Sample(index=int(index), rgb=rgb, K=K, instances=instances)
+
+    @staticmethod
+    def _post_process(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Colour jitter (per-channel gain / gamma via a lookup table), Gaussian blur and sensor noise."""
+        import cv2
+
+        gain = rng.uniform(0.75, 1.25) * rng.uniform(0.9, 1.1, 3)
+        bias = rng.uniform(-20, 20) + rng.uniform(-8, 8, 3)
+        gamma = rng.uniform(0.8, 1.25)
+        x = np.arange(256, dtype=np.float64)[:, None] / 255.0
+        lut = np.clip(255.0 * x ** gamma * gain + bias, 0, 255).astype(np.uint8)  # (256, 3)
+        out = cv2.LUT(rgb, lut.reshape(256, 1, 3))
+        if rng.random() < 0.4:
+            out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.4, 1.3))
+        if rng.random() < 0.6:
+            sigma = rng.uniform(1.0, 8.0)
+            # cv2's RNG is fast; seeding it from our generator keeps the noise deterministic.
+            cv2.setRNGSeed(int(rng.integers(2**31)))
+            noise = np.empty(out.shape, np.int16)
+            cv2.randn(noise, 0, sigma)
+            out = cv2.add(out, noise, dtype=cv2.CV_8U)
+        return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Writing a BOP dataset (CLI)
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _write_files(split_dir: Path, sample: Sample, options: SynthOptions) -> tuple[int, int, dict]:
+    """Write the image and masks of a sample (atomically, each file); return (scene_id, im_id, JSON entries)."""
+    from .data import bop
+
+    scene_id, im_id = divmod(sample.index, options.images_per_scene)
+    scene_dir = split_dir / f"{scene_id:06d}"
+    bop.save_image(scene_dir / "rgb" / f"{im_id:06d}.jpg", sample.rgb, jpg_quality=options.jpg_quality)
+    for gt_id, inst in enumerate(sample.instances):
+        bop.save_mask(bop.mask_path(scene_dir, im_id, gt_id, visib=False), inst.mask)
+        bop.save_mask(bop.mask_path(scene_dir, im_id, gt_id, visib=True), inst.mask_visib)
+    entries = {
+        "camera": {"cam_K": sample.K, "depth_scale": 1.0},
+        "gt": [{"obj_id": i.obj_id, "cam_R_m2c": i.R, "cam_t_m2c": i.t} for i in sample.instances],
+        "gt_info": [i.gt_info for i in sample.instances],
+    }
+    return scene_id, im_id, entries
+
+
+class _SceneJSON:
+    """The three JSON files of one scene, kept in memory and rewritten atomically, ``scene_gt.json`` last.
+
+    (``data/bop.py``'s :class:`SceneWriter` writes images itself in ``add_image``; here the image files are
+    written by the worker processes, so only the JSON side is needed, with the same ordering guarantee.)
+    """
+
+    def __init__(self, scene_dir: Path) -> None:
+        from .data import bop
+
+        self.dir = scene_dir
+        self.camera, self.gt, self.gt_info = {}, {}, {}
+        if (scene_dir / "scene_gt.json").is_file():
+            self.gt = bop.load_scene_gt(scene_dir / "scene_gt.json")
+            if (scene_dir / "scene_camera.json").is_file():
+                self.camera = {k: v for k, v in bop.load_scene_camera(scene_dir / "scene_camera.json").items() if k in self.gt}
+            if (scene_dir / "scene_gt_info.json").is_file():
+                self.gt_info = {k: v for k, v in bop.load_scene_gt_info(scene_dir / "scene_gt_info.json").items() if k in self.gt}
+            # Images lacking camera or info entries (an interrupted flush) are redone.
+            self.gt = {k: v for k, v in self.gt.items() if k in self.camera and k in self.gt_info}
+        self.dirty = False
+
+    def add(self, im_id: int, entries: dict) -> None:
+        self.camera[im_id], self.gt[im_id], self.gt_info[im_id] = entries["camera"], entries["gt"], entries["gt_info"]
+        self.dirty = True
+
+    def flush(self) -> None:
+        from .data import bop
+
+        if not self.dirty:
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        bop.save_scene_camera(self.dir / "scene_camera.json", self.camera)
+        bop.save_scene_gt_info(self.dir / "scene_gt_info.json", self.gt_info)
+        bop.save_scene_gt(self.dir / "scene_gt.json", self.gt)  # readers index by scene_gt: it goes last
+        self.dirty = False
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(models_dir: str, options: SynthOptions, seed: int, split_dir: str) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # the pool already uses every core
+    _WORKER["gen"] = SceneGenerator(models_dir, options, seed)
+    _WORKER["split_dir"] = Path(split_dir)
+
+
+def _worker_run(index: int) -> tuple[int, int, dict]:
+    gen: SceneGenerator = _WORKER["gen"]
+    return _write_files(_WORKER["split_dir"], gen.generate(index), gen.options)
+
+
+def _copy_models(src: Path, dst: Path) -> None:
+    """Copy the models folder (PLY, textures, models_info.json) so the dataset is self-contained."""
+    if src.resolve() == dst.resolve():
+        return
+    dst.mkdir(parents=True, exist_ok=True)
+    for p in sorted(src.iterdir()):
+        q = dst / p.name
+        if p.is_file() and (not q.exists() or q.stat().st_size != p.stat().st_size):
+            tmp = dst / f".{p.name}.tmp"
+            shutil.copyfile(p, tmp)
+            os.replace(tmp, q)
+
+
+def done_indices(split_dir: Path, images_per_scene: int) -> set[int]:
+    """Global indices of the images already complete in a split (listed in their scene's JSON files)."""
+    done: set[int] = set()
+    if not split_dir.is_dir():
+        return done
+    for d in sorted(split_dir.iterdir()):
+        if d.is_dir() and d.name.isdigit() and (d / "scene_gt.json").is_file():
+            s = _SceneJSON(d)
+            done.update(int(d.name) * images_per_scene + im_id for im_id in s.gt)
+    return done
+
+
+def generate_dataset(models_dir: str | os.PathLike, out_dir: str | os.PathLike, num_images: int, seed: int = 0,
+                     options: SynthOptions | None = None, split: str = "train_synth", workers: int = 2,
+                     progress: bool = True, flush_every_s: float = 20.0) -> int:
+    """Write (or complete) a BOP dataset of ``num_images`` synthetic images; returns the number generated now.
+
+    Images already listed in the split's JSON files are kept; the missing indices below ``num_images`` are
+    generated. Resuming requires the same seed and options as the first run (``OUT/synth_<split>.json``).
+
+    Raises:
+        InputError: the output folder was made with a different seed or options, or bad arguments.
+    """
+    from .data import bop
+
+    options = options or SynthOptions()
+    models_dir, out_dir = Path(models_dir), Path(out_dir)
+    if num_images < 0:
+        raise InputError(f"--num-images must be >= 0, got {num_images}")
+    if not split or "/" in split or split in ("models", "."):
+        raise InputError(f"--split must be a plain folder name, got {split!r}")
+    SceneGenerator(models_dir, options, seed)  # validates the models folder before anything is written
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg_path = out_dir / f"synth_{split}.json"
+    cfg = {"seed": int(seed), "options": options.to_json(), "models": sorted(p.name for p in models_dir.glob("obj_*.ply"))}
+    if cfg_path.is_file():
+        old = bop.load_json(cfg_path)
+        if old != json.loads(json.dumps(cfg)):
+            raise InputError(f"{cfg_path}: this split was generated with other settings ({old}); resuming needs the "
+                             f"same --seed and options, or use another --out / --split")
+    else:
+        bop.save_json(cfg_path, cfg)
+    _copy_models(models_dir, out_dir / "models")
+    bop.save_camera(out_dir / "camera.json", options.K_matrix, options.width, options.height)
+
+    split_dir = out_dir / split
+    todo = sorted(set(range(num_images)) - done_indices(split_dir, options.images_per_scene))
+    if not todo:
+        return 0
+    scenes: dict[int, _SceneJSON] = {}
+
+    def scene(sid: int) -> _SceneJSON:
+        if sid not in scenes:
+            scenes[sid] = _SceneJSON(split_dir / f"{sid:06d}")
+        return scenes[sid]
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc=f"synth {split}", unit="img", disable=not progress)
+    last_flush = time.monotonic()
+    pool = None
+    try:
+        if workers <= 1:
+            gen = SceneGenerator(models_dir, options, seed)
+            results: Iterator = (_write_files(split_dir, gen.generate(i), options) for i in todo)
+        else:
+            # spawn: a forked child would inherit the parent's GL / thread state; each worker owns its context.
+            pool = mp.get_context("spawn").Pool(workers, _worker_init, (str(models_dir), options, seed, str(split_dir)))
+            results = pool.imap(_worker_run, todo, chunksize=4)
+        for scene_id, im_id, entries in results:
+            scene(scene_id).add(im_id, entries)
+            bar.update(1)
+            if time.monotonic() - last_flush > flush_every_s:
+                for s in scenes.values():
+                    s.flush()
+                last_flush = time.monotonic()
+    finally:
+        for s in scenes.values():  # on interruption too: everything reported so far is complete on disk
+            s.flush()
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    return len(todo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = SynthOptions()
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.synth", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply + models_info.json)")
+    p.add_argument("--out", required=True, help="dataset root to write (or to complete: the run resumes)")
+    p.add_argument("--num-images", type=int, required=True, help="total images of the split")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", default="train_synth")
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--K", default=",".join(str(k) for k in d.K), help="fx,fy,cx,cy in pixels")
+    p.add_argument("--objects-per-image", type=int, nargs=2, default=list(d.objects_per_image), metavar=("MIN", "MAX"))
+    p.add_argument("--max-instances-per-object", type=int, default=d.max_instances_per_object)
+    p.add_argument("--distance", type=float, nargs=2, default=list(d.distance), metavar=("MIN", "MAX"),
+                   help="t_z range of targets, mm")
+    p.add_argument("--elevation", type=float, nargs=2, default=list(d.elevation), metavar=("MIN", "MAX"),
+                   help="view elevation above the model's xy-plane, degrees (90: from +z; -90 90: full sphere)")
+    p.add_argument("--distractors", type=int, nargs=2, default=list(d.distractors), metavar=("MIN", "MAX"))
+    p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
+    p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
+    p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
+    p.add_argument("--max-faces", type=int, default=d.max_faces, help="decimate larger meshes for rendering")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def options_from_args(a: argparse.Namespace) -> SynthOptions:
+    try:
+        K = tuple(float(x) for x in a.K.split(","))
+    except ValueError:
+        raise InputError(f"--K must be fx,fy,cx,cy numbers, got {a.K!r}") from None
+    if len(K) != 4:
+        raise InputError(f"--K must have 4 values fx,fy,cx,cy, got {a.K!r}")
+    return SynthOptions(width=a.width, height=a.height, K=K, objects_per_image=tuple(a.objects_per_image),
+                        max_instances_per_object=a.max_instances_per_object, distance=tuple(a.distance),
+                        elevation=tuple(a.elevation), distractors=tuple(a.distractors), jpg_quality=a.jpg_quality,
+                        max_faces=a.max_faces, images_per_scene=a.images_per_scene)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        n = generate_dataset(a.models, a.out, a.num_images, a.seed, options_from_args(a), a.split, a.workers,
+                             progress=not a.no_progress)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"generated {n} images in {Path(a.out) / a.split}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,442 @@
+"""Training CLI: ``python -m deep6dpose.train --data DIR [--data DIR ...] --config fast|paper --out DIR``.
+
+Trains on BOP-format data (``deep6dpose.synth`` output or a real BOP dataset). Resumable: ``--resume`` continues
+from ``OUT/train_state.pt`` with the optimiser, the schedule and the RNG state; the data order is a pure function
+of (seed, epoch), so a resumed run sees the same images as an uninterrupted one. State is written atomically
+(temporary file + rename) every ``--checkpoint-every-min`` minutes and at the end, so a kill loses at most that
+interval. Beside it: ``model.safetensors`` (the usable checkpoint), ``history.csv`` and ``loss_curves.png``.
+
+Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.train ...`` (DistributedDataParallel, one process per
+device; gloo on CPU, nccl on CUDA). Each rank draws a disjoint share of every epoch; rank 0 writes the files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import random
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler
+
+from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from .config import ModelConfig, get_config
+from .data.bop import BOPDataset, symmetry_transformations
+from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from .errors import Deep6DPoseError
+from .model import build_model, count_parameters, weighted_loss
+
+STATE_FILE = "train_state.pt"
+MODEL_FILE = "model.safetensors"
+
+
+# ----------------------------------------------------------------------------------------------- data order
+class EpochSampler(Sampler[int]):
+    """Indices of one epoch: a permutation drawn from ``(seed, epoch)``, this rank's share, from batch ``start``.
+
+    The order is a pure function of its arguments, so resuming mid-epoch replays exactly what remains.
+    """
+
+    def __init__(self, n: int, seed: int, epoch: int, rank: int, world: int, batch_size: int, start_batch: int) -> None:
+        perm = np.random.default_rng([seed, epoch]).permutation(n)
+        per_rank = (n // world // batch_size) * batch_size
+        if per_rank == 0:
+            raise ValueError(f"{n} training images are fewer than one batch of {batch_size} per process ({world})")
+        self.indices = perm[rank * per_rank : (rank + 1) * per_rank][start_batch * batch_size :].tolist()
+
+    def __iter__(self):
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def batches_per_epoch(n: int, world: int, batch_size: int) -> int:
+    return n // world // batch_size
+
+
+# ----------------------------------------------------------------------------------------------- schedule
+def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: str) -> float:
+    """Learning-rate multiplier at iteration ``it``: linear warm-up, then step (x0.1 at each fraction of
+    ``total`` in ``steps``; the paper drops at 150k of 350k) or cosine."""
+    w = min(1.0, (it + 1) / warmup) if warmup > 0 else 1.0
+    if schedule == "cosine":
+        return w * 0.5 * (1 + math.cos(math.pi * min(it, total) / max(total, 1)))
+    return w * 0.1 ** sum(it >= s * total for s in steps)
+
+
+# ----------------------------------------------------------------------------------------------- files
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    os.chmod(tmp, 0o644)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.chmod(tmp, 0o644)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_history(out: Path, history: list[dict[str, float]]) -> None:
+    """``history.csv`` (one row per logged iteration) and ``loss_curves.png``, both atomically."""
+    if not history:
+        return
+    keys = list(history[0].keys())
+    for row in history:
+        keys += [k for k in row if k not in keys]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(history)
+    atomic_write_text(out / "history.csv", buf.getvalue())
+    plot_history(history, out / "loss_curves.png")
+
+
+def plot_history(history: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    its = np.array([h["iteration"] for h in history])
+    loss_keys = [k for k in history[0] if k.startswith("loss")]
+    fig, ax = plt.subplots(1, 1, figsize=(8, 4.5), dpi=100)
+    for k in loss_keys:
+        v = np.array([h.get(k, np.nan) for h in history], dtype=float)
+        n = max(1, len(v) // 50)  # running mean over ~2% of the run
+        sm = np.convolve(v, np.ones(n) / n, mode="valid")
+        ax.plot(its[n - 1 :], sm, label=k, lw=1.5 if k == "loss" else 1.0)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (running mean)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
+    os.close(fd)
+    os.chmod(tmp, 0o644)
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def subsample_history(history: list[dict[str, float]], n: int = 400) -> dict[str, list[float]]:
+    """Columns of the history, thinned to at most ``n`` rows (means over windows) for the checkpoint summary."""
+    if not history:
+        return {}
+    step = max(1, math.ceil(len(history) / n))
+    keys = [k for k in history[0] if k == "iteration" or k.startswith("loss")]
+    out: dict[str, list[float]] = {k: [] for k in keys}
+    for s in range(0, len(history), step):
+        win = history[s : s + step]
+        for k in keys:
+            vals = [h[k] for h in win if k in h]
+            out[k].append(float(win[-1][k]) if k == "iteration" else float(np.mean(vals)) if vals else float("nan"))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- setup
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
+    p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
+    p.add_argument("--config", default="fast", help="preset: fast | paper")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="override a config field, e.g. --set rotation='\"so3\"' --set pose_fc='[512,256]'")
+    p.add_argument("--out", required=True, help="output folder (train_state.pt, model.safetensors, history)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.pt")
+    p.add_argument("--init", default=None, help="start from the weights of a model checkpoint (fine-tuning)")
+    p.add_argument("--iterations", type=int, default=350_000, help="total iterations (paper: 350k)")
+    p.add_argument("--batch-size", type=int, default=1, help="images per process and iteration (paper: 1)")
+    p.add_argument("--optimizer", choices=["sgd", "adamw"], default="sgd", help="paper: SGD momentum 0.9")
+    p.add_argument("--lr", type=float, default=1e-3, help="paper: 1e-3")
+    p.add_argument("--weight-decay", type=float, default=5e-4, help="paper: 5e-4")
+    p.add_argument("--schedule", choices=["step", "cosine"], default="step")
+    p.add_argument("--lr-steps", type=float, nargs="*", default=[150 / 350],
+                   help="fractions of --iterations where the lr drops x0.1 (paper: 150k of 350k)")
+    p.add_argument("--warmup", type=int, default=200, help="linear warm-up iterations")
+    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="train on random HxW windows of the camera image (K shifted; objects keep their scale)")
+    p.add_argument("--min-visib-fract", type=float, default=0.1)
+    p.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
+    p.add_argument("--workers", type=int, default=1, help="DataLoader worker processes")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores / processes)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=10, help="iterations between history rows")
+    p.add_argument("--checkpoint-every-min", type=float, default=10.0)
+    p.add_argument("--checkpoint-every-iters", type=int, default=0, help="also every N iterations (0: off)")
+    p.add_argument("--time-limit-min", type=float, default=0.0, help="stop (and save) after this many minutes")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def build_config(args: argparse.Namespace) -> ModelConfig:
+    cfg = get_config(args.config)
+    changes = {}
+    for item in args.set:
+        key, _, val = item.partition("=")
+        try:
+            changes[key] = json.loads(val)
+        except json.JSONDecodeError:
+            changes[key] = val
+    if changes:
+        d = cfg.to_dict()
+        d.update(changes)
+        cfg = ModelConfig.from_dict(d)
+    return cfg
+
+
+def classes_and_models(datasets: list[BOPDataset]) -> tuple[list[tuple[int, str]], dict[int, dict]]:
+    """The union of the datasets' objects, sorted by obj_id, with names and models_info."""
+    info: dict[int, dict] = {}
+    names: dict[int, str] = {}
+    for ds in datasets:
+        for o in ds.obj_ids:
+            info.setdefault(o, ds.models_info.get(o, {}))
+            names.setdefault(o, ds.names.get(o, f"obj_{o:06d}"))
+    return [(o, names[o]) for o in sorted(names)], info
+
+
+def portable_info(info: dict) -> dict:
+    """A models_info entry as plain JSON (symmetries as BOP writes them)."""
+    out: dict[str, Any] = {}
+    for k, v in info.items():
+        if k == "symmetries_discrete":
+            out[k] = [np.asarray(m, dtype=float).reshape(-1).tolist() for m in v]
+        elif k == "symmetries_continuous":
+            out[k] = [{"axis": np.asarray(s["axis"], float).tolist(), "offset": np.asarray(s["offset"], float).tolist()} for s in v]
+        elif isinstance(v, (int, float, str)):
+            out[k] = v
+    return out
+
+
+def symmetry_rotations(classes: list[tuple[int, str]], models_info: dict[int, dict]) -> dict[int, list[np.ndarray]]:
+    """Per class label, the rotation parts of the object's symmetry transformations (continuous: 10 deg steps)."""
+    rots: dict[int, list[np.ndarray]] = {}
+    for i, (obj_id, _) in enumerate(classes):
+        info = models_info.get(obj_id, {})
+        if info.get("symmetries_discrete") or info.get("symmetries_continuous"):
+            step = 2 * math.sin(math.radians(5)) / 2  # ~10 deg between samples of a continuous symmetry
+            trs = symmetry_transformations(info, max_sym_disc_step=step)
+            rots[i + 1] = [np.asarray(R, dtype=np.float32) for R, _ in trs]
+    return rots
+
+
+def make_checkpoint(model: torch.nn.Module, cfg: ModelConfig, classes, models_info, datasets, summary) -> Checkpoint:
+    ds0 = datasets[0]
+    if ds0.camera is not None:
+        K, size = ds0.camera["K"], (ds0.camera["height"], ds0.camera["width"])
+    else:
+        rgb = ds0.rgb(0)
+        K, size = ds0.K(0), rgb.shape[:2]
+    return Checkpoint(
+        state_dict=model.state_dict(),
+        config=cfg,
+        classes=classes,
+        models_info={o: portable_info(models_info.get(o, {})) for o, _ in classes},
+        K=np.asarray(K),
+        image_size=(int(size[0]), int(size[1])),
+        summary=summary,
+    )
+
+
+# ----------------------------------------------------------------------------------------------- main loop
+def train(args: argparse.Namespace) -> Path:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if args.device == "auto":
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(args.device)
+    if world > 1:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cpu":
+        torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    main_proc = rank == 0
+
+    datasets = [BOPDataset(d, split=args.split) for d in args.data]
+    classes, models_info = classes_and_models(datasets)
+    cfg = build_config(args)
+    model = build_model(cfg, num_classes=len(classes))
+    model.roi_heads.set_symmetries(
+        {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(classes, models_info).items()},
+        len(classes) + 1,
+    )
+    if args.init:
+        init = load_checkpoint(args.init)
+        model.load_state_dict(init.state_dict)
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    if args.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
+    else:
+        opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+
+    it, epoch, batch_in_epoch, history, images_seen, train_seconds = 0, 0, 0, [], 0, 0.0
+    state_path = out / STATE_FILE
+    if args.resume:
+        if not state_path.is_file():
+            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume)")
+        st = torch.load(state_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        it, epoch, batch_in_epoch = st["iteration"], st["epoch"], st["batch_in_epoch"]
+        history, images_seen, train_seconds = st["history"], st["images_seen"], st["train_seconds"]
+        torch.set_rng_state(st["torch_rng"])
+        random.setstate((st["py_rng"][0], tuple(st["py_rng"][1]), st["py_rng"][2]))
+        if main_proc:
+            print(f"resumed from {state_path} at iteration {it}", flush=True)
+    else:
+        torch.manual_seed(args.seed + rank)
+        random.seed(args.seed + rank)
+
+    ddp_model = model
+    if world > 1:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+        )
+    dataset = PoseDetectionDataset(
+        datasets, [o for o, _ in classes], min_visib_fract=args.min_visib_fract, min_px_visib=16,
+        crop_size=tuple(args.crop) if args.crop else None,
+        augment=None if args.no_augment else PhotometricAugment(), seed=args.seed,
+    )
+    n_batches = batches_per_epoch(len(dataset), world, args.batch_size)
+    if n_batches == 0:
+        raise Deep6DPoseError(f"{len(dataset)} training images are fewer than one batch per process")
+
+    def save(final: bool = False) -> None:
+        if not main_proc:
+            return
+        st = {
+            "model": model.state_dict(), "optimizer": opt.state_dict(), "iteration": it, "epoch": epoch,
+            "batch_in_epoch": batch_in_epoch, "history": history, "images_seen": images_seen,
+            "train_seconds": train_seconds, "torch_rng": torch.get_rng_state(),
+            "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": vars(args),
+        }
+        atomic_torch_save(st, state_path)
+        summary = {
+            "iterations": it, "images_seen": images_seen, "train_hours": round(train_seconds / 3600, 3),
+            "data": [str(d) for d in args.data], "crop": args.crop, "batch_size": args.batch_size * world,
+            "optimizer": args.optimizer, "lr": args.lr, "schedule": args.schedule, "seed": args.seed,
+            "parameters": count_parameters(model), "device": str(device), "processes": world,
+            "final": final, "loss_history": subsample_history(history),
+            "last_losses": history[-1] if history else {},
+        }
+        save_checkpoint(out / MODEL_FILE, make_checkpoint(model, cfg, classes, models_info, datasets, summary))
+        write_history(out, history)
+
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):  # finish the step, save, exit
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    bar = None
+    if main_proc and not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.iterations, initial=it, desc="train", dynamic_ncols=True)
+    t_start = time.time()
+    last_save = time.time()
+    amp = args.amp and device.type == "cuda"
+    model.train()
+    while it < args.iterations and not stop["flag"]:
+        dataset.set_epoch(epoch)
+        sampler = EpochSampler(len(dataset), args.seed, epoch, rank, world, args.batch_size, batch_in_epoch)
+        loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
+                            num_workers=args.workers, persistent_workers=False,
+                            generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG untouched
+        t_iter = time.time()
+        for images, targets in loader:
+            images = [im.to(device, non_blocking=True) for im in images]
+            targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+            for g in opt.param_groups:
+                g["lr"] = args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule)
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+                losses = ddp_model(images, targets)
+                loss = weighted_loss(losses, cfg)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at iteration {it}: { {k: v.item() for k, v in losses.items()} }")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            it += 1
+            batch_in_epoch += 1
+            images_seen += len(images) * world
+            dt = time.time() - t_iter
+            t_iter = time.time()
+            train_seconds += dt
+            if it % args.log_every == 0 or it == 1:
+                row = {"iteration": it, "lr": opt.param_groups[0]["lr"], "loss": loss.item(),
+                       **{k: v.item() for k, v in losses.items()}, "img_per_s": len(images) * world / max(dt, 1e-9)}
+                history.append(row)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
+                                    ips=f"{row['img_per_s']:.2f}")
+            if bar is not None:
+                bar.update(1)
+            due = time.time() - last_save > args.checkpoint_every_min * 60 or (
+                args.checkpoint_every_iters and it % args.checkpoint_every_iters == 0)
+            out_of_time = args.time_limit_min and time.time() - t_start > args.time_limit_min * 60
+            if out_of_time:
+                stop["flag"] = True
+            if due or it >= args.iterations or stop["flag"]:
+                save(final=it >= args.iterations)
+                last_save = time.time()
+            if it >= args.iterations or stop["flag"]:
+                break
+        else:
+            epoch += 1
+            batch_in_epoch = 0
+    if bar is not None:
+        bar.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return out / MODEL_FILE
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        path = train(args)
+    except (Deep6DPoseError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"checkpoint: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

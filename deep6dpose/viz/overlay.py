@@ -1,0 +1,224 @@
+"""2D overlays of detections and ground truth on an RGB image: masks, 2D boxes, projected 3D boxes, object axes.
+
+Pure numpy + OpenCV, no Streamlit: the app, the benchmarks and the tests call the same functions. Poses follow
+BOP's convention (``x_cam = R @ X + t``, ``t`` in mm, ``K`` in pixels of the image drawn on); the projected 3D box
+of an object is the box of its ``models_info.json`` entry (``min_x .. size_z``, mm).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import BOX3D_EDGES, box3d_corners, check_intrinsics, project_points
+from ..structures import Detection, GTInstance
+
+# One colour per instance (RGB), a qualitative palette (Tableau 10) so neighbouring instances stay distinct.
+PALETTE: tuple[tuple[int, int, int], ...] = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+)
+GT_COLOR: tuple[int, int, int] = (0, 255, 0)  # the paper's figures: ground truth green ...
+PRED_COLOR: tuple[int, int, int] = (255, 0, 0)  # ... and the prediction red
+AXIS_COLORS: tuple[tuple[int, int, int], ...] = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x, y, z = R, G, B
+
+_MASK_ALPHA = 0.45
+_MIN_DEPTH_MM = 1.0  # 3D-box corners closer than this to the camera plane are not drawn (projection explodes)
+_COORD_LIMIT = 1 << 15  # OpenCV draws with int coordinates; clamp far-away projections to keep them in range
+
+
+def instance_color(i: int) -> tuple[int, int, int]:
+    """The RGB colour of instance ``i`` (cycling through :data:`PALETTE`)."""
+    return PALETTE[i % len(PALETTE)]
+
+
+def as_rgb_uint8(image: Any) -> np.ndarray:
+    """Check an image to draw on and return a contiguous copy as (H, W, 3) uint8 RGB.
+
+    Args:
+        image: (H, W, 3) or (H, W) uint8 array (grayscale is replicated to three channels).
+    Raises:
+        InputError: another dtype or shape.
+    """
+    a = np.asarray(image)
+    if a.dtype != np.uint8:
+        raise InputError(f"image must be uint8, got dtype {a.dtype}")
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] == 0 or a.shape[1] == 0:
+        raise InputError(f"image must have shape (H, W, 3), got {a.shape}")
+    return np.ascontiguousarray(a[..., :3]).copy()
+
+
+def model_info(models_info: Mapping[Any, Mapping[str, float]] | None, obj_id: int) -> Mapping[str, float] | None:
+    """The ``models_info`` entry of ``obj_id`` (keys may be ints or the strings of ``models_info.json``)."""
+    if not models_info:
+        return None
+    info = models_info.get(obj_id)
+    if info is None:
+        info = models_info.get(str(obj_id))
+    return info
+
+
+def _pt(p: np.ndarray) -> tuple[int, int]:
+    q = np.clip(np.round(p), -_COORD_LIMIT, _COORD_LIMIT).astype(np.int64)
+    return int(q[0]), int(q[1])
+
+
+def _thickness(image: np.ndarray) -> int:
+    """Line width that stays visible on large images: 2 px at 640x480, growing with the image diagonal."""
+    return max(1, int(round(np.hypot(*image.shape[:2]) / 400)))
+
+
+def draw_mask(image: np.ndarray, mask: np.ndarray | None, color: Sequence[int], alpha: float = _MASK_ALPHA) -> None:
+    """Blend ``color`` into ``image`` (in place) where the (H, W) bool ``mask`` is set; other sizes are ignored."""
+    if mask is None:
+        return
+    m = np.asarray(mask).astype(bool)
+    if m.shape != image.shape[:2] or not m.any():
+        return
+    blended = image[m].astype(np.float32) * (1 - alpha) + np.asarray(color, np.float32) * alpha
+    image[m] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
+    # Outline the mask so overlapping instances stay distinguishable.
+    contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(image, contours, -1, tuple(int(c) for c in color), 1, cv2.LINE_AA)
+
+
+def draw_box2d(image: np.ndarray, box: np.ndarray, color: Sequence[int], thickness: int | None = None) -> None:
+    """Draw an axis-aligned box (4,) ``x1, y1, x2, y2`` in pixels on ``image`` in place."""
+    b = np.asarray(box, dtype=np.float64).reshape(4)
+    if not np.all(np.isfinite(b)):
+        return
+    t = thickness or _thickness(image)
+    cv2.rectangle(image, _pt(b[:2]), _pt(b[2:]), tuple(int(c) for c in color), t, cv2.LINE_8)
+
+
+def draw_label(image: np.ndarray, text: str, anchor: tuple[int, int], color: Sequence[int]) -> None:
+    """Write ``text`` in white on a filled ``color`` tag whose bottom-left corner is ``anchor`` (kept in view)."""
+    h, w = image.shape[:2]
+    scale = max(0.4, np.hypot(h, w) / 1600)
+    thick = max(1, int(round(scale * 2)))
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    x = int(np.clip(anchor[0], 0, max(0, w - tw - 4)))
+    y = int(np.clip(anchor[1], th + base + 2, h - 1))
+    cv2.rectangle(image, (x, y - th - base - 2), (x + tw + 4, y), tuple(int(c) for c in color), -1)
+    cv2.putText(image, text, (x + 2, y - base), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick, cv2.LINE_AA)
+
+
+def draw_box3d(image: np.ndarray, info: Mapping[str, float], R: np.ndarray, t: np.ndarray, K: np.ndarray,
+               color: Sequence[int], thickness: int | None = None) -> None:
+    """Draw the 12 edges of an object's 3D bounding box projected with pose (R, t) and intrinsics K, in place.
+
+    Args:
+        info: the object's ``models_info`` entry (mm). R: (3, 3) ``cam_R_m2c``; t: (3,) ``cam_t_m2c`` mm;
+            K: (3, 3) pixels. Edges with a corner behind (or nearly on) the camera plane are skipped.
+    """
+    X = box3d_corners(info)
+    R = np.asarray(R, np.float64).reshape(3, 3)
+    t = np.asarray(t, np.float64).reshape(3)
+    depth = X @ R[2] + t[2]
+    uv = project_points(X, R, t, np.asarray(K, np.float64))
+    th = thickness or _thickness(image)
+    col = tuple(int(c) for c in color)
+    for i, j in BOX3D_EDGES:
+        if depth[i] > _MIN_DEPTH_MM and depth[j] > _MIN_DEPTH_MM:
+            cv2.line(image, _pt(uv[i]), _pt(uv[j]), col, th, cv2.LINE_AA)
+
+
+def draw_axes(image: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, length_mm: float,
+              thickness: int | None = None) -> None:
+    """Draw the object frame's x, y, z axes (red, green, blue), each ``length_mm`` long, in place."""
+    R = np.asarray(R, np.float64).reshape(3, 3)
+    t = np.asarray(t, np.float64).reshape(3)
+    X = np.vstack([np.zeros(3), np.eye(3) * float(length_mm)])
+    depth = X @ R[2] + t[2]
+    if depth[0] <= _MIN_DEPTH_MM:
+        return
+    uv = project_points(X, R, t, np.asarray(K, np.float64))
+    th = (thickness or _thickness(image)) + 1
+    for k in range(3):
+        if depth[k + 1] > _MIN_DEPTH_MM:
+            cv2.arrowedLine(image, _pt(uv[0]), _pt(uv[k + 1]), AXIS_COLORS[k], th, cv2.LINE_AA, tipLength=0.15)
+
+
+def axis_length_mm(info: Mapping[str, float] | None, t: np.ndarray) -> float:
+    """A readable axis length: half the largest model extent, or 5 % of the distance when the size is unknown."""
+    if info is not None and all(k in info for k in ("size_x", "size_y", "size_z")):
+        return 0.5 * max(float(info["size_x"]), float(info["size_y"]), float(info["size_z"]))
+    return 0.05 * float(np.linalg.norm(np.asarray(t, np.float64)))
+
+
+def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.ndarray,
+                    models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool = True,
+                    show_boxes: bool = True, show_box3d: bool = True, show_axes: bool = True,
+                    show_labels: bool = True) -> np.ndarray:
+    """Overlay detections on an image: one colour per instance, masks, 2D boxes, labels, 3D boxes, axes.
+
+    Args:
+        image: (H, W, 3) uint8 RGB (not modified). detections: from the predictor, in this image's pixels.
+        K: (3, 3) intrinsics in pixels of ``image``. models_info: obj_id -> BOP ``models_info`` entry (mm);
+            objects without an entry get no 3D box.
+        show_*: switch each layer on or off. Labels read ``"<name> <score>"``.
+    Returns:
+        (H, W, 3) uint8 RGB, a new array.
+    Raises:
+        InputError: malformed image or K.
+    """
+    out = as_rgb_uint8(image)
+    K = check_intrinsics(K, out.shape[:2])
+    if show_masks:  # masks first, so lines stay crisp on top of them
+        for i, d in enumerate(detections):
+            draw_mask(out, d.mask, instance_color(i))
+    for i, d in enumerate(detections):
+        color = instance_color(i)
+        info = model_info(models_info, d.obj_id)
+        if show_box3d and info is not None:
+            draw_box3d(out, info, d.R, d.t, K, color)
+        if show_axes:
+            draw_axes(out, d.R, d.t, K, axis_length_mm(info, d.t))
+        if show_boxes:
+            draw_box2d(out, d.box, color)
+    if show_labels:  # labels last, so no line crosses them
+        for i, d in enumerate(detections):
+            b = np.asarray(d.box, np.float64).reshape(4)
+            if np.all(np.isfinite(b)):
+                draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), instance_color(i))
+    return out
+
+
+def draw_gt_vs_pred(image: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance], K: np.ndarray,
+                    models_info: Mapping[Any, Mapping[str, float]] | None, names: Mapping[int, str] | None = None,
+                    show_labels: bool = True) -> np.ndarray:
+    """The paper's comparison figure: ground-truth 3D boxes in green, predicted 3D boxes in red.
+
+    Args:
+        image: (H, W, 3) uint8 RGB. detections: predictions; gts: ground-truth instances of the image.
+        K: (3, 3) pixels. models_info: obj_id -> ``models_info`` entry (mm); objects without one are skipped.
+        names: optional obj_id -> name for the labels (predictions carry their own names).
+    Returns:
+        (H, W, 3) uint8 RGB, a new array.
+    """
+    out = as_rgb_uint8(image)
+    K = check_intrinsics(K, out.shape[:2])
+    for g in gts:
+        info = model_info(models_info, g.obj_id)
+        if info is not None:
+            draw_box3d(out, info, g.R, g.t, K, GT_COLOR)
+    for d in detections:
+        info = model_info(models_info, d.obj_id)
+        if info is not None:
+            draw_box3d(out, info, d.R, d.t, K, PRED_COLOR)
+    if show_labels:
+        for g in gts:
+            b = np.asarray(g.box, np.float64).reshape(4)
+            if np.all(np.isfinite(b)):
+                name = (names or {}).get(g.obj_id, f"obj {g.obj_id}")
+                draw_label(out, f"GT {name}", _pt(b[[0, 3]]) if b[3] < out.shape[0] - 20 else _pt(b[:2]), (0, 140, 0))
+        for d in detections:
+            b = np.asarray(d.box, np.float64).reshape(4)
+            if np.all(np.isfinite(b)):
+                draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), (200, 0, 0))
+    return out

@@ -1,0 +1,418 @@
+"""The interactive 3D scene of one image, served by viser: the camera frustum showing the image, each detected
+object's mesh at its predicted pose and, when known, the ground-truth meshes semi-transparent.
+
+The scene's world frame is the camera frame (OpenCV: x right, y down, z forward), so BOP's ``cam_R_m2c`` and
+``cam_t_m2c`` place a model directly under the camera node; viser works in metres, BOP in millimetres, and the
+conversion happens here only. Where no mesh is available for an object, its 3D box from ``models_info`` is shown.
+
+Isolation: every Streamlit session gets its own :class:`ViewerServer` (own port) from a :class:`ViewerRegistry`,
+so one user's images and poses are never sent to another's browser. The registry stops a session's server when
+the session ends: a reaper thread asks the Streamlit runtime which sessions are still active, and a weakref
+finalizer on the session's state object catches sessions that are garbage-collected in between.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import weakref
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import check_intrinsics
+from ..structures import Detection, GTInstance
+from .overlay import GT_COLOR, as_rgb_uint8, instance_color, model_info
+
+log = logging.getLogger(__name__)
+
+HOST_ENV = "DEEP6DPOSE_VIEWER_HOST"  # interface the viewers bind to; default loopback only
+URL_HOST_ENV = "DEEP6DPOSE_VIEWER_URL_HOST"  # host name the browser should use in links (e.g. behind a proxy)
+DEFAULT_HOST = "127.0.0.1"
+_MM = 1e-3  # BOP millimetres -> viser metres
+_MAX_IMAGE_SIDE = 960  # the frustum's image is downscaled to this longest side to keep the websocket light
+_GT_OPACITY = 0.35
+
+
+def default_host() -> str:
+    """The viewer host: ``$DEEP6DPOSE_VIEWER_HOST`` or ``127.0.0.1``."""
+    return os.environ.get(HOST_ENV, "").strip() or DEFAULT_HOST
+
+
+def rotation_to_wxyz(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix to a (4,) unit quaternion ``w, x, y, z`` (viser's convention), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, np.float64).reshape(3, 3)
+    # Project onto SO(3) first: stored rotations are rounded and scipy rejects non-orthonormal input loosely.
+    u, _, vt = np.linalg.svd(R)
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q if w >= 0 else -q
+
+
+def vertical_fov(K: np.ndarray, image_height: int) -> float:
+    """Vertical field of view in radians, ``2 atan(H / 2 / fy)``, as ``add_camera_frustum`` expects."""
+    return 2.0 * math.atan(image_height / 2.0 / float(K[1, 1]))
+
+
+def load_meshes(models_dir: str | os.PathLike, obj_ids: Sequence[int] | None = None) -> dict[int, Any]:
+    """Load the ``obj_{obj_id:06d}.ply`` meshes of a BOP models folder (vertices in mm).
+
+    Args:
+        models_dir: the folder. obj_ids: which objects to load (all ``obj_*.ply`` when None); missing files are
+            skipped, so the viewer falls back to the object's 3D box.
+    Returns:
+        {obj_id: :class:`deep6dpose.data.bop.Mesh`}.
+    Raises:
+        InputError: ``models_dir`` is not a folder.
+    """
+    from ..data.bop import load_ply
+
+    d = Path(models_dir).expanduser()
+    if not d.is_dir():
+        raise InputError(f"{d}: models folder not found (expected a BOP models folder with obj_000001.ply, ...)")
+    if obj_ids is None:
+        obj_ids = sorted(int(p.stem.split("_")[-1]) for p in d.glob("obj_*.ply") if p.stem.split("_")[-1].isdigit())
+    out: dict[int, Any] = {}
+    for oid in obj_ids:
+        p = d / f"obj_{int(oid):06d}.ply"
+        if p.is_file():
+            out[int(oid)] = _load_ply_cached(str(p), p.stat().st_mtime_ns)
+    return out
+
+
+_mesh_cache: dict[tuple[str, int], Any] = {}
+_mesh_cache_lock = threading.Lock()
+
+
+def _load_ply_cached(path: str, mtime_ns: int) -> Any:
+    """Meshes are read once per file version: every rerun of the app re-shows the scene."""
+    from ..data.bop import load_ply
+
+    key = (path, mtime_ns)
+    with _mesh_cache_lock:
+        if key not in _mesh_cache:
+            if len(_mesh_cache) > 64:
+                _mesh_cache.clear()
+            _mesh_cache[key] = load_ply(path)
+        return _mesh_cache[key]
+
+
+class ViewerServer:
+    """One viser server showing one image's scene at a time.
+
+    Args:
+        host: interface to bind; None reads ``$DEEP6DPOSE_VIEWER_HOST`` (default ``127.0.0.1``, never all
+            interfaces unless asked).
+        port: 0 picks a free port. viser silently moves to the next port when the asked one is busy, so the real
+            port is always read back (:attr:`port`).
+        label: the page title.
+    """
+
+    def __init__(self, host: str | None = None, port: int = 0, label: str = "deep6dpose 3D viewer") -> None:
+        import viser
+
+        self.host = host or default_host()
+        self._server = viser.ViserServer(host=self.host, port=int(port), label=label, verbose=False)
+        self.port: int = int(self._server.get_port())
+        self._lock = threading.Lock()
+        self._stopped = False
+        self._groups: dict[str, Any] = {}
+        # What the scene shows: {"pred" | "gt": {node name: "mesh" | "box3d" | "frame"}}, for callers and tests.
+        self.objects: dict[str, dict[str, str]] = {"pred": {}, "gt": {}}
+        self._server.scene.set_up_direction("-y")  # camera frame: y points down
+        gui = self._server.gui
+        self._gui_info = gui.add_markdown("No image yet.")
+        self._show_pred = gui.add_checkbox("Predicted poses", True)
+        self._show_gt = gui.add_checkbox("Ground truth", True)
+        self._show_image = gui.add_checkbox("Camera image", True)
+        self._show_pred.on_update(lambda _: self._apply_visibility())
+        self._show_gt.on_update(lambda _: self._apply_visibility())
+        self._show_image.on_update(lambda _: self._apply_visibility())
+
+    @property
+    def url(self) -> str:
+        """The address a browser opens (``$DEEP6DPOSE_VIEWER_URL_HOST`` overrides the host name in it)."""
+        host = os.environ.get(URL_HOST_ENV, "").strip() or self.host
+        if host in ("0.0.0.0", "::", ""):
+            host = "localhost"
+        if ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}"
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped
+
+    def _apply_visibility(self) -> None:
+        for key, box in (("pred", self._show_pred), ("gt", self._show_gt), ("image", self._show_image)):
+            h = self._groups.get(key)
+            if h is not None:
+                h.visible = bool(box.value)
+
+    def show(self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection],
+             gts: Sequence[GTInstance] | None = None,
+             meshes: Mapping[int, Any] | str | os.PathLike | None = None,
+             models_info: Mapping[Any, Mapping[str, float]] | None = None,
+             names: Mapping[int, str] | None = None, title: str = "") -> None:
+        """Replace the scene by one image's: camera frustum with the image, predicted and GT objects.
+
+        Args:
+            image: (H, W, 3) uint8 RGB. K: (3, 3) its intrinsics, pixels.
+            detections: predicted instances (R model-to-camera, t mm). gts: ground truth, shown semi-transparent.
+            meshes: {obj_id: Mesh with vertices in mm} or a BOP models folder; objects without a mesh get the
+                wireframe 3D box of their ``models_info`` entry (nothing when that is missing too).
+            models_info: obj_id -> BOP ``models_info`` entry (mm). names: obj_id -> name for GT labels.
+            title: a line shown in the viewer's panel (e.g. the file name).
+        Raises:
+            InputError: malformed image or K. RuntimeError: the server was stopped.
+        """
+        img = as_rgb_uint8(image)
+        h, w = img.shape[:2]
+        K = check_intrinsics(K, (h, w))
+        gts = list(gts or [])
+        if meshes is not None and not isinstance(meshes, Mapping):
+            ids = sorted({d.obj_id for d in detections} | {g.obj_id for g in gts})
+            meshes = load_meshes(meshes, ids)
+        meshes = meshes or {}
+        depths = [float(d.t[2]) for d in detections] + [float(g.t[2]) for g in gts]
+        depths = [z for z in depths if np.isfinite(z) and z > 0]
+        scene_depth_m = (float(np.median(depths)) if depths else 1000.0) * _MM
+
+        with self._lock:
+            if self._stopped:
+                raise RuntimeError("the viewer server was stopped")
+            scene = self._server.scene
+            scene.reset()
+            self._groups = {}
+            self.objects = {"pred": {}, "gt": {}}
+            s = min(1.0, _MAX_IMAGE_SIDE / max(h, w))
+            thumb = img if s >= 1.0 else _resize(img, s)
+            cam = scene.add_frame("/camera", show_axes=True, axes_length=0.05 * scene_depth_m,
+                                  axes_radius=0.002 * scene_depth_m)
+            self._groups["camera"] = cam
+            self._groups["image"] = scene.add_camera_frustum(
+                "/camera/frustum", fov=vertical_fov(K, h), aspect=w / h, scale=0.15 * scene_depth_m,
+                image=thumb, color=(60, 60, 60), thickness=0.003 * scene_depth_m)
+            self._groups["pred"] = scene.add_frame("/camera/pred", show_axes=False)
+            self._groups["gt"] = scene.add_frame("/camera/gt", show_axes=False)
+            for i, d in enumerate(detections):
+                name = f"/camera/pred/{i:02d}_{_safe(d.name)}"
+                self.objects["pred"][name] = self._add_object(
+                    name, d.obj_id, d.R, d.t, meshes, models_info, instance_color(i), None, f"{d.name} {d.score:.2f}")
+            for g in gts:
+                label = (names or {}).get(g.obj_id, f"obj {g.obj_id}")
+                name = f"/camera/gt/{g.gt_id:02d}_{_safe(label)}"
+                self.objects["gt"][name] = self._add_object(
+                    name, g.obj_id, g.R, g.t, meshes, models_info, GT_COLOR, _GT_OPACITY, None)
+            # Look at the objects from the side and above, so the frustum's image does not hide them.
+            cam0 = self._server.initial_camera
+            cam0.up = (0.0, -1.0, 0.0)
+            cam0.look_at = (0.0, 0.0, 0.8 * scene_depth_m)
+            cam0.position = (0.9 * scene_depth_m, -0.6 * scene_depth_m, 0.1 * scene_depth_m)
+            self._gui_info.content = (
+                f"**{title or 'image'}** ({w}x{h} px)  \n{len(detections)} predicted"
+                + (f", {len(gts)} ground truth (green)" if gts else "")
+            )
+            self._apply_visibility()
+
+    def _add_object(self, name: str, obj_id: int, R: np.ndarray, t: np.ndarray, meshes: Mapping[int, Any],
+                    models_info: Mapping[Any, Mapping[str, float]] | None, color: tuple[int, int, int],
+                    opacity: float | None, label: str | None) -> str:
+        """Add one object node at pose (R, t mm) with its mesh, else its 3D box; returns what was drawn."""
+        scene = self._server.scene
+        t = np.asarray(t, np.float64).reshape(3)
+        scene.add_frame(name, show_axes=True, axes_length=0.03, axes_radius=0.0015,
+                               wxyz=rotation_to_wxyz(R), position=t * _MM)
+        mesh = meshes.get(obj_id)
+        info = model_info(models_info, obj_id)
+        kind = "frame"
+        if mesh is not None:
+            kind = "mesh"
+            scene.add_mesh_simple(f"{name}/mesh", np.asarray(mesh.vertices, np.float32) * _MM,
+                                  np.asarray(mesh.faces, np.int32), color=color, opacity=opacity,
+                                  flat_shading=False, side="double" if opacity else "front")
+        elif info is not None:
+            kind = "box3d"
+            lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64)
+            size = np.array([info["size_x"], info["size_y"], info["size_z"]], np.float64)
+            scene.add_box(f"{name}/box3d", color=color, dimensions=tuple(size * _MM), wireframe=True,
+                          opacity=opacity, position=tuple((lo + size / 2) * _MM))
+        if label:
+            scene.add_label(f"{name}/label", label, font_screen_scale=0.8)
+        return kind
+
+    def clients(self) -> int:
+        """Number of browsers connected now."""
+        return len(self._server.get_clients())
+
+    def stop(self) -> None:
+        """Stop the server and free its port (idempotent)."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            try:
+                self._server.stop()
+            except Exception:  # a server whose loop already died must not break the caller's cleanup
+                log.exception("stopping viser server on port %s", self.port)
+
+
+def _resize(img: np.ndarray, s: float) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    return cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+
+
+def _safe(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(s))[:40] or "obj"
+
+
+def streamlit_session_is_active(session_id: str) -> bool | None:
+    """Whether a Streamlit session is still active: True / False from the running Streamlit runtime, None when no
+    runtime is running (scripts, ``AppTest``) and so nothing can be said."""
+    try:
+        from streamlit.runtime import Runtime
+
+        if not Runtime.exists():
+            return None
+        return bool(Runtime.instance().is_active_session(session_id))
+    except Exception:  # a changed private API must not kill the reaper; it then leaves servers to the finalizer
+        return None
+
+
+class ViewerRegistry:
+    """One :class:`ViewerServer` per session id, stopped when the session ends.
+
+    Args:
+        factory: makes a server (default :class:`ViewerServer` on :func:`default_host`).
+        is_active: session id -> True / False / None (unknown); default asks the Streamlit runtime.
+        interval_s: how often the reaper thread checks.
+        grace_checks: consecutive inactive checks before a server is stopped (a browser reconnecting after a
+            network blip keeps its viewer).
+    """
+
+    def __init__(self, factory: Callable[[], ViewerServer] | None = None,
+                 is_active: Callable[[str], bool | None] = streamlit_session_is_active,
+                 interval_s: float = 10.0, grace_checks: int = 2) -> None:
+        self._factory = factory or (lambda: ViewerServer())
+        self._is_active = is_active
+        self._interval = interval_s
+        self._grace = grace_checks
+        self._servers: dict[str, ViewerServer] = {}
+        self._inactive: dict[str, int] = {}
+        self._finalizers: dict[str, weakref.finalize] = {}
+        # Re-entrant: a weakref finalizer may run (garbage collection) while this thread holds the lock.
+        self._lock = threading.RLock()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def get(self, session_id: str, owner: Any | None = None) -> ViewerServer:
+        """The session's server, started on first use.
+
+        Args:
+            session_id: the Streamlit session id. owner: an object living exactly as long as the session (its
+                session-state object); when it is garbage-collected the server is stopped.
+        """
+        with self._lock:
+            srv = self._servers.get(session_id)
+            if srv is not None and not srv.stopped:
+                return srv
+            srv = self._factory()
+            self._servers[session_id] = srv
+            self._inactive.pop(session_id, None)
+            if owner is not None:
+                try:
+                    self._finalizers[session_id] = weakref.finalize(owner, _release_ref, weakref.ref(self), session_id)
+                except TypeError:  # owner does not support weak references; the reaper still applies
+                    pass
+        self._ensure_reaper()
+        return srv
+
+    def sessions(self) -> list[str]:
+        """Session ids with a running server."""
+        with self._lock:
+            return [k for k, v in self._servers.items() if not v.stopped]
+
+    def release(self, session_id: str) -> bool:
+        """Stop and forget the session's server; True when there was one."""
+        with self._lock:
+            srv = self._servers.pop(session_id, None)
+            self._inactive.pop(session_id, None)
+            fin = self._finalizers.pop(session_id, None)
+        if fin is not None:
+            fin.detach()
+        if srv is None:
+            return False
+        srv.stop()
+        return True
+
+    def reap(self) -> list[str]:
+        """One reaper pass: stop the servers of sessions that are no longer active; returns their ids."""
+        stopped = []
+        for sid in self.sessions():
+            state = self._is_active(sid)
+            if state is False:
+                with self._lock:
+                    self._inactive[sid] = self._inactive.get(sid, 0) + 1
+                    due = self._inactive[sid] >= self._grace
+                if due and self.release(sid):
+                    stopped.append(sid)
+            else:
+                with self._lock:
+                    self._inactive.pop(sid, None)
+        return stopped
+
+    def stop_all(self) -> None:
+        """Stop every server and the reaper thread (tests, interpreter exit)."""
+        for sid in list(self._servers):
+            self.release(sid)
+        self._wake.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=5)
+        self._thread = None
+        self._wake.clear()
+
+    def _ensure_reaper(self) -> None:
+        with self._lock:
+            if self._thread is not None and self._thread.is_alive():
+                return
+            self._thread = threading.Thread(target=self._reaper_loop, name="deep6dpose-viewer-reaper", daemon=True)
+            self._thread.start()
+
+    def _reaper_loop(self) -> None:
+        while not self._wake.wait(self._interval):
+            try:
+                self.reap()
+            except Exception:  # keep reaping whatever one pass ran into
+                log.exception("viewer reaper pass failed")
+
+
+def _release_ref(ref: "weakref.ref[ViewerRegistry]", session_id: str) -> None:
+    reg = ref()
+    if reg is not None:
+        reg.release(session_id)
+
+
+_registry: ViewerRegistry | None = None
+_registry_lock = threading.Lock()
+
+
+def registry() -> ViewerRegistry:
+    """The process-wide registry used by the app."""
+    global _registry
+    with _registry_lock:
+        if _registry is None:
+            _registry = ViewerRegistry()
+            import atexit
+
+            atexit.register(_registry.stop_all)
+        return _registry

@@ -1,0 +1,22 @@
+"""Ground-truth page: prediction and ground truth side by side with per-object metrics, for a bundled sample,
+an uploaded image with its BOP files, or a local BOP folder browsed scene by scene."""
+
+import streamlit as st
+
+from deep6dpose.viz import ui
+
+st.title("Prediction vs. ground truth")
+predictor = st.session_state.get("predictor")
+if predictor is None:
+    st.info("Choose or upload a checkpoint in the sidebar to run the model.")
+    st.stop()
+threshold = ui.sidebar_threshold(predictor)
+case = ui.gt_source_picker(predictor)
+if case is None:
+    st.stop()
+viewer_on = ui.viewer_enabled()
+models_dir = ui.meshes_folder(case.models_dir) if viewer_on else None
+result = ui.gt_compare(predictor, case, threshold)
+if viewer_on and result is not None:
+    st.divider()
+    ui.viewer_panel(case.image, case.K, result, case.gts, case.models_info, case.names, case.title, models_dir)

@@ -1,0 +1,35 @@
+"""Predict page: drop images (or pick bundled samples), get masks, boxes and 6D poses, download the results."""
+
+import streamlit as st
+
+from deep6dpose import app_support as sup
+from deep6dpose.viz import ui
+
+st.title("Predict 6D poses")
+predictor = st.session_state.get("predictor")
+uploads = st.file_uploader("Drop one or more images (PNG or JPEG, any size)", type=["png", "jpg", "jpeg"],
+                           accept_multiple_files=True, key="images")
+samples = sup.sample_images()
+picked = st.multiselect("... or pick bundled sample images", list(samples), key="sample_images") if samples else []
+
+if predictor is None:
+    st.info("Choose or upload a checkpoint in the sidebar to run the model.")
+    st.stop()
+threshold = ui.sidebar_threshold(predictor)
+options = ui.sidebar_overlay_options()
+files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
+if not files:
+    st.caption("Images of any size work: the checkpoint's camera is scaled to each image unless you set K.")
+    st.stop()
+
+choice = ui.sidebar_intrinsics(predictor, None)
+viewer_on = ui.viewer_enabled()
+models_dir = ui.meshes_folder() if viewer_on else None
+results = ui.predict_files(predictor, files, choice, threshold, options)
+ok = [r for r in results if r.error is None]
+if viewer_on and ok:
+    st.divider()
+    names = [r.name for r in ok]
+    pick = st.selectbox("Image in the 3D viewer", names, key="viewer_image") if len(ok) > 1 else names[0]
+    r = ok[names.index(pick)]
+    ui.viewer_panel(r.image, r.K, r.detections, None, predictor.models_info, predictor.names, r.name, models_dir)

@@ -1,0 +1,115 @@
+"""Shared pytest fixtures: a tiny synthetic BOP dataset (cube models) built with deep6dpose's own writers.
+
+``tiny_bop`` writes ``<tmp>/tiny/{camera.json, models/, train/000000/}`` with three images of cube objects:
+masks are the filled convex hulls of the projected cubes, occlusion is by depth order, and one instance per
+image is completely hidden behind another (visib_fract 0, bbox_visib -1s). The fixture returns a
+:class:`TinyBOP` record holding what was written, so tests compare what they read back against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deep6dpose.data import bop
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+LMO = SHARED / "data" / "lmo"
+
+H, W = 120, 160
+K_TINY = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
+
+
+def cube_mesh(size: float) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned cube centred at the origin: vertices (8, 3) mm, faces (12, 3) outward-facing."""
+    s = size / 2
+    v = np.array([[x, y, z] for x in (-s, s) for y in (-s, s) for z in (-s, s)], dtype=np.float64)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], dtype=np.int64)
+    return v, f
+
+
+def rot(axis: str, deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def silhouette(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape=(H, W)) -> np.ndarray:
+    """(H, W) bool filled convex hull of the projected vertices (exact for a convex model)."""
+    cam = vertices @ R.T + t
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+    m = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(m, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return m.astype(bool)
+
+
+@dataclass
+class TinyBOP:
+    root: Path
+    split_dir: Path
+    models_info: dict
+    meshes: dict
+    # per im_id: instances (obj_id, cam_R_m2c, cam_t_m2c), full masks, visible masks, K, rgb
+    images: dict = field(default_factory=dict)
+
+
+def make_tiny_bop(root: Path, image_ext: str = ".png") -> TinyBOP:
+    models_dir = root / "models"
+    sizes = {1: 40.0, 2: 30.0, 3: 24.0}
+    meshes, infos = {}, {}
+    for obj_id, size in sizes.items():
+        v, f = cube_mesh(size)
+        colors = np.tile(np.array([[60 * obj_id, 255 - 60 * obj_id, 128]], np.uint8), (len(v), 1))
+        bop.save_ply(models_dir / f"obj_{obj_id:06d}.ply", v, f, colors=colors)
+        meshes[obj_id] = (v, f)
+        infos[obj_id] = bop.model_info_from_vertices(v)
+    infos[3]["symmetries_discrete"] = [np.block([[rot("z", 90), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])]
+    infos[2]["symmetries_continuous"] = [{"axis": np.array([0.0, 0.0, 1.0]), "offset": np.zeros(3)}]
+    bop.save_models_info(models_dir / "models_info.json", infos)
+    bop.save_camera(root / "camera.json", K_TINY, W, H)
+
+    split_dir = root / "train"
+    tiny = TinyBOP(root, split_dir, infos, meshes)
+    rng = np.random.default_rng(0)
+    scenes = {
+        0: [(1, rot("x", 30) @ rot("y", 20), [-40.0, 0.0, 400.0]), (2, rot("z", 45), [40.0, 10.0, 350.0]),
+            (3, np.eye(3), [-40.0, 0.0, 600.0])],  # obj 3 hidden behind obj 1
+        4: [(2, rot("y", 60), [0.0, 0.0, 300.0]), (1, rot("x", -20), [60.0, -40.0, 500.0]),
+            (3, rot("z", 10), [0.0, 0.0, 700.0])],  # obj 3 hidden behind obj 2
+        7: [(1, rot("z", 120) @ rot("x", 80), [10.0, 5.0, 450.0]), (3, rot("y", 15), [-10.0, 0.0, 900.0])],
+    }
+    with bop.SceneWriter(split_dir, 0, image_ext=image_ext) as w:
+        for im_id, insts in scenes.items():
+            full = [silhouette(meshes[o][0], R, np.array(t), K_TINY) for o, R, t in insts]
+            order = np.argsort([t[2] for _, _, t in insts])  # near to far
+            taken = np.zeros((H, W), bool)
+            visib = [None] * len(insts)
+            for k in order:
+                visib[k] = full[k] & ~taken
+                taken |= full[k]
+            rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+            instances = [{"obj_id": o, "cam_R_m2c": R, "cam_t_m2c": np.array(t)} for o, R, t in insts]
+            w.add_image(im_id, rgb, K_TINY, instances, masks=full, masks_visib=visib)
+            tiny.images[im_id] = {"instances": instances, "masks": full, "masks_visib": visib, "K": K_TINY, "rgb": rgb}
+    return tiny
+
+
+@pytest.fixture
+def tiny_bop(tmp_path: Path) -> TinyBOP:
+    """A tiny BOP dataset (3 cube models, 1 scene, im_ids 0, 4, 7) in a temporary folder."""
+    return make_tiny_bop(tmp_path / "tiny")
+
+
+@pytest.fixture
+def lmo_dir() -> Path:
+    """The LM-O BOP19 test subset in ``../shared``; skips the test when absent."""
+    if not (LMO / "test").is_dir():
+        pytest.skip("../shared/data/lmo is absent")
+    return LMO
