@@ -1,12 +1,11 @@
 """deep6dpose Streamlit app: 6D object poses from one RGB image (run ``streamlit run app.py``).
 
-The pages under ``pages/`` are thin; the sidebar checkpoint picker is shared by all of them and lives here so its
-choice persists while the user moves between pages.
+The pages under ``pages/`` are thin; each starts with the shared sidebar checkpoint picker
+(:func:`deep6dpose.viz.ui.sidebar_checkpoint`, same widget key on every page, so the choice persists while the user
+moves between pages).
 """
 
 import streamlit as st
-
-from deep6dpose.viz import ui
 
 st.set_page_config(page_title="deep6dpose", page_icon=":material/view_in_ar:", layout="wide")
 
@@ -16,5 +15,4 @@ page = st.navigation([
     st.Page("pages/evaluate.py", title="Evaluate", icon=":material/leaderboard:"),
     st.Page("pages/model.py", title="Model / About", icon=":material/info:"),
 ])
-st.session_state["predictor"], st.session_state["checkpoint_path"] = ui.sidebar_checkpoint()
 page.run()

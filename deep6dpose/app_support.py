@@ -281,7 +281,7 @@ def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[di
             "matched": bool(r.matched), "score": _fmt(r.score, 3),
             "box IoU": _fmt(r.box_iou, 3), "mask IoU": _fmt(r.mask_iou, 3),
             "re (deg)": _fmt(r.re), "te (mm)": _fmt(r.te),
-            f"ADD(-S) (mm)": _fmt(r.add_s), "metric": r.add_s_metric,
+            "ADD(-S) (mm)": _fmt(r.add_s), "metric": r.add_s_metric,
             "threshold (mm)": _fmt(r.add_threshold), "ADD(-S) pass": bool(r.add_pass),
             "2D-pose IoU": _fmt(r.pose2d_iou, 3), "2D-pose pass": bool(r.pose2d_pass),
             "5cm5deg pass": bool(r.cm5deg5_pass),

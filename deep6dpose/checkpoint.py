@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import torch
 
 from .config import ModelConfig
 from .errors import CheckpointError
+from .fileio import atomic_output
 
 FORMAT = "deep6dpose-checkpoint"
 FORMAT_VERSION = 1
@@ -93,16 +93,8 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint, dtype: torch.dtyp
         for k, v in ckpt.state_dict.items()
     }
     meta = {_META_KEY: json.dumps(ckpt.metadata())}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
 
 
 def _sniff(path: Path) -> None:

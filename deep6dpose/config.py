@@ -14,7 +14,7 @@ box-normalised depth, symmetry-aware loss). Every option is a named field, so an
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from .errors import CheckpointError

@@ -30,7 +30,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from .errors import Deep6DPoseError, InputError
-from .metrics import DatasetReport, evaluate_image, write_bop_csv, write_text_atomic
+from .fileio import atomic_write_text
+from .metrics import DatasetReport, evaluate_image, write_bop_csv
 from .structures import Detection, GTInstance
 
 
@@ -163,8 +164,8 @@ def write_report(report: DatasetReport, out_dir: str | Path) -> dict[str, Path]:
     """Write ``report.md``, ``report.json`` and ``results.csv`` (BOP format) into ``out_dir``, atomically."""
     out = Path(out_dir)
     paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "results.csv"}
-    write_text_atomic(paths["markdown"], report.to_markdown())
-    write_text_atomic(paths["json"], report.to_json())
+    atomic_write_text(paths["markdown"], report.to_markdown())
+    atomic_write_text(paths["json"], report.to_json())
     write_bop_csv(paths["csv"], report.bop_rows())
     return paths
 

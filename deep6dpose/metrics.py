@@ -20,7 +20,6 @@ import csv
 import io
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Literal, Mapping, Sequence
@@ -29,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import BOPFormatError, InputError
+from .fileio import atomic_write_text
 from .geometry import project_points
 from .structures import Detection, GTInstance
 
@@ -740,20 +740,6 @@ def _json_default(o: Any) -> Any:
 BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_bop_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]]) -> None:
     """Write pose estimates in the BOP results format (as bop_toolkit's ``inout.save_bop_results``), atomically.
 
@@ -774,7 +760,7 @@ def write_bop_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]]) ->
             f"{' '.join(repr(float(v)) for v in R)},{' '.join(repr(float(v)) for v in t)},"
             f"{float(r.get('time', -1.0))!r}\n"
         )
-    write_text_atomic(path, buf.getvalue())
+    atomic_write_text(path, buf.getvalue())
 
 
 def read_bop_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -819,5 +805,5 @@ __all__ = [
     "add", "adi", "add_or_adi", "re", "te", "proj_error", "projected_box", "pose_2d_iou", "box_iou", "mask_iou",
     "cm_deg_correct", "add_correct", "is_symmetric", "transform_pts", "f1_score",
     "Matching", "match_detections", "GTRow", "FPRow", "ImageResult", "evaluate_image", "DatasetReport",
-    "write_bop_csv", "read_bop_csv", "write_text_atomic", "BOP_CSV_HEADER",
+    "write_bop_csv", "read_bop_csv", "BOP_CSV_HEADER",
 ]

@@ -632,9 +632,15 @@ def _worker_run(index: int) -> tuple[int, int, dict]:
     return _write_files(_WORKER["split_dir"], gen.generate(index), gen.options)
 
 
-def _copy_models(src: Path, dst: Path) -> None:
-    """Copy the models folder (PLY, textures, models_info.json) so the dataset is self-contained."""
-    if src.resolve() == dst.resolve():
+def _copy_models(src: Path, dst: Path, symlink: bool = False) -> None:
+    """Copy the models folder (PLY, textures, models_info.json) so the dataset is self-contained, or link it
+    (a relative symbolic link, for datasets kept next to their models, such as ``assets/samples``)."""
+    if dst.exists() and src.resolve() == dst.resolve():
+        return
+    if symlink:
+        if dst.is_symlink() or dst.exists():
+            raise InputError(f"{dst} exists and is not a link to {src}; remove it or drop --models-symlink")
+        dst.symlink_to(os.path.relpath(src.resolve(), dst.parent.resolve()), target_is_directory=True)
         return
     dst.mkdir(parents=True, exist_ok=True)
     for p in sorted(src.iterdir()):
@@ -659,11 +665,12 @@ def done_indices(split_dir: Path, images_per_scene: int) -> set[int]:
 
 def generate_dataset(models_dir: str | os.PathLike, out_dir: str | os.PathLike, num_images: int, seed: int = 0,
                      options: SynthOptions | None = None, split: str = "train_synth", workers: int = 2,
-                     progress: bool = True, flush_every_s: float = 20.0) -> int:
+                     progress: bool = True, flush_every_s: float = 20.0, models_symlink: bool = False) -> int:
     """Write (or complete) a BOP dataset of ``num_images`` synthetic images; returns the number generated now.
 
     Images already listed in the split's JSON files are kept; the missing indices below ``num_images`` are
     generated. Resuming requires the same seed and options as the first run (``OUT/synth_<split>.json``).
+    ``OUT/models`` is a copy of ``models_dir`` (or, with ``models_symlink``, a relative link to it).
 
     Raises:
         InputError: the output folder was made with a different seed or options, or bad arguments.
@@ -687,7 +694,7 @@ def generate_dataset(models_dir: str | os.PathLike, out_dir: str | os.PathLike, 
                              f"same --seed and options, or use another --out / --split")
     else:
         bop.save_json(cfg_path, cfg)
-    _copy_models(models_dir, out_dir / "models")
+    _copy_models(models_dir, out_dir / "models", models_symlink)
     bop.save_camera(out_dir / "camera.json", options.K_matrix, options.width, options.height)
 
     split_dir = out_dir / split
@@ -754,6 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
     p.add_argument("--max-faces", type=int, default=d.max_faces, help="decimate larger meshes for rendering")
+    p.add_argument("--models-symlink", action="store_true",
+                   help="make OUT/models a relative link to --models instead of a copy")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -775,7 +784,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         n = generate_dataset(a.models, a.out, a.num_images, a.seed, options_from_args(a), a.split, a.workers,
-                             progress=not a.no_progress)
+                             progress=not a.no_progress, models_symlink=a.models_symlink)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -21,7 +21,6 @@ import os
 import random
 import signal
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from .config import ModelConfig, get_config
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError
+from .fileio import atomic_output, atomic_write_text
 from .model import build_model, count_parameters, weighted_loss
 
 STATE_FILE = "train_state.pt"
@@ -78,27 +78,6 @@ def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: st
 
 
 # ----------------------------------------------------------------------------------------------- files
-def atomic_torch_save(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.chmod(tmp, 0o644)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_history(out: Path, history: list[dict[str, float]]) -> None:
     """``history.csv`` (one row per logged iteration) and ``loss_curves.png``, both atomically."""
     if not history:
@@ -134,12 +113,9 @@ def plot_history(history: list[dict[str, float]], path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    fig.savefig(tmp)
+    with atomic_output(path, suffix=".png") as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def subsample_history(history: list[dict[str, float]], n: int = 400) -> dict[str, list[float]]:
@@ -281,6 +257,8 @@ def train(args: argparse.Namespace) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     main_proc = rank == 0
 
+    torch.manual_seed(args.seed + rank)  # the initial weights are a function of the seed
+    random.seed(args.seed + rank)
     datasets = [BOPDataset(d, split=args.split) for d in args.data]
     classes, models_info = classes_and_models(datasets)
     cfg = build_config(args)
@@ -313,9 +291,6 @@ def train(args: argparse.Namespace) -> Path:
         random.setstate((st["py_rng"][0], tuple(st["py_rng"][1]), st["py_rng"][2]))
         if main_proc:
             print(f"resumed from {state_path} at iteration {it}", flush=True)
-    else:
-        torch.manual_seed(args.seed + rank)
-        random.seed(args.seed + rank)
 
     ddp_model = model
     if world > 1:
@@ -340,7 +315,8 @@ def train(args: argparse.Namespace) -> Path:
             "train_seconds": train_seconds, "torch_rng": torch.get_rng_state(),
             "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": vars(args),
         }
-        atomic_torch_save(st, state_path)
+        with atomic_output(state_path) as tmp:
+            torch.save(st, tmp)
         summary = {
             "iterations": it, "images_seen": images_seen, "train_hours": round(train_seconds / 3600, 3),
             "data": [str(d) for d in args.data], "crop": args.crop, "batch_size": args.batch_size * world,

@@ -5,9 +5,9 @@ import streamlit as st
 from deep6dpose.viz import ui
 
 st.title("Evaluate on a BOP dataset")
-predictor = st.session_state.get("predictor")
+predictor, checkpoint_path = ui.sidebar_checkpoint()
 if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
 threshold = ui.sidebar_threshold(predictor)
-ui.evaluate_panel(predictor, threshold, st.session_state.get("checkpoint_path"))
+ui.evaluate_panel(predictor, threshold, checkpoint_path)

@@ -6,7 +6,7 @@ import streamlit as st
 from deep6dpose.viz import ui
 
 st.title("Prediction vs. ground truth")
-predictor = st.session_state.get("predictor")
+predictor, checkpoint_path = ui.sidebar_checkpoint()
 if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()

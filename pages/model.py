@@ -5,5 +5,6 @@ import streamlit as st
 from deep6dpose.viz import ui
 
 st.title("Model / About")
-ui.model_panel(st.session_state.get("checkpoint_path"))
+_, checkpoint_path = ui.sidebar_checkpoint()
+ui.model_panel(checkpoint_path)
 ui.method_notes()

@@ -6,7 +6,7 @@ from deep6dpose import app_support as sup
 from deep6dpose.viz import ui
 
 st.title("Predict 6D poses")
-predictor = st.session_state.get("predictor")
+predictor, checkpoint_path = ui.sidebar_checkpoint()
 uploads = st.file_uploader("Drop one or more images (PNG or JPEG, any size)", type=["png", "jpg", "jpeg"],
                            accept_multiple_files=True, key="images")
 samples = sup.sample_images()
@@ -17,14 +17,13 @@ if predictor is None:
     st.stop()
 threshold = ui.sidebar_threshold(predictor)
 options = ui.sidebar_overlay_options()
+choice = ui.sidebar_intrinsics(predictor, None)
+viewer_on = ui.viewer_enabled()
+models_dir = ui.meshes_folder() if viewer_on else None
 files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
 if not files:
     st.caption("Images of any size work: the checkpoint's camera is scaled to each image unless you set K.")
     st.stop()
-
-choice = ui.sidebar_intrinsics(predictor, None)
-viewer_on = ui.viewer_enabled()
-models_dir = ui.meshes_folder() if viewer_on else None
 results = ui.predict_files(predictor, files, choice, threshold, options)
 ok = [r for r in results if r.error is None]
 if viewer_on and ok:

@@ -99,7 +99,6 @@ def test_offline_imagenet_weights_are_loaded():
     a = build_model("fast", 2).backbone.body["0"][0].weight
     b = build_model(small_fast(), 2).backbone.body["0"][0].weight
     assert not torch.allclose(a, b)  # weights came from the wheel, not the random init
-    from torchvision.models import mobilenet_v2
     from deep6dpose.model import _offline_weights
     ref = torch.load(_offline_weights("mobilenet_v2"), weights_only=True)["features.0.0.weight"]
     assert torch.equal(a, ref)

@@ -17,11 +17,12 @@ ASSETS = REPO / "assets" / "objects"
 
 # A rotation S is a symmetry when (almost) every vertex mapped by S lands on a vertex (within 1% of the diameter:
 # grids are 1-2.5 mm, so a rotation that is not a grid shift lands at most half a spacing away) of about the
-# same colour. The thresholds are far apart: declared symmetries score >= 0.98, asymmetric turns <= 0.55 here.
+# same colour. The thresholds are far apart: declared symmetries score >= 0.98 on the committed objects, the
+# undeclared half turns <= 0.61 (the mostly red toy car end for end; most score < 0.3).
 _POS_TOL = 0.01  # fraction of the diameter
 _COLOR_TOL = 60  # max channel difference, of 255
 _SYMMETRIC = 0.95
-_ASYMMETRIC = 0.75
+_ASYMMETRIC = 0.7
 
 
 @pytest.fixture(scope="module")

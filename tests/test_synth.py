@@ -45,10 +45,13 @@ def gen(models):
 
 
 def hull_fill(uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool: pixels whose centre lies inside the convex hull of uv (sub-pixel accurate fill)."""
-    m = np.zeros(shape, np.uint8)
-    cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv * 256).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=8)
-    return m.astype(bool)
+    """(H, W) bool: pixels whose centre (integer coordinates, OpenCV) lies inside the convex hull of uv."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(uv).equations  # n . p + c <= 0 inside
+    ys, xs = np.mgrid[0:shape[0], 0:shape[1]]
+    p = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    return (p @ eq[:, :2].T + eq[:, 2] <= 0).all(axis=1).reshape(shape)
 
 
 def test_same_seed_same_sample(models, gen):

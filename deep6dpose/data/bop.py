@@ -23,13 +23,13 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..fileio import atomic_write_bytes
 from ..errors import BOPFormatError
 from ..structures import GTInstance
 
@@ -63,21 +63,6 @@ def known_object_names(dataset: str) -> dict[int, str]:
 # ----------------------------------------------------------------------------------------------------------------
 # Atomic writes and JSON helpers
 # ----------------------------------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _json_value(x: Any) -> Any:

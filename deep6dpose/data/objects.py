@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from . import bop
+from ..fileio import atomic_write_bytes
 
 # A colour spec of a part: an RGB triple, an (H, W, 3) uint8 print image sampled at the vertex (u, v), or a
 # function (u, v, P) -> (nv, nu, 3) RGB of the grid's parameters and positions (mm).
@@ -377,7 +378,6 @@ def _soda_can() -> list[Part]:
         c[np.hypot(P[..., 0], P[..., 1]) < 3.0] = alu_dark
         return c
 
-    H = 122.0
     profile = [
         (_line((0, 7), (24, 1.2), 2.0), alu_dark),
         (_arc((26, 1.5), 2.0, 190, 360, 1.0), alu),
@@ -596,7 +596,7 @@ def _power_drill() -> list[Part]:
     cx = -22.0 - 0.12 * (118.0 - zs)
     P = np.stack([cx[:, None] + 17.0 * sx[None, :], np.broadcast_to(14.5 * sy[None, :], (k, n)),
                   np.broadcast_to(zs[:, None], (k, n))], -1)
-    hint = P - np.stack([cx[:, None] + 0 * sx, 0 * P[..., 1], P[..., 2]], -1)
+    hint = P - np.stack([np.broadcast_to(cx[:, None], (k, n)), np.zeros((k, n)), P[..., 2]], -1)  # from the centre line
     U, V = np.broadcast_to(phi[None, :] / (2 * math.pi), (k, n)), np.broadcast_to(np.linspace(0, 1, k)[:, None], (k, n))
 
     def grip_colors(u: np.ndarray, v: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -727,7 +727,6 @@ def _toy_car() -> list[Part]:
     def hub(u: np.ndarray, v: np.ndarray, P: np.ndarray) -> np.ndarray:
         r = np.hypot(P[..., 0], P[..., 1])
         c = np.broadcast_to(np.array([205, 205, 212], float), P.shape).copy()
-        ang = np.arctan2(P[..., 1], P[..., 0])
         holes = np.zeros(r.shape, bool)
         for k in range(5):
             a = 2 * math.pi * k / 5
@@ -735,7 +734,6 @@ def _toy_car() -> list[Part]:
         c[holes] = (60, 60, 66)
         c[r < 2.5] = (200, 30, 30)
         c[r > 12.0] = (28, 28, 30)
-        del ang
         return c
 
     tyre = [
@@ -960,7 +958,7 @@ def save_preview(models_dir: str | Path, png_path: str | Path, size: int = 260, 
     ok, buf = cv2.imencode(".png", cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"cannot encode {png_path}")
-    bop.atomic_write_bytes(png_path, buf.tobytes())
+    atomic_write_bytes(png_path, buf.tobytes())
     return used
 
 

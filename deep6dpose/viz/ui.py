@@ -341,7 +341,7 @@ def _browse(ds: Any, predictor: Any, key: str) -> GTCase | None:
     im_ids = [im for s, im in ds.images if s == scene_id]
     im_id = c2.selectbox("Image", im_ids, key=f"{key}_im")
     i = ds.images.index((scene_id, im_id))
-    names = {**ds.names, **predictor.names}
+    names = {**predictor.names, **ds.names}  # GT rows are named as the dataset names them
     return GTCase(title=f"{ds.split_dir.name}/{scene_id:06d}/{im_id:06d}", image=ds.rgb(i), K=ds.K(i), gts=ds.gt(i),
                   models_info={**predictor.models_info, **ds.models_info}, names=names, models_dir=ds.models_dir,
                   model_points=None, scene_id=scene_id, im_id=im_id)

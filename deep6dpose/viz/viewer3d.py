@@ -72,7 +72,6 @@ def load_meshes(models_dir: str | os.PathLike, obj_ids: Sequence[int] | None = N
     Raises:
         InputError: ``models_dir`` is not a folder.
     """
-    from ..data.bop import load_ply
 
     d = Path(models_dir).expanduser()
     if not d.is_dir():

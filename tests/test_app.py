@@ -1,0 +1,485 @@
+"""The Streamlit app, page by page, with ``streamlit.testing.v1.AppTest``: uploads give overlays, tables and
+downloads; the ground-truth page shows per-object metrics; bad files give one clear message, never a traceback.
+
+Most tests use a fake predictor (deterministic detections, no network) patched into the app's cached loader;
+one test runs a real (untrained) checkpoint end to end, and the Model page reads a real checkpoint's metadata.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from deep6dpose import app_support as sup
+from deep6dpose.geometry import box3d_corners, project_points
+from deep6dpose.structures import Detection
+from deep6dpose.viz import ui
+
+APP = str(Path(__file__).resolve().parents[1] / "app.py")
+H, W = 240, 320
+K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]])
+CUBE = {"min_x": -40.0, "min_y": -40.0, "min_z": -40.0, "size_x": 80.0, "size_y": 80.0, "size_z": 80.0,
+        "diameter": 138.6}
+T1 = np.array([0.0, 0.0, 600.0])  # the cube the fake predictor finds (and the GT of the sample dataset)
+T2 = np.array([150.0, 50.0, 700.0])  # a second GT object it misses
+
+
+class FakePredictor:
+    """Stands in for :class:`deep6dpose.inference.Predictor`: finds object 1 at pose (I, T1) in any image."""
+
+    def __init__(self):
+        self.classes = [(1, "cube"), (2, "block")]
+        self.models_info = {1: dict(CUBE), 2: dict(CUBE)}
+        self.default_K = K.copy()
+        self.image_size = (H, W)
+        self.score_threshold = 0.5
+        self.summary = {}
+        self.calls = 0
+
+    @property
+    def names(self):
+        return dict(self.classes)
+
+    def __call__(self, image, K=None, score_threshold=None):
+        self.calls += 1
+        image = np.asarray(image)
+        h, w = image.shape[:2]
+        K = sup.default_intrinsics(self.default_K, self.image_size, (h, w)) if K is None else np.asarray(K)
+        uv = project_points(box3d_corners(CUBE), np.eye(3), T1, K)
+        box = np.concatenate([uv.min(0), uv.max(0)])
+        mask = np.zeros((h, w), bool)
+        x1, y1, x2, y2 = np.round(box).astype(int)
+        mask[max(0, y1):y2, max(0, x1):x2] = True
+        return [Detection(1, "cube", 0.93, box, mask, np.eye(3), T1.copy())]
+
+
+def _png(a: np.ndarray, **kw) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(a, **kw).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _rgb_png(h=H, w=W, seed=0) -> bytes:
+    return _png(np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8))
+
+
+@pytest.fixture
+def sample_dataset(tmp_path):
+    """A tiny BOP dataset: models (two cubes), camera.json, one scene with two images and GT."""
+    from deep6dpose.data import bop
+
+    root = tmp_path / "bop_sample"
+    models = root / "models"
+    models.mkdir(parents=True)
+    bop.save_models_info(models / "models_info.json", {1: CUBE, 2: CUBE})
+    v = box3d_corners(CUBE).astype(np.float32)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    for o in (1, 2):
+        bop.save_ply(models / f"obj_{o:06d}.ply", v, faces)
+    bop.save_camera(root / "camera.json", K, W, H)
+    scene = root / "test" / "000000"
+    (scene / "rgb").mkdir(parents=True)
+    gt = {im: [{"obj_id": 1, "cam_R_m2c": np.eye(3), "cam_t_m2c": T1},
+               {"obj_id": 2, "cam_R_m2c": np.eye(3), "cam_t_m2c": T2}] for im in (0, 1)}
+    bop.save_scene_gt(scene / "scene_gt.json", gt)
+    bop.save_scene_camera(scene / "scene_camera.json", {im: {"cam_K": K} for im in (0, 1)})
+    for im in (0, 1):
+        bop.save_image(scene / "rgb" / f"{im:06d}.png",
+                       np.random.default_rng(im).integers(0, 255, (H, W, 3), dtype=np.uint8))
+    return root
+
+
+@pytest.fixture
+def fake(monkeypatch, tmp_path, sample_dataset):
+    """App wired to the fake predictor, a bundled-checkpoint folder with one file, the tmp sample dataset."""
+    ckpts = tmp_path / "ckpts"
+    ckpts.mkdir()
+    (ckpts / "fake.safetensors").write_bytes(b"fake")
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setattr(sup, "SAMPLES_DIR", sample_dataset)
+    predictor = FakePredictor()
+    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: predictor)
+    return predictor
+
+
+def _app():
+    from streamlit.testing.v1 import AppTest
+
+    at = AppTest.from_file(APP, default_timeout=120)
+    at.run()
+    assert not at.exception, at.exception
+    return at
+
+
+def _texts(elements) -> list[str]:
+    return [str(e.value) for e in elements]
+
+
+def _upload(at, name, data, mime="image/png", key="images"):
+    at.file_uploader(key=key).upload(name, data, mime).run()
+    assert not at.exception, at.exception
+    return at
+
+
+def _images(at) -> list:
+    return at.get("image")
+
+
+def test_predict_page_shows_overlay_table_downloads(fake):
+    at = _app()
+    assert at.file_uploader(key="images") is not None  # uploader is in view on the default page
+    _upload(at, "scene.png", _rgb_png())
+    assert not at.error, _texts(at.error)
+    assert len(_images(at)) == 1
+    (table,) = at.dataframe
+    df = table.value
+    assert list(df["object"]) == ["cube"] and df["score"].iloc[0] == pytest.approx(0.93)
+    assert df["t_z (mm)"].iloc[0] == pytest.approx(600.0) and df["rotation angle (deg)"].iloc[0] == 0.0
+    assert df["distance (mm)"].iloc[0] == pytest.approx(600.0)
+    labels = [b.proto.label for b in at.get("download_button")]
+    assert labels == ["Overlay PNG", "Detections JSON", "BOP results CSV"]
+    assert any("1 detection** in" in t for t in _texts(at.markdown))
+    # Toggling an overlay option re-draws without running the network again.
+    calls = fake.calls
+    at.checkbox(key="ov_masks").uncheck().run()
+    assert fake.calls == calls and len(_images(at)) == 1
+
+
+def test_predict_batch_with_progress_and_any_size(fake):
+    at = _app()
+    at.file_uploader(key="images").upload("a.png", _rgb_png(), "image/png")
+    at.file_uploader(key="images").upload("big.png", _rgb_png(600, 900, seed=1), "image/png").run()
+    assert not at.exception and not at.error
+    assert len(at.dataframe) == 2 and len(_images(at)) == 2
+    (bar,) = at.get("progress")
+    assert bar.proto.value == 100
+    # K of the 900x600 image is the checkpoint's scaled by 900/320.
+    assert any("fx 843.8" in t for t in _texts(at.markdown))
+
+
+@pytest.mark.parametrize("name,data,expected", [
+    ("notes.png", b"this is not an image", "notes.png: not an image file"),
+    ("cut.png", _rgb_png()[:400], "cut.png: corrupt or truncated image"),
+    ("empty.png", b"", "empty.png: the file is empty"),
+])
+def test_predict_bad_files_give_clear_errors(fake, name, data, expected):
+    at = _app()
+    _upload(at, name, data)
+    errors = _texts(at.error)
+    assert len(errors) == 1 and errors[0].startswith(expected), errors
+    assert "Traceback" not in errors[0]
+    # The app keeps working: a good file afterwards is predicted.
+    _upload(at, "good.png", _rgb_png())
+    assert len(at.dataframe) == 1
+
+
+def test_predict_refuses_decompression_bomb(fake):
+    at = _app()
+    _upload(at, "huge.png", _png(np.zeros((7100, 7100), np.uint8)))
+    (err,) = _texts(at.error)
+    assert err.startswith("huge.png:") and "too large" in err
+
+
+@pytest.mark.parametrize("array,mode,note", [
+    (np.full((H, W), 128, np.uint8), None, "grayscale image converted"),
+    (np.full((H, W, 4), 200, np.uint8), None, "alpha channel) ignored"),
+    (np.full((H, W), 40000, np.uint16), None, "16-bit grayscale image converted"),
+])
+def test_predict_converts_grayscale_rgba_16bit_with_a_note(fake, array, mode, note):
+    at = _app()
+    _upload(at, "odd.png", _png(array))
+    assert not at.error, _texts(at.error)
+    assert any(note in w for w in _texts(at.warning)), _texts(at.warning)
+    assert len(_images(at)) == 1 and len(at.dataframe) == 1
+
+
+def test_predict_bad_intrinsics_and_camera_file(fake):
+    at = _app()
+    at.radio(key="k_mode").set_value("edit fx fy cx cy").run()
+    at.number_input(key="k_fx").set_value(0.0).run()
+    _upload(at, "a.png", _rgb_png())
+    (err,) = _texts(at.error)
+    assert err.startswith("a.png:") and "positive focal lengths" in err
+    at.radio(key="k_mode").set_value("camera file").run()
+    _upload(at, "scene_camera.json", b"{not json", mime="application/json", key="k_file")
+    (err,) = _texts(at.error)
+    assert "scene_camera.json: not valid JSON" in err
+    cam = json.dumps({"0": {"cam_K": [310.0, 0, 160, 0, 310.0, 120, 0, 0, 1]}}).encode()
+    _upload(at, "scene_camera.json", cam, mime="application/json", key="k_file")
+    assert not at.error and any("fx 310.0" in t for t in _texts(at.markdown))
+
+
+def test_predict_bundled_sample_picker(fake):
+    at = _app()
+    options = at.multiselect(key="sample_images").options
+    assert options == ["test/000000/000000.png", "test/000000/000001.png"]
+    at.multiselect(key="sample_images").select("test/000000/000001.png").run()
+    assert not at.exception and len(at.dataframe) == 1
+
+
+def test_predict_with_viewer_embeds_session_scene(fake, monkeypatch):
+    from deep6dpose.viz.viewer3d import registry
+
+    monkeypatch.setenv(ui.VIEWER_ENV, "1")
+    at = _app()
+    try:
+        _upload(at, "a.png", _rgb_png())
+        (frame,) = at.get("iframe")
+        url = frame.proto.src
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=5) as r:
+            assert r.status == 200
+        assert any(url in t for t in _texts(at.markdown))  # the "open in a new tab" link
+        assert len(registry().sessions()) == 1
+    finally:
+        registry().stop_all()
+    assert registry().sessions() == []
+
+
+def test_ground_truth_page_bundled_sample_metrics(fake):
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert len(_images(at)) == 2  # prediction | GT vs prediction
+    (table,) = at.dataframe
+    df = table.value.set_index("object")
+    assert bool(df.loc["cube", "matched"]) and bool(df.loc["cube", "ADD(-S) pass"])
+    assert df.loc["cube", "re (deg)"] == pytest.approx(0.0, abs=1e-3)
+    assert df.loc["cube", "te (mm)"] == pytest.approx(0.0, abs=1e-3)
+    assert bool(df.loc["cube", "5cm5deg pass"]) and bool(df.loc["cube", "2D-pose pass"])
+    assert not bool(df.loc["block", "matched"]) and not bool(df.loc["block", "ADD(-S) pass"])
+    assert df.loc["cube", "threshold (mm)"] == pytest.approx(13.9, abs=0.05)  # 10 % of the diameter
+    assert any("1 / 2" in t for t in _texts(at.markdown))
+    # Browse to the other image of the scene.
+    at.selectbox(key="sample_im").set_value(1).run()
+    assert not at.exception and len(at.dataframe) == 1
+
+
+def test_ground_truth_page_uploaded_files_and_errors(fake, sample_dataset):
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Upload image + BOP files").run()
+    scene = sample_dataset / "test" / "000000"
+    at.file_uploader(key="gt_image").upload("000001.png", (scene / "rgb" / "000001.png").read_bytes(), "image/png")
+    at.file_uploader(key="gt_scene_camera").upload("scene_camera.json", (scene / "scene_camera.json").read_bytes(),
+                                                   "application/json")
+    at.file_uploader(key="gt_scene_gt").upload("scene_gt.json", b"[1, 2", "application/json").run()
+    (err,) = _texts(at.error)
+    assert err.startswith("scene_gt.json:") and "JSON" in err
+    bad = json.loads((scene / "scene_gt.json").read_text())
+    bad["1"][1]["obj_id"] = 42
+    at.file_uploader(key="gt_scene_gt").upload("scene_gt.json", json.dumps(bad).encode(), "application/json").run()
+    (err,) = _texts(at.error)
+    assert err.startswith("scene_gt.json:") and "obj_id 42" in err
+    at.file_uploader(key="gt_scene_gt").upload("scene_gt.json", (scene / "scene_gt.json").read_bytes(),
+                                               "application/json").run()
+    assert not at.error, _texts(at.error)
+    assert at.number_input(key="gt_im_id").value == 1  # read from the file name
+    df = at.dataframe[0].value.set_index("object")
+    assert bool(df.loc["cube", "matched"]) and not bool(df.loc["block", "matched"])
+
+
+def test_ground_truth_page_local_folder(fake, sample_dataset, tmp_path):
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Local BOP folder").run()
+    at.text_input(key="gt_path").input(str(tmp_path / "nowhere")).run()
+    (err,) = _texts(at.error)
+    assert "nowhere" in err and "not found" in err
+    at.text_input(key="gt_path").input(str(sample_dataset)).run()
+    assert not at.error and len(at.dataframe) == 1
+
+
+def test_evaluate_page_runs_and_offers_report(fake, sample_dataset):
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    assert at.text_input(key="eval_path").value == str(sample_dataset)
+    at.button(key="eval_run").click().run()
+    assert not at.exception and not at.error, _texts(at.error)
+    md = "\n".join(_texts(at.markdown))
+    assert "average" in md and "cube" in md and "block" in md
+    assert fake.calls == 2  # both images
+    labels = [b.proto.label for b in at.get("download_button")]
+    assert labels == ["Report (Markdown)", "Report (JSON)", "BOP results CSV"]
+    assert at.get("arrow_vega_lite_chart") or at.get("vega_lite_chart")  # the per-object bar chart
+
+
+def test_model_page_bad_checkpoint_message(fake):
+    at = _app()
+    at.switch_page("pages/model.py").run()
+    assert not at.exception
+    (err,) = _texts(at.error)
+    assert "fake.safetensors" in err
+
+
+@pytest.fixture(scope="module")
+def real_checkpoint(tmp_path_factory):
+    """A real (untrained, fast preset) checkpoint written by the library, with a loss history."""
+    import torch
+
+    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.config import fast_config
+    from deep6dpose.model import build_model
+
+    torch.manual_seed(0)
+    cfg = fast_config()
+    model = build_model(cfg, num_classes=2)
+    folder = tmp_path_factory.mktemp("real_ckpt")
+    path = folder / "tiny.safetensors"
+    summary = {"iterations": 3, "loss_history": {"iteration": [1, 2, 3], "loss": [3.0, 2.5, 2.0]}}
+    save_checkpoint(path, Checkpoint(model.state_dict(), cfg, [(1, "cube"), (2, "block")],
+                                     {1: dict(CUBE), 2: dict(CUBE)}, K, (H, W), summary))
+    return path
+
+
+def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatch):
+    import torch
+
+    torch.set_num_threads(1)
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(real_checkpoint.parent))
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    at = _app()
+    _upload(at, "photo.png", _rgb_png(300, 400))
+    assert not at.error, _texts(at.error)
+    assert len(_images(at)) == 1 and any("detection" in t and " ms " in t for t in _texts(at.markdown))
+    at.switch_page("pages/model.py").run()
+    assert not at.exception and not at.error
+    assert [m.value for m in at.metric][:2] == ["2", f"{W}x{H}"]
+    assert at.get("arrow_line_chart") or at.get("arrow_vega_lite_chart") or at.get("vega_lite_chart")
+    assert list(at.dataframe[0].value["name"]) == ["cube", "block"]
+
+
+BUNDLED_SAMPLES = Path(__file__).resolve().parents[1] / "assets" / "samples"
+
+
+@pytest.mark.skipif(not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")), reason="assets/samples not built yet")
+def test_ground_truth_page_on_the_bundled_samples(monkeypatch, tmp_path):
+    """The real bundled sample dataset through the page, with an oracle predictor (GT poses shifted by 5 mm)."""
+    from deep6dpose.data.bop import BOPDataset
+
+    ds = BOPDataset(BUNDLED_SAMPLES)
+
+    class Oracle(FakePredictor):
+        def __init__(self):
+            super().__init__()
+            self.classes = [(o, ds.names[o]) for o in ds.obj_ids]
+            self.models_info = dict(ds.models_info)
+
+        def __call__(self, image, K=None, score_threshold=None):
+            i = next(k for k in range(len(ds.images)) if np.array_equal(ds.rgb(k), image))
+            return [Detection(g.obj_id, ds.names[g.obj_id], 0.9, g.box, np.zeros(image.shape[:2], bool), g.R,
+                              g.t + np.array([5.0, 0.0, 0.0])) for g in ds.gt(i)]
+
+    oracle = Oracle()
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: oracle)
+    ckpts = tmp_path
+    (ckpts / "oracle.safetensors").write_bytes(b"x")
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error, _texts(at.error)
+    df = at.dataframe[0].value
+    gts = ds.gt(0)
+    assert len(df) == len(gts) and df["matched"].all()
+    assert np.allclose(df["te (mm)"], 5.0, atol=0.05) and np.allclose(df["re (deg)"], 0.0, atol=0.05)
+    assert df["5cm5deg pass"].all()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The page logic without Streamlit (deep6dpose.app_support)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_detection_rows_axis_angle_and_distance():
+    Rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    d = Detection(3, "mug", 0.8, np.zeros(4), np.zeros((4, 4), bool), Rz90, np.array([30.0, 40.0, 1200.0]))
+    (row,) = sup.detection_rows([d])
+    assert row["rotation angle (deg)"] == pytest.approx(90.0) and row["rotation axis"] == "(+0.00, +0.00, +1.00)"
+    assert row["distance (mm)"] == pytest.approx(np.linalg.norm([30, 40, 1200]), abs=0.05)
+    assert (row["object"], row["obj_id"], row["t_z (mm)"]) == ("mug", 3, 1200.0)
+
+
+def test_detections_json_and_bop_csv_round_trip(tmp_path):
+    from deep6dpose.metrics import read_bop_csv
+
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    d = Detection(3, "mug", 0.8, np.array([1, 2, 3, 4.0]), np.ones((4, 4), bool), R, np.array([1.0, 2.0, 900.0]))
+    content = json.loads(sup.detections_json([d], K, "a.png", (H, W), 0.25))
+    (e,) = content["detections"]
+    assert np.allclose(np.reshape(e["cam_R_m2c"], (3, 3)), R) and e["cam_t_m2c"] == [1.0, 2.0, 900.0]
+    assert e["mask_area_px"] == 16 and content["cam_K"] == K.reshape(9).tolist()
+    p = tmp_path / "r.csv"
+    p.write_text(sup.bop_results_csv([d], scene_id=2, im_id=7, time_s=0.25))
+    (r,) = read_bop_csv(p)
+    assert (r["scene_id"], r["im_id"], r["obj_id"]) == (2, 7, 3) and np.allclose(np.reshape(r["R"], (3, 3)), R)
+
+
+def test_camera_files_are_parsed_and_scaled():
+    cam = json.dumps({"fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}).encode()
+    K2, note = sup.parse_camera_file(cam, "camera.json", image_size=(240, 320))
+    assert np.allclose(K2, [[300, 0, 159.5], [0, 300, 119.5], [0, 0, 1]]) and "scaled" in note
+    sc = json.dumps({"4": {"cam_K": [500.0, 0, 160, 0, 500.0, 120, 0, 0, 1]}}).encode()
+    K4, _ = sup.parse_camera_file(sc, "scene_camera.json", im_id=4)
+    assert K4[0, 0] == 500.0
+    from deep6dpose.errors import BOPFormatError, InputError
+
+    with pytest.raises(BOPFormatError, match="scene_camera.json: no camera for im_id 5"):
+        sup.parse_camera_file(sc, "scene_camera.json", im_id=5)
+    bad = json.dumps({"0": {"cam_K": [0.0, 0, 160, 0, 500.0, 120, 0, 0, 1]}}).encode()
+    with pytest.raises((BOPFormatError, InputError), match="scene_camera.json"):
+        sup.parse_camera_file(bad, "scene_camera.json")
+
+
+def test_scene_gt_upload_checks_objects_and_builds_boxes():
+    from deep6dpose.errors import BOPFormatError
+
+    gt = {"3": [{"obj_id": 1, "cam_R_m2c": np.eye(3).reshape(9).tolist(), "cam_t_m2c": T1.tolist()}]}
+    gts, im_id = sup.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {1: CUBE}, K, (H, W))
+    assert im_id == 3 and len(gts) == 1 and gts[0].obj_id == 1
+    uv = project_points(box3d_corners(CUBE), np.eye(3), T1, K)
+    assert np.allclose(gts[0].box, np.concatenate([uv.min(0), uv.max(0)]))
+    with pytest.raises(BOPFormatError, match=r"scene_gt.json: .*obj_id 1 is not in models_info"):
+        sup.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {2: CUBE}, K, (H, W))
+
+
+def test_progress_dataset_reports_each_image():
+    class DS:
+        images = [(0, 0), (0, 1), (0, 2)]
+        names = {1: "x"}
+
+        def rgb(self, i):
+            return i
+
+    seen = []
+    wrapped = sup.ProgressDataset(DS(), lambda i, n: seen.append((i, n)))
+    assert [wrapped.rgb(i) for i in range(3)] == [0, 1, 2] and seen == [(0, 3), (1, 3), (2, 3)]
+    assert wrapped.names == {1: "x"} and len(wrapped) == 3
+
+
+def test_store_upload_is_content_addressed(tmp_path):
+    a = sup.store_upload(b"abc", "m.safetensors", tmp_path)
+    assert a == sup.store_upload(b"abc", "other.safetensors", tmp_path) and a.read_bytes() == b"abc"
+    assert a != sup.store_upload(b"abd", "m.safetensors", tmp_path) and a.suffix == ".safetensors"
+
+
+def test_uploaded_bad_checkpoint_gives_message_and_page_lives(monkeypatch, tmp_path):
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path))  # no bundled checkpoint: the upload is the only option
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    at = _app()
+    assert at.selectbox(key="ckpt_choice").options == ["Upload a checkpoint ..."]
+    assert any("Choose or upload a checkpoint" in t for t in _texts(at.info))
+    at.file_uploader(key="ckpt_upload").upload("mine.safetensors", b"\x00garbage" * 10, "application/octet-stream")
+    at.run()
+    assert not at.exception
+    errors = _texts(at.sidebar.error)
+    assert len(errors) == 1 and errors[0].startswith("mine.safetensors") and "Traceback" not in errors[0], errors
+    assert at.file_uploader(key="images") is not None

@@ -1,0 +1,104 @@
+"""Training CLI: outputs, exact resume after SIGKILL, and DistributedDataParallel on gloo with 2 processes."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import make_tiny_bop
+from deep6dpose.inference import Predictor
+from deep6dpose.train import EpochSampler, lr_factor, main
+
+COMMON = ["--iterations", "{n}", "--batch-size", "1", "--workers", "0", "--threads", "1", "--log-every", "1",
+          "--no-progress", "--min-visib-fract", "0", "--warmup", "2", "--seed", "3",
+          "--set", "backbone_weights=null", "--set", "pose_fc=[64,64,32]", "--set", "box_head_dim=64"]
+
+
+def args(data: Path, out: Path, n: int, *extra: str) -> list[str]:
+    return ["--data", str(data), "--out", str(out)] + [a.format(n=n) for a in COMMON] + list(extra)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return make_tiny_bop(tmp_path_factory.mktemp("train") / "tiny").root
+
+
+def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    assert main(args(data, out, 4)) == 0
+    for f in ("model.safetensors", "train_state.pt", "history.csv", "loss_curves.png"):
+        assert (out / f).is_file(), f
+    rows = list(csv.DictReader(open(out / "history.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    assert {"loss", "loss_pose", "loss_mask", "img_per_s"} <= set(rows[0])
+    p = Predictor.from_checkpoint(out / "model.safetensors", device="cpu")
+    assert [o for o, _ in p.classes] == [1, 2, 3]
+    assert p.summary["iterations"] == 4 and len(p.summary["loss_history"]["loss"]) == 4
+    assert main(args(data, tmp_path / "other", 4, "--resume")) == 2  # nothing to resume: one clear error
+
+
+def _state(out: Path) -> dict:
+    return torch.load(out / "train_state.pt", weights_only=True)
+
+
+def test_resume_after_sigkill_reaches_the_same_state(data: Path, tmp_path: Path):
+    n = 12
+    a, b = tmp_path / "a", tmp_path / "b"
+    cmd = [sys.executable, "-m", "deep6dpose.train"]
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    subprocess.run(cmd + args(data, a, n, "--checkpoint-every-iters", "3"), check=True, env=env, timeout=300)
+    proc = subprocess.Popen(cmd + args(data, b, n, "--checkpoint-every-iters", "3"), env=env)
+    deadline = time.time() + 240
+    while not (b / "train_state.pt").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    killed_at = _state(b)["iteration"]
+    assert 0 < killed_at < n
+    subprocess.run(cmd + args(data, b, n, "--checkpoint-every-iters", "3", "--resume"), check=True, env=env, timeout=300)
+    sa, sb = _state(a), _state(b)
+    assert sa["iteration"] == sb["iteration"] == n
+    for k in sa["model"]:
+        assert torch.equal(sa["model"][k], sb["model"][k]), k
+    assert [h["loss"] for h in sa["history"]] == [h["loss"] for h in sb["history"]]
+
+
+def test_ddp_on_gloo_with_two_processes(data: Path, tmp_path: Path):
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    assert torchrun, "torchrun comes with torch"
+    out = tmp_path / "ddp"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.train"] + args(data, out, 3),
+                       env=env, timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    st = _state(out)
+    assert st["iteration"] == 3 and st["images_seen"] == 6  # 2 processes x 1 image x 3 iterations
+    p = Predictor.from_checkpoint(out / "model.safetensors", device="cpu")
+    assert p.summary["processes"] == 2
+
+
+def test_epoch_sampler_is_a_pure_function_and_splits_ranks():
+    full = EpochSampler(10, seed=1, epoch=2, rank=0, world=1, batch_size=2, start_batch=0).indices
+    assert full == EpochSampler(10, 1, 2, 0, 1, 2, 0).indices and sorted(full) == list(range(10))
+    assert EpochSampler(10, 1, 2, 0, 1, 2, 3).indices == full[6:]
+    r0 = EpochSampler(10, 1, 2, 0, 2, 2, 0).indices
+    r1 = EpochSampler(10, 1, 2, 1, 2, 2, 0).indices
+    assert not set(r0) & set(r1) and len(r0) == len(r1) == 4
+
+
+def test_lr_schedule_follows_the_paper_steps():
+    total = 350_000
+    assert lr_factor(100_000, total, [150 / 350], 0, "step") == 1.0
+    assert lr_factor(150_000, total, [150 / 350], 0, "step") == pytest.approx(0.1)
+    assert lr_factor(0, total, [0.5], 10, "step") == pytest.approx(0.1)
+    assert lr_factor(total, total, [], 0, "cosine") == pytest.approx(0.0)

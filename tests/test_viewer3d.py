@@ -1,0 +1,215 @@
+"""The viser 3D viewer: poses converted correctly, meshes or 3D-box fallbacks, toggles, ports, per-session
+servers stopped when their session ends."""
+
+from __future__ import annotations
+
+import gc
+import socket
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from deep6dpose.data.bop import Mesh
+from deep6dpose.errors import InputError
+from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.viz import viewer3d
+from deep6dpose.viz.viewer3d import ViewerRegistry, ViewerServer, rotation_to_wxyz, vertical_fov
+
+K = np.array([[500.0, 0.0, 160.0], [0.0, 520.0, 120.0], [0.0, 0.0, 1.0]])
+CUBE = {"min_x": -20.0, "min_y": -30.0, "min_z": -10.0, "size_x": 40.0, "size_y": 60.0, "size_z": 20.0,
+        "diameter": 74.8}
+TETRA = Mesh(vertices=np.array([[0, 0, 0], [30, 0, 0], [0, 30, 0], [0, 0, 30]], np.float32),
+             faces=np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32))
+
+
+def _random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_rotation_to_wxyz_round_trips_through_viser():
+    import viser.transforms as tf
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        R = _random_rotation(rng)
+        q = rotation_to_wxyz(R)
+        assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
+        assert np.allclose(tf.SO3(q).as_matrix(), R, atol=1e-9)
+
+
+def test_vertical_fov_uses_fy_and_height():
+    assert np.isclose(vertical_fov(K, 240), 2 * np.arctan(120 / 520))
+
+
+def _get(url: str, timeout: float = 5.0) -> int:
+    with urllib.request.urlopen(url, timeout=timeout) as r:
+        r.read(100)
+        return r.status
+
+
+@pytest.fixture
+def viewer():
+    v = ViewerServer(host="127.0.0.1", port=0)
+    yield v
+    v.stop()
+
+
+def test_server_shows_meshes_boxes_and_gt(viewer):
+    assert viewer.port > 0 and viewer.url == f"http://127.0.0.1:{viewer.port}"
+    assert _get(viewer.url) == 200  # the bundled client is served offline
+    img = np.zeros((240, 320, 3), np.uint8)
+    dets = [Detection(1, "tetra", 0.9, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 500.0])),
+            Detection(2, "box", 0.8, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([50, 0, 600.0])),
+            Detection(3, "unknown", 0.7, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 700.0]))]
+    gts = [GTInstance(1, np.eye(3), np.array([0, 0, 510.0]), np.zeros(4), gt_id=0)]
+    viewer.show(img, K, dets, gts=gts, meshes={1: TETRA}, models_info={2: CUBE}, title="t")
+    pred, gt = viewer.objects["pred"], viewer.objects["gt"]
+    assert list(pred.values()) == ["mesh", "box3d", "frame"]  # mesh, else models_info box, else only the frame
+    assert list(gt.values()) == ["mesh"]
+    assert all(n.startswith("/camera/pred/") for n in pred) and all(n.startswith("/camera/gt/") for n in gt)
+    # A second image replaces the first scene.
+    viewer.show(img, K, dets[:1], meshes={1: TETRA})
+    assert len(viewer.objects["pred"]) == 1 and not viewer.objects["gt"]
+
+
+def test_object_poses_are_set_in_metres_under_the_camera(viewer):
+    R = _random_rotation(np.random.default_rng(3))
+    t = np.array([12.0, -34.0, 560.0])
+    img = np.zeros((240, 320, 3), np.uint8)
+    viewer.show(img, K, [Detection(1, "a", 1.0, np.zeros(4), np.zeros((240, 320), bool), R, t)], meshes={1: TETRA})
+    (name,) = viewer.objects["pred"]
+    handle = viewer._server.scene._handle_from_node_name[name]
+    assert np.allclose(handle.position, t / 1000.0)
+    import viser.transforms as tf
+
+    assert np.allclose(tf.SO3(np.asarray(handle.wxyz)).as_matrix(), R, atol=1e-6)
+
+
+def test_toggles_hide_groups(viewer):
+    img = np.zeros((240, 320, 3), np.uint8)
+    viewer.show(img, K, [], gts=[GTInstance(1, np.eye(3), np.array([0, 0, 500.0]), np.zeros(4))],
+                meshes={1: TETRA})
+    viewer._show_gt.value = False
+    viewer._apply_visibility()
+    assert viewer._groups["gt"].visible is False and viewer._groups["pred"].visible is True
+    viewer._show_pred.value = False
+    viewer._show_image.value = False
+    viewer._apply_visibility()
+    assert viewer._groups["pred"].visible is False and viewer._groups["image"].visible is False
+
+
+def test_bad_input_and_models_folder(viewer, tmp_path):
+    with pytest.raises(InputError):
+        viewer.show(np.zeros((10, 10, 3), np.float32), K, [])
+    with pytest.raises(InputError, match="not found"):
+        viewer.show(np.zeros((240, 320, 3), np.uint8), K, [], meshes=tmp_path / "missing")
+    from deep6dpose.data.bop import save_ply
+
+    save_ply(tmp_path / "obj_000007.ply", TETRA.vertices, TETRA.faces)
+    d = Detection(7, "t", 1.0, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 400.0]))
+    viewer.show(np.zeros((240, 320, 3), np.uint8), K, [d], meshes=tmp_path)
+    assert list(viewer.objects["pred"].values()) == ["mesh"]
+
+
+def test_busy_port_is_read_back_and_stop_frees_it():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        v = ViewerServer(host="127.0.0.1", port=busy)
+        try:
+            assert v.port != busy and _get(v.url) == 200
+        finally:
+            v.stop()
+    with pytest.raises((urllib.error.URLError, ConnectionError, OSError)):
+        _get(v.url, timeout=2)
+    v.stop()  # idempotent
+    with pytest.raises(RuntimeError, match="stopped"):
+        v.show(np.zeros((240, 320, 3), np.uint8), K, [])
+
+
+def test_host_from_environment(monkeypatch):
+    monkeypatch.setenv(viewer3d.HOST_ENV, "10.1.2.3")
+    assert viewer3d.default_host() == "10.1.2.3"
+    monkeypatch.delenv(viewer3d.HOST_ENV)
+    assert viewer3d.default_host() == "127.0.0.1"
+
+
+class _FakeServer:
+    def __init__(self):
+        self.stopped = False
+
+    def stop(self):
+        self.stopped = True
+
+
+def test_registry_one_server_per_session_and_reaper_grace():
+    active = {"a": True, "b": True}
+    reg = ViewerRegistry(factory=_FakeServer, is_active=lambda sid: active.get(sid), interval_s=3600, grace_checks=2)
+    try:
+        a, b = reg.get("a"), reg.get("b")
+        assert a is not b and reg.get("a") is a
+        active["a"] = False
+        assert reg.reap() == [] and not a.stopped  # first inactive check: grace
+        active["a"] = True
+        assert reg.reap() == []  # active again: the count starts over
+        active["a"] = False
+        reg.reap()
+        assert reg.reap() == ["a"] and a.stopped and not b.stopped
+        assert reg.sessions() == ["b"]
+        assert reg.get("a") is not a  # a new session with that id gets a fresh server
+    finally:
+        reg.stop_all()
+    assert b.stopped and reg.sessions() == []
+
+
+def test_registry_unknown_state_keeps_servers():
+    reg = ViewerRegistry(factory=_FakeServer, is_active=lambda sid: None, interval_s=3600, grace_checks=1)
+    s = reg.get("x")
+    assert reg.reap() == [] and not s.stopped
+    reg.stop_all()
+
+
+def test_registry_reaper_thread_stops_ended_sessions():
+    ended = set()
+    reg = ViewerRegistry(factory=_FakeServer, is_active=lambda sid: sid not in ended, interval_s=0.02,
+                         grace_checks=1)
+    s = reg.get("s1")
+    ended.add("s1")
+    deadline = time.time() + 5
+    while not s.stopped and time.time() < deadline:
+        time.sleep(0.02)
+    assert s.stopped and reg.sessions() == []
+    reg.stop_all()
+
+
+def test_registry_finalizer_stops_server_when_session_state_is_collected():
+    class Token:
+        pass
+
+    reg = ViewerRegistry(factory=_FakeServer, is_active=lambda sid: None, interval_s=3600)
+    token = Token()
+    s = reg.get("sess", owner=token)
+    assert not s.stopped
+    del token
+    gc.collect()
+    assert s.stopped and reg.sessions() == []
+    reg.stop_all()
+
+
+def test_registry_with_real_servers_isolates_sessions():
+    reg = ViewerRegistry(is_active=lambda sid: None, interval_s=3600)
+    try:
+        a, b = reg.get("a"), reg.get("b")
+        assert a.port != b.port and _get(a.url) == 200 and _get(b.url) == 200
+    finally:
+        reg.stop_all()
+    assert a.stopped and b.stopped
