@@ -14,13 +14,20 @@ import math
 import os
 import tempfile
 import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 from .errors import BOPFormatError, Deep6DPoseError, InputError
-from .geometry import check_intrinsics, project_points, box3d_corners, scale_intrinsics, so3_log
+from .geometry import (
+    box3d_corners,
+    check_intrinsics,
+    project_points,
+    scale_intrinsics,
+    so3_log,
+)
 from .structures import Detection, GTInstance
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -59,7 +66,7 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
             warnings.simplefilter("ignore")
             im = Image.open(io.BytesIO(data))
             mode, fmt, info = im.mode, im.format, im.info
-    except Exception:
+    except Exception:  # noqa: BLE001 - read_image accepted the file; without a header there is no note
         return rgb, notes
     if mode.startswith("I;16") or mode in ("I", "F"):
         notes.append(f"{name}: {'16-bit' if mode.startswith('I;16') else mode + '-mode'} grayscale image "
@@ -144,7 +151,7 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
         if not cams:
             raise BOPFormatError(f"{name}: no cameras in the file")
         if im_id is None:
-            im_id = sorted(cams)[0]
+            im_id = min(cams)
         if im_id not in cams:
             raise BOPFormatError(f"{name}: no camera for im_id {im_id} (file has {sorted(cams)[:10]} ...)")
         K, note = cams[im_id]["cam_K"], f"{name}: scene_camera.json, im_id {im_id}"
@@ -191,7 +198,7 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
     if not gt:
         raise BOPFormatError(f"{name}: no images in the file")
     if im_id is None:
-        im_id = sorted(gt)[0]
+        im_id = min(gt)
     if im_id not in gt:
         raise BOPFormatError(f"{name}: no ground truth for im_id {im_id} (file has {sorted(gt)[:10]} ...)")
     out = [GTInstance(obj_id=e["obj_id"], R=e["cam_R_m2c"], t=e["cam_t_m2c"],

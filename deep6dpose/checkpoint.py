@@ -174,6 +174,7 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         image_size = (int(meta["image_size"][0]), int(meta["image_size"][1]))
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: malformed metadata ({e})") from None
+    _check_class_count(path, state, classes)
     return Checkpoint(
         state_dict=state,
         config=ModelConfig.from_dict(meta["config"]),
@@ -185,17 +186,43 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     )
 
 
+# The classifier's bias has one entry per class plus background: the weights' own class count.
+_CLASS_TENSOR = "roi_heads.box_predictor.cls_score.bias"
+
+
+def _check_class_count(path: Path | str, state: dict[str, torch.Tensor], classes: list[tuple[int, str]]) -> None:
+    """Refuse a file whose class list and classifier weights disagree (an edited or mixed-up checkpoint), before
+    a network is built for it."""
+    t = state.get(_CLASS_TENSOR)
+    if t is not None and t.ndim == 1 and t.shape[0] - 1 != len(classes):
+        raise CheckpointError(
+            f"{path}: the weights do not fit the metadata: they are for {t.shape[0] - 1} classes, the metadata "
+            f"lists {len(classes)} (obj_ids {[o for o, _ in classes]})"
+        )
+
+
 def model_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:
-    """Build the network of a checkpoint and load its weights (strict: shapes must match the class count)."""
+    """Build the network of a checkpoint and load its weights (strict: shapes must match the class count).
+
+    Raises:
+        CheckpointError: tensors missing, unexpected or of another shape than the configured network's; the
+            message counts each kind and names the first of each.
+    """
     from .model import build_model
 
     model = build_model(ckpt.config.replace(backbone_weights=None), num_classes=len(ckpt.classes))
     try:
         model.load_state_dict(ckpt.state_dict, strict=True)
-    except RuntimeError as e:
-        first = str(e).splitlines()[0:3]
+    except RuntimeError:
+        # torch's message lists every key (hundreds of lines for a foreign file): summarise it in one line
+        want = model.state_dict()
+        missing = [k for k in want if k not in ckpt.state_dict]
+        unexpected = [k for k in ckpt.state_dict if k not in want]
+        reshaped = [k for k in want if k in ckpt.state_dict and tuple(want[k].shape) != tuple(ckpt.state_dict[k].shape)]
+        parts = [f"{len(v)} {what} (first: {v[0]})" for what, v in
+                 (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped)) if v]
         raise CheckpointError(
             f"checkpoint weights do not fit a {ckpt.config.name!r} network with {len(ckpt.classes)} classes: "
-            + " ".join(first)
+            f"tensors {'; '.join(parts) or 'incompatible'}"
         ) from None
     return model

@@ -29,9 +29,9 @@ def atomic_output(path: PathLike, suffix: str = ".tmp") -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
-    os.chmod(tmp, 0o644)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o644)  # after the write: some writers (safetensors) recreate the file as 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -3,10 +3,19 @@
 The network sees images at native resolution up to ``config.max_size`` on the long side; larger images are
 resized here, with ``K`` scaled to match, and boxes and masks mapped back to the caller's pixels. Poses are
 physical (mm), so they need no mapping. One Predictor may be shared between threads: calls are serialised.
+
+The CPU fast path (``optimize=True``, the default; measured in ``benchmarks/bench_inference.py`` and
+``docs/performance.md``) changes how the network is run, never what it returns above the score threshold:
+the RoI heads' score threshold is the caller's, so the mask and pose branches and the mask pasting only run on
+boxes that will be returned (a box below the threshold can only suppress lower-scoring boxes in the per-class
+NMS, so the boxes above it are the same); the backbone's frozen batch norms are folded into its
+convolutions (:func:`deep6dpose.model.fuse_frozen_batchnorm`, equal to float rounding); on the CPU the
+convolution weights are stored channels-last (NHWC), the layout oneDNN is fastest with.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -20,6 +29,7 @@ from . import geometry
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
 from .errors import InputError
 from .images import read_image
+from .model import fuse_frozen_batchnorm
 from .structures import Detection
 
 __all__ = ["Predictor", "Detection"]
@@ -41,11 +51,20 @@ class Predictor:
         config: the :class:`~deep6dpose.config.ModelConfig`; summary: the training summary.
         score_threshold: detections below it are dropped (default: the config's ``box_score_thresh``).
         last_timing: seconds spent in the last call (``total``, ``network``).
+        optimize: whether the fast path of the module docstring is on (False: the network as trained, with its
+            heads run down to a score of 0.05; kept for measuring the fast path against it).
     """
 
-    def __init__(self, ckpt: Checkpoint, device: str = "auto") -> None:
+    def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True) -> None:
         self.device = _pick_device(device)
         self.model = model_from_checkpoint(ckpt).to(self.device).eval()
+        self.optimize = bool(optimize)
+        if self.optimize:
+            fuse_frozen_batchnorm(self.model.backbone)
+            if self.device.type == "cpu":
+                # oneDNN's convolutions (depthwise ones above all) run about 1.5x faster on NHWC activations;
+                # the output of each conv follows its weights' layout, so converting the weights is enough
+                self.model.to(memory_format=torch.channels_last)
         self.config = ckpt.config
         self.classes = list(ckpt.classes)
         self.models_info = dict(ckpt.models_info)
@@ -59,9 +78,9 @@ class Predictor:
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto") -> "Predictor":
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True) -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
-        return cls(load_checkpoint(path), device=device)
+        return cls(load_checkpoint(path), device=device, optimize=optimize)
 
     @property
     def names(self) -> dict[int, str]:
@@ -116,6 +135,10 @@ class Predictor:
             tensors.append(torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0).to(self.device))
         t1 = time.perf_counter()
         with self._lock, torch.inference_mode():
+            if self.optimize:
+                # torchvision keeps scores > score_thresh; the float32 just below thr keeps scores >= thr,
+                # exactly the detections _to_detections returns
+                self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
             outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
         t2 = time.perf_counter()
         results = [self._to_detections(o, sc, thr) for o, sc in zip(outs, scales)]

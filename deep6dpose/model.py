@@ -20,6 +20,7 @@ from typing import Any
 import torch
 import torch.nn.functional as Fn
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_weights
 from torchvision.models import mobilenet_v2, vgg16
 from torchvision.models.detection import MaskRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
@@ -457,10 +458,40 @@ def weighted_loss(losses: dict[str, Tensor], cfg: ModelConfig) -> Tensor:
     return sum(w.get(k, 1.0) * v for k, v in losses.items())  # type: ignore[return-value]
 
 
+@torch.no_grad()
+def fuse_frozen_batchnorm(module: nn.Module) -> int:
+    """Fold every frozen batch norm that directly follows a convolution into that convolution (inference only).
+
+    A :class:`~torchvision.ops.misc.FrozenBatchNorm2d` is a fixed per-channel affine map, so ``bn(conv(x))`` equals
+    one convolution with scaled weights and a bias: the same function (to float rounding, ~1e-6 relative) without a
+    pass over every activation. The fused convolution replaces the pair in place (the norm becomes an Identity);
+    the module no longer loads checkpoints strictly, so fuse only a model that will not be saved or trained.
+    Returns the number of pairs fused (the fast preset's MobileNetV2 body: 51; VGG16 has none).
+    """
+    fused = 0
+    for seq in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
+        names = list(seq._modules)
+        for a, b in zip(names, names[1:]):
+            conv, bn = seq._modules[a], seq._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, misc_nn_ops.FrozenBatchNorm2d):
+                w, bias = fuse_conv_bn_weights(
+                    conv.weight, conv.bias, bn.running_mean, bn.running_var, bn.eps, bn.weight, bn.bias)
+                new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                                conv.dilation, conv.groups, bias=True, padding_mode=conv.padding_mode)
+                new.weight.data.copy_(w)
+                new.bias.data.copy_(bias)
+                new.weight.requires_grad_(conv.weight.requires_grad)
+                new.bias.requires_grad_(conv.weight.requires_grad)
+                seq._modules[a] = new.to(conv.weight.device)
+                seq._modules[b] = nn.Identity()
+                fused += 1
+    return fused
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of parameters (trainable or not)."""
     return sum(p.numel() for p in model.parameters())
 
 
 __all__ = ["build_model", "Deep6DPose", "PoseRoIHeads", "decode_poses", "encode_pose_targets", "pose_loss",
-           "weighted_loss", "count_parameters", "build_backbone"]
+           "weighted_loss", "count_parameters", "build_backbone", "fuse_frozen_batchnorm"]

@@ -510,7 +510,8 @@ class SceneGenerator:
 
         instances = []
         for i, (obj_id, R, t, _) in enumerate(targets):
-            visib = out.instance == i
+            # the visible part lies inside the full silhouette (two rasterisations can differ at edge pixels)
+            visib = (out.instance == i) & full[i]
             m_u8 = full[i].view(np.uint8)
             v_u8 = visib.view(np.uint8)
             n_valid = int(cv2.countNonZero(m_u8))
@@ -521,7 +522,7 @@ class SceneGenerator:
                 # Touches the border (or is outside): count the whole silhouette as BOP does (px_count_all).
                 sil, (x0, y0) = r.render_silhouette_full(obj_id, R, t, K)
                 su8 = sil.view(np.uint8)
-                n_all = int(cv2.countNonZero(su8))
+                n_all = max(n_valid, int(cv2.countNonZero(su8)))
                 bbox_obj = _bbox_xywh(su8, x0, y0)
             n_visib = int(cv2.countNonZero(v_u8))
             gt_info = {"bbox_obj": bbox_obj, "bbox_visib": _bbox_xywh(v_u8), "px_count_all": n_all,
@@ -645,10 +646,22 @@ def _copy_models(src: Path, dst: Path, symlink: bool = False) -> None:
     dst.mkdir(parents=True, exist_ok=True)
     for p in sorted(src.iterdir()):
         q = dst / p.name
-        if p.is_file() and (not q.exists() or q.stat().st_size != p.stat().st_size):
+        if p.name == "models_info.json" or not p.is_file():
+            continue
+        if not q.exists() or q.stat().st_size != p.stat().st_size:
             tmp = dst / f".{p.name}.tmp"
             shutil.copyfile(p, tmp)
             os.replace(tmp, q)
+    from .data import bop
+
+    # models_info.json gains the object names of a known source dataset (e.g. LM-O's "ape", "can", ...) so
+    # that checkpoints trained on the copy can name their classes
+    infos = bop.load_models_info(src / "models_info.json")
+    known = bop.known_object_names(src.resolve().parent.name)
+    for obj_id, info in infos.items():
+        if "name" not in info and obj_id in known:
+            info["name"] = known[obj_id]
+    bop.save_models_info(dst / "models_info.json", infos)
 
 
 def done_indices(split_dir: Path, images_per_scene: int) -> set[int]:

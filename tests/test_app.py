@@ -77,7 +77,7 @@ def sample_dataset(tmp_path):
     root = tmp_path / "bop_sample"
     models = root / "models"
     models.mkdir(parents=True)
-    bop.save_models_info(models / "models_info.json", {1: CUBE, 2: CUBE})
+    bop.save_models_info(models / "models_info.json", {1: {**CUBE, "name": "cube"}, 2: {**CUBE, "name": "block"}})
     v = box3d_corners(CUBE).astype(np.float32)
     faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
@@ -453,8 +453,9 @@ def test_scene_gt_upload_checks_objects_and_builds_boxes():
 
 def test_progress_dataset_reports_each_image():
     class DS:
-        images = [(0, 0), (0, 1), (0, 2)]
-        names = {1: "x"}
+        def __init__(self):
+            self.images = [(0, 0), (0, 1), (0, 2)]
+            self.names = {1: "x"}
 
         def rgb(self, i):
             return i
@@ -483,3 +484,31 @@ def test_uploaded_bad_checkpoint_gives_message_and_page_lives(monkeypatch, tmp_p
     errors = _texts(at.sidebar.error)
     assert len(errors) == 1 and errors[0].startswith("mine.safetensors") and "Traceback" not in errors[0], errors
     assert at.file_uploader(key="images") is not None
+
+
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / ui.DEFAULT_CHECKPOINT
+
+
+@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
+                    reason="bundled checkpoint or samples not built yet")
+def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
+    """The shipped checkpoint (default choice) and sample through the Predict and Ground-truth pages."""
+    import torch
+
+    from deep6dpose.data.bop import BOPDataset
+
+    torch.set_num_threads(1)
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
+    at = _app()
+    assert at.selectbox(key="ckpt_choice").value == ui.DEFAULT_CHECKPOINT
+    first = at.multiselect(key="sample_images").options[0]
+    at.multiselect(key="sample_images").select(first).run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert len(_images(at)) == 1 and len(at.get("download_button")) == 3
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error, _texts(at.error)
+    df = at.dataframe[0].value
+    assert len(df) == len(BOPDataset(BUNDLED_SAMPLES).gt(0))
+    assert {"matched", "box IoU", "mask IoU", "re (deg)", "te (mm)", "ADD(-S) (mm)", "threshold (mm)",
+            "ADD(-S) pass", "2D-pose pass", "5cm5deg pass"} <= set(df.columns)

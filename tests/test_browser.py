@@ -1,6 +1,6 @@
 """End to end in a real browser: ``streamlit run app.py`` as a subprocess, Debian's chromium driven by Python
 Playwright drops an image on the uploader, waits for the overlay, follows the 3D-viewer link, and saves
-screenshots into ``docs/screenshots/`` (used by the README).
+screenshots into ``docs/screenshots/`` (used by the README) when the repo bundles a checkpoint (else into tmp).
 
 Skips when chromium is not installed (``apt-get install -y chromium``); ``playwright install`` is never used.
 """
@@ -54,6 +54,29 @@ def _checkpoint_dir(tmp: Path) -> Path | None:
     return tmp
 
 
+def _drop_iframes(page) -> None:
+    """Remove embedded viewers before navigating: software WebGL in this headless chromium can keep the page too
+    busy to take a click."""
+    page.evaluate("document.querySelectorAll('iframe').forEach(f => f.remove())")
+
+
+def _answers(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=3) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+def _stops_answering(url: str, within_s: float) -> bool:
+    deadline = time.time() + within_s
+    while time.time() < deadline:
+        if not _answers(url):
+            return True
+        time.sleep(1.0)
+    return False
+
+
 def _test_image(tmp: Path) -> Path:
     """A bundled sample image when the repo has them, else a synthetic one."""
     samples = sorted(p for p in (ROOT / "assets" / "samples").glob("*/[0-9]*/rgb/*")
@@ -76,7 +99,7 @@ def app_url(tmp_path_factory):
     if ckpts is not None:
         env["DEEP6DPOSE_CHECKPOINTS"] = str(ckpts)
     port = _free_port()
-    log = open(tmp / "streamlit.log", "wb")
+    log = open(tmp / "streamlit.log", "wb")  # noqa: SIM115 - the server outlives this block; closed below
     proc = subprocess.Popen(
         [sys.executable, "-m", "streamlit", "run", str(ROOT / "app.py"), "--server.headless", "true",
          "--server.address", "127.0.0.1", "--server.port", str(port), "--browser.gatherUsageStats", "false"],
@@ -94,7 +117,8 @@ def app_url(tmp_path_factory):
             if proc.poll() is not None or time.time() > deadline:
                 raise RuntimeError(f"streamlit did not start: {(tmp / 'streamlit.log').read_text()[-2000:]}")
             time.sleep(0.5)
-        yield url, tmp
+        # README screenshots come from the bundled checkpoint only; a stand-in checkpoint's go to tmp.
+        yield url, tmp, (SHOTS if ckpts is None else tmp / "screenshots")
     finally:
         proc.terminate()  # the session's viser servers live in this process and end with it
         try:
@@ -107,9 +131,9 @@ def app_url(tmp_path_factory):
 def test_drop_image_overlay_and_viewer(app_url):
     from playwright.sync_api import sync_playwright
 
-    url, tmp = app_url
+    url, tmp, shots = app_url
     image = _test_image(tmp)
-    SHOTS.mkdir(parents=True, exist_ok=True)
+    shots.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
@@ -130,34 +154,47 @@ def test_drop_image_overlay_and_viewer(app_url):
             with urllib.request.urlopen(viewer_url, timeout=10) as r:
                 assert r.status == 200
             page.wait_for_timeout(4000)  # let the embedded scene draw
-            page.screenshot(path=str(SHOTS / "predict.png"), full_page=True)
+            page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
 
             nav = page.get_by_test_id("stSidebarNav")
             if any((ROOT / "assets" / "samples").glob("*/[0-9]*/scene_gt.json")):
+                _drop_iframes(page)
                 nav.get_by_text("Ground truth").click()
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 page.get_by_test_id("stDataFrame").first.wait_for(timeout=60_000)
                 page.wait_for_timeout(4000)
-                page.screenshot(path=str(SHOTS / "ground_truth.png"), full_page=True)
+                page.screenshot(path=str(shots / "ground_truth.png"), full_page=True, timeout=180_000)
             # The Model page has no embedded viewer: the browser stops drawing WebGL there (software rendering
             # here is slow), while this session, and so its viewer scene, stays alive.
+            _drop_iframes(page)
             nav.get_by_text("Model / About").click()
             page.get_by_text("The method", exact=False).first.wait_for(timeout=180_000)
             page.wait_for_timeout(1500)
-            page.screenshot(path=str(SHOTS / "model.png"), full_page=True)
+            page.screenshot(path=str(shots / "model.png"), full_page=True, timeout=180_000)
 
             viewer = browser.new_page(viewport={"width": 1200, "height": 800})
             viewer.goto(viewer_url, timeout=60_000)
             viewer.locator("canvas").first.wait_for(timeout=60_000)
             viewer.get_by_text("Predicted poses").first.wait_for(timeout=60_000)  # our GUI toggles arrived
-            try:  # the "software WebGL" notice would cover the scene
-                viewer.locator(".mantine-Notification-closeButton").first.click(timeout=5000)
-            except Exception:
-                pass
             viewer.wait_for_timeout(15000)  # software WebGL: meshes and the frustum image fade in slowly
-            viewer.screenshot(path=str(SHOTS / "viewer3d.png"))
+            # The "software WebGL rendering" notice would cover part of the scene in the screenshot.
+            viewer.evaluate("document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())")
+            viewer.screenshot(path=str(shots / "viewer3d.png"), timeout=180_000)
             viewer.close()
+
+            # A second browser session gets its own viewer server, stopped once that session ends.
+            other = browser.new_context(viewport={"width": 1200, "height": 900})
+            page2 = other.new_page()
+            page2.goto(url, timeout=60_000)
+            page2.get_by_test_id("stFileUploaderDropzoneInput").first.set_input_files(str(image))
+            link2 = page2.get_by_role("link", name="open in a new tab").first
+            link2.wait_for(timeout=180_000)
+            other_url = link2.get_attribute("href")
+            assert other_url != viewer_url
+            other.close()
+            assert _stops_answering(other_url, within_s=90), "the ended session's viewer is still running"
+            assert _answers(viewer_url), "the live session's viewer must keep running"
         finally:
             browser.close()
-    assert (SHOTS / "predict.png").stat().st_size > 10_000
-    assert (SHOTS / "viewer3d.png").stat().st_size > 10_000
+    assert (shots / "predict.png").stat().st_size > 10_000
+    assert (shots / "viewer3d.png").stat().st_size > 10_000

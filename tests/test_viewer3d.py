@@ -16,7 +16,12 @@ from deep6dpose.data.bop import Mesh
 from deep6dpose.errors import InputError
 from deep6dpose.structures import Detection, GTInstance
 from deep6dpose.viz import viewer3d
-from deep6dpose.viz.viewer3d import ViewerRegistry, ViewerServer, rotation_to_wxyz, vertical_fov
+from deep6dpose.viz.viewer3d import (
+    ViewerRegistry,
+    ViewerServer,
+    rotation_to_wxyz,
+    vertical_fov,
+)
 
 K = np.array([[500.0, 0.0, 160.0], [0.0, 520.0, 120.0], [0.0, 0.0, 1.0]])
 CUBE = {"min_x": -20.0, "min_y": -30.0, "min_z": -10.0, "size_x": 40.0, "size_y": 60.0, "size_z": 20.0,
@@ -213,3 +218,15 @@ def test_registry_with_real_servers_isolates_sessions():
     finally:
         reg.stop_all()
     assert a.stopped and b.stopped
+
+
+def test_same_scene_is_not_resent(viewer):
+    img = np.zeros((240, 320, 3), np.uint8)
+    d = Detection(1, "a", 1.0, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 500.0]))
+    viewer.show(img, K, [d], meshes={1: TETRA})
+    first = viewer._groups["pred"]
+    viewer.show(img.copy(), K, [d], meshes={1: TETRA})  # a Streamlit rerun with the same content
+    assert viewer._groups["pred"] is first
+    d2 = Detection(1, "a", 1.0, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 501.0]))
+    viewer.show(img, K, [d2], meshes={1: TETRA})
+    assert viewer._groups["pred"] is not first

@@ -9,7 +9,12 @@ from deep6dpose.errors import InputError
 from deep6dpose.geometry import BOX3D_EDGES, box3d_corners, project_points
 from deep6dpose.structures import Detection, GTInstance
 from deep6dpose.viz.overlay import (
-    AXIS_COLORS, GT_COLOR, PRED_COLOR, draw_detections, draw_gt_vs_pred, instance_color,
+    AXIS_COLORS,
+    GT_COLOR,
+    PRED_COLOR,
+    draw_detections,
+    draw_gt_vs_pred,
+    instance_color,
 )
 
 H, W = 480, 640

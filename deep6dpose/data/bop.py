@@ -124,13 +124,21 @@ def _numbers(path: Path, where: str, field: str, value: Any, n: int | None = Non
         raise BOPFormatError(f"{prefix}{field} is missing")
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: JSON integers beyond float64
         raise BOPFormatError(f"{prefix}{field} must be a list of numbers, got {value!r:.80}") from None
     if n is not None and arr.size != n:
         raise BOPFormatError(f"{prefix}{field} must have {n} values, got {arr.size}")
     if not np.all(np.isfinite(arr)):
         raise BOPFormatError(f"{prefix}{field} must be finite numbers, got {arr.tolist()}")
     return arr
+
+
+def _list(path: Path, where: str, entry: Mapping, field: str) -> list:
+    """An optional list field (absent or null: empty)."""
+    value = entry.get(field) or []
+    if not isinstance(value, list):
+        raise BOPFormatError(f"{path}: {where}{', ' if where else ''}{field} must be a list, got {type(value).__name__}")
+    return value
 
 
 def _require(path: Path, where: str, entry: Any, field: str) -> Any:
@@ -357,10 +365,10 @@ def load_models_info(path: PathLike) -> dict[int, dict]:
             info["name"] = str(entry["name"])
         info["symmetries_discrete"] = [
             _numbers(path, where, f"symmetries_discrete[{i}]", s, 16).reshape(4, 4)
-            for i, s in enumerate(entry.get("symmetries_discrete", []) or [])
+            for i, s in enumerate(_list(path, where, entry, "symmetries_discrete"))
         ]
         conts = []
-        for i, s in enumerate(entry.get("symmetries_continuous", []) or []):
+        for i, s in enumerate(_list(path, where, entry, "symmetries_continuous")):
             w = f"{where}, symmetries_continuous[{i}]"
             axis = _numbers(path, w, "axis", _require(path, w, s, "axis"), 3)
             if np.linalg.norm(axis) < 1e-9:
@@ -559,7 +567,8 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
         for gt_id, e in enumerate(entries):
             where = f"im_id {im_id}, gt {gt_id}"
             obj_id_raw = _require(path, where, e, "obj_id")
-            if isinstance(obj_id_raw, bool) or not isinstance(obj_id_raw, (int, float)) or int(obj_id_raw) != obj_id_raw:
+            if (isinstance(obj_id_raw, bool) or not isinstance(obj_id_raw, (int, float))
+                    or not math.isfinite(obj_id_raw) or int(obj_id_raw) != obj_id_raw):
                 raise BOPFormatError(f"{path}: {where}: obj_id must be an integer, got {obj_id_raw!r}")
             obj_id = int(obj_id_raw)
             if models_info is not None and obj_id not in models_info:
@@ -644,9 +653,9 @@ def load_scene_gt_info(path: PathLike) -> dict[int, list[dict]]:
                 if k in e:
                     info[k] = int(_numbers(path, where, k, e[k], 1)[0])
             vf = float(_numbers(path, where, "visib_fract", _require(path, where, e, "visib_fract"), 1)[0])
-            if not -1e-6 <= vf <= 1 + 1e-6:
+            if not -1e-6 <= vf <= 1.01:  # renderers' edge pixels can overshoot 1 by a hair: tolerated, clamped
                 raise BOPFormatError(f"{path}: {where}: visib_fract must be in [0, 1], got {vf}")
-            info["visib_fract"] = vf
+            info["visib_fract"] = min(max(vf, 0.0), 1.0)
             infos.append(info)
         out[im_id] = infos
     return out
@@ -752,14 +761,51 @@ def image_path(scene_dir: PathLike, im_id: int) -> Path:
                          f"gray/{im_id:06d}.png|tif|jpg)")
 
 
+def _check_image_bytes(path: Path, data: bytes) -> None:
+    """Refuse, before decoding, what OpenCV would decode badly: empty files, images larger than
+    :data:`deep6dpose.images.MAX_PIXELS` (a decompression bomb makes OpenCV allocate gigabytes) and truncated
+    JPEGs (OpenCV fills their missing part with grey and only prints a warning)."""
+    import io
+    import warnings
+
+    from PIL import Image
+
+    from ..images import MAX_PIXELS
+
+    if not data:
+        raise BOPFormatError(f"{path}: the image file is empty")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            w, h = Image.open(io.BytesIO(data)).size  # reads the header only
+    except Image.DecompressionBombError as e:
+        raise BOPFormatError(f"{path}: image too large, refused as a possible decompression bomb ({e})") from None
+    except Exception:  # noqa: BLE001 - not a format Pillow knows: OpenCV decides below
+        w = h = 0
+    if w * h > MAX_PIXELS:
+        raise BOPFormatError(f"{path}: image too large ({w}x{h} pixels; at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+    # JPEG: the end-of-image marker must follow the last start-of-scan (stuffed scan data holds neither marker).
+    if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        raise BOPFormatError(f"{path}: truncated JPEG (no end-of-image marker after the last scan)")
+
+
 def load_image(path: PathLike) -> np.ndarray:
-    """Load an image file as (H, W, 3) uint8 RGB (grayscale is repeated to 3 channels, 16-bit scaled to 8)."""
+    """Load an image file as (H, W, 3) uint8 RGB (grayscale is repeated to 3 channels, 16-bit scaled to 8).
+
+    Pixels are returned as stored: an EXIF orientation tag is not applied, because ``cam_K`` and the masks of
+    a BOP scene refer to the stored pixel grid.
+
+    Raises:
+        BOPFormatError: missing, empty, undecodable or truncated files, images above ``images.MAX_PIXELS``.
+    """
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: image file not found")
-    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = path.read_bytes()
+    _check_image_bytes(path, data)
+    im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise BOPFormatError(f"{path}: cannot decode image")
     if im.dtype == np.uint16:

@@ -7,7 +7,8 @@ of an object is the box of its ``models_info.json`` entry (``min_x .. size_z``, 
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -70,7 +71,7 @@ def _pt(p: np.ndarray) -> tuple[int, int]:
 
 def _thickness(image: np.ndarray) -> int:
     """Line width that stays visible on large images: 2 px at 640x480, growing with the image diagonal."""
-    return max(1, int(round(np.hypot(*image.shape[:2]) / 400)))
+    return max(1, round(float(np.hypot(*image.shape[:2])) / 400))
 
 
 def draw_mask(image: np.ndarray, mask: np.ndarray | None, color: Sequence[int], alpha: float = _MASK_ALPHA) -> None:
@@ -100,7 +101,7 @@ def draw_label(image: np.ndarray, text: str, anchor: tuple[int, int], color: Seq
     """Write ``text`` in white on a filled ``color`` tag whose bottom-left corner is ``anchor`` (kept in view)."""
     h, w = image.shape[:2]
     scale = max(0.4, np.hypot(h, w) / 1600)
-    thick = max(1, int(round(scale * 2)))
+    thick = max(1, round(scale * 2))
     (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
     x = int(np.clip(anchor[0], 0, max(0, w - tw - 4)))
     y = int(np.clip(anchor[1], th + base + 2, h - 1))

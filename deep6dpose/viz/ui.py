@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import streamlit as st
@@ -23,9 +24,11 @@ from ..structures import Detection, GTInstance
 CHECKPOINTS_ENV = "DEEP6DPOSE_CHECKPOINTS"  # folder of bundled checkpoints (default assets/checkpoints)
 VIEWER_ENV = "DEEP6DPOSE_VIEWER"  # "0" switches the 3D viewer off by default
 _UPLOADED = "Upload a checkpoint ..."
+DEFAULT_CHECKPOINT = "objects.safetensors"  # the bundled objects' model, matching assets/samples
 
 
 def checkpoints_dir() -> Path:
+    """Folder of the bundled checkpoints: ``$DEEP6DPOSE_CHECKPOINTS`` or ``assets/checkpoints``."""
     return Path(os.environ.get(CHECKPOINTS_ENV) or sup.CHECKPOINTS_DIR)
 
 
@@ -33,11 +36,8 @@ def checkpoints_dir() -> Path:
 def load_predictor(path: str, mtime_ns: int) -> Any:
     """One :class:`deep6dpose.inference.Predictor` per checkpoint file version, shared by all sessions (it is
     thread-safe and read-only)."""
-    import torch
-
     from ..inference import Predictor
 
-    torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
     return Predictor.from_checkpoint(path)
 
 
@@ -51,7 +51,8 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     """The sidebar's checkpoint picker (bundled files or an upload). Returns (predictor or None, its path)."""
     bundled = sup.bundled_checkpoints(checkpoints_dir())
     options = [p.name for p in bundled] + [_UPLOADED]
-    choice = st.sidebar.selectbox("Checkpoint", options, key="ckpt_choice",
+    default = options.index(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT in options else 0
+    choice = st.sidebar.selectbox("Checkpoint", options, index=default, key="ckpt_choice",
                                   help="Bundled checkpoints from assets/checkpoints, or your own .safetensors file")
     path: Path | None = None
     if choice == _UPLOADED:
@@ -68,7 +69,7 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     except Deep6DPoseError as e:
         st.sidebar.error(f"{label}: {e}" if label not in str(e) else str(e))
         return None, path
-    except Exception as e:  # a foreign file can fail deep inside safetensors; still one message, app lives on
+    except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
         st.sidebar.error(f"{label}: cannot load checkpoint ({type(e).__name__}: {e})")
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
@@ -77,12 +78,15 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
 
 
 def sidebar_threshold(predictor: Any) -> float:
+    """Sidebar slider for the minimum detection score, starting at the checkpoint's own threshold."""
     return st.sidebar.slider("Score threshold", 0.05, 1.0, float(np.clip(predictor.score_threshold, 0.05, 1.0)),
                              0.05, key="score_threshold")
 
 
 @dataclass
 class OverlayOptions:
+    """Which layers :func:`deep6dpose.viz.overlay.draw_detections` draws (its keyword arguments)."""
+
     show_masks: bool = True
     show_boxes: bool = True
     show_box3d: bool = True
@@ -90,6 +94,7 @@ class OverlayOptions:
 
 
 def sidebar_overlay_options() -> OverlayOptions:
+    """Sidebar checkboxes for the overlay layers."""
     with st.sidebar.expander("Overlay", expanded=False):
         return OverlayOptions(
             show_masks=st.checkbox("Masks", True, key="ov_masks"),
@@ -149,6 +154,7 @@ class _SessionToken:
 
 
 def viewer_enabled() -> bool:
+    """Sidebar toggle for the 3D viewer (default on unless ``$DEEP6DPOSE_VIEWER`` is 0 / false / off)."""
     default = os.environ.get(VIEWER_ENV, "1").strip() not in ("0", "false", "no", "off")
     return st.sidebar.toggle("3D viewer", default, key="viewer_on",
                              help="An interactive viser scene of one image (own port, private to this session)")
@@ -203,6 +209,7 @@ def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detectio
 
 
 def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
+    """``(fn(*args, **kwargs), seconds it took)``."""
     t0 = time.perf_counter()
     out = fn(*args, **kwargs)
     return out, time.perf_counter() - t0
@@ -539,25 +546,32 @@ def model_panel(checkpoint_path: Path | None) -> None:
             st.markdown("**Training losses**")
             st.line_chart(pd.DataFrame(curves, index=pd.Index(it, name="iteration")))
     if summary:
-        with st.expander("Training summary", expanded=True):
+        with st.expander("Training summary", expanded=False):
             st.json(summary)
+    cfg = meta.get("config", {}) or {}
+    pose = {k: cfg[k] for k in ("rotation", "rotation_frame", "centre", "backbone") if k in cfg}
+    if pose:
+        st.markdown("**Pose branch**: " + ", ".join(f"{k} = `{v}`" for k, v in pose.items()))
     with st.expander("Configuration"):
-        st.json(meta.get("config", {}))
+        st.json(cfg)
     with st.expander("Default camera K (px)"):
         st.write(np.asarray(meta.get("K", np.eye(3))).round(2))
 
 
 def method_notes() -> None:
+    """The method in a few lines, for the About page."""
     st.markdown(
         """
 ### The method
 **Deep-6DPose** (Do, Cai, Pham, Reid, 2018) extends **Mask R-CNN** with a pose branch: for every region of
-interest the network predicts the class, a 2D box, an instance mask and the object's **6D pose** in one pass.
-Rotation is regressed as a Lie-algebra vector **r in so(3)** (axis-angle) and mapped to R by the exponential map;
-translation is not regressed directly: the branch predicts the depth **t_z** and the object's projected centre,
-and **t_x = (u - c_x) t_z / f_x**, **t_y = (v - c_y) t_z / f_y** follow from the intrinsics K, so the pose
-adapts to any camera. This implementation trains on synthetic renders of the bundled objects, reads and writes
-the **BOP** format (`cam_R_m2c`, `cam_t_m2c` in mm, `cam_K`), and reports the paper's metrics: detection and
-segmentation F1, 2D-pose (IoU of projected boxes > 0.5), 5cm5deg and ADD(-S) (< 10 % of the diameter).
+interest the network predicts the class, a 2D box, an instance mask and the object's **6D pose** in one pass,
+from one RGB image, without refinement. In the paper the branch regresses the rotation as a Lie-algebra vector
+**r in so(3)** (axis-angle, R = exp(r)) and only the depth **t_z**; with the box centre (u, v) and the intrinsics K,
+**t_x = (u - c_x) t_z / f_x** and **t_y = (v - c_y) t_z / f_y**, so the pose follows the camera.
+This implementation keeps that "paper" configuration and adds options (6D rotation, allocentric rotation,
+a regressed offset of the projected centre, see the configuration above). It trains on synthetic renders of the
+bundled objects, reads and writes the **BOP** format (`cam_R_m2c`, `cam_t_m2c` in mm, `cam_K`), and reports the
+paper's metrics: detection and segmentation F1, 2D-pose (IoU of the projected boxes > 0.5), 5cm5deg and
+ADD(-S) (< 10 % of the object diameter; ADD-S for symmetric objects).
 """
     )

@@ -18,8 +18,9 @@ import math
 import os
 import threading
 import weakref
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -123,6 +124,7 @@ class ViewerServer:
         self._lock = threading.Lock()
         self._stopped = False
         self._groups: dict[str, Any] = {}
+        self._signature: str | None = None  # of the scene shown, so a Streamlit rerun does not resend it
         # What the scene shows: {"pred" | "gt": {node name: "mesh" | "box3d" | "frame"}}, for callers and tests.
         self.objects: dict[str, dict[str, str]] = {"pred": {}, "gt": {}}
         self._server.scene.set_up_direction("-y")  # camera frame: y points down
@@ -180,6 +182,9 @@ class ViewerServer:
             ids = sorted({d.obj_id for d in detections} | {g.obj_id for g in gts})
             meshes = load_meshes(meshes, ids)
         meshes = meshes or {}
+        signature = _scene_signature(img, K, detections, gts, meshes, models_info, names, title)
+        if signature == self._signature and not self._stopped:
+            return
         depths = [float(d.t[2]) for d in detections] + [float(g.t[2]) for g in gts]
         depths = [z for z in depths if np.isfinite(z) and z > 0]
         scene_depth_m = (float(np.median(depths)) if depths else 1000.0) * _MM
@@ -214,12 +219,13 @@ class ViewerServer:
             cam0 = self._server.initial_camera
             cam0.up = (0.0, -1.0, 0.0)
             cam0.look_at = (0.0, 0.0, 0.8 * scene_depth_m)
-            cam0.position = (0.9 * scene_depth_m, -0.6 * scene_depth_m, 0.1 * scene_depth_m)
+            cam0.position = (0.6 * scene_depth_m, -0.45 * scene_depth_m, 0.2 * scene_depth_m)
             self._gui_info.content = (
                 f"**{title or 'image'}** ({w}x{h} px)  \n{len(detections)} predicted"
                 + (f", {len(gts)} ground truth (green)" if gts else "")
             )
             self._apply_visibility()
+            self._signature = signature
 
     def _add_object(self, name: str, obj_id: int, R: np.ndarray, t: np.ndarray, meshes: Mapping[int, Any],
                     models_info: Mapping[Any, Mapping[str, float]] | None, color: tuple[int, int, int],
@@ -263,6 +269,25 @@ class ViewerServer:
                 log.exception("stopping viser server on port %s", self.port)
 
 
+def _scene_signature(img: np.ndarray, K: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance],
+                     meshes: Mapping[int, Any], models_info: Any, names: Any, title: str) -> str:
+    """Digest of everything a scene shows (image, K, poses, which meshes, labels)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(img).tobytes())
+    h.update(np.asarray(K, np.float64).tobytes())
+    for d in detections:
+        h.update(f"{d.obj_id}|{d.name}|{d.score:.4f}".encode())
+        h.update(np.asarray(d.R, np.float64).tobytes() + np.asarray(d.t, np.float64).tobytes())
+    for g in gts:
+        h.update(f"gt{g.obj_id}|{g.gt_id}".encode())
+        h.update(np.asarray(g.R, np.float64).tobytes() + np.asarray(g.t, np.float64).tobytes())
+    h.update(repr(sorted((k, id(v)) for k, v in meshes.items())).encode())
+    h.update(repr((sorted((str(k), sorted(v.items())) for k, v in (models_info or {}).items()), names, title)).encode())
+    return h.hexdigest()
+
+
 def _resize(img: np.ndarray, s: float) -> np.ndarray:
     import cv2
 
@@ -283,7 +308,7 @@ def streamlit_session_is_active(session_id: str) -> bool | None:
         if not Runtime.exists():
             return None
         return bool(Runtime.instance().is_active_session(session_id))
-    except Exception:  # a changed private API must not kill the reaper; it then leaves servers to the finalizer
+    except Exception:  # noqa: BLE001 - a changed runtime API must not kill the reaper (the finalizer remains)
         return None
 
 
@@ -395,7 +420,7 @@ class ViewerRegistry:
                 log.exception("viewer reaper pass failed")
 
 
-def _release_ref(ref: "weakref.ref[ViewerRegistry]", session_id: str) -> None:
+def _release_ref(ref: weakref.ref[ViewerRegistry], session_id: str) -> None:
     reg = ref()
     if reg is not None:
         reg.release(session_id)

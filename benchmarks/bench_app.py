@@ -1,0 +1,161 @@
+"""Time from upload to overlay in the Streamlit app (``app.py``, Predict page), with a real checkpoint.
+
+Plain script, not a test: writes a JSON record and a Markdown table. It drives the app with
+``streamlit.testing.v1.AppTest`` (the app's script runs in this process, as the Streamlit server would run it):
+each measurement puts one image into the Predict page's uploader (widget key ``images``) and times the rerun
+that decodes it, runs the network, draws the overlay and builds the table and downloads; it checks that the
+overlay image is on the page. Every upload is a different image (the page caches predictions per image bytes),
+so the network runs each time. The first page load, which loads the checkpoint, is reported separately.
+Browser transfer and rendering are not included (AppTest has no browser).
+
+    .venv/bin/python benchmarks/bench_app.py --checkpoint /tmp/objects.safetensors --threads 2 \
+        --out-json out/bench_app.json --out-md out/bench_app.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+
+APP = common.ROOT / "app.py"
+UPLOADER_KEY = "images"  # st.file_uploader(..., key="images") on pages/predict.py
+
+
+class AppMissing(RuntimeError):
+    """The app (or its Predict page's uploader) is not there to be measured."""
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
+    """A folder holding only the checkpoint to bundle (the app lists ``*.safetensors`` of it)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_app_ckpt_"))
+    if checkpoint:
+        src = Path(checkpoint)
+        if not src.is_file():
+            raise FileNotFoundError(f"--checkpoint {checkpoint}: no such file")
+        shutil.copy2(src, tmp / src.name)
+        return tmp, src.name
+    # no checkpoint given: a randomly initialised fast network (times the app, not a trained model's head load)
+    from bench_inference import random_predictor
+
+    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
+
+    pr = random_predictor("fast", 8, "cpu")
+    ck = Checkpoint(state_dict=pr.model.state_dict(), config=pr.config, classes=pr.classes,
+                    models_info=pr.models_info, K=pr.default_K, image_size=pr.image_size)
+    save_checkpoint(tmp / "random_fast.safetensors", ck)
+    return tmp, "random_fast.safetensors (random weights)"
+
+
+def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float) -> dict[str, Any]:
+    """Upload each image in turn to a running AppTest of ``app.py``; seconds per upload-to-overlay rerun."""
+    if not APP.is_file():
+        raise AppMissing(f"{APP} does not exist: the Streamlit app has to be written before it can be measured")
+    from streamlit.testing.v1 import AppTest
+
+    os.environ["DEEP6DPOSE_CHECKPOINTS"] = str(ckpt_dir)  # deep6dpose.viz.ui.CHECKPOINTS_ENV
+    os.environ["DEEP6DPOSE_VIEWER"] = "0"  # the 3D viewer (a viser server) is not part of upload-to-overlay
+    t = time.perf_counter()
+    at = AppTest.from_file(str(APP), default_timeout=timeout)
+    at.run()
+    first_load = time.perf_counter() - t
+    if at.exception:
+        raise AppMissing(f"{APP} raised on its first run: {at.exception[0].message}")
+    try:
+        at.file_uploader(key=UPLOADER_KEY)
+    except KeyError:
+        raise AppMissing(f"{APP}: no file uploader with key {UPLOADER_KEY!r} on the default page (Predict)") from None
+    ts, dets = [], []
+    for i, rgb in enumerate(images):
+        data = _png(rgb)
+        t = time.perf_counter()
+        at.file_uploader(key=UPLOADER_KEY).set_value((f"bench_{i:04d}.png", data, "image/png")).run()
+        dt = time.perf_counter() - t
+        if at.exception:
+            raise RuntimeError(f"the app raised on upload {i}: {at.exception[0].message}")
+        if at.error:
+            raise RuntimeError(f"the app showed an error on upload {i}: {at.error[0].value}")
+        if len(at.get("image")) < 1:
+            raise RuntimeError(f"upload {i}: no overlay image on the page after the rerun")
+        n = [m.value for m in at.markdown if "detection" in str(m.value) and " in " in str(m.value)]
+        dets.append(n[0].split("**")[1] if n else "?")
+        if i >= warmup:
+            ts.append(dt)
+    return {"first_page_load_s": first_load, "upload_to_overlay": common.summarize(ts),
+            "detections": dets[warmup:], "uploads_timed": len(ts)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=None, help="checkpoint to load in the app (default: random fast weights)")
+    p.add_argument("--images", default=None, help="BOP dataset root of the images (default: the held-out test set)")
+    p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    p.add_argument("--warmup", type=int, default=1, help="uploads not timed (default 1)")
+    p.add_argument("--iterations", type=int, default=8, help="timed uploads (default 8)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds allowed per app rerun")
+    p.add_argument("--out-json", default="out/bench_app.json")
+    p.add_argument("--out-md", default="out/bench_app.md")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    import torch
+
+    torch.set_num_threads(a.threads)
+    size = (a.size[0], a.size[1])
+    n = a.warmup + a.iterations
+    try:
+        rgbs, _, source = common.load_images(a.images, n, size)
+    except FileNotFoundError:
+        if a.images:
+            raise
+        rgbs, _ = common.random_texture_images(n, size)
+        source = "random texture: no test set found"
+    if len({r.tobytes() for r in rgbs}) < len(rgbs):  # fewer dataset images than uploads: make each one unique
+        rgbs = [np.ascontiguousarray(np.roll(r, i, axis=1)) for i, r in enumerate(rgbs)]
+    cond = common.conditions()
+    ckpt_dir, ck_name = _checkpoint_folder(a.checkpoint)
+    try:
+        res = run_app(rgbs, ckpt_dir, a.warmup, a.timeout)
+    except AppMissing as e:
+        print(f"bench_app: {e}", file=sys.stderr)
+        return 2
+    finally:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+    u = res["upload_to_overlay"]
+    rec = {"command": common.command_line(), "conditions": cond, "checkpoint": ck_name, "images": source,
+           "image_size": f"{size[1]}x{size[0]}", "method": "streamlit.testing.v1.AppTest, Predict page", **res}
+    md = [f"App upload-to-overlay time (AppTest rerun of the Predict page after one PNG upload, 3D viewer off), "
+          f"{size[1]}x{size[0]} images from {source}, checkpoint `{ck_name}`; {common.conditions_line(cond)}", "",
+          "| measurement | value |", "|---|---|",
+          f"| first page load (imports + checkpoint load) | {res['first_page_load_s']:.2f} s |",
+          f"| upload to overlay, median / p90 ({u['n']} uploads) | {u['median_ms']:.0f} / {u['p90_ms']:.0f} ms |",
+          f"| detections shown per image | {', '.join(res['detections'])} |"]
+    common.write_outputs(rec, md, a.out_json, a.out_md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""Shared helpers of the benchmark scripts: conditions of the machine, test images, timers, stage breakdowns, output.
+
+Every benchmark writes one JSON record (numbers + the conditions they were measured under) and one Markdown table,
+both atomically. Timings are wall-clock ``time.perf_counter`` seconds; summaries are reported in milliseconds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deep6dpose.fileio import atomic_write_text  # noqa: E402
+
+DEFAULT_IMAGES = [Path("/work/runs/data/objects_test"), ROOT / "assets" / "samples"]
+
+
+# ----------------------------------------------------------------------------------------------- conditions
+def cpu_model() -> str:
+    """The CPU's marketing name from ``/proc/cpuinfo`` (or ``platform.processor()`` elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def conditions() -> dict[str, Any]:
+    """What the numbers depend on: CPU, cores, torch threads, versions, GPU, load average."""
+    import torch
+    import torchvision
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    rec: dict[str, Any] = {
+        "cpu_model": cpu_model(),
+        "cpus": os.cpu_count(),
+        "cpus_usable": cores,
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "python": platform.python_version(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "loadavg": list(os.getloadavg()),
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    return rec
+
+
+def conditions_line(c: dict[str, Any]) -> str:
+    """One Markdown sentence of the conditions."""
+    gpu = f", GPU {c['cuda']}" if c.get("cuda") else ", no GPU"
+    return (f"{c['cpu_model']}, {c['cpus_usable']} usable cores, torch {c['torch']} with "
+            f"{c['torch_threads']} threads{gpu}; load average {c['loadavg'][0]:.2f} at the start (shared machine).")
+
+
+# ----------------------------------------------------------------------------------------------- images
+def load_images(source: str | os.PathLike | None, n: int, size: tuple[int, int] = (480, 640),
+                split: str | None = None) -> tuple[list[np.ndarray], list[np.ndarray], str]:
+    """``n`` real-looking test images with their intrinsics, resized to ``size`` = (height, width).
+
+    Args:
+        source: a BOP dataset root (the held-out synthetic test set by default, else ``assets/samples``).
+        n: number of images (cycled when the dataset has fewer).
+        size: (H, W) px the images are resized to; ``K`` is scaled with them.
+    Returns:
+        rgbs: n (H, W, 3) uint8 arrays; Ks: n (3, 3) float64 in those pixels; the source's description.
+    """
+    import cv2
+
+    from deep6dpose import geometry
+    from deep6dpose.data.bop import BOPDataset
+
+    roots = [Path(source)] if source else [p for p in DEFAULT_IMAGES if p.is_dir()]
+    if not roots or not roots[0].is_dir():
+        raise FileNotFoundError(f"no test images: {source or DEFAULT_IMAGES} is not a BOP dataset folder")
+    ds = BOPDataset(roots[0], split=split)
+    h, w = size
+    rgbs, Ks = [], []
+    for i in range(n):
+        j = i % len(ds)
+        rgb, K = ds.rgb(j), np.asarray(ds.K(j), np.float64)
+        if rgb.shape[:2] != (h, w):
+            sx, sy = w / rgb.shape[1], h / rgb.shape[0]
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            K = geometry.scale_intrinsics(K, sx, sy)
+        rgbs.append(np.ascontiguousarray(rgb))
+        Ks.append(K)
+    return rgbs, Ks, f"{roots[0]} ({len(ds)} images, first {min(n, len(ds))} used, {w}x{h})"
+
+
+def random_texture_images(n: int, size: tuple[int, int], seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Fallback images (smooth random texture) and a plausible K, for smoke runs without a dataset."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = size
+    out = []
+    for _ in range(n):
+        small = rng.integers(0, 255, (max(1, h // 16), max(1, w // 16), 3), dtype=np.uint8)
+        out.append(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+    f = 572.0 * w / 640.0
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    return out, [K.copy() for _ in range(n)]
+
+
+# ----------------------------------------------------------------------------------------------- timing
+def summarize(ts: Sequence[float]) -> dict[str, float]:
+    """Seconds -> ``median_ms``, ``p90_ms``, ``mean_ms``, ``min_ms``, ``n``."""
+    a = np.asarray(ts, dtype=np.float64) * 1e3
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean()),
+            "min_ms": float(a.min()), "n": int(a.size)}
+
+
+def time_calls(fn: Callable[[Any], Any], inputs: Sequence[Any], warmup: int, iterations: int,
+               sync: Callable[[], None] | None = None) -> list[float]:
+    """Call ``fn(x)`` over ``inputs`` (cycled): ``warmup`` untimed calls, then ``iterations`` timed ones (s)."""
+    for i in range(warmup):
+        fn(inputs[i % len(inputs)])
+    if sync:
+        sync()
+    ts = []
+    for i in range(iterations):
+        t = time.perf_counter()
+        fn(inputs[i % len(inputs)])
+        if sync:
+            sync()
+        ts.append(time.perf_counter() - t)
+    return ts
+
+
+class StageTimer:
+    """Wall time per named stage of a model, from wrappers put around bound methods of its submodules.
+
+    ``stages`` maps a stage name to ``[(object, attribute), ...]``; each such callable (a module's ``forward``, a
+    method like ``transform.postprocess`` or a module-level function) is timed when called. Stages must not nest.
+    Use as a context manager (wrappers are removed on exit); ``per_call()`` gives ms per ``count()``-ed call.
+    """
+
+    def __init__(self, stages: dict[str, list[tuple[Any, str]]], sync: Callable[[], None] | None = None) -> None:
+        self.stages = stages
+        self.sync = sync
+        self.totals: dict[str, float] = defaultdict(float)
+        self.calls = 0
+        self._undo: list[Callable[[], None]] = []
+
+    def _wrap(self, name: str, obj: Any, attr: str) -> None:
+        orig = getattr(obj, attr)
+        had_own = attr in getattr(obj, "__dict__", {})
+        totals, sync = self.totals, self.sync
+
+        def timed(*a: Any, **k: Any) -> Any:
+            if sync:
+                sync()
+            t = time.perf_counter()
+            try:
+                return orig(*a, **k)
+            finally:
+                if sync:
+                    sync()
+                totals[name] += time.perf_counter() - t
+
+        setattr(obj, attr, timed)
+        self._undo.append((lambda: setattr(obj, attr, orig)) if had_own else (lambda: delattr(obj, attr)))
+
+    def __enter__(self) -> "StageTimer":
+        for name, targets in self.stages.items():
+            for obj, attr in targets:
+                self._wrap(name, obj, attr)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for undo in reversed(self._undo):
+            undo()
+        self._undo.clear()
+
+    def count(self) -> None:
+        self.calls += 1
+
+    def reset(self) -> None:
+        self.totals.clear()
+        self.calls = 0
+
+    def per_call(self) -> dict[str, float]:
+        """Stage -> mean ms per counted call."""
+        n = max(1, self.calls)
+        return {k: 1e3 * v / n for k, v in self.totals.items()}
+
+
+def torch_sync() -> Callable[[], None] | None:
+    """``torch.cuda.synchronize`` when CUDA is in use, else None (CPU ops are synchronous)."""
+    import torch
+
+    return torch.cuda.synchronize if torch.cuda.is_available() else None
+
+
+# ----------------------------------------------------------------------------------------------- output
+def write_outputs(record: dict[str, Any], md_lines: list[str], out_json: str | os.PathLike, out_md: str | os.PathLike,
+                  quiet: bool = False) -> None:
+    """Write the JSON record and the Markdown text atomically (folders created), and print the Markdown."""
+    for p in (out_json, out_md):
+        Path(p).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_json, json.dumps(record, indent=2, default=float) + "\n")
+    atomic_write_text(out_md, "\n".join(md_lines) + "\n")
+    if not quiet:
+        print("\n".join(md_lines))
+
+
+def command_line() -> str:
+    """The command that is running, to store next to its numbers."""
+    return " ".join([Path(sys.executable).name, *sys.argv])
+
+
+@contextlib.contextmanager
+def threads(n: int | None) -> Iterator[None]:
+    """Run with ``torch.set_num_threads(n)`` (unchanged when None)."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
