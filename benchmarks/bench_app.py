@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -28,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import common  # noqa: E402
+import common
 
 APP = common.ROOT / "app.py"
 UPLOADER_KEY = "images"  # st.file_uploader(..., key="images") on pages/predict.py
@@ -60,7 +61,7 @@ def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
 
     from deep6dpose.checkpoint import Checkpoint, save_checkpoint
 
-    pr = random_predictor("fast", 8, "cpu")
+    pr = random_predictor("fast", 8, "cpu", optimize=False)  # the weights as trained (unfused), to save
     ck = Checkpoint(state_dict=pr.model.state_dict(), config=pr.config, classes=pr.classes,
                     models_info=pr.models_info, K=pr.default_K, image_size=pr.image_size)
     save_checkpoint(tmp / "random_fast.safetensors", ck)
@@ -85,7 +86,7 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
         at.file_uploader(key=UPLOADER_KEY)
     except KeyError:
         raise AppMissing(f"{APP}: no file uploader with key {UPLOADER_KEY!r} on the default page (Predict)") from None
-    ts, dets = [], []
+    ts, dets, pred_ms = [], [], []
     for i, rgb in enumerate(images):
         data = _png(rgb)
         t = time.perf_counter()
@@ -97,12 +98,16 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
             raise RuntimeError(f"the app showed an error on upload {i}: {at.error[0].value}")
         if len(at.get("image")) < 1:
             raise RuntimeError(f"upload {i}: no overlay image on the page after the rerun")
-        n = [m.value for m in at.markdown if "detection" in str(m.value) and " in " in str(m.value)]
-        dets.append(n[0].split("**")[1] if n else "?")
+        # the page reports "**N detections** in T ms" (T: the predictor call, as timed by the app)
+        found = [re.search(r"\*\*(\d+) detections?\*\* in (\d+) ms", str(m.value)) for m in at.markdown]
+        found = [f for f in found if f]
         if i >= warmup:
             ts.append(dt)
+            dets.append(int(found[0].group(1)) if found else -1)
+            pred_ms.append(float(found[0].group(2)) if found else float("nan"))
     return {"first_page_load_s": first_load, "upload_to_overlay": common.summarize(ts),
-            "detections": dets[warmup:], "uploads_timed": len(ts)}
+            "predictor_ms_median": float(np.nanmedian(pred_ms)) if ts else float("nan"),
+            "detections": dets, "uploads_timed": len(ts)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
           "| measurement | value |", "|---|---|",
           f"| first page load (imports + checkpoint load) | {res['first_page_load_s']:.2f} s |",
           f"| upload to overlay, median / p90 ({u['n']} uploads) | {u['median_ms']:.0f} / {u['p90_ms']:.0f} ms |",
-          f"| detections shown per image | {', '.join(res['detections'])} |"]
+          f"| of which the predictor call (as the page reports it), median | {res['predictor_ms_median']:.0f} ms |",
+          f"| detections shown per image | {', '.join(map(str, res['detections']))} |"]
     common.write_outputs(rec, md, a.out_json, a.out_md)
     return 0
 

@@ -18,18 +18,41 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import common  # noqa: E402
+import common
+
+
+def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"fast+fpn_channels=64+box_head_dim=256"`` -> ``("fast", {"fpn_channels": 64, "box_head_dim": 256})``.
+
+    Values are JSON (lists become tuples, as in :meth:`ModelConfig.from_dict`); an unknown field raises."""
+    import dataclasses
+    import json
+
+    from deep6dpose.config import ModelConfig
+
+    base, *sets = spec.split("+")
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    changes: dict[str, Any] = {}
+    for kv in sets:
+        key, _, val = kv.partition("=")
+        if key not in fields or not val:
+            raise SystemExit(f"--presets {spec}: {kv!r} is not FIELD=JSON with a ModelConfig field")
+        v = json.loads(val)
+        changes[key] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+    return base, changes
 
 
 def random_predictor(preset: str, num_classes: int, device: str, seed: int = 0, optimize: bool = True):
-    """A Predictor over a randomly initialised network of ``preset`` (no file, no download)."""
+    """A Predictor over a randomly initialised network of ``preset`` (no file, no download); ``preset`` may carry
+    config changes (an architecture variant), see :func:`parse_variant`."""
     import torch
 
     from deep6dpose.checkpoint import Checkpoint
@@ -38,7 +61,8 @@ def random_predictor(preset: str, num_classes: int, device: str, seed: int = 0, 
     from deep6dpose.model import build_model
 
     torch.manual_seed(seed)
-    cfg = get_config(preset).replace(backbone_weights=None)
+    base, changes = parse_variant(preset)
+    cfg = get_config(base).replace(backbone_weights=None, **changes)
     model = build_model(cfg, num_classes)
     info = {"diameter": 100.0, "min_x": -50.0, "min_y": -50.0, "min_z": -50.0,
             "size_x": 100.0, "size_y": 100.0, "size_z": 100.0}
@@ -161,7 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slow-iterations", type=int, default=8, help="timed calls for the paper and stock rows (default 8)")
     p.add_argument("--breakdown-iterations", type=int, default=None,
                    help="calls of the stage pass (default: iterations, at most 10; at most 3 for the slow rows)")
-    p.add_argument("--presets", nargs="*", default=["fast", "paper"], help="presets measured with random weights")
+    p.add_argument("--presets", nargs="*", default=["fast", "paper"],
+                   help="presets measured with random weights; PRESET+FIELD=JSON+... measures a variant "
+                        "(e.g. fast+fpn_channels=64)")
     p.add_argument("--num-classes", type=int, default=8, help="object classes of the random-weight networks (default 8)")
     p.add_argument("--random-score-threshold", type=float, default=None,
                    help="score threshold of the random-weight rows (default: each preset's; 0 gives the worst case, "
@@ -172,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also time the checkpoint with Predictor(optimize=False), the network as trained")
     p.add_argument("--reference-size", type=int, nargs=2, default=(800, 1333), metavar=("MIN", "MAX"),
                    help="the reference's resize (torchvision's defaults 800 1333; change only for smoke runs)")
+    p.add_argument("--test-proposals", type=int, nargs="*", default=[], metavar="N",
+                   help="also time the checkpoint with rpn_post_nms_top_n_test = N (a test-time setting)")
     p.add_argument("--no-reference", action="store_true", help="skip torchvision's maskrcnn_resnet50_fpn")
     p.add_argument("--profile-out", default=None, help="write a torch.profiler operator table of the checkpoint row "
                    "(else the first row) to this file")
@@ -204,17 +232,24 @@ def main(argv: list[str] | None = None) -> int:
     if a.checkpoint:
         from deep6dpose.inference import Predictor
 
-        for optimize in [True, False] if a.compare_unoptimized else [True]:
+        variants = [(True, None)] + ([(False, None)] if a.compare_unoptimized else [])
+        variants += [(True, int(k)) for k in a.test_proposals]
+        for optimize, proposals in variants:
             pr = Predictor.from_checkpoint(a.checkpoint, device=device, optimize=optimize)
             name = (f"fast, trained ({Path(a.checkpoint).name})" if pr.config.name == "fast"
                     else f"{pr.config.name}, trained")
             if not optimize:
                 name += ", optimize=False"
+            if proposals is not None:
+                # a test-time-only setting (the RoIs the box head sees); it can change the outputs
+                pr.model.rpn._post_nms_top_n["testing"] = proposals
+                name += f", rpn_post_nms_top_n_test={proposals}"
             call = predictor_call(pr, rgbs, Ks, a.score_threshold)
             if optimize:
                 calls[name] = call
             row = measure(name, call, pr.model, pr, n, a.warmup, a.iterations, bd, sync)
             row.update(kind="deep6dpose", preset=pr.config.name, weights="trained", optimize=optimize,
+                       rpn_post_nms_top_n_test=pr.model.rpn._post_nms_top_n["testing"],
                        score_threshold=pr.score_threshold if a.score_threshold is None else a.score_threshold)
             rows.append(row)
             del pr, call
@@ -223,9 +258,10 @@ def main(argv: list[str] | None = None) -> int:
         name = f"{preset}, random weights"
         thr = a.random_score_threshold
         calls[name] = predictor_call(pr, rgbs, Ks, thr)
-        it = a.iterations if preset == "fast" else a.slow_iterations
-        row = measure(name, calls[name], pr.model, pr, n, a.warmup if preset == "fast" else min(a.warmup, 2), it,
-                      min(bd, it) if preset == "fast" else min(bd, it, 3), sync)
+        fast = parse_variant(preset)[0] == "fast"
+        it = a.iterations if fast else a.slow_iterations
+        row = measure(name, calls[name], pr.model, pr, n, a.warmup if fast else min(a.warmup, 2), it,
+                      min(bd, it) if fast else min(bd, it, 3), sync)
         row.update(kind="deep6dpose", preset=preset, weights="random", score_threshold=thr if thr is not None else pr.score_threshold)
         rows.append(row)
         if not a.profile_out or rows[0]["name"] != name:

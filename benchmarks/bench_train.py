@@ -21,7 +21,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import common  # noqa: E402
+import common
 
 DEFAULT_DATA = [Path("/work/runs/data/objects_test"), common.ROOT / "assets" / "samples"]
 
@@ -30,7 +30,11 @@ def load_batches(data: str | None, split: str | None, n_batches: int, batch_size
                  seed: int = 0) -> tuple[list[tuple[list[Any], list[dict]]], list[tuple[int, str]], dict, str]:
     """``n_batches`` collated training batches of the dataset (with the training crop), read up front."""
     from deep6dpose.data.bop import BOPDataset
-    from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+    from deep6dpose.data.dataset import (
+        PhotometricAugment,
+        PoseDetectionDataset,
+        collate_fn,
+    )
     from deep6dpose.train import classes_and_models
 
     root = Path(data) if data else next((p for p in DEFAULT_DATA if p.is_dir()), None)
@@ -68,7 +72,7 @@ def bench_preset(preset: str, batches: list, classes: list, models_info: dict, w
     opt = (torch.optim.SGD(params, lr=lr, momentum=0.9) if optimizer == "sgd"
            else torch.optim.AdamW(params, lr=lr, weight_decay=1e-4))
     model.train()
-    ts = []
+    ts, all_ts = [], []
     for s in range(warmup + steps):
         images, targets = batches[s % len(batches)]
         t = time.perf_counter()
@@ -78,12 +82,13 @@ def bench_preset(preset: str, batches: list, classes: list, models_info: dict, w
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 10.0)
         opt.step()
+        all_ts.append(time.perf_counter() - t)
         if s >= warmup:
-            ts.append(time.perf_counter() - t)
+            ts.append(all_ts[-1])
     bs = len(batches[0][0])
     summ = common.summarize(ts)
     return {"preset": preset, "params": count_parameters(model), "trainable_params": sum(p.numel() for p in params),
-            "batch_size": bs, "step": summ, "images_per_s": bs / (summ["median_ms"] / 1e3),
+            "batch_size": bs, "step": summ, "all_steps_s": all_ts, "images_per_s": bs / (summ["median_ms"] / 1e3),
             "last_loss": float(loss.item())}
 
 
@@ -94,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--presets", nargs="+", default=["fast", "paper"])
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"), help="training crop (as train --crop)")
-    p.add_argument("--warmup", type=int, default=1, help="untimed steps per preset (default 1)")
+    p.add_argument("--warmup", type=int, default=4, help="untimed steps per preset (default 4: the first steps "
+                   "pay oneDNN's kernel set-up for new RoI counts)")
     p.add_argument("--steps", "--iterations", dest="steps", type=int, default=3, help="timed steps per preset (default 3)")
     p.add_argument("--optimizer", choices=["sgd", "adamw"], default="adamw")
     p.add_argument("--lr", type=float, default=1e-4)

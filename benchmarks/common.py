@@ -13,15 +13,16 @@ import platform
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep6dpose.fileio import atomic_write_text  # noqa: E402
+from deep6dpose.fileio import atomic_write_text
 
 DEFAULT_IMAGES = [Path("/work/runs/data/objects_test"), ROOT / "assets" / "samples"]
 
@@ -175,13 +176,13 @@ class StageTimer:
         setattr(obj, attr, timed)
         self._undo.append((lambda: setattr(obj, attr, orig)) if had_own else (lambda: delattr(obj, attr)))
 
-    def __enter__(self) -> "StageTimer":
+    def __enter__(self) -> StageTimer:
         for name, targets in self.stages.items():
             for obj, attr in targets:
                 self._wrap(name, obj, attr)
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         for undo in reversed(self._undo):
             undo()
         self._undo.clear()

@@ -24,7 +24,6 @@ from .errors import BOPFormatError, Deep6DPoseError, InputError
 from .geometry import (
     box3d_corners,
     check_intrinsics,
-    project_points,
     scale_intrinsics,
     so3_log,
 )
@@ -171,11 +170,11 @@ def projected_box(info: Mapping[str, float] | None, R: np.ndarray, t: np.ndarray
     """Box (4,) x1, y1, x2, y2 of the projected 3D box of a model, clipped to the image; zeros when unknown."""
     if info is None or float(np.asarray(t).reshape(3)[2]) <= 0:
         return np.zeros(4)
-    uv = project_points(box3d_corners(info), np.asarray(R, np.float64), np.asarray(t, np.float64), K)
+    from .metrics import projected_box as model_box
+
+    box = model_box(np.asarray(R, np.float64), np.asarray(t, np.float64), K, box3d_corners(info))
     h, w = image_size
-    x1, y1 = np.clip(uv.min(0), 0, [w - 1, h - 1])
-    x2, y2 = np.clip(uv.max(0), 0, [w - 1, h - 1])
-    return np.array([x1, y1, x2, y2], np.float64)
+    return np.clip(box, 0, [w - 1, h - 1, w - 1, h - 1]).astype(np.float64)
 
 
 def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mapping], K: np.ndarray,

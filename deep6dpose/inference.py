@@ -75,6 +75,7 @@ class Predictor:
         self.last_timing: dict[str, float] = {}
         self._lock = threading.Lock()
         # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default
+        # (optimize=False; the fast path sets it to the caller's threshold on every call instead)
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
 
     @classmethod

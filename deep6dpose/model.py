@@ -13,6 +13,7 @@ Losses (Deep-6DPose Eq. 5-6): ``L = a1 L_cls + a2 L_box + a3 L_mask + a4 L_pose`
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import os
 from collections import OrderedDict
 from typing import Any
@@ -471,7 +472,7 @@ def fuse_frozen_batchnorm(module: nn.Module) -> int:
     fused = 0
     for seq in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
         names = list(seq._modules)
-        for a, b in zip(names, names[1:]):
+        for a, b in itertools.pairwise(names):
             conv, bn = seq._modules[a], seq._modules[b]
             if isinstance(conv, nn.Conv2d) and isinstance(bn, misc_nn_ops.FrozenBatchNorm2d):
                 w, bias = fuse_conv_bn_weights(

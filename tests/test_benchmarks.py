@@ -22,14 +22,14 @@ SAMPLES = ROOT / "assets" / "samples"
 def _run(script: str, tmp_path: Path, *args: str, timeout: float = 300) -> tuple[dict, str, subprocess.CompletedProcess]:
     out_json, out_md = tmp_path / f"{script}.json", tmp_path / f"{script}.md"
     proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), *args, "--out-json", str(out_json),
-                           "--out-md", str(out_md)], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+                           "--out-md", str(out_md)], capture_output=True, text=True, timeout=timeout, cwd=ROOT, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out_json.read_text()), out_md.read_text(), proc
 
 
 @pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app"])
 def test_scripts_have_help(script):
-    proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True, check=False,
                           timeout=120, cwd=ROOT)
     assert proc.returncode == 0 and "--out-json" in proc.stdout
 
@@ -56,13 +56,14 @@ def test_bench_inference_one_iteration(tmp_path):
 
 
 def test_bench_inference_checkpoint_row_and_profile(tmp_path):
-    from deep6dpose.checkpoint import save_checkpoint
     from test_checkpoint import make_ckpt
+
+    from deep6dpose.checkpoint import save_checkpoint
 
     ck = tmp_path / "m.safetensors"
     save_checkpoint(ck, make_ckpt(seed=2))
     prof = tmp_path / "prof.txt"
-    rec, md, _ = _run("bench_inference", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--num-images", "1",
+    rec, _md, _ = _run("bench_inference", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--num-images", "1",
                       "--threads", "1", "--warmup", "0", "--iterations", "1", "--presets", "--no-reference",
                       "--breakdown-iterations", "0", "--checkpoint", str(ck), "--profile-out", str(prof))
     (row,) = rec["rows"]
@@ -85,7 +86,8 @@ def test_bench_app_one_upload(tmp_path):
     rec, md, _ = _run("bench_app", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--warmup", "0",
                       "--iterations", "1", "--threads", "1")
     assert rec["uploads_timed"] == 1 and rec["upload_to_overlay"]["median_ms"] > 0
-    assert rec["first_page_load_s"] > 0 and len(rec["detections"]) == 1
+    assert rec["first_page_load_s"] > 0 and len(rec["detections"]) == 1 and rec["detections"][0] >= 0
+    assert rec["predictor_ms_median"] >= 0
     assert "upload to overlay" in md
 
 
@@ -96,3 +98,14 @@ def test_bench_app_fails_clearly_without_the_app(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_app, "APP", tmp_path / "no_app.py")
     with pytest.raises(bench_app.AppMissing, match="no_app.py does not exist"):
         bench_app.run_app([], tmp_path, 0, 10.0)
+
+
+def test_variant_specs_parse_into_config_changes():
+    sys.path.insert(0, str(BENCH))
+    import bench_inference
+
+    base, changes = bench_inference.parse_variant("fast+fpn_channels=64+mask_layers=[64,64]")
+    assert base == "fast" and changes == {"fpn_channels": 64, "mask_layers": (64, 64)}
+    assert bench_inference.parse_variant("paper") == ("paper", {})
+    with pytest.raises(SystemExit, match="no_such_field"):
+        bench_inference.parse_variant("fast+no_such_field=1")

@@ -1,0 +1,86 @@
+"""Regenerate the pictures under docs/ that are not screenshots.
+
+    python scripts/figures.py synth  --models assets/objects --out docs/synth_examples.png
+    python scripts/figures.py predictions --checkpoint assets/checkpoints/objects.safetensors \
+        --data out/objects_test --split test --out docs/predictions_objects.png
+
+``synth``: six generated scenes with their GT 3D boxes (green). ``predictions``: the first six images of a BOP
+split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import cv2
+import numpy as np
+
+from deep6dpose.data.bop import BOPDataset, load_models_info
+from deep6dpose.fileio import atomic_write_bytes
+from deep6dpose.structures import GTInstance
+from deep6dpose.viz.overlay import draw_gt_vs_pred
+
+
+def grid(tiles: list[np.ndarray], cols: int = 3, width: int = 480) -> np.ndarray:
+    tiles = [cv2.resize(t, (width, int(t.shape[0] * width / t.shape[1])), interpolation=cv2.INTER_AREA) for t in tiles]
+    rows = [np.hstack(tiles[i : i + cols]) for i in range(0, len(tiles), cols)]
+    return np.vstack(rows)
+
+
+def save_png(path: str, rgb: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def synth_figure(models: str, out: str, seed: int) -> None:
+    from deep6dpose.synth import SceneGenerator, SynthOptions
+
+    infos = load_models_info(f"{models}/models_info.json")
+    gen = SceneGenerator(models, SynthOptions(), seed=seed)
+    tiles = []
+    for i in range(6):
+        s = gen.generate(i)
+        gts = [GTInstance(obj_id=g.obj_id, R=g.R, t=g.t, box=np.zeros(4)) for g in s.instances]
+        tiles.append(draw_gt_vs_pred(s.rgb, [], gts, s.K, infos, show_labels=False))
+    save_png(out, grid(tiles))
+
+
+def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
+    from deep6dpose.inference import Predictor
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    ds = BOPDataset(data, split=split)
+    tiles = []
+    for i in range(min(n, len(ds.images))):
+        rgb, K = ds.rgb(i), ds.K(i)
+        dets = predictor(rgb, K=K)
+        gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
+        tiles.append(draw_gt_vs_pred(rgb, dets, gts, K, predictor.models_info, names=predictor.names))
+    save_png(out, grid(tiles))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("synth")
+    s.add_argument("--models", default="assets/objects")
+    s.add_argument("--out", default="docs/synth_examples.png")
+    s.add_argument("--seed", type=int, default=2024)
+    q = sub.add_parser("predictions")
+    q.add_argument("--checkpoint", required=True)
+    q.add_argument("--data", required=True)
+    q.add_argument("--split", default=None)
+    q.add_argument("--out", required=True)
+    q.add_argument("--n", type=int, default=6)
+    a = p.parse_args(argv)
+    if a.what == "synth":
+        synth_figure(a.models, a.out, a.seed)
+    else:
+        predictions_figure(a.checkpoint, a.data, a.split, a.out, a.n)
+    print(a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
