@@ -48,6 +48,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from .errors import InputError
+from .geometry import allocentric_to_egocentric
 from .render import Background, Light, Renderer
 
 LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / LINEMOD (640 x 480)
@@ -192,18 +193,6 @@ def view_rotation(elevation: float, azimuth: float, inplane: float) -> np.ndarra
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return _rot_z(inplane) @ np.stack([x, y, z])
-
-
-def ray_rotation(t: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation taking the optical axis (0, 0, 1) onto the ray through ``t`` (the smallest such rotation)."""
-    d = t / np.linalg.norm(t)
-    a = np.cross([0.0, 0.0, 1.0], d)
-    s, c = np.linalg.norm(a), d[2]
-    if s < 1e-12:
-        return np.eye(3)
-    k = a / s
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -468,7 +457,7 @@ class SceneGenerator:
             if t is None:
                 continue
             placed.append((t, self._radius[obj_id]))
-            targets.append((obj_id, ray_rotation(t) @ R_allo, t, tint))
+            targets.append((obj_id, allocentric_to_egocentric(R_allo, t), t, tint))
 
         distractors = []
         for _ in range(int(rng.integers(o.distractors[0], o.distractors[1] + 1))):

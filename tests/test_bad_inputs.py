@@ -20,7 +20,6 @@ from __future__ import annotations
 import ast
 import io
 import json
-import math
 import os
 import shutil
 import struct
@@ -37,7 +36,7 @@ from PIL import Image
 from deep6dpose import app_support as sup
 from deep6dpose.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from deep6dpose.data import bop
-from deep6dpose.errors import BOPFormatError, CheckpointError, Deep6DPoseError, InputError
+from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
 from deep6dpose.geometry import box3d_corners, check_intrinsics, project_points
 from deep6dpose.images import read_image
 from deep6dpose.structures import Detection

@@ -30,7 +30,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..fileio import atomic_write_bytes
-from ..errors import BOPFormatError
+from ..errors import BOPFormatError, InputError
+from ..geometry import check_intrinsics
 from ..structures import GTInstance
 
 PathLike = str | os.PathLike
@@ -460,12 +461,10 @@ def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float =
 def _check_K(path: Path, where: str, value: Any) -> np.ndarray:
     """Validate a row-major ``cam_K`` (9 finite values, positive focal lengths, last row 0 0 1)."""
     K = _numbers(path, where, "cam_K", value, 9).reshape(3, 3)
-    prefix = f"{path}: {where}{', ' if where else ''}"
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise BOPFormatError(f"{prefix}cam_K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-        raise BOPFormatError(f"{prefix}cam_K must be [fx, s, cx, 0, fy, cy, 0, 0, 1], got {K.reshape(-1).tolist()}")
-    return K
+    try:
+        return check_intrinsics(K, name="cam_K")
+    except InputError as e:
+        raise BOPFormatError(f"{path}: {where}{', ' if where else ''}{e}") from None
 
 
 def load_camera(path: PathLike) -> dict:
