@@ -277,7 +277,8 @@ def decode_poses(pose: Tensor, boxes: Tensor, K: Tensor, cfg: ModelConfig) -> tu
 
 
 def pose_loss(
-    pose: Tensor, boxes: Tensor, R_gt: Tensor, t_gt: Tensor, K: Tensor, labels: Tensor, sym: Tensor | None, cfg: ModelConfig
+    pose: Tensor, boxes: Tensor, R_gt: Tensor, t_gt: Tensor, K: Tensor, labels: Tensor, sym: Tensor | None, cfg: ModelConfig,
+    terms: dict[str, float] | None = None,
 ) -> Tensor:
     """``L_pose = |rot - rot_gt|_1 + beta |z - z_gt|_1 (+ offset_weight |o - o_gt|_1)``, mean over positive RoIs.
 
@@ -286,6 +287,7 @@ def pose_loss(
             of their matched ground truth; K: (N, 3, 3); labels: (N,) their class labels.
         sym: (num_classes, S, 3, 3) rotations of each class's symmetry group (identity-padded) or None. With
             ``cfg.symmetry == "min"`` the rotation term is the minimum over ``R_gt @ S_k``.
+        terms: if given, receives the mean of each term (``rot``, ``depth``, ``offset``) as floats, for logging.
     Returns:
         scalar loss (0 with a graph when N == 0, so images without objects train).
     """
@@ -301,9 +303,17 @@ def pose_loss(
         rot_err = (rot[:, None] - codes).abs().sum(-1).min(dim=1).values
     else:
         rot_err = (rot - _rotation_code(tgt["R_frame"], cfg)).abs().sum(-1)
-    loss = rot_err + cfg.beta * (pose[:, nrot] - tgt["depth"]).abs()
+    depth_err = (pose[:, nrot] - tgt["depth"]).abs()
+    loss = rot_err + cfg.beta * depth_err
+    offset_err = None
     if cfg.centre == "offset":
-        loss = loss + cfg.offset_weight * (pose[:, nrot + 1 : nrot + 3] - tgt["offset"]).abs().sum(-1)
+        offset_err = (pose[:, nrot + 1 : nrot + 3] - tgt["offset"]).abs().sum(-1)
+        loss = loss + cfg.offset_weight * offset_err
+    if terms is not None:
+        terms["rot"] = rot_err.mean().item()
+        terms["depth"] = depth_err.mean().item()
+        if offset_err is not None:
+            terms["offset"] = offset_err.mean().item()
     return loss.mean()
 
 
@@ -327,6 +337,7 @@ class PoseRoIHeads(RoIHeads):
         # before training (set_symmetries), so not saved with the weights.
         self.register_buffer("sym_rotations", torch.eye(3)[None, None].clone(), persistent=False)
         self._samples: tuple[list[Tensor], list[Tensor], list[Tensor]] | None = None
+        self.pose_terms: dict[str, float] = {}  # the last training step's unweighted pose terms, for logging
 
     def set_symmetries(self, rotations: dict[int, list[Tensor]], num_classes: int) -> None:
         """Symmetry rotations per class label (label -> list of (3, 3)); stored identity-padded for the loss."""
@@ -360,8 +371,10 @@ class PoseRoIHeads(RoIHeads):
             lab_all = torch.cat(lab)
             pose = self.pose_predictor(feats, lab_all)
             sym = self.sym_rotations if self.cfg.symmetry == "min" else None
+            self.pose_terms = {}
             losses["loss_pose"] = pose_loss(
-                pose, torch.cat(pos_boxes), torch.cat(R), torch.cat(t), torch.cat(K), lab_all, sym, self.cfg
+                pose, torch.cat(pos_boxes), torch.cat(R), torch.cat(t), torch.cat(K), lab_all, sym, self.cfg,
+                terms=self.pose_terms,
             )
         else:
             boxes = [r["boxes"] for r in result]

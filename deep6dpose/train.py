@@ -374,7 +374,9 @@ def train(args: argparse.Namespace) -> Path:
             train_seconds += dt
             if it % args.log_every == 0 or it == 1:
                 row = {"iteration": it, "lr": opt.param_groups[0]["lr"], "loss": loss.item(),
-                       **{k: v.item() for k, v in losses.items()}, "img_per_s": len(images) * world / max(dt, 1e-9)}
+                       **{k: v.item() for k, v in losses.items()},
+                       **{f"pose_{k}": v for k, v in model.roi_heads.pose_terms.items()},
+                       "img_per_s": len(images) * world / max(dt, 1e-9)}
                 history.append(row)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
