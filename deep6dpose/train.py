@@ -67,6 +67,14 @@ def batches_per_epoch(n: int, world: int, batch_size: int) -> int:
     return n // world // batch_size
 
 
+def _worker_init(worker_id: int) -> None:
+    """DataLoader workers leave SIGINT / SIGTERM to the main process, which saves and then stops them (a
+    Ctrl-C or a scheduler's SIGTERM reaches the whole process group; a worker dying of it would abort the run
+    before the save)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 # ----------------------------------------------------------------------------------------------- schedule
 def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: str) -> float:
     """Learning-rate multiplier at iteration ``it``: linear warm-up, then step (x0.1 at each fraction of
@@ -349,7 +357,7 @@ def train(args: argparse.Namespace) -> Path:
         dataset.set_epoch(epoch)
         sampler = EpochSampler(len(dataset), args.seed, epoch, rank, world, args.batch_size, batch_in_epoch)
         loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
-                            num_workers=args.workers, persistent_workers=False,
+                            num_workers=args.workers, persistent_workers=False, worker_init_fn=_worker_init,
                             generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG untouched
         t_iter = time.time()
         for images, targets in loader:

@@ -102,3 +102,21 @@ def test_lr_schedule_follows_the_paper_steps():
     assert lr_factor(150_000, total, [150 / 350], 0, "step") == pytest.approx(0.1)
     assert lr_factor(0, total, [0.5], 10, "step") == pytest.approx(0.1)
     assert lr_factor(total, total, [], 0, "cosine") == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_path: Path, sig):
+    """A scheduler's SIGTERM or a terminal's Ctrl-C reaches the DataLoader workers too; the run must still save
+    and exit 0."""
+    out = tmp_path / "int"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    cmd = [sys.executable, "-m", "deep6dpose.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
+    cmd[cmd.index("--workers") + 1] = "1"
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    deadline = time.time() + 240
+    while not (out / "train_state.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, sig)
+    assert proc.wait(timeout=120) == 0
+    st = _state(out)
+    assert 2 <= st["iteration"] < 400
