@@ -81,6 +81,18 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     return rgb, notes
 
 
+def image_size_of(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from an image file's header without decoding its pixels; None when unreadable."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+        return int(h), int(w)
+    except Exception:  # any unreadable file: the decoder reports it properly later
+        return None
+
+
 def encode_png(image: np.ndarray) -> bytes:
     """(H, W, 3) uint8 RGB to PNG bytes."""
     from PIL import Image

@@ -15,12 +15,12 @@ picked = st.multiselect("... or pick bundled sample images", list(samples), key=
 if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
+files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
 threshold = ui.sidebar_threshold(predictor)
 options = ui.sidebar_overlay_options()
-choice = ui.sidebar_intrinsics(predictor, None)
+choice = ui.sidebar_intrinsics(predictor, sup.image_size_of(files[0][1]) if files else None)
 viewer_on = ui.viewer_enabled()
 models_dir = ui.meshes_folder() if viewer_on else None
-files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
 if not files:
     st.caption("Images of any size work: the checkpoint's camera is scaled to each image unless you set K.")
     st.stop()

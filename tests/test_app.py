@@ -217,6 +217,14 @@ def test_predict_bad_intrinsics_and_camera_file(fake):
     assert not at.error and any("fx 310.0" in t for t in _texts(at.markdown))
 
 
+def test_edited_intrinsics_are_prefilled_for_the_uploaded_image_size(fake):
+    at = _app()
+    _upload(at, "big.png", _rgb_png(2 * H, 2 * W, seed=2))
+    at.radio(key="k_mode").set_value("edit fx fy cx cy").run()
+    assert at.number_input(key="k_fx").value == pytest.approx(2 * K[0, 0], abs=0.01)
+    assert at.number_input(key="k_cx").value == pytest.approx((K[0, 2] + 0.5) * 2 - 0.5, abs=0.01)
+
+
 def test_predict_bundled_sample_picker(fake):
     at = _app()
     options = at.multiselect(key="sample_images").options
