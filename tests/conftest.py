@@ -101,6 +101,29 @@ def make_tiny_bop(root: Path, image_ext: str = ".png") -> TinyBOP:
     return tiny
 
 
+def write_untrained_checkpoint(path: Path, classes: list[tuple[int, str]], models_info: dict, K: np.ndarray,
+                               image_size: tuple[int, int], summary: dict | None = None, imagenet: bool = False,
+                               float32: bool = False, seed: int = 0) -> Path:
+    """Write a real, untrained ``fast``-preset checkpoint through the library (deterministic for a seed).
+
+    ``imagenet``: start the backbone from the offline ImageNet weights (else random); ``float32``: lossless
+    storage (else fp16, as the bundled checkpoints).
+    """
+    import torch
+
+    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.config import fast_config
+    from deep6dpose.model import build_model
+
+    torch.manual_seed(seed)
+    cfg = fast_config() if imagenet else fast_config().replace(backbone_weights=None)
+    model = build_model(cfg, num_classes=len(classes))
+    save_checkpoint(path, Checkpoint(model.state_dict(), cfg, list(classes), dict(models_info), np.asarray(K),
+                                     image_size, summary or {}),
+                    dtype=torch.float32 if float32 else torch.float16)
+    return path
+
+
 @pytest.fixture
 def tiny_bop(tmp_path: Path) -> TinyBOP:
     """A tiny BOP dataset (3 cube models, 1 scene, im_ids 0, 4, 7) in a temporary folder."""

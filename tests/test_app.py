@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import write_untrained_checkpoint
 from deep6dpose import app_support as sup
 from deep6dpose.geometry import box3d_corners, project_points
 from deep6dpose.structures import Detection
@@ -331,21 +332,10 @@ def test_model_page_bad_checkpoint_message(fake):
 @pytest.fixture(scope="module")
 def real_checkpoint(tmp_path_factory):
     """A real (untrained, fast preset) checkpoint written by the library, with a loss history."""
-    import torch
-
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
-
-    torch.manual_seed(0)
-    cfg = fast_config()
-    model = build_model(cfg, num_classes=2)
-    folder = tmp_path_factory.mktemp("real_ckpt")
-    path = folder / "tiny.safetensors"
     summary = {"iterations": 3, "loss_history": {"iteration": [1, 2, 3], "loss": [3.0, 2.5, 2.0]}}
-    save_checkpoint(path, Checkpoint(model.state_dict(), cfg, [(1, "cube"), (2, "block")],
-                                     {1: dict(CUBE), 2: dict(CUBE)}, K, (H, W), summary))
-    return path
+    path = tmp_path_factory.mktemp("real_ckpt") / "tiny.safetensors"
+    return write_untrained_checkpoint(path, [(1, "cube"), (2, "block")], {1: dict(CUBE), 2: dict(CUBE)}, K, (H, W),
+                                      summary, imagenet=True)
 
 
 def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatch):

@@ -33,8 +33,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from conftest import write_untrained_checkpoint
 from deep6dpose import app_support as sup
-from deep6dpose.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from deep6dpose.checkpoint import load_checkpoint
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
 from deep6dpose.geometry import box3d_corners, check_intrinsics, project_points
@@ -261,19 +262,11 @@ def _one_error_line(text: str, *must: str) -> str:
 @pytest.fixture(scope="module")
 def good_checkpoint(tmp_path_factory) -> Path:
     """A real, untrained fast-preset checkpoint for the cube objects 1..3 of ``tiny_bop`` (module-wide)."""
-    import torch
-
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
-
-    torch.manual_seed(0)
-    cfg = fast_config().replace(backbone_weights=None)
     info = {"diameter": 69.3, "min_x": -20.0, "min_y": -20.0, "min_z": -20.0, "size_x": 40.0, "size_y": 40.0,
             "size_z": 40.0}
     path = tmp_path_factory.mktemp("good_ckpt") / "good.safetensors"
-    save_checkpoint(path, Checkpoint(build_model(cfg, 3).state_dict(), cfg, [(1, "a"), (2, "b"), (3, "c")],
-                                     {o: dict(info) for o in (1, 2, 3)}, K_GOOD, (H_K, W_K)))
-    return path
+    return write_untrained_checkpoint(path, [(1, "a"), (2, "b"), (3, "c")], {o: dict(info) for o in (1, 2, 3)},
+                                      K_GOOD, (H_K, W_K))
 
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))

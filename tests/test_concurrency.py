@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import write_untrained_checkpoint
 from deep6dpose import app_support as sup
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
@@ -34,21 +35,11 @@ K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 119.5], [0.0, 0.0, 1.0]])
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     """An untrained fast-preset checkpoint (2 objects): deterministic weights, many low-score detections."""
-    import torch
-
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
-
-    torch.manual_seed(0)
-    cfg = fast_config().replace(backbone_weights=None)
     info = {"diameter": 100.0, "min_x": -30.0, "min_y": -30.0, "min_z": -40.0, "size_x": 60.0, "size_y": 60.0,
             "size_z": 80.0}
-    folder = tmp_path_factory.mktemp("concurrency_ckpt")
-    save_checkpoint(folder / "shared.safetensors", Checkpoint(build_model(cfg, 2).state_dict(), cfg,
-                                                              [(1, "mug"), (2, "can")], {1: dict(info), 2: dict(info)},
-                                                              K, (240, 320)), dtype=torch.float32)
-    return folder / "shared.safetensors"
+    path = tmp_path_factory.mktemp("concurrency_ckpt") / "shared.safetensors"
+    return write_untrained_checkpoint(path, [(1, "mug"), (2, "can")], {1: dict(info), 2: dict(info)}, K,
+                                      (240, 320), float32=True)
 
 
 def _image(i: int) -> np.ndarray:
