@@ -1,0 +1,433 @@
+"""Second training stage: the pose branch alone, on cached RoI features of the frozen detector.
+
+``python -m deep6dpose.pose_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+
+Why: end to end, every step runs the backbone, the RPN and the box and mask heads for a few pose samples, so on a
+CPU the pose branch sees a few hundred RoIs a minute and its rotation output stays at the mean (see
+docs/results.md). Once detection works, the backbone can be frozen: the pose branch's input (the pooled FPN
+features of a box) is then a fixed function of the image and the box and can be computed once. This stage
+
+1. runs the frozen network of ``IN`` over every training image (photometric augmentation as in training, full
+   camera frames) and pools the pose branch's RoI features (``roi_heads.pose_roi_pool``, (C, S, S)) for
+   ``--jitter`` boxes per visible ground-truth instance, perturbed like detector outputs (centre noise
+   ``--sigma-centre`` x box size, log-size noise ``--sigma-scale``). They go to ``OUT/cache/shard_*.npz``
+   (float16), one shard per ``--shard-images`` images, each written atomically; a rerun skips finished shards.
+2. trains ``roi_heads.pose_head`` and ``roi_heads.pose_predictor`` on them with the same loss as end-to-end
+   training (:func:`deep6dpose.model.pose_loss`, symmetry-aware when the config says so), AdamW with warm-up and
+   a cosine schedule. The last ``--val-shards`` shards are held out: each epoch logs their loss and median
+   rotation error (deg, symmetry-aware). State goes to ``OUT/pose_stage_state.pt`` every
+   ``--checkpoint-every-min`` minutes and after every epoch; ``--resume`` continues exactly.
+3. writes ``OUT/model.safetensors``: ``IN`` with the new pose branch; its summary keeps ``IN``'s and adds
+   ``pose_stage``. ``history.csv`` and ``loss_curves.png`` go beside it.
+
+The network, its inference and its outputs are unchanged: the result is still one end-to-end model, and
+``python -m deep6dpose.train --init OUT/model.safetensors`` fine-tunes all of it again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
+from .data.bop import BOPDataset
+from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from .errors import Deep6DPoseError, InputError
+from .fileio import atomic_output
+from .model import Deep6DPose, decode_poses, pose_loss
+from .train import symmetry_rotations, write_history
+
+STATE_FILE = "pose_stage_state.pt"
+MODEL_FILE = "model.safetensors"
+CACHE_DIR = "cache"
+_FIELDS = ("feats", "boxes", "labels", "R", "t", "K")
+
+
+# ----------------------------------------------------------------------------------------------- features
+def jitter_boxes(boxes: np.ndarray, n: int, rng: np.random.Generator, sigma_centre: float, sigma_scale: float,
+                 image_size: tuple[int, int]) -> np.ndarray:
+    """``n`` perturbed copies of each box, like the boxes a detector returns around an object.
+
+    Args:
+        boxes: (M, 4) x1, y1, x2, y2 px; n: copies per box; sigma_centre: std of the centre shift as a fraction
+            of the box width/height; sigma_scale: std of the log width/height factor; image_size: (H, W) to clip to.
+    Returns:
+        (M * n, 4) float32, the copies of box ``i`` at rows ``i * n .. i * n + n - 1``; every box keeps at least
+        2 px per side.
+    """
+    b = np.repeat(np.asarray(boxes, np.float64).reshape(-1, 4), n, axis=0)
+    wh = b[:, 2:] - b[:, :2]
+    c = 0.5 * (b[:, :2] + b[:, 2:]) + rng.normal(0.0, sigma_centre, wh.shape) * wh
+    wh = wh * np.exp(rng.normal(0.0, sigma_scale, wh.shape))
+    out = np.concatenate([c - wh / 2, c + wh / 2], axis=1)
+    H, W = image_size
+    out[:, [0, 2]] = out[:, [0, 2]].clip(0, W)
+    out[:, [1, 3]] = out[:, [1, 3]].clip(0, H)
+    out[:, 2:] = np.maximum(out[:, 2:], out[:, :2] + 2)
+    return out.astype(np.float32)
+
+
+@torch.no_grad()
+def pooled_pose_features(model: Deep6DPose, images: list[torch.Tensor], boxes: list[torch.Tensor]) -> torch.Tensor:
+    """The pose branch's input for given boxes: the backbone + FPN features pooled by ``pose_roi_pool``.
+
+    Args:
+        images: list of (3, H, W) float in [0, 1]; boxes: per image (M_i, 4) x1, y1, x2, y2 px in that image.
+    Returns:
+        (sum M_i, C, S, S) float32, exactly what ``roi_heads.pose_head`` receives for these boxes at inference.
+    """
+    image_list, _ = model.transform(images)
+    features = model.backbone(image_list.tensors)
+    return model.roi_heads.pose_roi_pool(features, boxes, image_list.image_sizes)
+
+
+def network_fingerprint(model: Deep6DPose) -> str:
+    """sha256 (hex) of the backbone + FPN weights: the cached features are a function of these only."""
+    h = hashlib.sha256()
+    for k, v in sorted(model.backbone.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], jitter: int, sigma_centre: float,
+              sigma_scale: float, seed: int) -> str:
+    """What a shard's content depends on, as one string: network, images (split, scene, im_id), sampling, seed."""
+    h = hashlib.sha256()
+    for i in indices:
+        b, j = dataset._index[i]
+        ds = dataset.bops[b]
+        h.update(f"{ds.split_dir.resolve()}:{ds.images[j][0]}:{ds.images[j][1]}:{i};".encode())
+    aug = type(dataset.augment).__name__ if dataset.augment is not None else "none"
+    return (f"net={fingerprint[:16]} images={h.hexdigest()[:16]} jitter={jitter} sigma={sigma_centre},{sigma_scale} "
+            f"seed={seed}/{dataset.seed} augment={aug} min_visib={dataset.min_visib_fract},{dataset.min_px_visib}")
+
+
+def _stored_key(path: Path) -> str | None:
+    try:
+        with np.load(path) as z:
+            return str(z["key"]) if "key" in z.files else None
+    except (OSError, ValueError):
+        return None
+
+
+def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Path, shard_images: int, jitter: int,
+                sigma_centre: float, sigma_scale: float, seed: int, workers: int = 1,
+                progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    """Write the feature shards (see the module docstring).
+
+    Shard ``k`` holds images ``k * shard_images ..`` and is a function of the backbone weights, those images and the
+    sampling options only; each stores that :func:`shard_key`. A shard already on disk with the same key is kept
+    (an interrupted run, or a data list that extends an earlier one); one with another key (other weights, data or
+    options) or unreadable is rebuilt. Returns the shard paths in order.
+    """
+    n_shards = math.ceil(len(dataset) / shard_images)
+    paths = [cache_dir / f"shard_{k:05d}.npz" for k in range(n_shards)]
+    model.eval()
+    fingerprint = network_fingerprint(model)
+    for k, path in enumerate(paths):
+        idx = list(range(k * shard_images, min(len(dataset), (k + 1) * shard_images)))
+        key = shard_key(fingerprint, dataset, idx, jitter, sigma_centre, sigma_scale, seed)
+        if path.is_file():
+            if _stored_key(path) == key:
+                if progress:
+                    progress(k + 1, n_shards)
+                continue
+            print(f"{path}: built from other weights, data or options; rebuilding it", file=sys.stderr, flush=True)
+        loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=workers,
+                            collate_fn=collate_fn)
+        parts: dict[str, list[np.ndarray]] = {f: [] for f in _FIELDS}
+        for (image,), (tgt,) in loader:
+            m = len(tgt["boxes"])
+            if m == 0:
+                continue
+            rng = np.random.default_rng([seed, int(tgt["image_id"])])
+            boxes = jitter_boxes(tgt["boxes"].numpy(), jitter, rng, sigma_centre, sigma_scale, image.shape[-2:])
+            feats = pooled_pose_features(model, [image], [torch.from_numpy(boxes)])
+            rep = lambda x: np.repeat(x.numpy(), jitter, axis=0)  # noqa: E731 - the GT of each jittered box
+            parts["feats"].append(feats.numpy().astype(np.float16))
+            parts["boxes"].append(boxes)
+            parts["labels"].append(rep(tgt["labels"]))
+            parts["R"].append(rep(tgt["R"]))
+            parts["t"].append(rep(tgt["t"]))
+            parts["K"].append(np.repeat(tgt["K"].numpy()[None], m * jitter, axis=0))
+        arrays = {f: np.concatenate(v) for f, v in parts.items()} if parts["feats"] else _empty_shard(model)
+        with atomic_output(path, suffix=".npz") as tmp:
+            np.savez(tmp, key=np.array(key), **arrays)
+        if progress:
+            progress(k + 1, n_shards)
+    return paths
+
+
+def _empty_shard(model: Deep6DPose) -> dict[str, np.ndarray]:
+    pool = model.roi_heads.pose_roi_pool
+    c, s = model.backbone.out_channels, pool.output_size[0]
+    return {"feats": np.zeros((0, c, s, s), np.float16), "boxes": np.zeros((0, 4), np.float32),
+            "labels": np.zeros(0, np.int64), "R": np.zeros((0, 3, 3), np.float32),
+            "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
+
+
+def load_shards(paths: list[Path]) -> dict[str, torch.Tensor]:
+    """Concatenate feature shards into tensors (``feats`` stays float16: ~50 kB per sample at 128 x 14 x 14).
+
+    The output is allocated once and filled shard by shard, so the peak memory is the cache plus one shard.
+    """
+    if not paths:
+        return {}
+
+    def read(p: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+        try:
+            with np.load(p) as z:
+                return {f: z[f] for f in fields}
+        except (OSError, ValueError, KeyError) as e:
+            raise Deep6DPoseError(f"{p}: not a readable feature shard ({e}); delete it and rerun to rebuild it") from e
+
+    counts = [len(read(p, ("labels",))["labels"]) for p in paths]
+    out: dict[str, torch.Tensor] = {}
+    at = 0
+    for p, n in zip(paths, counts):
+        arrays = read(p, _FIELDS)
+        for f, a in arrays.items():
+            if f not in out:
+                out[f] = torch.empty((sum(counts), *a.shape[1:]), dtype=torch.from_numpy(a[:0]).dtype)
+            out[f][at:at + n] = torch.from_numpy(a)
+        at += n
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- training
+def rotation_errors_deg(R_pred: torch.Tensor, R_gt: torch.Tensor, labels: torch.Tensor,
+                        sym: torch.Tensor | None) -> torch.Tensor:
+    """Geodesic rotation error (deg) per sample, the minimum over the object's symmetry rotations if given.
+
+    R_pred, R_gt: (N, 3, 3); labels: (N,); sym: (num_classes, S, 3, 3) identity-padded or None -> (N,).
+    """
+    cand = R_gt[:, None] if sym is None else R_gt[:, None] @ sym[labels]  # (N, S, 3, 3)
+    tr = (R_pred[:, None].transpose(-1, -2) @ cand).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return torch.rad2deg(torch.arccos(((tr - 1) / 2).clamp(-1, 1))).min(dim=1).values
+
+
+def _lr_factor(step: int, total: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+def _batch(data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    out = {f: data[f][idx] for f in _FIELDS}
+    out["feats"] = out["feats"].float()
+    return out
+
+
+@torch.no_grad()
+def validate(model: Deep6DPose, data: dict[str, torch.Tensor], batch_size: int) -> dict[str, float]:
+    """Mean pose loss and median rotation error (deg) of the pose branch on cached samples."""
+    heads, cfg = model.roi_heads, model.cfg
+    sym = heads.sym_rotations if cfg.symmetry == "min" else None
+    losses, errs, n = 0.0, [], len(data["labels"])
+    for s in range(0, n, batch_size):
+        b = _batch(data, torch.arange(s, min(n, s + batch_size)))
+        pose = heads.pose_predictor(heads.pose_head(b["feats"]), b["labels"])
+        losses += pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg).item() * len(pose)
+        R, _ = decode_poses(pose, b["boxes"], b["K"], cfg)
+        errs.append(rotation_errors_deg(R, b["R"], b["labels"], sym))
+    if n == 0:
+        return {}
+    return {"val_loss_pose": losses / n, "val_median_re_deg": float(torch.cat(errs).median())}
+
+
+def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
+                      args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """Train ``pose_head`` + ``pose_predictor`` on cached features; resumable through ``OUT/pose_stage_state.pt``.
+
+    SIGTERM / SIGINT finish the current step, save and return (the previous handlers are restored).
+    Returns the stage summary (epochs, steps, samples, seconds, last validation numbers).
+    """
+    heads, cfg = model.roi_heads, model.cfg
+    params = list(heads.pose_head.parameters()) + list(heads.pose_predictor.parameters())
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    n = len(train["labels"])
+    steps_per_epoch = n // args.batch_size
+    if steps_per_epoch == 0:
+        raise Deep6DPoseError(f"{n} cached training samples are fewer than one batch of {args.batch_size}")
+    total = steps_per_epoch * args.epochs
+    st: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "step": 0, "history": [], "seconds": 0.0}
+    state_path = out / STATE_FILE
+    if args.resume:
+        if not state_path.is_file():
+            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume; the feature "
+                                  f"cache is reused either way)")
+        saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        heads.pose_head.load_state_dict(saved["pose_head"])
+        heads.pose_predictor.load_state_dict(saved["pose_predictor"])
+        opt.load_state_dict(saved["optimizer"])
+        st = {k: saved[k] for k in st}
+        print(f"resumed from {state_path} at epoch {st['epoch']}, step {st['step']}", flush=True)
+
+    def save() -> None:
+        with atomic_output(state_path) as tmp:
+            torch.save({"pose_head": heads.pose_head.state_dict(), "pose_predictor": heads.pose_predictor.state_dict(),
+                        "optimizer": opt.state_dict(), **st}, tmp)
+        write_history(out, st["history"])
+
+    stop = {"flag": False}
+    previous = {sig: signal.signal(sig, lambda *_: stop.__setitem__("flag", True))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    sym = heads.sym_rotations if cfg.symmetry == "min" else None
+    history = st["history"]
+    last_save, t0 = time.time(), time.time()
+    try:
+        while st["epoch"] < args.epochs and not stop["flag"]:
+            perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 1000 + st["epoch"]))
+            heads.pose_head.train()
+            while st["step_in_epoch"] < steps_per_epoch and not stop["flag"]:
+                t_step = time.time()
+                s = st["step_in_epoch"] * args.batch_size
+                b = _batch(train, perm[s:s + args.batch_size])
+                for g in opt.param_groups:
+                    g["lr"] = args.lr * _lr_factor(st["step"], total, args.warmup)
+                terms: dict[str, float] = {}
+                pose = heads.pose_predictor(heads.pose_head(b["feats"]), b["labels"])
+                loss = pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg, terms=terms)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 10.0)
+                opt.step()
+                st["step"] += 1
+                st["step_in_epoch"] += 1
+                st["seconds"] += time.time() - t_step
+                if st["step"] % args.log_every == 0 or st["step"] == 1:
+                    history.append({"iteration": st["step"], "epoch": st["epoch"], "lr": opt.param_groups[0]["lr"],
+                                    "loss_pose": loss.item(), **{f"pose_{k}": v for k, v in terms.items()},
+                                    "samples_per_s": args.batch_size / max(time.time() - t_step, 1e-9)})
+                if time.time() - last_save > args.checkpoint_every_min * 60:
+                    save()
+                    last_save = time.time()
+            if st["step_in_epoch"] >= steps_per_epoch:
+                heads.pose_head.eval()
+                v = validate(model, val, args.batch_size)
+                if history:
+                    history[-1].update(v)
+                print(f"epoch {st['epoch'] + 1}/{args.epochs}: step {st['step']}, train loss "
+                      f"{history[-1]['loss_pose']:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
+                      + f", {time.time() - t0:.0f} s", flush=True)
+                st["epoch"] += 1
+                st["step_in_epoch"] = 0
+            save()
+            last_save = time.time()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    heads.pose_head.eval()
+    last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
+    return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,
+            "val_samples": len(val.get("labels", [])), "seconds": round(st["seconds"], 1),
+            "batch_size": args.batch_size, "lr": args.lr, "jitter": args.jitter, "sigma_centre": args.sigma_centre,
+            "sigma_scale": args.sigma_scale, "data": [str(d) for d in args.data], **last_val}
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.pose_stage", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
+    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
+    p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
+    p.add_argument("--out", required=True, help="output folder (cache/, state, model.safetensors, history)")
+    p.add_argument("--resume", action="store_true", help="continue the training from OUT/pose_stage_state.pt")
+    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=100, help="linear warm-up steps, then cosine decay")
+    p.add_argument("--jitter", type=int, default=4, help="perturbed boxes per ground-truth instance")
+    p.add_argument("--sigma-centre", type=float, default=0.05)
+    p.add_argument("--sigma-scale", type=float, default=0.07)
+    p.add_argument("--shard-images", type=int, default=250)
+    p.add_argument("--val-shards", type=int, default=1, help="last shards held out for validation")
+    p.add_argument("--min-visib-fract", type=float, default=0.1)
+    p.add_argument("--no-augment", action="store_true", help="no photometric augmentation of the cached images")
+    p.add_argument("--workers", type=int, default=1, help="image-decoding processes while caching")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--checkpoint-every-min", type=float, default=5.0)
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> Path:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = load_checkpoint(args.checkpoint)
+    model = model_from_checkpoint(base).float().eval()
+    datasets = [BOPDataset(d, split=args.split) for d in args.data]
+    ids = [o for o, _ in base.classes]
+    unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
+    if unknown:
+        raise InputError(f"--data has obj_ids {unknown} that {args.checkpoint} does not know (classes {ids})")
+    model.roi_heads.set_symmetries(
+        {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(base.classes, base.models_info).items()},
+        len(base.classes) + 1,
+    )
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for mod in (model.roi_heads.pose_head, model.roi_heads.pose_predictor):
+        for p in mod.parameters():
+            p.requires_grad_(True)
+    dataset = PoseDetectionDataset(datasets, ids, min_visib_fract=args.min_visib_fract, min_px_visib=16,
+                                   augment=None if args.no_augment else PhotometricAugment(), seed=args.seed)
+
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
+    paths = build_cache(model, dataset, out / CACHE_DIR, args.shard_images, args.jitter, args.sigma_centre,
+                        args.sigma_scale, args.seed, args.workers,
+                        progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
+    if bar:
+        bar.close()
+    n_val = min(args.val_shards, max(0, len(paths) - 1))
+    train_data = load_shards(paths[: len(paths) - n_val])
+    val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
+    print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",
+          flush=True)
+    summary = train_pose_branch(model, train_data, val_data, args, out)
+
+    state = dict(base.state_dict)
+    for prefix, mod in (("roi_heads.pose_head.", model.roi_heads.pose_head),
+                        ("roi_heads.pose_predictor.", model.roi_heads.pose_predictor)):
+        for k, v in mod.state_dict().items():
+            state[prefix + k] = v.detach().clone()
+    ckpt = Checkpoint(state_dict=state, config=base.config, classes=base.classes, models_info=base.models_info,
+                      K=base.K, image_size=base.image_size,
+                      summary={**base.summary, "pose_stage": {"from": str(args.checkpoint), **summary}})
+    save_checkpoint(out / MODEL_FILE, ckpt)
+    return out / MODEL_FILE
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        path = run(args)
+    except (Deep6DPoseError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

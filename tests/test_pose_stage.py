@@ -1,0 +1,160 @@
+"""The pose-branch stage on cached features: the cache is what the head sees, only the pose branch changes,
+and an interrupted run resumes to the same weights as an uninterrupted one."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import K_TINY, H, W, make_tiny_bop, rot, write_untrained_checkpoint
+from deep6dpose import pose_stage
+from deep6dpose.checkpoint import load_checkpoint, model_from_checkpoint
+from deep6dpose.data.bop import BOPDataset
+
+POSE_PREFIXES = ("roi_heads.pose_head.", "roi_heads.pose_predictor.")
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory) -> tuple[Path, Path]:
+    tmp = tmp_path_factory.mktemp("pose_stage")
+    tiny = make_tiny_bop(tmp / "tiny")
+    ds = BOPDataset(tiny.root)
+    classes = [(o, f"cube{o}") for o in ds.obj_ids]
+    ckpt = write_untrained_checkpoint(tmp / "base.safetensors", classes, ds.models_info, K_TINY, (H, W),
+                                      summary={"iterations": 7})  # fp16, as shipped
+    return tiny.root, ckpt
+
+
+def cli(data: Path, ckpt: Path, out: Path, *extra: str) -> list[str]:
+    return ["--checkpoint", str(ckpt), "--data", str(data), "--out", str(out), "--shard-images", "1",
+            "--val-shards", "1", "--jitter", "8", "--batch-size", "4", "--epochs", "2", "--threads", "1",
+            "--workers", "0", "--log-every", "1", "--warmup", "2", "--min-visib-fract", "0", "--no-progress",
+            *extra]
+
+
+def test_jittered_boxes_stay_near_their_source_and_inside_the_image():
+    boxes = np.array([[10, 20, 50, 80], [100, 0, 160, 30]], np.float32)
+    out = pose_stage.jitter_boxes(boxes, 50, np.random.default_rng(0), 0.05, 0.07, (H, W))
+    assert out.shape == (100, 4) and out.dtype == np.float32
+    assert (out[:, [0, 2]] >= 0).all() and (out[:, [0, 2]] <= W + 2).all() and (out[:, [1, 3]] >= 0).all()
+    assert (out[:, 2:] - out[:, :2] >= 2 - 1e-4).all()
+    centres = 0.5 * (out[:, :2] + out[:, 2:])
+    assert np.abs(centres[:50] - [30, 50]).max() < 0.25 * 60  # copies of box 0 first, then of box 1
+    assert np.abs(centres[50:, 0] - 130).max() < 0.25 * 60
+    same = pose_stage.jitter_boxes(boxes, 50, np.random.default_rng(0), 0.05, 0.07, (H, W))
+    np.testing.assert_array_equal(out, same)
+    exact = pose_stage.jitter_boxes(boxes[:1], 3, np.random.default_rng(0), 0.0, 0.0, (H, W))
+    np.testing.assert_allclose(exact, np.repeat(boxes[:1], 3, axis=0))
+
+
+def test_cached_features_are_what_the_pose_head_receives_at_inference(setup):
+    data, ckpt = setup
+    model = model_from_checkpoint(load_checkpoint(ckpt)).eval()
+    model.roi_heads.score_thresh = 0.0  # an untrained network: keep its boxes whatever their score
+    seen = []
+    hook = model.roi_heads.pose_head.register_forward_pre_hook(lambda m, a: seen.append(a[0].clone()))
+    image = torch.rand(3, H, W, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        (res,) = model([image])
+    hook.remove()
+    assert len(res["boxes"]) > 0
+    cached = pose_stage.pooled_pose_features(model, [image], [res["boxes"]])
+    torch.testing.assert_close(cached, seen[0])
+
+
+def test_rotation_error_knows_angles_and_symmetries():
+    Rz30 = torch.tensor(rot("z", 30), dtype=torch.float32)
+    R_pred = torch.stack([torch.eye(3), Rz30, Rz30])
+    R_gt = torch.eye(3).expand(3, 3, 3)
+    labels = torch.tensor([1, 1, 2])
+    assert pose_stage.rotation_errors_deg(R_pred, R_gt, labels, None).tolist() == pytest.approx([0, 30, 30], abs=1e-3)
+    sym = torch.eye(3).expand(3, 2, 3, 3).clone()
+    sym[2, 1] = Rz30  # class 2 is symmetric under a 30 deg turn about z
+    assert pose_stage.rotation_errors_deg(R_pred, R_gt, labels, sym).tolist() == pytest.approx([0, 30, 0], abs=1e-3)
+
+
+def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_path):
+    data, ckpt = setup
+    out = tmp_path / "run"
+    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    shards = sorted((out / "cache").glob("shard_*.npz"))
+    assert len(shards) == 3  # one per image (3 images), the last held out
+    base, new = load_checkpoint(ckpt), load_checkpoint(out / "model.safetensors")
+    changed = {k for k in base.state_dict if not torch.equal(base.state_dict[k], new.state_dict[k])}
+    assert changed and all(k.startswith(POSE_PREFIXES) for k in changed)
+    assert any(k.startswith("roi_heads.pose_predictor.") for k in changed)
+    assert new.classes == base.classes and new.summary["iterations"] == 7
+    ps = new.summary["pose_stage"]
+    assert ps["finished"] and ps["epochs"] == 2 and ps["train_samples"] > 0 and ps["val_samples"] > 0
+    assert math.isfinite(ps["val_median_re_deg"])
+    rows = list(csv.DictReader(open(out / "history.csv")))
+    assert int(rows[-1]["iteration"]) == ps["steps"] and {"loss_pose", "pose_rot", "pose_depth"} <= set(rows[0])
+    assert (out / "loss_curves.png").is_file()
+    # a second run reuses the finished shards instead of recomputing them
+    mtimes = [s.stat().st_mtime_ns for s in shards]
+    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert [s.stat().st_mtime_ns for s in shards] == mtimes
+
+
+def test_a_stopped_run_resumes_to_the_same_weights(setup, tmp_path, monkeypatch):
+    data, ckpt = setup
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "straight")) == 0
+
+    calls = {"n": 0}
+    real_loss = pose_stage.pose_loss
+
+    def loss_then_signal(*a, **k):  # SIGTERM arrives during the third step
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_loss(*a, **k)
+
+    handler = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(pose_stage, "pose_loss", loss_then_signal)
+    out = tmp_path / "stopped"
+    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert signal.getsignal(signal.SIGTERM) is handler  # the stage's handler is removed again
+    partial = load_checkpoint(out / "model.safetensors").summary["pose_stage"]
+    assert not partial["finished"] and partial["steps"] == 3
+    monkeypatch.setattr(pose_stage, "pose_loss", real_loss)
+    assert pose_stage.main(cli(data, ckpt, out, "--resume")) == 0
+    a = load_checkpoint(tmp_path / "straight" / "model.safetensors").state_dict
+    b = load_checkpoint(out / "model.safetensors").state_dict
+    for k in a:
+        if k.startswith(POSE_PREFIXES):
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+def test_unknown_objects_and_a_missing_state_are_refused_by_name(setup, tmp_path, capsys):
+    data, ckpt = setup
+    ds = BOPDataset(data)
+    two = write_untrained_checkpoint(tmp_path / "two.safetensors", [(1, "a"), (2, "b")], ds.models_info, K_TINY,
+                                     (H, W))
+    assert pose_stage.main(cli(data, two, tmp_path / "run")) == 2
+    assert "obj_ids [3]" in capsys.readouterr().err
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "none", "--resume")) == 2
+    assert "pose_stage_state.pt does not exist" in capsys.readouterr().err
+
+
+def test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them(setup, tmp_path):
+    data, ckpt = setup
+    out = tmp_path / "run"
+    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    shards = sorted((out / "cache").glob("shard_*.npz"))
+    mtimes = [s.stat().st_mtime_ns for s in shards]
+    ds = BOPDataset(data)
+    other = write_untrained_checkpoint(tmp_path / "other.safetensors", [(o, f"cube{o}") for o in ds.obj_ids],
+                                       ds.models_info, K_TINY, (H, W), seed=1)
+    assert pose_stage.main(cli(data, other, out, "--epochs", "1")) == 0
+    assert all(s.stat().st_mtime_ns != m for s, m in zip(shards, mtimes))  # other weights: every shard rebuilt
+    mtimes = [s.stat().st_mtime_ns for s in shards]
+    assert pose_stage.main(cli(data, other, out, "--epochs", "1", "--data", str(data))) == 0  # data twice
+    assert len(list((out / "cache").glob("shard_*.npz"))) == 6
+    assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the first three images' shards are kept
