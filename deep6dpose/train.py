@@ -115,6 +115,12 @@ def plot_history(history: list[dict[str, float]], path: Path) -> None:
         n = max(1, len(v) // 50)  # running mean over ~2% of the run
         sm = np.convolve(v, np.ones(n) / n, mode="valid")
         ax.plot(its[n - 1 :], sm, label=k, lw=1.5 if k == "loss" else 1.0)
+    # Validation losses are logged once per epoch: points, not a running mean.
+    for k in sorted({k for h in history for k in h if k.startswith("val_loss")}):
+        v = np.array([h.get(k, np.nan) for h in history], dtype=float)
+        ok = np.isfinite(v)
+        if ok.any():
+            ax.plot(its[ok], v[ok], "o--", label=k, lw=1.0, ms=4)
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss (running mean)")
