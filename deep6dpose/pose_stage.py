@@ -413,9 +413,17 @@ def run(args: argparse.Namespace) -> Path:
             state[prefix + k] = v.detach().clone()
     ckpt = Checkpoint(state_dict=state, config=base.config, classes=base.classes, models_info=base.models_info,
                       K=base.K, image_size=base.image_size,
-                      summary={**base.summary, "pose_stage": {"from": str(args.checkpoint), **summary}})
+                      summary={**base.summary, "pose_stage": _stage_record(base.summary, str(args.checkpoint), summary)})
     save_checkpoint(out / MODEL_FILE, ckpt)
     return out / MODEL_FILE
+
+
+def _stage_record(base_summary: dict[str, Any], source: str, summary: dict[str, Any]) -> dict[str, Any]:
+    """This run's ``pose_stage`` summary; an earlier pose stage of ``source`` is kept under ``previous``."""
+    record = {"from": source, **summary}
+    if "pose_stage" in base_summary:
+        record["previous"] = base_summary["pose_stage"]
+    return record
 
 
 def main(argv: list[str] | None = None) -> int:

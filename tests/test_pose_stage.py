@@ -101,6 +101,11 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     mtimes = [s.stat().st_mtime_ns for s in shards]
     assert pose_stage.main(cli(data, ckpt, out)) == 0
     assert [s.stat().st_mtime_ns for s in shards] == mtimes
+    # a stage started from a pose-stage checkpoint keeps the earlier stage's record
+    again = tmp_path / "again"
+    assert pose_stage.main(cli(data, out / "model.safetensors", again)) == 0
+    chained = load_checkpoint(again / "model.safetensors").summary["pose_stage"]
+    assert chained["from"] == str(out / "model.safetensors") and chained["previous"]["steps"] == ps["steps"]
 
 
 def test_a_stopped_run_resumes_to_the_same_weights(setup, tmp_path, monkeypatch):
