@@ -29,7 +29,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from .errors import Deep6DPoseError, InputError
+from .cli import run_cli
+from .errors import InputError
 from .fileio import atomic_write_text
 from .metrics import DatasetReport, evaluate_image, write_bop_csv
 from .structures import Detection, GTInstance
@@ -229,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (0 ok, 2 user error)."""
     args = build_parser().parse_args(argv)
-    try:
+
+    def work() -> None:
         if not Path(args.checkpoint).is_file():
             raise InputError(f"--checkpoint {args.checkpoint}: file not found")
         if not Path(args.data).is_dir():
@@ -248,12 +250,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
         )
         paths = write_report(report, args.out)
-    except (Deep6DPoseError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(report.to_markdown(), end="")
-    print(f"wrote {paths['markdown']}, {paths['json']}, {paths['csv']}", file=sys.stderr)
-    return 0
+        print(report.to_markdown(), end="")
+        print(f"wrote {paths['markdown']}, {paths['json']}, {paths['csv']}", file=sys.stderr)
+
+    return run_cli(work)
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
+from .cli import USER_ERRORS, run_cli
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
@@ -428,13 +429,7 @@ def _stage_record(base_summary: dict[str, Any], source: str, summary: dict[str, 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        path = run(args)
-    except (Deep6DPoseError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {path}")
-    return 0
+    return run_cli(lambda: f"wrote {run(args)}", errors=USER_ERRORS + (ValueError,))
 
 
 if __name__ == "__main__":

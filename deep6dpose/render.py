@@ -25,6 +25,7 @@ Example::
 
 from __future__ import annotations
 
+import importlib
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Hashable, Sequence
@@ -38,6 +39,19 @@ ObjectPose = tuple  # (key, R, t) or (key, R, t, tint)
 
 ``R`` may include a uniform scale (used to size distractor meshes); the optional ``tint`` multiplies the vertex
 colours (RGB, 1 = unchanged)."""
+
+def _load_triton_before_mesa() -> None:
+    """Load triton's native library, when it is installed, before Mesa's EGL driver enters the process.
+
+    Both carry their own LLVM. torch imports triton lazily (the first ``import torchvision.ops`` does, through
+    ``torch._dynamo``); when that first import comes after llvmpipe has loaded Mesa's LLVM, the process dies with
+    a segmentation fault inside ``triton._C.libtriton``. Loaded in this order the two coexist.
+    """
+    try:
+        importlib.import_module("triton._C.libtriton")
+    except Exception:  # noqa: BLE001 - no triton (or an unusable one): then there is nothing to protect
+        pass
+
 
 _MAX_DRAW_BUFFERS = 8  # OpenGL guarantees at least 8 colour attachments; 4 masks each (RGBA) -> 32 per pass
 _DEFAULT_GREY = 180  # vertex colour of meshes that have none
@@ -262,6 +276,7 @@ class Renderer:
     """
 
     def __init__(self, width: int, height: int, near: float = 10.0, far: float = 10000.0) -> None:
+        _load_triton_before_mesa()
         import moderngl
 
         if int(width) <= 0 or int(height) <= 0:

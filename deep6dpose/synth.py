@@ -47,6 +47,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from .cli import run_cli
 from .errors import InputError
 from .geometry import allocentric_to_egocentric
 from .render import Background, Light, Renderer
@@ -784,14 +785,13 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    try:
+
+    def work() -> str:
         n = generate_dataset(a.models, a.out, a.num_images, a.seed, options_from_args(a), a.split, a.workers,
                              progress=not a.no_progress, models_symlink=a.models_symlink)
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"generated {n} images in {Path(a.out) / a.split}")
-    return 0
+        return f"generated {n} images in {Path(a.out) / a.split}"
+
+    return run_cli(work)
 
 
 if __name__ == "__main__":

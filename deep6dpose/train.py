@@ -31,6 +31,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from .cli import run_cli
 from .config import ModelConfig, get_config
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
@@ -395,6 +396,10 @@ def train(args: argparse.Namespace) -> Path:
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
                                     ips=f"{row['img_per_s']:.2f}")
+                elif main_proc and (it % (args.log_every * 10) == 0 or it == 1):
+                    # --no-progress (logs, batch jobs): a plain line every 10 history rows instead of a bar
+                    print(f"iteration {it}/{args.iterations}: loss {row['loss']:.3f}, pose {row.get('loss_pose', 0):.3f}, "
+                          f"lr {row['lr']:.2e}, {row['img_per_s']:.2f} img/s", flush=True)
             if bar is not None:
                 bar.update(1)
             due = time.time() - last_save > args.checkpoint_every_min * 60 or (
@@ -420,14 +425,12 @@ def train(args: argparse.Namespace) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
+
+    def work() -> str | None:
         path = train(args)
-    except (Deep6DPoseError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(f"checkpoint: {path}")
-    return 0
+        return f"checkpoint: {path}" if int(os.environ.get("RANK", "0")) == 0 else None
+
+    return run_cli(work)
 
 
 if __name__ == "__main__":

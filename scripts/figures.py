@@ -4,8 +4,12 @@
     python scripts/figures.py predictions --checkpoint assets/checkpoints/objects.safetensors \
         --data out/objects_test --split test --out docs/predictions_objects.png
 
+    python scripts/figures.py simreal --data ../shared/data/lmo --split test --out docs/sim_vs_real_lmo.png
+
 ``synth``: six generated scenes with their GT 3D boxes (green). ``predictions``: the first six images of a BOP
-split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures.
+split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
+each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
+default (white head) light: what the renders teach against what the camera saw.
 """
 
 from __future__ import annotations
@@ -60,6 +64,35 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
     save_png(out, grid(tiles))
 
 
+def sim_vs_real_figure(data: str, split: str | None, out: str, image: int | None) -> None:
+    from deep6dpose.render import Renderer
+
+    ds = BOPDataset(data, split=split)
+    if image is None:  # the image where the most objects are at least 70% visible
+        image = max(range(len(ds.images)), key=lambda i: sum(g.visib_fract >= 0.7 for g in ds.gt(i, load_masks=False)))
+    rgb, K = ds.rgb(image), ds.K(image)
+    h, w = rgb.shape[:2]
+    tiles = []
+    with Renderer(w, h) as r:
+        for g in sorted(ds.gt(image, load_masks=False), key=lambda g: g.obj_id):
+            r.add_mesh(g.obj_id, ds.model(g.obj_id))
+            ren = r.render([(g.obj_id, g.R, g.t)], K).rgb
+            x1, y1, x2, y2 = g.box.astype(int)
+            pad = max(x2 - x1, y2 - y1) // 8
+            x1, y1, x2, y2 = max(x1 - pad, 0), max(y1 - pad, 0), min(x2 + pad, w), min(y2 + pad, h)
+            pair = np.hstack([rgb[y1:y2, x1:x2], ren[y1:y2, x1:x2]])
+            pair = cv2.resize(pair, (320, int(160 * (y2 - y1) / max(x2 - x1, 1))), interpolation=cv2.INTER_AREA)
+            tile = np.zeros((200, 320, 3), np.uint8)
+            ph = min(pair.shape[0], 176)
+            tile[:ph] = pair[:ph]
+            name = ds.names.get(g.obj_id, str(g.obj_id)) if isinstance(ds.names, dict) else str(g.obj_id)
+            cv2.putText(tile, f"{name} ({g.obj_id}) visib {g.visib_fract:.2f}", (4, 194), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    save_png(out, grid(tiles, cols=4, width=320))
+    print(f"image index {image}: {len(tiles)} objects")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -73,9 +106,16 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--split", default=None)
     q.add_argument("--out", required=True)
     q.add_argument("--n", type=int, default=6)
+    c = sub.add_parser("simreal")
+    c.add_argument("--data", required=True)
+    c.add_argument("--split", default=None)
+    c.add_argument("--out", required=True)
+    c.add_argument("--image", type=int, default=None, help="image index (default: the most objects well visible)")
     a = p.parse_args(argv)
     if a.what == "synth":
         synth_figure(a.models, a.out, a.seed)
+    elif a.what == "simreal":
+        sim_vs_real_figure(a.data, a.split, a.out, a.image)
     else:
         predictions_figure(a.checkpoint, a.data, a.split, a.out, a.n)
     print(a.out)

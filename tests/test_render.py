@@ -165,3 +165,19 @@ def test_bad_inputs(renderer):
         renderer.render([], np.zeros((3, 3)))
     with pytest.raises(InputError, match="face indices"):
         renderer.add_mesh("bad", Mesh(vertices=np.zeros((3, 3), np.float32), faces=np.array([[0, 1, 5]], np.int32)))
+
+
+def test_torchvision_can_be_imported_after_a_renderer_exists():
+    """Mesa's LLVM (llvmpipe) loaded before triton's used to kill the process at torch's lazy triton import."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("from deep6dpose.render import Renderer\n"
+            "r = Renderer(32, 24)\n"
+            "import torchvision.ops\n"
+            "print('imported')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0 and "imported" in proc.stdout, proc.stderr[-2000:]
+

@@ -32,9 +32,11 @@ def data(tmp_path_factory) -> Path:
     return make_tiny_bop(tmp_path_factory.mktemp("train") / "tiny").root
 
 
-def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path: Path):
+def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path: Path, capsys):
     out = tmp_path / "run"
     assert main(args(data, out, 4)) == 0
+    printed = capsys.readouterr().out  # --no-progress: plain progress lines for logs instead of a bar
+    assert "iteration 1/4: loss " in printed and f"checkpoint: {out / 'model.safetensors'}" in printed
     for f in ("model.safetensors", "train_state.pt", "history.csv", "loss_curves.png"):
         assert (out / f).is_file(), f
     rows = list(csv.DictReader(open(out / "history.csv")))

@@ -1,0 +1,34 @@
+"""The one shape every ``python -m deep6dpose.<tool>`` entry point shares.
+
+A user error (:class:`~deep6dpose.errors.Deep6DPoseError`, which includes malformed input and BOP files, or a
+missing file) ends the command with ``error: <message naming the file or field>`` on stderr and exit status 2,
+never a traceback; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+from .errors import Deep6DPoseError
+
+USER_ERRORS: tuple[type[BaseException], ...] = (Deep6DPoseError, FileNotFoundError)
+
+
+def run_cli(work: Callable[[], str | None], errors: tuple[type[BaseException], ...] = USER_ERRORS) -> int:
+    """Run a command's body and turn user errors into exit status 2.
+
+    Args:
+        work: the command; returns the final line to print on stdout (None: print nothing).
+        errors: the exception types that count as user errors.
+    Returns:
+        0 on success, 2 after a user error (its message printed as ``error: ...`` on stderr).
+    """
+    try:
+        message = work()
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if message:
+        print(message)
+    return 0
