@@ -291,14 +291,14 @@ def _fmt(v: Any, nd: int = 1) -> Any:
 
 def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[dict[str, Any]]:
     """Per-GT rows of a :class:`deep6dpose.metrics.ImageResult` for display: matched, IoUs, re, te, ADD(-S) + pass,
-    2D-pose, 5cm5deg."""
+    2D-pose, 5cm5deg; dz is the depth part of te."""
     rows = []
     for r in result.rows:
         rows.append({
             "gt": r.gt_id, "object": (names or {}).get(r.obj_id, f"obj {r.obj_id}"), "obj_id": r.obj_id,
             "matched": bool(r.matched), "score": _fmt(r.score, 3),
             "box IoU": _fmt(r.box_iou, 3), "mask IoU": _fmt(r.mask_iou, 3),
-            "re (deg)": _fmt(r.re), "te (mm)": _fmt(r.te),
+            "re (deg)": _fmt(r.re), "te (mm)": _fmt(r.te), "dz (mm)": _fmt(r.te_z),
             "ADD(-S) (mm)": _fmt(r.add_s), "metric": r.add_s_metric,
             "threshold (mm)": _fmt(r.add_threshold), "ADD(-S) pass": bool(r.add_pass),
             "2D-pose IoU": _fmt(r.pose2d_iou, 3), "2D-pose pass": bool(r.pose2d_pass),

@@ -346,7 +346,8 @@ class GTRow:
         det_index: index of the matched detection in the image's detection list, or None.
         score: the matched detection's score. box_iou: IoU of its box and the GT's box.
         mask_iou: IoU of its mask and ``mask_visib`` (None when either is missing).
-        re: rotational error, degrees. te: translational error, mm.
+        re: rotational error, degrees. te: translational error, mm, split into te_z = |t_z error| (depth along
+            the optical axis) and te_xy = |(t_x, t_y) error|, mm.
         add: ADD, mm. adi: ADD-S, mm (computed for symmetric objects only, else None).
         add_s: the ADD(-S) error used for the criterion, mm; add_s_metric: "adi" or "add".
         add_threshold: 0.1 * diameter, mm. add_pass: add_s < add_threshold.
@@ -367,6 +368,8 @@ class GTRow:
     mask_iou: float | None = None
     re: float | None = None
     te: float | None = None
+    te_z: float | None = None
+    te_xy: float | None = None
     add: float | None = None
     adi: float | None = None
     add_s: float | None = None
@@ -506,6 +509,8 @@ def evaluate_image(
             if det.mask is not None and gt.mask_visib is not None:
                 row.mask_iou = float(mask_iou(det.mask, gt.mask_visib))
             row.re, row.te = re(R_e, R_g), te(t_e, t_g)
+            dt = np.asarray(t_e, dtype=np.float64).reshape(3) - np.asarray(t_g, dtype=np.float64).reshape(3)
+            row.te_z, row.te_xy = float(abs(dt[2])), float(np.hypot(dt[0], dt[1]))
             row.add = add(R_e, t_e, R_g, t_g, pts)
             row.adi = adi(R_e, t_e, R_g, t_g, pts) if symmetric else None
             row.add_s = row.adi if symmetric else row.add
@@ -630,6 +635,7 @@ class DatasetReport:
                 "proj5px": pct("proj_pass"),
                 "median_re_deg": float(np.median([row.re for row in matched])) if matched else None,
                 "median_te_mm": float(np.median([row.te for row in matched])) if matched else None,
+                "median_te_z_mm": float(np.median([row.te_z for row in matched])) if matched else None,
                 "tp_fp_fn": {k: counts[k].get(obj, [0, 0, 0]) if (seg or k.startswith("box")) else None for k in counts},
             })
         return out
@@ -646,6 +652,7 @@ class DatasetReport:
             avg[key] = mean(key)
         avg["median_re_deg"] = float(np.median([r.re for r in matched])) if matched else None
         avg["median_te_mm"] = float(np.median([r.te for r in matched])) if matched else None
+        avg["median_te_z_mm"] = float(np.median([r.te_z for r in matched])) if matched else None
         return avg
 
     # -- output ------------------------------------------------------------------------------------------------
@@ -655,7 +662,7 @@ class DatasetReport:
         ("seg F1@0.5", "seg_f1_50", "f1"), ("seg F1@0.9", "seg_f1_90", "f1"),
         ("2D-pose", "pose2d", "pct"), ("5cm5deg", "cm5deg5", "pct"), ("ADD(-S)", "add_s", "pct"),
         ("proj 5px", "proj5px", "pct"), ("med re (deg)", "median_re_deg", "num"), ("med te (mm)", "median_te_mm", "num"),
-        ("GT", "n_gt", "int"), ("matched", "n_matched", "int"), ("FP", "n_fp", "int"),
+        ("med dz (mm)", "median_te_z_mm", "num"), ("GT", "n_gt", "int"), ("matched", "n_matched", "int"), ("FP", "n_fp", "int"),
     )
 
     def to_markdown(self) -> str:
@@ -686,7 +693,7 @@ class DatasetReport:
             f"{n_img} images. F1 in %, pose metrics in % of all GT instances (unmatched = failure). "
             "`*`: symmetric object, ADD-S (adi) instead of ADD. 2D-pose: IoU of projected-model boxes > 0.5; "
             "5cm5deg: te < 50 mm and re < 5 deg; ADD(-S) < 10% of the diameter; proj 5px: mean 2D projection "
-            "error < 5 px. Medians over matched instances."
+            "error < 5 px. Medians over matched instances; dz: the depth part of te, |t_z error|."
             + ("" if self._seg_available() else " seg F1 n/a: the dataset has no GT visible masks.")
         )
         return "\n".join(lines) + "\n"

@@ -389,6 +389,7 @@ def test_ground_truth_page_on_the_bundled_samples(monkeypatch, tmp_path):
     gts = ds.gt(0)
     assert len(df) == len(gts) and df["matched"].all()
     assert np.allclose(df["te (mm)"], 5.0, atol=0.05) and np.allclose(df["re (deg)"], 0.0, atol=0.05)
+    assert np.allclose(df["dz (mm)"], 0.0, atol=0.05)  # the 5 mm offset is along x, none of it in depth
     assert df["5cm5deg pass"].all()
 
 

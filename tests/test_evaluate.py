@@ -129,8 +129,10 @@ def test_perturbed_predictor_gives_known_add_and_te(tiny_bop, offset, expect_pas
     for r in rows:
         assert r.te == pytest.approx(norm) and r.add == pytest.approx(norm) and r.re == pytest.approx(0.0, abs=1e-6)
         assert r.add_pass == expect_pass and r.cm5deg5_pass == expect_pass  # 50 mm is not < 50 mm
+        assert r.te_z == pytest.approx(offset[2]) and r.te_xy == pytest.approx(np.hypot(offset[0], offset[1]))
     avg = report.average_row()
     assert avg["median_te_mm"] == pytest.approx(norm)
+    assert avg["median_te_z_mm"] == pytest.approx(offset[2])
     assert avg["add_s"] == (100.0 if expect_pass else 0.0) and avg["cm5deg5"] == (100.0 if expect_pass else 0.0)
     assert avg["det_f1_90"] == pytest.approx(1.0)  # the boxes are the GT boxes
 

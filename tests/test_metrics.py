@@ -310,6 +310,8 @@ def test_to_json_round_trips_through_json():
     assert [o["name"] for o in d["objects"]] == ["ape", "can"]
     assert d["average"]["add_s"] == pytest.approx(50.0)
     assert d["objects"][1]["median_te_mm"] == pytest.approx(100.0)
+    assert d["objects"][1]["median_te_z_mm"] == pytest.approx(100.0)  # the 100 mm are all along t_z
+    assert d["gt_rows"][1]["te_xy"] == pytest.approx(0.0, abs=1e-9)
     assert len(d["gt_rows"]) == 2 and d["gt_rows"][0]["scene_id"] == 2
 
 
