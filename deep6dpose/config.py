@@ -78,6 +78,9 @@ class ModelConfig:
     box_score_thresh: float = 0.5
     box_nms_thresh: float = 0.5
     box_detections_per_img: int = 30
+    # NMS across classes after torchvision's per-class NMS: of two detections of different objects whose boxes
+    # overlap by IoU > this, only the higher-scoring one is kept. None: per-class NMS only (the paper, torchvision).
+    class_agnostic_nms: float | None = None
     # Mask head: RoIAlign size, conv widths, upsampling factor of the single deconvolution
     mask_roi_size: int = 14
     mask_layers: tuple[int, ...] = (128, 128, 128, 128)

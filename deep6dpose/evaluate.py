@@ -192,10 +192,23 @@ class _RenderedMasks:
         return [inst == k for k in range(len(gts))]
 
 
-def _load_predictor(path: str, device: str) -> Any:
+def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None) -> Any:
     from .inference import Predictor
 
-    return Predictor.from_checkpoint(path, device=device)
+    return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms)
+
+
+def _nms_option(value: str) -> float | bool:
+    """``--class-agnostic-nms``: ``off`` or an IoU in (0, 1]."""
+    if value.strip().lower() == "off":
+        return False
+    try:
+        iou = float(value)
+    except ValueError:
+        iou = -1.0
+    if not 0.0 < iou <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected 'off' or an IoU in (0, 1], got {value!r}")
+    return iou
 
 
 def _load_dataset(data: str, split: str | None, models: str | None) -> Any:
@@ -221,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-visib-fract", type=float, default=0.1, help="ignore GT instances less visible than this (default 0.1, as BOP19)")
     p.add_argument("--iou-threshold", type=float, default=0.5, help="box IoU matching a detection to a GT instance for the pose metrics")
     p.add_argument("--best-per-object", action="store_true", help="keep only the best detection per object and image (single-instance LINEMOD)")
+    p.add_argument("--class-agnostic-nms", type=_nms_option, default=None, metavar="IOU|off",
+                   help="NMS across classes at this box IoU, or off (default: the checkpoint's setting)")
     p.add_argument("--render-masks", action="store_true", help="render GT visible masks when the dataset has none (approximate)")
     p.add_argument("--device", default="auto", help="torch device for the network (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -243,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = _load_dataset(args.data, args.split, args.models)
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
-        predictor = _load_predictor(args.checkpoint, args.device)
+        predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms)
         report = evaluate_dataset(
             predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,

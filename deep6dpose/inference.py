@@ -55,9 +55,17 @@ class Predictor:
             heads run down to a score of 0.05; kept for measuring the fast path against it).
     """
 
-    def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True) -> None:
+    def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True,
+                 class_agnostic_nms: float | bool | None = None) -> None:
+        """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
+        classes off; an IoU in (0, 1] turns it on with that threshold."""
         self.device = _pick_device(device)
         self.model = model_from_checkpoint(ckpt).to(self.device).eval()
+        if class_agnostic_nms is not None:
+            iou = None if class_agnostic_nms is False else float(class_agnostic_nms)
+            if iou is not None and not 0.0 < iou <= 1.0:
+                raise InputError(f"class_agnostic_nms must be an IoU in (0, 1] or False, got {class_agnostic_nms!r}")
+            self.model.cfg = self.model.roi_heads.cfg = self.model.cfg.replace(class_agnostic_nms=iou)
         self.optimize = bool(optimize)
         if self.optimize:
             fuse_frozen_batchnorm(self.model.backbone)
@@ -65,7 +73,7 @@ class Predictor:
                 # oneDNN's convolutions (depthwise ones above all) run about 1.5x faster on NHWC activations;
                 # the output of each conv follows its weights' layout, so converting the weights is enough
                 self.model.to(memory_format=torch.channels_last)
-        self.config = ckpt.config
+        self.config = self.model.cfg
         self.classes = list(ckpt.classes)
         self.models_info = dict(ckpt.models_info)
         self.default_K = np.asarray(ckpt.K, dtype=np.float64)
@@ -79,9 +87,10 @@ class Predictor:
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True) -> "Predictor":
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True,
+                        class_agnostic_nms: float | bool | None = None) -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
-        return cls(load_checkpoint(path), device=device, optimize=optimize)
+        return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms)
 
     @property
     def names(self) -> dict[int, str]:

@@ -30,7 +30,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads
 from torchvision.models.detection.roi_heads import RoIHeads
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import MultiScaleRoIAlign, nms
 from torchvision.ops import misc as misc_nn_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
@@ -347,6 +347,19 @@ class PoseRoIHeads(RoIHeads):
             for k, r in enumerate(rs):
                 buf[label, k] = torch.as_tensor(r, dtype=torch.float32)
         self.sym_rotations = buf.to(self.sym_rotations.device)
+
+    def postprocess_detections(self, class_logits, box_regression, proposals, image_shapes):  # type: ignore[override]
+        """torchvision's per-class score threshold, NMS and top-k; then, if ``cfg.class_agnostic_nms`` is set, NMS
+        across classes, so one object seen as two similar classes (one box, two labels) keeps only its best label.
+        Runs before the mask and pose heads, which then see only the kept boxes."""
+        boxes, scores, labels = super().postprocess_detections(class_logits, box_regression, proposals, image_shapes)
+        iou = self.cfg.class_agnostic_nms
+        if iou is not None:
+            keep = [nms(b, s, float(iou)) for b, s in zip(boxes, scores)]  # sorted by decreasing score
+            boxes = [b[k] for b, k in zip(boxes, keep)]
+            scores = [s[k] for s, k in zip(scores, keep)]
+            labels = [lab[k] for lab, k in zip(labels, keep)]
+        return boxes, scores, labels
 
     def select_training_samples(self, proposals, targets):  # type: ignore[override]
         proposals, matched_idxs, labels, regression_targets = super().select_training_samples(proposals, targets)

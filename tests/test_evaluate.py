@@ -158,7 +158,7 @@ def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, monkeypatch, cap
     ds = bop.BOPDataset(tiny_bop, split="test")
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read: the predictor loader is replaced")
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device: Oracle(ds))
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: Oracle(ds))
     out = tmp_path / "eval"
     rc = E.main(["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress"])
     assert rc == 0

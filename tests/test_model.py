@@ -205,3 +205,35 @@ def test_config_round_trip_and_unknown_preset():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown config preset"):
         get_config("vgg")
+
+
+@pytest.mark.parametrize("iou, expect", [(None, [1, 2]), (0.7, [1])])
+def test_class_agnostic_nms_keeps_one_label_per_box(iou, expect):
+    """One proposal scored as two similar classes: per-class NMS keeps both labels, NMS across classes the best."""
+    model = build_model(small_fast(class_agnostic_nms=iou), num_classes=2).eval()
+    heads = model.roi_heads
+    heads.score_thresh = 0.05  # the Predictor's network-level threshold; the config's 0.5 would drop class 2
+    proposals = [torch.tensor([[10.0, 10.0, 60.0, 50.0], [100.0, 60.0, 140.0, 110.0]])]
+    logits = torch.tensor([[-10.0, 2.0, 1.9], [-10.0, -5.0, 3.0]])  # box 0: class 1 (0.52) vs 2 (0.47); box 1: class 2
+    boxes, scores, labels = heads.postprocess_detections(logits, torch.zeros(2, 3 * 4), proposals, [(120, 160)])
+    box0 = [lab for b, lab in zip(boxes[0], labels[0].tolist()) if torch.allclose(b, proposals[0][0])]
+    assert sorted(box0) == expect
+    assert 2 in [lab for b, lab in zip(boxes[0], labels[0].tolist()) if torch.allclose(b, proposals[0][1])]
+
+
+def test_predictor_overrides_class_agnostic_nms_and_rejects_bad_values(tmp_path):
+    from deep6dpose.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+    from deep6dpose.errors import InputError
+    from deep6dpose.inference import Predictor
+
+    cfg = small_fast()
+    model = build_model(cfg, num_classes=1)
+    path = tmp_path / "m.safetensors"
+    K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
+    save_checkpoint(path, Checkpoint(model.state_dict(), cfg, [(1, "a")], {1: {"diameter": 50.0}}, K, (120, 160)))
+    assert Predictor.from_checkpoint(path).model.roi_heads.cfg.class_agnostic_nms is None
+    p = Predictor.from_checkpoint(path, class_agnostic_nms=0.6)
+    assert p.model.roi_heads.cfg.class_agnostic_nms == 0.6 and p.config.class_agnostic_nms == 0.6
+    assert Predictor(load_checkpoint(path), class_agnostic_nms=False).config.class_agnostic_nms is None
+    with pytest.raises(InputError, match="class_agnostic_nms"):
+        Predictor.from_checkpoint(path, class_agnostic_nms=1.5)
