@@ -72,6 +72,9 @@ class SynthOptions:
             instances of one obj_id in an image (1 = LM-O's convention).
         distance: (min, max) ``t_z`` of target objects, mm. elevation: (min, max) view elevation, degrees.
         distractors: (min, max) distractor objects per image.
+        distractor_models: optional BOP models folder (``obj_*.ply``) whose meshes join the distractor bank at
+            their real size, unannotated: e.g. the dataset's other objects, which real test images show unlabelled
+            (LM-O's photos contain the other LINEMOD objects). With it, half the distractors are such meshes.
         truncation: fraction of the image size by which object centres may lie outside the frame.
         photo_background: probability of a photo background (else procedural).
         blur, noise: probabilities of a Gaussian blur and of sensor noise. jpg_quality: JPEG quality of the CLI.
@@ -88,6 +91,7 @@ class SynthOptions:
     distance: tuple[float, float] = (400.0, 1500.0)
     elevation: tuple[float, float] = (0.0, 90.0)
     distractors: tuple[int, int] = (1, 4)
+    distractor_models: str | None = None
     truncation: float = 0.1
     photo_background: float = 0.6
     blur: float = 0.4
@@ -120,6 +124,11 @@ class SynthOptions:
             raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
         if self.images_per_scene < 1:
             raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
+        if self.distractor_models is not None:
+            self.distractor_models = str(self.distractor_models)
+            if not sorted(Path(self.distractor_models).glob("obj_*.ply")):
+                raise InputError(f"SynthOptions.distractor_models {self.distractor_models}: expected a BOP models "
+                                 "folder with obj_XXXXXX.ply meshes")
 
     @property
     def K_matrix(self) -> np.ndarray:
@@ -128,7 +137,10 @@ class SynthOptions:
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     def to_json(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        if d["distractor_models"] is None:  # datasets made before the option existed resume unchanged
+            del d["distractor_models"]
+        return d
 
 
 @dataclass
@@ -404,6 +416,15 @@ class SceneGenerator:
         for i, m in enumerate(self._distractors):
             r.add_mesh(("distractor", i), m)
             self._radius[("distractor", i)] = float(np.linalg.norm(m.vertices, axis=1).max())
+        self._model_distractors = []
+        for i, path in enumerate(sorted(Path(o.distractor_models).glob("obj_*.ply")) if o.distractor_models else []):
+            mesh = decimate(load_ply(path), o.max_faces)
+            v = np.asarray(mesh.vertices, np.float64)
+            centred = _Mesh((v - (v.max(0) + v.min(0)) / 2).astype(np.float32), np.asarray(mesh.faces, np.int32),
+                            getattr(mesh, "colors", None))
+            r.add_mesh(("distractor_model", i), centred)
+            self._model_distractors.append(("distractor_model", i))
+            self._radius[("distractor_model", i)] = float(np.linalg.norm(centred.vertices, axis=1).max())
         self._photos = _load_photos()
         for i, p in enumerate(self._photos):
             r.add_texture(("photo", i), p)
@@ -462,6 +483,14 @@ class SceneGenerator:
 
         distractors = []
         for _ in range(int(rng.integers(o.distractors[0], o.distractors[1] + 1))):
+            if self._model_distractors and rng.random() < 0.5:  # a real object's mesh at its own size, in mm
+                key = self._model_distractors[int(rng.integers(len(self._model_distractors)))]
+                t = self._place(rng, self._radius[key], placed, (o.distance[0], o.distance[1] * 1.2))
+                R, tint = _random_rotation(rng), rng.uniform(0.9, 1.1, 3)
+                if t is not None:
+                    placed.append((t, self._radius[key]))
+                    distractors.append((key, R, t, tint))
+                continue
             k = int(rng.integers(len(self._distractors)))
             size = rng.uniform(40.0, 220.0)  # mm, the size range of LINEMOD objects
             t = self._place(rng, 0.6 * size, placed, (o.distance[0], o.distance[1] * 1.2))
@@ -760,6 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elevation", type=float, nargs=2, default=list(d.elevation), metavar=("MIN", "MAX"),
                    help="view elevation above the model's xy-plane, degrees (90: from +z; -90 90: full sphere)")
     p.add_argument("--distractors", type=int, nargs=2, default=list(d.distractors), metavar=("MIN", "MAX"))
+    p.add_argument("--distractor-models", default=None, metavar="DIR",
+                   help="BOP models folder whose meshes also serve as unannotated distractors, at their real size")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -779,7 +810,8 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
         raise InputError(f"--K must have 4 values fx,fy,cx,cy, got {a.K!r}")
     return SynthOptions(width=a.width, height=a.height, K=K, objects_per_image=tuple(a.objects_per_image),
                         max_instances_per_object=a.max_instances_per_object, distance=tuple(a.distance),
-                        elevation=tuple(a.elevation), distractors=tuple(a.distractors), jpg_quality=a.jpg_quality,
+                        elevation=tuple(a.elevation), distractors=tuple(a.distractors),
+                        distractor_models=a.distractor_models, jpg_quality=a.jpg_quality,
                         max_faces=a.max_faces, images_per_scene=a.images_per_scene)
 
 

@@ -165,3 +165,30 @@ def test_cli_entry_point(models, tmp_path, capsys):
     assert np.allclose(ds.K(0), [[90, 0, 47.5], [0, 90, 35.5], [0, 0, 1]])
     assert main(["--models", str(tmp_path), "--out", str(tmp_path / "x"), "--num-images", "1"]) == 2
     assert "no BOP models" in capsys.readouterr().err
+
+
+def test_model_distractors_are_drawn_at_their_size_and_never_annotated(models, tmp_path):
+    """--distractor-models: real meshes (here one 90 mm cube) are drawn, unscaled, but never annotated."""
+    d = tmp_path / "distractor_models"
+    d.mkdir()
+    v, f = box(90.0, 90.0, 90.0)
+    bop.save_ply(d / "obj_000042.ply", v, f, colors=np.tile([[250, 20, 20]], (8, 1)).astype(np.uint8))
+    opts = SynthOptions(**{**OPTS.__dict__, "distractors": (2, 2), "distractor_models": str(d)})
+    gen = SceneGenerator(models, opts, seed=1)
+    drawn = []
+    gen.generate(0)  # creates the renderer; then record what each render call draws
+    render = gen._renderer.render
+    gen._renderer.render = lambda objects, *a, **k: (drawn.append(list(objects)), render(objects, *a, **k))[1]
+    samples = [gen.generate(i) for i in range(8)]
+    gen.close()
+    cubes = [o for objs in drawn for o in objs if o[0] == ("distractor_model", 0)]
+    assert len(cubes) >= 2  # about half of the 16 distractors
+    for _, R, t, _tint in cubes:  # a pure rotation: the cube keeps its 90 mm
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
+    assert gen._radius[("distractor_model", 0)] == pytest.approx(np.sqrt(3) * 45.0, rel=1e-4)
+    for objs, s in zip(drawn, samples):  # targets are annotated, distractors are not
+        assert len(s.instances) == sum(isinstance(o[0], int) for o in objs)
+    # the option is recorded for resume, and absent from the JSON of datasets made without it
+    assert opts.to_json()["distractor_models"] == str(d) and "distractor_models" not in OPTS.to_json()
+    with pytest.raises(InputError, match="distractor_models .*obj_XXXXXX.ply"):
+        SynthOptions(distractor_models=str(tmp_path / "nothing"))
