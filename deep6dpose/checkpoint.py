@@ -103,15 +103,19 @@ def _sniff(path: Path) -> None:
         raise CheckpointError(f"{path}: no such checkpoint file")
     size = path.stat().st_size
     with open(path, "rb") as f:
-        head = f.read(8)
+        head = f.read(9)
         if len(head) < 8:
             raise CheckpointError(f"{path}: file is empty or truncated ({size} bytes): not a deep6dpose checkpoint")
-        if head[:2] == b"PK" or head[:1] == b"\x80":
+        # A safetensors file is an 8-byte little-endian header length, then the JSON header ("{"). Only when that
+        # layout is absent do the pickle signatures count: a header of 0x..80 bytes also starts with 0x80.
+        looks_safetensors = head[8:9] == b"{"
+        if not looks_safetensors and (head[:2] == b"PK" or head[:1] == b"\x80"):
             raise CheckpointError(
                 f"{path}: this is a PyTorch pickle file (torch.save). Pickles can run code when loaded, so "
                 "deep6dpose only loads .safetensors checkpoints written by deep6dpose.checkpoint.save_checkpoint"
             )
-        (n,) = struct.unpack("<Q", head)
+        (n,) = struct.unpack("<Q", head[:8])
+        f.seek(8)
         if n <= 0 or n > 100_000_000 or 8 + n > size:
             raise CheckpointError(f"{path}: not a safetensors file, or truncated (header of {n} bytes, file of {size})")
         try:

@@ -122,3 +122,17 @@ def test_checkpoint_for_another_class_count_is_refused(tmp_path: Path):
     save_checkpoint(path, ck)
     with pytest.raises(CheckpointError, match="do not fit"):
         model_from_checkpoint(load_checkpoint(path))
+
+
+def test_header_length_ending_in_0x80_is_not_mistaken_for_a_pickle(tmp_path: Path):
+    """A safetensors header of 0x..80 bytes starts the file with the pickle opcode 0x80 (met on a real run)."""
+    ck, path = make_ckpt(), tmp_path / "m.safetensors"
+    for _ in range(4):  # grow the metadata until the header length's low byte is 0x80
+        save_checkpoint(path, ck)
+        n = int.from_bytes(path.read_bytes()[:8], "little")
+        if n % 256 == 0x80:
+            break
+        ck.summary["pad"] = ck.summary.get("pad", "") + "x" * ((0x80 - n) % 256)
+    assert path.read_bytes()[:1] == b"\x80"
+    assert load_checkpoint(path).summary["iterations"] == 3
+
