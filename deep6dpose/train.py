@@ -282,9 +282,11 @@ def train(args: argparse.Namespace) -> Path:
         {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(classes, models_info).items()},
         len(classes) + 1,
     )
+    init_record: dict[str, Any] | None = None  # what the --init checkpoint had been trained with, kept in ours
     if args.init:
         init = load_checkpoint(args.init)
         model.load_state_dict(init.state_dict)
+        init_record = {"from": str(args.init), **{k: v for k, v in init.summary.items() if k != "loss_history"}}
     model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "sgd":
@@ -304,6 +306,7 @@ def train(args: argparse.Namespace) -> Path:
         history, images_seen, train_seconds = st["history"], st["images_seen"], st["train_seconds"]
         torch.set_rng_state(st["torch_rng"])
         random.setstate((st["py_rng"][0], tuple(st["py_rng"][1]), st["py_rng"][2]))
+        init_record = st.get("init_record", init_record)
         if main_proc:
             print(f"resumed from {state_path} at iteration {it}", flush=True)
 
@@ -329,6 +332,7 @@ def train(args: argparse.Namespace) -> Path:
             "batch_in_epoch": batch_in_epoch, "history": history, "images_seen": images_seen,
             "train_seconds": train_seconds, "torch_rng": torch.get_rng_state(),
             "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": vars(args),
+            "init_record": init_record,
         }
         with atomic_output(state_path) as tmp:
             torch.save(st, tmp)
@@ -340,6 +344,8 @@ def train(args: argparse.Namespace) -> Path:
             "final": final, "loss_history": subsample_history(history),
             "last_losses": history[-1] if history else {},
         }
+        if init_record is not None:
+            summary["init"] = init_record
         save_checkpoint(out / MODEL_FILE, make_checkpoint(model, cfg, classes, models_info, datasets, summary))
         write_history(out, history)
 

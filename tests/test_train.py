@@ -46,6 +46,10 @@ def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path:
     assert [o for o, _ in p.classes] == [1, 2, 3]
     assert p.summary["iterations"] == 4 and len(p.summary["loss_history"]["loss"]) == 4
     assert main(args(data, tmp_path / "other", 4, "--resume")) == 2  # nothing to resume: one clear error
+    # fine-tuning from it keeps what the starting checkpoint had been trained with
+    assert main(args(data, tmp_path / "tuned", 2, "--init", str(out / "model.safetensors"))) == 0
+    init = Predictor.from_checkpoint(tmp_path / "tuned" / "model.safetensors", device="cpu").summary["init"]
+    assert init["from"] == str(out / "model.safetensors") and init["iterations"] == 4 and "loss_history" not in init
 
 
 def _state(out: Path) -> dict:
