@@ -485,21 +485,18 @@ class SceneGenerator:
         for _ in range(int(rng.integers(o.distractors[0], o.distractors[1] + 1))):
             if self._model_distractors and rng.random() < 0.5:  # a real object's mesh at its own size, in mm
                 key = self._model_distractors[int(rng.integers(len(self._model_distractors)))]
-                t = self._place(rng, self._radius[key], placed, (o.distance[0], o.distance[1] * 1.2))
-                R, tint = _random_rotation(rng), rng.uniform(0.9, 1.1, 3)
-                if t is not None:
-                    placed.append((t, self._radius[key]))
-                    distractors.append((key, R, t, tint))
-                continue
-            k = int(rng.integers(len(self._distractors)))
-            size = rng.uniform(40.0, 220.0)  # mm, the size range of LINEMOD objects
-            t = self._place(rng, 0.6 * size, placed, (o.distance[0], o.distance[1] * 1.2))
-            R = _random_rotation(rng) * size
-            tint = rng.uniform(0.6, 1.2, 3)
+                scale, radius, tint_range = 1.0, self._radius[key], (0.9, 1.1)
+            else:  # a unit-size primitive scaled to the size range of LINEMOD objects (mm)
+                key = ("distractor", int(rng.integers(len(self._distractors))))
+                scale = rng.uniform(40.0, 220.0)
+                radius, tint_range = 0.6 * scale, (0.6, 1.2)
+            t = self._place(rng, radius, placed, (o.distance[0], o.distance[1] * 1.2))
+            R = _random_rotation(rng) * scale
+            tint = rng.uniform(*tint_range, 3)
             if t is None:
                 continue
-            placed.append((t, 0.6 * size))
-            distractors.append((("distractor", k), R, t, tint))
+            placed.append((t, radius))
+            distractors.append((key, R, t, tint))
 
         d = rng.normal(size=3)
         d[2] = -abs(d[2]) - 0.3  # light on the camera's side of the scene

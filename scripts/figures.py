@@ -85,8 +85,7 @@ def sim_vs_real_figure(data: str, split: str | None, out: str, image: int | None
             tile = np.zeros((200, 320, 3), np.uint8)
             ph = min(pair.shape[0], 176)
             tile[:ph] = pair[:ph]
-            name = ds.names.get(g.obj_id, str(g.obj_id)) if isinstance(ds.names, dict) else str(g.obj_id)
-            cv2.putText(tile, f"{name} ({g.obj_id}) visib {g.visib_fract:.2f}", (4, 194), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+            cv2.putText(tile, f"{ds.names[g.obj_id]} ({g.obj_id}) visib {g.visib_fract:.2f}", (4, 194), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(tile)
     save_png(out, grid(tiles, cols=4, width=320))
