@@ -177,6 +177,29 @@ def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, monkeypatch, cap
     np.testing.assert_allclose(rows[0]["t"], gt0.t)
 
 
+@pytest.mark.parametrize("flag, expect", [(None, None), ("off", False), ("OFF", False), ("0.6", 0.6), ("1", 1.0)])
+def test_cli_class_agnostic_nms_reaches_the_predictor(tiny_bop, tmp_path, monkeypatch, flag, expect):
+    ds = bop.BOPDataset(tiny_bop, split="test")
+    ckpt = tmp_path / "model.safetensors"
+    ckpt.write_bytes(b"not read: the predictor loader is replaced")
+    seen = []
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: seen.append(nms) or Oracle(ds))
+    extra = [] if flag is None else ["--class-agnostic-nms", flag]
+    argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(tmp_path / "e"),
+            "--max-images", "1", "--no-progress", *extra]
+    assert E.main(argv) == 0
+    assert seen == [expect] and type(seen[0]) is type(expect)
+
+
+@pytest.mark.parametrize("bad", ["0", "-0.2", "1.5", "abc", ""])
+def test_cli_class_agnostic_nms_refuses_values_outside_0_1(bad, capsys):
+    with pytest.raises(SystemExit) as e:
+        E.build_parser().parse_args(["--checkpoint", "c", "--data", "d", "--class-agnostic-nms", bad])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--class-agnostic-nms" in err and "expected 'off' or an IoU in (0, 1]" in err
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "deep6dpose.evaluate", *args], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parents[1], timeout=120)
