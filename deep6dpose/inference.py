@@ -65,7 +65,7 @@ class Predictor:
             iou = None if class_agnostic_nms is False else float(class_agnostic_nms)
             if iou is not None and not 0.0 < iou <= 1.0:
                 raise InputError(f"class_agnostic_nms must be an IoU in (0, 1] or False, got {class_agnostic_nms!r}")
-            self.model.cfg = self.model.roi_heads.cfg = self.model.cfg.replace(class_agnostic_nms=iou)
+            self.model.cfg = self.model.cfg.replace(class_agnostic_nms=iou)
         self.optimize = bool(optimize)
         if self.optimize:
             fuse_frozen_batchnorm(self.model.backbone)

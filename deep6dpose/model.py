@@ -402,7 +402,15 @@ class PoseRoIHeads(RoIHeads):
 class Deep6DPose(MaskRCNN):
     """Mask R-CNN + pose branch. ``forward`` is torchvision's; :meth:`predict` also decodes the poses."""
 
-    cfg: ModelConfig
+    @property
+    def cfg(self) -> ModelConfig:
+        """The network's config; its one owner is ``roi_heads`` (which reads it at run time), so setting it here
+        sets it there."""
+        return self.roi_heads.cfg
+
+    @cfg.setter
+    def cfg(self, value: ModelConfig) -> None:
+        self.roi_heads.cfg = value
 
     @torch.no_grad()
     def predict(self, images: list[Tensor], Ks: list[Tensor]) -> list[dict[str, Tensor]]:
@@ -473,7 +481,6 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
     model.transform = NativeResolutionTransform(
         min_size=1, max_size=1, image_mean=list(cfg.image_mean), image_std=list(cfg.image_std)
     )
-    model.cfg = cfg
     model.num_object_classes = num_classes
     return model
 
