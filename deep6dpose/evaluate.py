@@ -3,7 +3,7 @@
 Usage::
 
     python -m deep6dpose.evaluate --checkpoint model.safetensors --data /path/to/lmo --split test \\
-        [--models DIR] [--out DIR] [--max-images N] [--score-threshold X] [--min-visib-fract F]
+        [--models DIR] [--out DIR] [--max-images N] [--score-threshold X] [--score-sweep] [--min-visib-fract F]
 
 Writes into ``--out`` (atomically): ``report.md`` (the table, one row per object plus "average"),
 ``report.json`` (the same numbers, every GT row and false positive) and ``results.csv`` (every estimate in
@@ -211,6 +211,14 @@ def _nms_option(value: str) -> float | bool:
     return iou
 
 
+SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+
+
+def sweep_thresholds(run_threshold: float) -> tuple[float, ...]:
+    """The run's own score threshold and the :data:`SWEEP_THRESHOLDS` above it (a sweep is exact only upwards)."""
+    return (float(run_threshold), *(t for t in SWEEP_THRESHOLDS if t > run_threshold + 1e-9))
+
+
 def _load_dataset(data: str, split: str | None, models: str | None) -> Any:
     from .data.bop import BOPDataset
 
@@ -236,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--best-per-object", action="store_true", help="keep only the best detection per object and image (single-instance LINEMOD)")
     p.add_argument("--class-agnostic-nms", type=_nms_option, default=None, metavar="IOU|off",
                    help="NMS across classes at this box IoU, or off (default: the checkpoint's setting)")
+    p.add_argument("--score-sweep", action="store_true",
+                   help="add detection F1 and pose recalls at each score threshold from the run's upwards (exact: "
+                        "run with a low --score-threshold, e.g. 0.05, to sweep the whole range)")
     p.add_argument("--render-masks", action="store_true", help="render GT visible masks when the dataset has none (approximate)")
     p.add_argument("--device", default="auto", help="torch device for the network (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -264,6 +275,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,
             gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
         )
+        if args.score_sweep:
+            run_thr = args.score_threshold if args.score_threshold is not None else predictor.score_threshold
+            report.sweep_thresholds = sweep_thresholds(run_thr)
         paths = write_report(report, args.out)
         print(report.to_markdown(), end="")
         print(f"wrote {paths['markdown']}, {paths['json']}, {paths['csv']}", file=sys.stderr)

@@ -573,10 +573,12 @@ class DatasetReport:
 
     Attributes:
         names: obj_id -> object name for the table. results: the accumulated image results.
+        sweep_thresholds: score thresholds of a :meth:`score_sweep` to add to the outputs (none by default).
     """
 
     names: dict[int, str] = field(default_factory=dict)
     results: list[ImageResult] = field(default_factory=list)
+    sweep_thresholds: tuple[float, ...] = ()
 
     def add_image(self, result: ImageResult) -> None:
         """Accumulate one image."""
@@ -655,6 +657,43 @@ class DatasetReport:
         avg["median_te_z_mm"] = float(np.median([r.te_z for r in matched])) if matched else None
         return avg
 
+    def score_sweep(self, thresholds: Sequence[float]) -> list[dict[str, Any]]:
+        """The "average" row's detection F1 and pose recalls at each of ``thresholds``, from this one run.
+
+        Matching is greedy by descending score (:func:`match_detections`), so dropping the detections scored below
+        ``tau`` leaves every other match as it was: a matched instance stays matched iff its detection scores
+        ``>= tau``, a false positive stays one iff it does. The sweep is therefore what a run at ``tau`` reports,
+        exactly, for every ``tau`` at or above the threshold this run used (bar an image hitting the network's
+        per-image detection cap). F1 is at the pose-matching IoU of the run (``iou_threshold``, 0.5 by default).
+
+        Args:
+            thresholds: score thresholds in [0, 1].
+        Returns:
+            one dict per threshold: ``score_threshold``, ``det_f1`` (mean over objects, a fraction), ``pose2d``,
+            ``add_s`` (means over objects, %), ``tp`` and ``fp`` (sums), ``n_gt``.
+        """
+        rows = [row for r in self.results for row in r.rows]
+        fps = [fp for r in self.results for fp in r.false_positives]
+        objs = self._object_ids()
+        out = []
+        for tau in thresholds:
+            tau = float(tau)
+            f1s, pose2d, add_s, tp_all, fp_all = [], [], [], 0, 0
+            for obj in objs:
+                orows = [row for row in rows if row.obj_id == obj]
+                kept = [row for row in orows if row.matched and row.score is not None and row.score >= tau]
+                tp, fp = len(kept), sum(1 for f in fps if f.obj_id == obj and f.score >= tau)
+                tp_all, fp_all = tp_all + tp, fp_all + fp
+                if (f1 := f1_score(tp, fp, len(orows) - tp)) is not None:
+                    f1s.append(f1)
+                if orows:
+                    pose2d.append(100.0 * sum(row.pose2d_pass for row in kept) / len(orows))
+                    add_s.append(100.0 * sum(row.add_pass for row in kept) / len(orows))
+            mean = lambda v: float(np.mean(v)) if v else None
+            out.append({"score_threshold": tau, "det_f1": mean(f1s), "pose2d": mean(pose2d), "add_s": mean(add_s),
+                        "tp": tp_all, "fp": fp_all, "n_gt": len(rows)})
+        return out
+
     # -- output ------------------------------------------------------------------------------------------------
 
     _COLUMNS = (
@@ -696,6 +735,12 @@ class DatasetReport:
             "error < 5 px. Medians over matched instances; dz: the depth part of te, |t_z error|."
             + ("" if self._seg_available() else " seg F1 n/a: the dataset has no GT visible masks.")
         )
+        if self.sweep_thresholds:
+            lines += ["", "By score threshold (average row; detections below the threshold dropped):", "",
+                      "| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP | GT |", "|---:|---:|---:|---:|---:|---:|---:|"]
+            for r in self.score_sweep(self.sweep_thresholds):
+                lines.append(f"| {r['score_threshold']:.2f} | {fmt(r['det_f1'], 'f1')} | {fmt(r['pose2d'], 'pct')} | "
+                             f"{fmt(r['add_s'], 'pct')} | {r['tp']} | {r['fp']} | {r['n_gt']} |")
         return "\n".join(lines) + "\n"
 
     def to_dict(self) -> dict[str, Any]:
@@ -719,6 +764,7 @@ class DatasetReport:
             "average": self.average_row(objs),
             "gt_rows": [asdict(row) for r in self.results for row in r.rows],
             "false_positives": [asdict(fp) for r in self.results for fp in r.false_positives],
+            **({"score_sweep": self.score_sweep(self.sweep_thresholds)} if self.sweep_thresholds else {}),
         }
 
     def bop_rows(self) -> list[dict[str, Any]]:

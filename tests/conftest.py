@@ -8,6 +8,8 @@ image is completely hidden behind another (visib_fract 0, bbox_visib -1s). The f
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +23,28 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 LMO = SHARED / "data" / "lmo"
 
 H, W = 120, 160
+MIN_FREE_GB = 3.0  # one run of the suite writes about 1 GB of checkpoints and datasets under the temporary folder
 K_TINY = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
+
+
+def _free_disk_line() -> tuple[str, bool]:
+    """(a line naming the free space where the tests write, whether it is under ``MIN_FREE_GB``)."""
+    tmp = tempfile.gettempdir()
+    free = shutil.disk_usage(tmp).free / 2**30
+    return f"free disk space in {tmp}: {free:.1f} GiB", free < MIN_FREE_GB
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    return _free_disk_line()[0]
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """A full disk makes many tests fail at once with I/O errors far from their cause (it happened to CI once):
+    when space is short at the end of the run, say so last, where it is read (also under ``-q``)."""
+    line, low = _free_disk_line()
+    if low:
+        terminalreporter.write_line(f"WARNING: {line}, under {MIN_FREE_GB:.0f} GiB: failures with 'No space left on "
+                                    "device' come from the disk, not from the code", yellow=True, bold=True)
 
 
 def cube_mesh(size: float) -> tuple[np.ndarray, np.ndarray]:

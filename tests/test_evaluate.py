@@ -200,6 +200,23 @@ def test_cli_class_agnostic_nms_refuses_values_outside_0_1(bad, capsys):
     assert "--class-agnostic-nms" in err and "expected 'off' or an IoU in (0, 1]" in err
 
 
+def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_path, monkeypatch, capsys):
+    ds = bop.BOPDataset(tiny_bop, split="test")
+    ckpt = tmp_path / "model.safetensors"
+    ckpt.write_bytes(b"not read: the predictor loader is replaced")
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: Oracle(ds))
+    out = tmp_path / "eval"
+    argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress",
+            "--score-threshold", "0.6", "--score-sweep"]
+    assert E.main(argv) == 0
+    md = capsys.readouterr().out
+    assert "By score threshold" in md and "| 0.60 |" in md and "| 0.50 |" not in md
+    sweep = json.loads((out / "report.json").read_text())["score_sweep"]
+    assert [r["score_threshold"] for r in sweep] == list(E.sweep_thresholds(0.6))
+    # the oracle's detections are the GT, scored 1.0 - 0.01 * gt_id >= 0.97: every threshold keeps them all
+    assert all(r["det_f1"] == pytest.approx(1.0) and r["fp"] == 0 and r["tp"] == r["n_gt"] for r in sweep)
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "deep6dpose.evaluate", *args], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parents[1], timeout=120)

@@ -1,0 +1,137 @@
+"""Choose a checkpoint's detection score threshold on validation data, and store it in the checkpoint.
+
+Usage::
+
+    python -m deep6dpose.calibrate --checkpoint model.safetensors --data /path/to/validation_bop \\
+        --out calibrated.safetensors [--split S] [--max-images N] [--objective det_f1|add_s]
+
+The score threshold is the operating point of the detector: F1 trades precision for recall along it. The paper
+keeps detections scoring >= 0.9 (``paper`` config); the ``fast`` config starts at 0.5. This tool runs the network
+once at a low threshold (:data:`LOW`), sweeps the threshold upwards with
+:meth:`deep6dpose.metrics.DatasetReport.score_sweep` (exact: matching is greedy by score), picks the threshold of the
+best objective and writes a copy of the checkpoint whose ``config.box_score_thresh`` is that threshold, with the
+sweep under ``summary["score_threshold"]``. The weights are not touched.
+
+Choose on data the model will be judged on only if that is the point: the honest use is a validation set (for
+example renders with a seed used neither for training nor for the test set), then the test set is evaluated once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .cli import run_cli
+from .errors import InputError
+
+LOW = 0.05  # the run's threshold; the RoI heads of the Predictor already run down to it
+OBJECTIVES = ("det_f1", "add_s")
+
+
+def choose_threshold(sweep: Sequence[dict[str, Any]], objective: str = "det_f1") -> dict[str, Any]:
+    """The sweep row with the best ``objective``; ties go to the lower threshold (more recall).
+
+    Args:
+        sweep: rows of :meth:`~deep6dpose.metrics.DatasetReport.score_sweep`.
+        objective: ``"det_f1"`` (detection F1 of the average row) or ``"add_s"`` (ADD(-S) recall).
+    Raises:
+        InputError: unknown objective, or no row has a value (no ground truth at all).
+    """
+    if objective not in OBJECTIVES:
+        raise InputError(f"--objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    rows = [r for r in sweep if r[objective] is not None]
+    if not rows:
+        raise InputError("calibrate: the validation data gave no ground truth to score against")
+    best = max(r[objective] for r in rows)
+    return min((r for r in rows if r[objective] == best), key=lambda r: r["score_threshold"])
+
+
+def _predictor(ckpt: Any, device: str) -> Any:
+    from .inference import Predictor
+
+    return Predictor(ckpt, device=device)
+
+
+def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, split: str | None = None,
+              max_images: int | None = None, objective: str = "det_f1", device: str = "auto",
+              progress: bool = True) -> dict[str, Any]:
+    """Run the sweep on ``data`` and write the calibrated copy of ``checkpoint`` to ``out`` (atomically).
+
+    Returns:
+        the record stored as ``summary["score_threshold"]``: ``value``, ``objective``, ``previous``, ``data``,
+        ``split``, ``num_images`` and ``sweep`` (every row).
+    """
+    from .data.bop import BOPDataset
+    from .evaluate import evaluate_dataset, sweep_thresholds
+
+    if objective not in OBJECTIVES:
+        raise InputError(f"--objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    ckpt = load_checkpoint(checkpoint)
+    dataset = BOPDataset(data, split=split)
+    if not dataset.images:
+        raise InputError(f"--data {data}: the split has no images")
+    report = evaluate_dataset(_predictor(ckpt, device), dataset, score_threshold=LOW, max_images=max_images,
+                              progress=progress)
+    report.sweep_thresholds = sweep_thresholds(LOW)
+    sweep = report.score_sweep(report.sweep_thresholds)
+    chosen = choose_threshold(sweep, objective)
+    record = {
+        "value": chosen["score_threshold"], "objective": objective, "previous": ckpt.config.box_score_thresh,
+        "data": str(data), "split": split, "num_images": len(report.results), "sweep": sweep,
+    }
+    ckpt.config = ckpt.config.replace(box_score_thresh=float(chosen["score_threshold"]))
+    ckpt.summary = {**ckpt.summary, "score_threshold": record}
+    save_checkpoint(out, ckpt)
+    return record
+
+
+def sweep_markdown(record: dict[str, Any]) -> str:
+    """The sweep of a calibration record as a Markdown table, the chosen row marked."""
+    lines = ["| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP |", "|---:|---:|---:|---:|---:|---:|"]
+    pct = lambda v, scale=1.0: "n/a" if v is None else f"{scale * v:.1f}"
+    for r in record["sweep"]:
+        mark = " **<-**" if r["score_threshold"] == record["value"] else ""
+        lines.append(f"| {r['score_threshold']:.2f}{mark} | {pct(r['det_f1'], 100.0)} | {pct(r['pose2d'])} | "
+                     f"{pct(r['add_s'])} | {r['tp']} | {r['fp']} |")
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.calibrate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="checkpoint to calibrate (.safetensors)")
+    p.add_argument("--data", required=True, help="validation data: a BOP dataset root (or split folder)")
+    p.add_argument("--out", required=True, help="where to write the calibrated checkpoint (may equal --checkpoint)")
+    p.add_argument("--split", default=None, help="split folder under --data (default: the only one)")
+    p.add_argument("--max-images", type=int, default=None, help="use only the first N images")
+    p.add_argument("--objective", default="det_f1", choices=OBJECTIVES,
+                   help="what the threshold maximises (default det_f1, the detection F1 at IoU 0.5)")
+    p.add_argument("--device", default="auto", help="torch device (default: auto)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status (0 ok, 2 user error)."""
+    args = build_parser().parse_args(argv)
+
+    def work() -> str:
+        if not Path(args.checkpoint).is_file():
+            raise InputError(f"--checkpoint {args.checkpoint}: file not found")
+        if not Path(args.data).is_dir():
+            raise InputError(f"--data {args.data}: folder not found")
+        if args.max_images is not None and args.max_images < 1:
+            raise InputError(f"--max-images must be >= 1, got {args.max_images}")
+        record = calibrate(args.checkpoint, args.data, args.out, split=args.split, max_images=args.max_images,
+                           objective=args.objective, device=args.device, progress=not args.no_progress)
+        print(sweep_markdown(record), end="")
+        return (f"score threshold {record['previous']:g} -> {record['value']:g} ({args.objective} on "
+                f"{record['num_images']} images); wrote {args.out}")
+
+    return run_cli(work)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
