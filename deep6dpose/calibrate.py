@@ -31,6 +31,11 @@ LOW = 0.05  # the run's threshold; the RoI heads of the Predictor already run do
 OBJECTIVES = ("det_f1", "add_s")
 
 
+def _check_objective(objective: str) -> None:
+    if objective not in OBJECTIVES:
+        raise InputError(f"--objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+
+
 def choose_threshold(sweep: Sequence[dict[str, Any]], objective: str = "det_f1") -> dict[str, Any]:
     """The sweep row with the best ``objective``; ties go to the lower threshold (more recall).
 
@@ -40,8 +45,7 @@ def choose_threshold(sweep: Sequence[dict[str, Any]], objective: str = "det_f1")
     Raises:
         InputError: unknown objective, or no row has a value (no ground truth at all).
     """
-    if objective not in OBJECTIVES:
-        raise InputError(f"--objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    _check_objective(objective)
     rows = [r for r in sweep if r[objective] is not None]
     if not rows:
         raise InputError("calibrate: the validation data gave no ground truth to score against")
@@ -67,8 +71,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, spli
     from .data.bop import BOPDataset
     from .evaluate import evaluate_dataset, sweep_thresholds
 
-    if objective not in OBJECTIVES:
-        raise InputError(f"--objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    _check_objective(objective)
     ckpt = load_checkpoint(checkpoint)
     dataset = BOPDataset(data, split=split)
     if not dataset.images:
