@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .cli import run_cli
+from .cli import check_model_and_data, run_cli
 from .errors import InputError
 
 LOW = 0.05  # the run's threshold; the RoI heads of the Predictor already run down to it
@@ -78,8 +78,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, spli
         raise InputError(f"--data {data}: the split has no images")
     report = evaluate_dataset(_predictor(ckpt, device), dataset, score_threshold=LOW, max_images=max_images,
                               progress=progress)
-    report.sweep_thresholds = sweep_thresholds(LOW)
-    sweep = report.score_sweep(report.sweep_thresholds)
+    sweep = report.score_sweep(sweep_thresholds(LOW))
     chosen = choose_threshold(sweep, objective)
     record = {
         "value": chosen["score_threshold"], "objective": objective, "previous": ckpt.config.box_score_thresh,
@@ -121,12 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def work() -> str:
-        if not Path(args.checkpoint).is_file():
-            raise InputError(f"--checkpoint {args.checkpoint}: file not found")
-        if not Path(args.data).is_dir():
-            raise InputError(f"--data {args.data}: folder not found")
-        if args.max_images is not None and args.max_images < 1:
-            raise InputError(f"--max-images must be >= 1, got {args.max_images}")
+        check_model_and_data(args.checkpoint, args.data, args.max_images)
         record = calibrate(args.checkpoint, args.data, args.out, split=args.split, max_images=args.max_images,
                            objective=args.objective, device=args.device, progress=not args.no_progress)
         print(sweep_markdown(record), end="")

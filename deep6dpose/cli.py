@@ -8,9 +8,10 @@ never a traceback; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import Callable
 
-from .errors import Deep6DPoseError
+from .errors import Deep6DPoseError, InputError
 
 USER_ERRORS: tuple[type[BaseException], ...] = (Deep6DPoseError, FileNotFoundError)
 
@@ -32,3 +33,17 @@ def run_cli(work: Callable[[], str | None], errors: tuple[type[BaseException], .
     if message:
         print(message)
     return 0
+
+
+def check_model_and_data(checkpoint: str, data: str, max_images: int | None) -> None:
+    """The checks every command reading ``--checkpoint F --data DIR [--max-images N]`` makes before any work.
+
+    Raises:
+        InputError: naming the flag: the checkpoint file or the data folder is missing, or ``max_images < 1``.
+    """
+    if not Path(checkpoint).is_file():
+        raise InputError(f"--checkpoint {checkpoint}: file not found")
+    if not Path(data).is_dir():
+        raise InputError(f"--data {data}: folder not found")
+    if max_images is not None and max_images < 1:
+        raise InputError(f"--max-images must be >= 1, got {max_images}")

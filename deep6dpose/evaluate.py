@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from .cli import run_cli
+from .cli import check_model_and_data, run_cli
 from .errors import InputError
 from .fileio import atomic_write_text
 from .metrics import DatasetReport, evaluate_image, write_bop_csv
@@ -258,12 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def work() -> None:
-        if not Path(args.checkpoint).is_file():
-            raise InputError(f"--checkpoint {args.checkpoint}: file not found")
-        if not Path(args.data).is_dir():
-            raise InputError(f"--data {args.data}: folder not found")
-        if args.max_images is not None and args.max_images < 1:
-            raise InputError(f"--max-images must be >= 1, got {args.max_images}")
+        check_model_and_data(args.checkpoint, args.data, args.max_images)
         if not 0.0 <= args.min_visib_fract <= 1.0:
             raise InputError(f"--min-visib-fract must be in [0, 1], got {args.min_visib_fract}")
         dataset = _load_dataset(args.data, args.split, args.models)

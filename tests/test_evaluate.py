@@ -154,11 +154,20 @@ def test_max_images_and_best_per_object(tiny_bop):
     assert report.object_rows()[0]["n_matched"] == 1 and report.object_rows()[0]["n_gt"] == 2
 
 
-def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def oracle_cli(tiny_bop, tmp_path, monkeypatch):
+    """``evaluate.main`` with the predictor loader replaced by the oracle: (dataset, checkpoint placeholder, list
+    of the ``class_agnostic_nms`` values the loader was called with)."""
     ds = bop.BOPDataset(tiny_bop, split="test")
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read: the predictor loader is replaced")
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: Oracle(ds))
+    seen: list = []
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: seen.append(nms) or Oracle(ds))
+    return ds, ckpt, seen
+
+
+def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, oracle_cli, capsys):
+    ds, ckpt, _ = oracle_cli
     out = tmp_path / "eval"
     rc = E.main(["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress"])
     assert rc == 0
@@ -178,12 +187,8 @@ def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, monkeypatch, cap
 
 
 @pytest.mark.parametrize("flag, expect", [(None, None), ("off", False), ("OFF", False), ("0.6", 0.6), ("1", 1.0)])
-def test_cli_class_agnostic_nms_reaches_the_predictor(tiny_bop, tmp_path, monkeypatch, flag, expect):
-    ds = bop.BOPDataset(tiny_bop, split="test")
-    ckpt = tmp_path / "model.safetensors"
-    ckpt.write_bytes(b"not read: the predictor loader is replaced")
-    seen = []
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: seen.append(nms) or Oracle(ds))
+def test_cli_class_agnostic_nms_reaches_the_predictor(tiny_bop, tmp_path, oracle_cli, flag, expect):
+    _, ckpt, seen = oracle_cli
     extra = [] if flag is None else ["--class-agnostic-nms", flag]
     argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(tmp_path / "e"),
             "--max-images", "1", "--no-progress", *extra]
@@ -200,11 +205,8 @@ def test_cli_class_agnostic_nms_refuses_values_outside_0_1(bad, capsys):
     assert "--class-agnostic-nms" in err and "expected 'off' or an IoU in (0, 1]" in err
 
 
-def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_path, monkeypatch, capsys):
-    ds = bop.BOPDataset(tiny_bop, split="test")
-    ckpt = tmp_path / "model.safetensors"
-    ckpt.write_bytes(b"not read: the predictor loader is replaced")
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: Oracle(ds))
+def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_path, oracle_cli, capsys):
+    _, ckpt, _ = oracle_cli
     out = tmp_path / "eval"
     argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress",
             "--score-threshold", "0.6", "--score-sweep"]
