@@ -674,15 +674,15 @@ class DatasetReport:
         """
         rows = [row for r in self.results for row in r.rows]
         fps = [fp for r in self.results for fp in r.false_positives]
-        objs = self._object_ids()
+        by_obj = {obj: ([row for row in rows if row.obj_id == obj], [f.score for f in fps if f.obj_id == obj])
+                  for obj in self._object_ids()}
         out = []
         for tau in thresholds:
             tau = float(tau)
             f1s, pose2d, add_s, tp_all, fp_all = [], [], [], 0, 0
-            for obj in objs:
-                orows = [row for row in rows if row.obj_id == obj]
+            for orows, fp_scores in by_obj.values():
                 kept = [row for row in orows if row.matched and row.score is not None and row.score >= tau]
-                tp, fp = len(kept), sum(1 for f in fps if f.obj_id == obj and f.score >= tau)
+                tp, fp = len(kept), sum(1 for score in fp_scores if score >= tau)
                 tp_all, fp_all = tp_all + tp, fp_all + fp
                 if (f1 := f1_score(tp, fp, len(orows) - tp)) is not None:
                     f1s.append(f1)
