@@ -26,6 +26,7 @@ from typing import Any, Sequence
 from .checkpoint import load_checkpoint, save_checkpoint
 from .cli import check_model_and_data, run_cli
 from .errors import InputError
+from .metrics import sweep_markdown
 
 LOW = 0.05  # the run's threshold; the RoI heads of the Predictor already run down to it
 OBJECTIVES = ("det_f1", "add_s")
@@ -90,17 +91,6 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, spli
     return record
 
 
-def sweep_markdown(record: dict[str, Any]) -> str:
-    """The sweep of a calibration record as a Markdown table, the chosen row marked."""
-    lines = ["| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP |", "|---:|---:|---:|---:|---:|---:|"]
-    pct = lambda v, scale=1.0: "n/a" if v is None else f"{scale * v:.1f}"
-    for r in record["sweep"]:
-        mark = " **<-**" if r["score_threshold"] == record["value"] else ""
-        lines.append(f"| {r['score_threshold']:.2f}{mark} | {pct(r['det_f1'], 100.0)} | {pct(r['pose2d'])} | "
-                     f"{pct(r['add_s'])} | {r['tp']} | {r['fp']} |")
-    return "\n".join(lines) + "\n"
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deep6dpose.calibrate", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="checkpoint to calibrate (.safetensors)")
@@ -123,7 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_model_and_data(args.checkpoint, args.data, args.max_images)
         record = calibrate(args.checkpoint, args.data, args.out, split=args.split, max_images=args.max_images,
                            objective=args.objective, device=args.device, progress=not args.no_progress)
-        print(sweep_markdown(record), end="")
+        print(sweep_markdown(record["sweep"], chosen=record["value"]), end="")
         return (f"score threshold {record['previous']:g} -> {record['value']:g} ({args.objective} on "
                 f"{record['num_images']} images); wrote {args.out}")
 

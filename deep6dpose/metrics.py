@@ -558,6 +558,17 @@ def f1_score(tp: int, fp: int, fn: int) -> float | None:
     return 2 * p * r / (p + r)
 
 
+def sweep_markdown(sweep: Sequence[Mapping[str, Any]], chosen: float | None = None) -> str:
+    """Rows of :meth:`DatasetReport.score_sweep` as a Markdown table; the row at ``chosen`` marked ``<-``."""
+    lines = ["| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP | GT |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    num = lambda v, scale=1.0: "n/a" if v is None else f"{scale * v:.1f}"
+    for r in sweep:
+        mark = " **<-**" if chosen is not None and r["score_threshold"] == chosen else ""
+        lines.append(f"| {r['score_threshold']:.2f}{mark} | {num(r['det_f1'], 100.0)} | {num(r['pose2d'])} | "
+                     f"{num(r['add_s'])} | {r['tp']} | {r['fp']} | {r['n_gt']} |")
+    return "\n".join(lines) + "\n"
+
+
 @dataclass
 class DatasetReport:
     """Accumulates :class:`ImageResult` s into the per-object table of the paper plus an "average" row.
@@ -737,10 +748,7 @@ class DatasetReport:
         )
         if self.sweep_thresholds:
             lines += ["", "By score threshold (average row; detections below the threshold dropped):", "",
-                      "| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP | GT |", "|---:|---:|---:|---:|---:|---:|---:|"]
-            for r in self.score_sweep(self.sweep_thresholds):
-                lines.append(f"| {r['score_threshold']:.2f} | {fmt(r['det_f1'], 'f1')} | {fmt(r['pose2d'], 'pct')} | "
-                             f"{fmt(r['add_s'], 'pct')} | {r['tp']} | {r['fp']} | {r['n_gt']} |")
+                      sweep_markdown(self.score_sweep(self.sweep_thresholds)).rstrip("\n")]
         return "\n".join(lines) + "\n"
 
     def to_dict(self) -> dict[str, Any]:

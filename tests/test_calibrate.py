@@ -122,6 +122,8 @@ def test_calibrate_runs_the_real_network_end_to_end(tiny, tmp_path):
     assert "| score threshold |" in r.stdout and "score threshold 0.5 ->" in r.stdout
     record = load_checkpoint(tmp_path / "out.safetensors").summary["score_threshold"]
     assert [row["score_threshold"] for row in record["sweep"]] == list(sweep_thresholds(C.LOW))
+    marked = [line for line in r.stdout.splitlines() if "**<-**" in line]
+    assert len(marked) == 1 and marked[0].startswith(f"| {record['value']:.2f} **<-** |")
 
 
 def test_cli_errors_name_the_argument(tmp_path, capsys):
