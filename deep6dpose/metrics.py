@@ -39,6 +39,7 @@ ADD_FRACTION = 0.1  # ADD(-S) correct below this fraction of the object diameter
 CM_THRESHOLD = 5.0  # 5cm5deg: translation error in cm ...
 DEG_THRESHOLD = 5.0  # ... and rotation error in degrees
 F1_IOU_THRESHOLDS = (0.5, 0.9)  # detection and segmentation F1 as in the paper's tables
+VISIB_BINS = (0.1, 0.3, 0.5, 0.7, 0.9, 1.0)  # edges of the visible-fraction bins of DatasetReport.visibility_rows
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -569,6 +570,19 @@ def sweep_markdown(sweep: Sequence[Mapping[str, Any]], chosen: float | None = No
     return "\n".join(lines) + "\n"
 
 
+def visibility_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Rows of :meth:`DatasetReport.visibility_rows` as a Markdown table."""
+    num = lambda v, spec: "n/a" if v is None else format(v, spec)
+    lines = ["| visible fraction | GT | detected | 2D-pose | ADD(-S) | med re (deg) | med dz (mm) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for k, r in enumerate(rows):
+        close = "]" if k == len(rows) - 1 else ")"
+        lines.append(f"| [{r['visib_lo']:.1f}, {r['visib_hi']:.1f}{close} | {r['n_gt']} | {num(r['detected'], '.1f')} | "
+                     f"{num(r['pose2d'], '.1f')} | {num(r['add_s'], '.1f')} | {num(r['median_re_deg'], '.2f')} | "
+                     f"{num(r['median_te_z_mm'], '.2f')} |")
+    return "\n".join(lines) + "\n"
+
+
 @dataclass
 class DatasetReport:
     """Accumulates :class:`ImageResult` s into the per-object table of the paper plus an "average" row.
@@ -705,6 +719,35 @@ class DatasetReport:
                         "tp": tp_all, "fp": fp_all, "n_gt": len(rows)})
         return out
 
+    def visibility_rows(self, edges: Sequence[float] = VISIB_BINS) -> list[dict[str, Any]]:
+        """Detection and pose recalls of the GT instances binned by their visible fraction (occlusion).
+
+        Pooled over instances of all objects (a bin holds too few of one object for a mean over objects). Bins are
+        ``[lo, hi)``, the last one closed; instances outside ``[edges[0], edges[-1]]`` are not counted.
+
+        Args:
+            edges: increasing bin edges in [0, 1].
+        Returns:
+            one dict per bin: ``visib_lo``, ``visib_hi``, ``n_gt``, ``detected`` (% of the bin's instances with
+            a matched detection), ``pose2d``, ``add_s`` (%, None for an empty bin), ``median_re_deg`` and
+            ``median_te_z_mm`` (over the matched ones, None when there is none).
+        """
+        edges = [float(e) for e in edges]
+        if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+            raise InputError(f"visibility_rows: edges must increase, got {edges}")
+        rows = [row for r in self.results for row in r.rows]
+        out = []
+        for k, (lo, hi) in enumerate(zip(edges, edges[1:])):
+            last = k == len(edges) - 2
+            b = [row for row in rows if lo <= row.visib_fract and (row.visib_fract <= hi if last else row.visib_fract < hi)]
+            matched = [row for row in b if row.matched]
+            pct = lambda key: (100.0 * sum(getattr(row, key) for row in b) / len(b)) if b else None
+            med = lambda key: float(np.median([getattr(row, key) for row in matched])) if matched else None
+            out.append({"visib_lo": lo, "visib_hi": hi, "n_gt": len(b), "detected": pct("matched"),
+                        "pose2d": pct("pose2d_pass"), "add_s": pct("add_pass"),
+                        "median_re_deg": med("re"), "median_te_z_mm": med("te_z")})
+        return out
+
     # -- output ------------------------------------------------------------------------------------------------
 
     _COLUMNS = (
@@ -746,6 +789,9 @@ class DatasetReport:
             "error < 5 px. Medians over matched instances; dz: the depth part of te, |t_z error|."
             + ("" if self._seg_available() else " seg F1 n/a: the dataset has no GT visible masks.")
         )
+        if any(r.rows for r in self.results):
+            lines += ["", "By visible fraction of the GT instance (pooled over objects; % of the bin's instances):", "",
+                      visibility_markdown(self.visibility_rows()).rstrip("\n")]
         if self.sweep_thresholds:
             lines += ["", "By score threshold (average row; detections below the threshold dropped):", "",
                       sweep_markdown(self.score_sweep(self.sweep_thresholds)).rstrip("\n")]
@@ -772,6 +818,7 @@ class DatasetReport:
             "average": self.average_row(objs),
             "gt_rows": [asdict(row) for r in self.results for row in r.rows],
             "false_positives": [asdict(fp) for r in self.results for fp in r.false_positives],
+            "by_visibility": self.visibility_rows(),
             **({"score_sweep": self.score_sweep(self.sweep_thresholds)} if self.sweep_thresholds else {}),
         }
 

@@ -293,7 +293,7 @@ def _report() -> M.DatasetReport:
 
 def test_markdown_table_has_a_row_per_object_and_an_average():
     md = _report().to_markdown()
-    lines = [l for l in md.splitlines() if l.startswith("|")]
+    lines = [l for l in md.split("\n\n")[0].splitlines() if l.startswith("|")]  # the first table
     assert len(lines) == 2 + 2 + 1  # header, separator, 2 objects, average
     assert lines[0].startswith("| object |") and "ADD(-S)" in lines[0] and "5cm5deg" in lines[0] and "2D-pose" in lines[0]
     assert lines[2].startswith("| ape (1) |") and lines[3].startswith("| can (2) *")
@@ -313,6 +313,30 @@ def test_to_json_round_trips_through_json():
     assert d["objects"][1]["median_te_z_mm"] == pytest.approx(100.0)  # the 100 mm are all along t_z
     assert d["gt_rows"][1]["te_xy"] == pytest.approx(0.0, abs=1e-9)
     assert len(d["gt_rows"]) == 2 and d["gt_rows"][0]["scene_id"] == 2
+
+
+def test_visibility_rows_bin_instances_by_visible_fraction():
+    # Five instances of one image: visible 0.15 (missed), 0.25 (matched, 100 mm off in depth), 0.6 (matched,
+    # exact), 1.0 (matched, exact; the closed last bin) and 0.05 (ignored below min_visib_fract).
+    boxes = [[0, 0, 50, 50], [100, 0, 150, 50], [200, 0, 250, 50], [300, 0, 350, 50], [400, 0, 450, 50]]
+    visib = [0.15, 0.25, 0.6, 1.0, 0.05]
+    gts = [_gt(1, b, i, visib=v) for i, (b, v) in enumerate(zip(boxes, visib))]
+    dets = [_det(1, boxes[1], 0.9, t=T0 + [0, 0, 100]), _det(1, boxes[2], 0.8), _det(1, boxes[3], 0.7)]
+    rep = M.DatasetReport()
+    rep.add_image(M.evaluate_image(dets, gts, K, MODELS_INFO, POINTS, min_visib_fract=0.1))
+    rows = rep.visibility_rows((0.1, 0.3, 0.9, 1.0))
+    assert [(r["visib_lo"], r["visib_hi"], r["n_gt"]) for r in rows] == [(0.1, 0.3, 2), (0.3, 0.9, 1), (0.9, 1.0, 1)]
+    assert rows[0]["detected"] == pytest.approx(50.0) and rows[0]["add_s"] == pytest.approx(0.0)
+    assert rows[0]["median_te_z_mm"] == pytest.approx(100.0)  # over the one matched instance
+    assert rows[1]["detected"] == rows[1]["add_s"] == rows[1]["pose2d"] == pytest.approx(100.0)
+    assert rows[2]["detected"] == pytest.approx(100.0)
+    empty = rep.visibility_rows((0.4, 0.5))[0]
+    assert empty["n_gt"] == 0 and empty["detected"] is None and empty["median_re_deg"] is None
+    with pytest.raises(InputError, match="increase"):
+        rep.visibility_rows((0.5, 0.3))
+    md = rep.to_markdown().split("By visible fraction")[1]
+    assert "| [0.1, 0.3) | 2 | 50.0 |" in md and "| [0.9, 1.0] | 1 | 100.0 |" in md
+    assert json.loads(rep.to_json())["by_visibility"] == json.loads(json.dumps(rep.visibility_rows()))
 
 
 # ---------------------------------------------------------------------------------------------- BOP CSV
