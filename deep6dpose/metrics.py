@@ -20,6 +20,7 @@ import csv
 import io
 import json
 import os
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Literal, Mapping, Sequence
@@ -354,6 +355,8 @@ class GTRow:
         add_threshold: 0.1 * diameter, mm. add_pass: add_s < add_threshold.
         pose2d_iou, pose2d_pass: the paper's 2D-pose IoU and whether it is > 0.5.
         cm5deg5_pass: te < 50 mm and re < 5 deg. proj: mean 2D projection error, px; proj_pass: proj < 5 px.
+        other_obj_id: for an unmatched instance, the obj_id of the highest-scoring detection of *another* object
+            whose box overlaps it at the matching IoU (the object it was mistaken for), else None.
     """
 
     scene_id: int
@@ -380,6 +383,7 @@ class GTRow:
     cm5deg5_pass: bool = False
     proj: float | None = None
     proj_pass: bool = False
+    other_obj_id: int | None = None
 
     @property
     def matched(self) -> bool:
@@ -490,6 +494,7 @@ def evaluate_image(
         sym = {int(i) for i in symmetric_ids}
 
     m = match_detections(detections, gts, iou_threshold, "box", ignore)
+    any_iou = box_iou(np.stack([d.box for d in detections]), np.stack([g.box for g in gts])) if detections and gts else None
     rows: list[GTRow] = []
     for g, gt in enumerate(gts):
         if ignore[g]:
@@ -521,6 +526,10 @@ def evaluate_image(
             row.cm5deg5_pass = cm_deg_correct(row.re, row.te)
             row.proj = proj_error(R_e, t_e, R_g, t_g, K, pts)
             row.proj_pass = row.proj < PROJ_THRESHOLD_PX
+        elif any_iou is not None:
+            others = [k for k, det in enumerate(detections) if det.obj_id != gt.obj_id and any_iou[k, g] >= iou_threshold]
+            if others:
+                row.other_obj_id = int(detections[max(others, key=lambda k: detections[k].score)].obj_id)
         rows.append(row)
 
     estimates = [
@@ -719,6 +728,25 @@ class DatasetReport:
                         "tp": tp_all, "fp": fp_all, "n_gt": len(rows)})
         return out
 
+    def miss_rows(self) -> list[dict[str, Any]]:
+        """Per object: its unmatched GT instances, and how many of them a detection of another object boxed.
+
+        Returns:
+            one dict per obj_id with GT rows: ``obj_id``, ``name``, ``n_gt``, ``n_missed`` (no matched detection),
+            ``n_other`` (missed, but boxed at the matching IoU by a detection of another object) and
+            ``mistaken_for`` (other obj_id -> count, most frequent first).
+        """
+        out = []
+        for obj in self._object_ids():
+            rows = [row for r in self.results for row in r.rows if row.obj_id == obj]
+            if not rows:
+                continue
+            missed = [row for row in rows if not row.matched]
+            other = Counter(row.other_obj_id for row in missed if row.other_obj_id is not None)
+            out.append({"obj_id": obj, "name": self._name(obj), "n_gt": len(rows), "n_missed": len(missed),
+                        "n_other": int(sum(other.values())), "mistaken_for": dict(other.most_common())})
+        return out
+
     def visibility_rows(self, edges: Sequence[float] = VISIB_BINS) -> list[dict[str, Any]]:
         """Detection and pose recalls of the GT instances binned by their visible fraction (occlusion).
 
@@ -790,6 +818,11 @@ class DatasetReport:
             + ("" if self._seg_available() else " seg F1 n/a: the dataset has no GT visible masks.")
         )
         if any(r.rows for r in self.results):
+            lines += ["", "Missed GT instances, and those boxed by a detection of another object (at the matching IoU):", "",
+                      "| object | GT | missed | boxed as another object | mistaken for |", "|---|---:|---:|---:|---|"]
+            for r in self.miss_rows():
+                which = ", ".join(f"{self._name(o)} ({o}) x{c}" for o, c in r["mistaken_for"].items()) or "-"
+                lines.append(f"| {r['name']} ({r['obj_id']}) | {r['n_gt']} | {r['n_missed']} | {r['n_other']} | {which} |")
             lines += ["", "By visible fraction of the GT instance (pooled over objects; % of the bin's instances):", "",
                       visibility_markdown(self.visibility_rows()).rstrip("\n")]
         if self.sweep_thresholds:
@@ -819,6 +852,7 @@ class DatasetReport:
             "gt_rows": [asdict(row) for r in self.results for row in r.rows],
             "false_positives": [asdict(fp) for r in self.results for fp in r.false_positives],
             "by_visibility": self.visibility_rows(),
+            "misses": self.miss_rows(),
             **({"score_sweep": self.score_sweep(self.sweep_thresholds)} if self.sweep_thresholds else {}),
         }
 

@@ -339,6 +339,25 @@ def test_visibility_rows_bin_instances_by_visible_fraction():
     assert json.loads(rep.to_json())["by_visibility"] == json.loads(json.dumps(rep.visibility_rows()))
 
 
+def test_miss_rows_name_the_object_a_missed_instance_was_mistaken_for():
+    # obj 1 at A is boxed only by detections of obj 2 (0.6) and obj 3 (0.9): mistaken for 3, the higher score;
+    # obj 1 at B has a detection of obj 2 that overlaps it too little (IoU 1/3); obj 2 at C is matched.
+    A, B, C = [0, 0, 100, 100], [200, 0, 300, 100], [400, 0, 500, 100]
+    gts = [_gt(1, A, 0), _gt(1, B, 1), _gt(2, C, 2)]
+    dets = [_det(2, A, 0.6), _det(3, A, 0.9), _det(2, [250, 0, 350, 100], 0.8), _det(2, C, 0.7)]
+    res = M.evaluate_image(dets, gts, K, MODELS_INFO, POINTS)
+    assert [r.other_obj_id for r in res.rows] == [3, None, None]
+    rep = M.DatasetReport(names={1: "ape", 2: "can", 3: "cat"})
+    rep.add_image(res)
+    rep.add_image(res)
+    assert rep.miss_rows() == [
+        {"obj_id": 1, "name": "ape", "n_gt": 4, "n_missed": 4, "n_other": 2, "mistaken_for": {3: 2}},
+        {"obj_id": 2, "name": "can", "n_gt": 2, "n_missed": 0, "n_other": 0, "mistaken_for": {}},
+    ]
+    assert "| ape (1) | 4 | 4 | 2 | cat (3) x2 |" in rep.to_markdown()
+    assert json.loads(rep.to_json())["misses"][0]["mistaken_for"] == {"3": 2}
+
+
 # ---------------------------------------------------------------------------------------------- BOP CSV
 
 
