@@ -23,7 +23,7 @@ import os
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Literal, Mapping, Sequence
+from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -579,6 +579,15 @@ def sweep_markdown(sweep: Sequence[Mapping[str, Any]], chosen: float | None = No
     return "\n".join(lines) + "\n"
 
 
+def misses_markdown(rows: Sequence[Mapping[str, Any]], name: Callable[[int], str]) -> str:
+    """Rows of :meth:`DatasetReport.miss_rows` as a Markdown table; ``name(obj_id)`` labels the confused objects."""
+    lines = ["| object | GT | missed | boxed as another object | mistaken for |", "|---|---:|---:|---:|---|"]
+    for r in rows:
+        which = ", ".join(f"{name(o)} ({o}) x{c}" for o, c in r["mistaken_for"].items()) or "-"
+        lines.append(f"| {r['name']} ({r['obj_id']}) | {r['n_gt']} | {r['n_missed']} | {r['n_other']} | {which} |")
+    return "\n".join(lines) + "\n"
+
+
 def visibility_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """Rows of :meth:`DatasetReport.visibility_rows` as a Markdown table."""
     num = lambda v, spec: "n/a" if v is None else format(v, spec)
@@ -819,10 +828,7 @@ class DatasetReport:
         )
         if any(r.rows for r in self.results):
             lines += ["", "Missed GT instances, and those boxed by a detection of another object (at the matching IoU):", "",
-                      "| object | GT | missed | boxed as another object | mistaken for |", "|---|---:|---:|---:|---|"]
-            for r in self.miss_rows():
-                which = ", ".join(f"{self._name(o)} ({o}) x{c}" for o, c in r["mistaken_for"].items()) or "-"
-                lines.append(f"| {r['name']} ({r['obj_id']}) | {r['n_gt']} | {r['n_missed']} | {r['n_other']} | {which} |")
+                      misses_markdown(self.miss_rows(), self._name).rstrip("\n")]
             lines += ["", "By visible fraction of the GT instance (pooled over objects; % of the bin's instances):", "",
                       visibility_markdown(self.visibility_rows()).rstrip("\n")]
         if self.sweep_thresholds:
