@@ -206,6 +206,32 @@ def load_shards(paths: list[Path]) -> dict[str, torch.Tensor]:
     return out
 
 
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (what can be allocated without swapping), None elsewhere."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def memory_warning(paths: list[Path], available: int | None) -> str | None:
+    """A warning when the feature cache will not fit in memory, else None.
+
+    :func:`load_shards` holds every shard in RAM at once, about the size of the ``.npz`` files (stored uncompressed).
+    Two 12,000-scene jobs side by side need ~23 GB; on a 24 GB machine one of them was killed.
+    """
+    need = sum(p.stat().st_size for p in paths)
+    if available is None or need <= 0.9 * available:
+        return None
+    return (f"warning: the feature cache ({len(paths)} shards in {paths[0].parent}) needs ~{need / 2**30:.1f} GiB of "
+            f"RAM, {available / 2**30:.1f} GiB are available: the job may be killed for memory. Run such jobs one "
+            f"after another, or train on fewer scenes.")
+
+
 # ----------------------------------------------------------------------------------------------- training
 def rotation_errors_deg(R_pred: torch.Tensor, R_gt: torch.Tensor, labels: torch.Tensor,
                         sym: torch.Tensor | None) -> torch.Tensor:
@@ -401,6 +427,8 @@ def run(args: argparse.Namespace) -> Path:
     if bar:
         bar.close()
     n_val = min(args.val_shards, max(0, len(paths) - 1))
+    if (warning := memory_warning(paths, available_memory_bytes())) is not None:
+        print(warning, file=sys.stderr, flush=True)
     train_data = load_shards(paths[: len(paths) - n_val])
     val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
     print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",

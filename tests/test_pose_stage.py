@@ -163,3 +163,19 @@ def test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them(
     assert pose_stage.main(cli(data, other, out, "--epochs", "1", "--data", str(data))) == 0  # data twice
     assert len(list((out / "cache").glob("shard_*.npz"))) == 6
     assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the first three images' shards are kept
+
+
+def test_a_cache_larger_than_the_free_memory_is_warned_about(setup, tmp_path, monkeypatch, capsys):
+    data, ckpt = setup
+    out = tmp_path / "run"
+    monkeypatch.setattr(pose_stage, "available_memory_bytes", lambda: 1024)  # 1 kB free
+    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    err = capsys.readouterr().err
+    assert "warning: the feature cache (3 shards in" in err and "may be killed for memory" in err
+    shards = sorted((out / "cache").glob("shard_*.npz"))
+    need = sum(p.stat().st_size for p in shards)
+    assert pose_stage.memory_warning(shards, None) is None  # unknown free memory: no warning
+    assert pose_stage.memory_warning(shards, 2 * need) is None
+    assert "GiB of RAM" in pose_stage.memory_warning(shards, need)
+    free = pose_stage.available_memory_bytes()  # the real /proc/meminfo on Linux
+    assert free is None or free > 0
