@@ -494,7 +494,9 @@ def evaluate_image(
         sym = {int(i) for i in symmetric_ids}
 
     m = match_detections(detections, gts, iou_threshold, "box", ignore)
-    any_iou = box_iou(np.stack([d.box for d in detections]), np.stack([g.box for g in gts])) if detections and gts else None
+    # IoU across classes, for naming what a missed GT was taken for (match_detections masks it by class)
+    missed = len(detections) > 0 and any(d is None and not ig for d, ig in zip(m.gt_to_det, ignore))
+    any_iou = box_iou(np.stack([d.box for d in detections]), np.stack([g.box for g in gts])) if missed else None
     rows: list[GTRow] = []
     for g, gt in enumerate(gts):
         if ignore[g]:
@@ -568,14 +570,18 @@ def f1_score(tp: int, fp: int, fn: int) -> float | None:
     return 2 * p * r / (p + r)
 
 
+def _num(v: float | None, spec: str = ".1f", scale: float = 1.0) -> str:
+    """A table cell: ``scale * v`` formatted with ``spec``, or "n/a" for None."""
+    return "n/a" if v is None else format(scale * v, spec)
+
+
 def sweep_markdown(sweep: Sequence[Mapping[str, Any]], chosen: float | None = None) -> str:
     """Rows of :meth:`DatasetReport.score_sweep` as a Markdown table; the row at ``chosen`` marked ``<-``."""
     lines = ["| score threshold | det F1 | 2D-pose | ADD(-S) | TP | FP | GT |", "|---:|---:|---:|---:|---:|---:|---:|"]
-    num = lambda v, scale=1.0: "n/a" if v is None else f"{scale * v:.1f}"
     for r in sweep:
         mark = " **<-**" if chosen is not None and r["score_threshold"] == chosen else ""
-        lines.append(f"| {r['score_threshold']:.2f}{mark} | {num(r['det_f1'], 100.0)} | {num(r['pose2d'])} | "
-                     f"{num(r['add_s'])} | {r['tp']} | {r['fp']} | {r['n_gt']} |")
+        lines.append(f"| {r['score_threshold']:.2f}{mark} | {_num(r['det_f1'], scale=100.0)} | {_num(r['pose2d'])} | "
+                     f"{_num(r['add_s'])} | {r['tp']} | {r['fp']} | {r['n_gt']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -590,14 +596,13 @@ def misses_markdown(rows: Sequence[Mapping[str, Any]], name: Callable[[int], str
 
 def visibility_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """Rows of :meth:`DatasetReport.visibility_rows` as a Markdown table."""
-    num = lambda v, spec: "n/a" if v is None else format(v, spec)
     lines = ["| visible fraction | GT | detected | 2D-pose | ADD(-S) | med re (deg) | med dz (mm) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for k, r in enumerate(rows):
         close = "]" if k == len(rows) - 1 else ")"
-        lines.append(f"| [{r['visib_lo']:.1f}, {r['visib_hi']:.1f}{close} | {r['n_gt']} | {num(r['detected'], '.1f')} | "
-                     f"{num(r['pose2d'], '.1f')} | {num(r['add_s'], '.1f')} | {num(r['median_re_deg'], '.2f')} | "
-                     f"{num(r['median_te_z_mm'], '.2f')} |")
+        lines.append(f"| [{r['visib_lo']:.1f}, {r['visib_hi']:.1f}{close} | {r['n_gt']} | {_num(r['detected'])} | "
+                     f"{_num(r['pose2d'])} | {_num(r['add_s'])} | {_num(r['median_re_deg'], '.2f')} | "
+                     f"{_num(r['median_te_z_mm'], '.2f')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -643,6 +648,14 @@ class DatasetReport:
                     ids |= set(c)
         return sorted(ids)
 
+    def _rows_by_object(self) -> dict[int, list[GTRow]]:
+        """obj_id -> its GT rows over all images, for every object of :meth:`_object_ids` (possibly empty)."""
+        out: dict[int, list[GTRow]] = {obj: [] for obj in self._object_ids()}
+        for r in self.results:
+            for row in r.rows:
+                out[row.obj_id].append(row)
+        return out
+
     def _summed_counts(self, key: str) -> dict[int, list[int]]:
         out: dict[int, list[int]] = {}
         for r in self.results:
@@ -657,8 +670,7 @@ class DatasetReport:
         seg = self._seg_available()
         counts = {k: self._summed_counts(k) for k in ("box@0.5", "box@0.9", "mask@0.5", "mask@0.9")}
         out = []
-        for obj in self._object_ids():
-            rows = [row for r in self.results for row in r.rows if row.obj_id == obj]
+        for obj, rows in self._rows_by_object().items():
             matched = [row for row in rows if row.matched]
             n = len(rows)
             pct = lambda key: (100.0 * sum(getattr(row, key) for row in rows) / n) if n else None
@@ -715,10 +727,10 @@ class DatasetReport:
             one dict per threshold: ``score_threshold``, ``det_f1`` (mean over objects, a fraction), ``pose2d``,
             ``add_s`` (means over objects, %), ``tp`` and ``fp`` (sums), ``n_gt``.
         """
-        rows = [row for r in self.results for row in r.rows]
+        grouped = self._rows_by_object()
+        n_gt = sum(len(v) for v in grouped.values())
         fps = [fp for r in self.results for fp in r.false_positives]
-        by_obj = {obj: ([row for row in rows if row.obj_id == obj], [f.score for f in fps if f.obj_id == obj])
-                  for obj in self._object_ids()}
+        by_obj = {obj: (orows, [f.score for f in fps if f.obj_id == obj]) for obj, orows in grouped.items()}
         out = []
         for tau in thresholds:
             tau = float(tau)
@@ -734,7 +746,7 @@ class DatasetReport:
                     add_s.append(100.0 * sum(row.add_pass for row in kept) / len(orows))
             mean = lambda v: float(np.mean(v)) if v else None
             out.append({"score_threshold": tau, "det_f1": mean(f1s), "pose2d": mean(pose2d), "add_s": mean(add_s),
-                        "tp": tp_all, "fp": fp_all, "n_gt": len(rows)})
+                        "tp": tp_all, "fp": fp_all, "n_gt": n_gt})
         return out
 
     def miss_rows(self) -> list[dict[str, Any]]:
@@ -746,8 +758,7 @@ class DatasetReport:
             ``mistaken_for`` (other obj_id -> count, most frequent first).
         """
         out = []
-        for obj in self._object_ids():
-            rows = [row for r in self.results for row in r.rows if row.obj_id == obj]
+        for obj, rows in self._rows_by_object().items():
             if not rows:
                 continue
             missed = [row for row in rows if not row.matched]
