@@ -10,8 +10,10 @@ features of a box) is then a fixed function of the image and the box and can be 
 1. runs the frozen network of ``IN`` over every training image (photometric augmentation as in training, full
    camera frames) and pools the pose branch's RoI features (``roi_heads.pose_roi_pool``, (C, S, S)) for
    ``--jitter`` boxes per visible ground-truth instance, perturbed like detector outputs (centre noise
-   ``--sigma-centre`` x box size, log-size noise ``--sigma-scale``). They go to ``OUT/cache/shard_*.npz``
-   (float16), one shard per ``--shard-images`` images, each written atomically; a rerun skips finished shards.
+   ``--sigma-centre`` x box size, log-size noise ``--sigma-scale``). They go to ``OUT/cache/shard_*.feats.npy``
+   (float16) beside ``shard_*.npz`` (boxes, labels, poses, ``K`` and the shard's key), one shard per
+   ``--shard-images`` images, each file written atomically; a rerun skips finished shards. Training reads the
+   features memory-mapped, so a cache larger than the free memory is read from disk rather than killed for memory.
 2. trains ``roi_heads.pose_head`` and ``roi_heads.pose_predictor`` on them with the same loss as end-to-end
    training (:func:`deep6dpose.model.pose_loss`, symmetry-aware when the config says so), AdamW with warm-up and
    a cosine schedule. The last ``--val-shards`` shards are held out: each epoch logs their loss and median
@@ -114,12 +116,23 @@ def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int
             f"seed={seed}/{dataset.seed} augment={aug} min_visib={dataset.min_visib_fract},{dataset.min_px_visib}")
 
 
+def feats_path(shard: Path) -> Path:
+    """The features file of a shard: ``shard_00000.npz`` -> ``shard_00000.feats.npy``."""
+    return shard.with_suffix(".feats.npy")
+
+
 def _stored_key(path: Path) -> str | None:
+    """The key a finished shard was built with; None when it or its features file is missing or unreadable."""
     try:
         with np.load(path) as z:
-            return str(z["key"]) if "key" in z.files else None
-    except (OSError, ValueError):
+            if "key" not in z.files:
+                return None
+            key, rows = str(z["key"]), len(z["labels"])
+        if len(np.load(feats_path(path), mmap_mode="r")) != rows:
+            return None
+    except (OSError, ValueError, KeyError):
         return None
+    return key
 
 
 def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Path, shard_images: int, jitter: int,
@@ -144,7 +157,8 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Pat
                 if progress:
                     progress(k + 1, n_shards)
                 continue
-            print(f"{path}: built from other weights, data or options; rebuilding it", file=sys.stderr, flush=True)
+            print(f"{path}: built from other weights, data or options, or by an older version; rebuilding it",
+                  file=sys.stderr, flush=True)
         loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=workers,
                             collate_fn=collate_fn)
         parts: dict[str, list[np.ndarray]] = {f: [] for f in _FIELDS}
@@ -163,6 +177,8 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Pat
             parts["t"].append(rep(tgt["t"]))
             parts["K"].append(np.repeat(tgt["K"].numpy()[None], m * jitter, axis=0))
         arrays = {f: np.concatenate(v) for f, v in parts.items()} if parts["feats"] else _empty_shard(model)
+        with atomic_output(feats_path(path), suffix=".npy") as tmp:  # first: the .npz with its key marks it done
+            np.save(tmp, arrays.pop("feats"))
         with atomic_output(path, suffix=".npz") as tmp:
             np.savez(tmp, key=np.array(key), **arrays)
         if progress:
@@ -178,31 +194,60 @@ def _empty_shard(model: Deep6DPose) -> dict[str, np.ndarray]:
             "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
 
 
-def load_shards(paths: list[Path]) -> dict[str, torch.Tensor]:
-    """Concatenate feature shards into tensors (``feats`` stays float16: ~50 kB per sample at 128 x 14 x 14).
+class MappedRows:
+    """The rows of several (N_i, ...) arrays (memory-mapped files) read as one (sum N_i, ...) array.
 
-    The output is allocated once and filled shard by shard, so the peak memory is the cache plus one shard.
+    ``rows[idx]`` with a 1-D integer index (tensor or array) returns those rows as a tensor in the index's order;
+    each array is read in increasing row order, so a shuffled batch touches each file sequentially.
+    """
+
+    def __init__(self, arrays: list[np.ndarray]) -> None:
+        if not arrays:
+            raise ValueError("MappedRows needs at least one array")
+        self.arrays = arrays
+        self.starts = np.cumsum([0] + [len(a) for a in arrays])
+        self.shape = (int(self.starts[-1]), *arrays[0].shape[1:])
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx: torch.Tensor | np.ndarray) -> torch.Tensor:
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"row index out of range for {len(self)} rows")
+        which = np.searchsorted(self.starts, idx, side="right") - 1
+        out = np.empty((len(idx), *self.shape[1:]), dtype=self.arrays[0].dtype)
+        for k in np.unique(which):
+            at = np.flatnonzero(which == k)
+            local = idx[at] - self.starts[k]
+            order = np.argsort(local, kind="stable")
+            out[at[order]] = self.arrays[k][local[order]]
+        return torch.from_numpy(out)
+
+
+def load_shards(paths: list[Path]) -> dict[str, torch.Tensor | MappedRows]:
+    """The samples of feature shards: ``feats`` memory-mapped (:class:`MappedRows`, float16, ~50 kB per sample at
+    128 x 14 x 14), the small fields (``boxes``, ``labels``, ``R``, ``t``, ``K``) concatenated in memory.
+
+    The operating system keeps as much of the features in its page cache as memory allows and reads the rest from
+    disk, so two large jobs can share a machine (slower) instead of one being killed.
     """
     if not paths:
         return {}
 
-    def read(p: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    def read(p: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
         try:
             with np.load(p) as z:
-                return {f: z[f] for f in fields}
+                small = {f: z[f] for f in _FIELDS if f != "feats"}
+            feats = np.load(feats_path(p), mmap_mode="r")
         except (OSError, ValueError, KeyError) as e:
             raise Deep6DPoseError(f"{p}: not a readable feature shard ({e}); delete it and rerun to rebuild it") from e
+        return small, feats
 
-    counts = [len(read(p, ("labels",))["labels"]) for p in paths]
-    out: dict[str, torch.Tensor] = {}
-    at = 0
-    for p, n in zip(paths, counts):
-        arrays = read(p, _FIELDS)
-        for f, a in arrays.items():
-            if f not in out:
-                out[f] = torch.empty((sum(counts), *a.shape[1:]), dtype=torch.from_numpy(a[:0]).dtype)
-            out[f][at:at + n] = torch.from_numpy(a)
-        at += n
+    parts = [read(p) for p in paths]
+    out: dict[str, torch.Tensor | MappedRows] = {
+        f: torch.from_numpy(np.concatenate([small[f] for small, _ in parts])) for f in _FIELDS if f != "feats"}
+    out["feats"] = MappedRows([feats for _, feats in parts])
     return out
 
 
@@ -219,17 +264,18 @@ def available_memory_bytes() -> int | None:
 
 
 def memory_warning(paths: list[Path], available: int | None) -> str | None:
-    """A warning when the feature cache will not fit in memory, else None.
+    """A note when the cached features will not fit in the page cache, else None.
 
-    :func:`load_shards` holds every shard in RAM at once, about the size of the ``.npz`` files (stored uncompressed).
-    Two 12,000-scene jobs side by side need ~23 GB; on a 24 GB machine one of them was killed.
+    The features are memory-mapped (:func:`load_shards`): a cache larger than the free memory is not killed but
+    read from disk again every epoch, which is slower. Two 12,000-scene caches (~11 GB each) side by side on a
+    24 GB machine are such a case.
     """
-    need = sum(p.stat().st_size for p in paths)
+    need = sum(p.stat().st_size + feats_path(p).stat().st_size for p in paths)
     if available is None or need <= 0.9 * available:
         return None
-    return (f"warning: the feature cache ({len(paths)} shards in {paths[0].parent}) needs ~{need / 2**30:.1f} GiB of "
-            f"RAM, {available / 2**30:.1f} GiB are available: the job may be killed for memory. Run such jobs one "
-            f"after another, or train on fewer scenes.")
+    return (f"note: the feature cache ({len(paths)} shards in {paths[0].parent}) is ~{need / 2**30:.1f} GiB, "
+            f"{available / 2**30:.1f} GiB of memory are available: its features are read from disk (memory-mapped), "
+            f"so epochs will be slower than with a cache that fits.")
 
 
 # ----------------------------------------------------------------------------------------------- training
@@ -250,14 +296,14 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
 
 
-def _batch(data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+def _batch(data: dict[str, torch.Tensor | MappedRows], idx: torch.Tensor) -> dict[str, torch.Tensor]:
     out = {f: data[f][idx] for f in _FIELDS}
     out["feats"] = out["feats"].float()
     return out
 
 
 @torch.no_grad()
-def validate(model: Deep6DPose, data: dict[str, torch.Tensor], batch_size: int) -> dict[str, float]:
+def validate(model: Deep6DPose, data: dict[str, torch.Tensor | MappedRows], batch_size: int) -> dict[str, float]:
     """Mean pose loss and median rotation error (deg) of the pose branch on cached samples."""
     heads, cfg = model.roi_heads, model.cfg
     sym = heads.sym_rotations if cfg.symmetry == "min" else None
@@ -273,8 +319,8 @@ def validate(model: Deep6DPose, data: dict[str, torch.Tensor], batch_size: int) 
     return {"val_loss_pose": losses / n, "val_median_re_deg": float(torch.cat(errs).median())}
 
 
-def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
-                      args: argparse.Namespace, out: Path) -> dict[str, Any]:
+def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedRows],
+                      val: dict[str, torch.Tensor | MappedRows], args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """Train ``pose_head`` + ``pose_predictor`` on cached features; resumable through ``OUT/pose_stage_state.pt``.
 
     SIGTERM / SIGINT finish the current step, save and return (the previous handlers are restored).

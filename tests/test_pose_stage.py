@@ -165,17 +165,60 @@ def test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them(
     assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the first three images' shards are kept
 
 
-def test_a_cache_larger_than_the_free_memory_is_warned_about(setup, tmp_path, monkeypatch, capsys):
+def test_a_cache_larger_than_the_free_memory_is_noted_and_still_trains(setup, tmp_path, monkeypatch, capsys):
     data, ckpt = setup
     out = tmp_path / "run"
     monkeypatch.setattr(pose_stage, "available_memory_bytes", lambda: 1024)  # 1 kB free
     assert pose_stage.main(cli(data, ckpt, out)) == 0
     err = capsys.readouterr().err
-    assert "warning: the feature cache (3 shards in" in err and "may be killed for memory" in err
+    assert "note: the feature cache (3 shards in" in err and "read from disk (memory-mapped)" in err
+    assert load_checkpoint(out / "model.safetensors").summary["pose_stage"]["finished"]
     shards = sorted((out / "cache").glob("shard_*.npz"))
-    need = sum(p.stat().st_size for p in shards)
-    assert pose_stage.memory_warning(shards, None) is None  # unknown free memory: no warning
+    need = sum(p.stat().st_size + pose_stage.feats_path(p).stat().st_size for p in shards)
+    assert pose_stage.memory_warning(shards, None) is None  # unknown free memory: no note
     assert pose_stage.memory_warning(shards, 2 * need) is None
-    assert "GiB of RAM" in pose_stage.memory_warning(shards, need)
+    assert "GiB of memory are available" in pose_stage.memory_warning(shards, need)
     free = pose_stage.available_memory_bytes()  # the real /proc/meminfo on Linux
     assert free is None or free > 0
+
+
+def test_features_are_memory_mapped_and_gathered_in_index_order(setup, tmp_path):
+    data, ckpt = setup
+    out = tmp_path / "run"
+    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    shards = sorted((out / "cache").glob("shard_*.npz"))
+    loaded = pose_stage.load_shards(shards)
+    rows = loaded["feats"]
+    assert isinstance(rows, pose_stage.MappedRows)
+    assert all(isinstance(a, np.memmap) for a in rows.arrays)
+    whole = np.concatenate([np.load(pose_stage.feats_path(p)) for p in shards])
+    assert rows.shape == whole.shape and len(rows) == len(loaded["labels"]) == len(whole)
+    idx = torch.randperm(len(whole), generator=torch.Generator().manual_seed(0))  # across shard borders
+    got = rows[idx]
+    assert got.dtype == torch.float16
+    np.testing.assert_array_equal(got.numpy(), whole[idx.numpy()])
+    np.testing.assert_array_equal(rows[torch.tensor([2, 2, 0])].numpy(), whole[[2, 2, 0]])  # repeats keep order
+    with pytest.raises(IndexError):
+        rows[torch.tensor([len(whole)])]
+
+
+def test_shards_without_their_features_file_are_rebuilt(setup, tmp_path, capsys):
+    data, ckpt = setup
+    out = tmp_path / "run"
+    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    shards = sorted((out / "cache").glob("shard_*.npz"))
+    # an older version kept the features inside the .npz; a lost or truncated features file is the same case
+    with np.load(shards[0]) as z:
+        old = {k: z[k] for k in z.files}
+    np.savez(shards[0], feats=np.load(pose_stage.feats_path(shards[0])), **old)
+    pose_stage.feats_path(shards[0]).unlink()
+    np.save(pose_stage.feats_path(shards[1]), np.load(pose_stage.feats_path(shards[1]))[:1])
+    mtime = shards[2].stat().st_mtime_ns
+    capsys.readouterr()
+    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    assert capsys.readouterr().err.count("rebuilding it") == 2
+    assert shards[2].stat().st_mtime_ns == mtime
+    for p in shards:
+        with np.load(p) as z:
+            assert "feats" not in z.files
+            assert len(np.load(pose_stage.feats_path(p), mmap_mode="r")) == len(z["labels"])
