@@ -811,14 +811,8 @@ class DatasetReport:
         objs = self.object_rows()
         rows = objs + [self.average_row(objs)]
 
-        def fmt(v: Any, kind: str) -> str:
-            if v is None:
-                return "n/a"
-            if kind == "f1":
-                return f"{100.0 * v:.1f}"  # the paper prints F1 in percent (99.7)
-            if kind in ("pct", "num"):
-                return f"{v:.1f}" if kind == "pct" else f"{v:.2f}"
-            return str(int(v))
+        cell = {"f1": lambda v: _num(v, scale=100.0),  # the paper prints F1 in percent (99.7)
+                "pct": _num, "num": lambda v: _num(v, ".2f"), "int": lambda v: _num(v, ".0f")}
 
         head = "| object | " + " | ".join(c[0] for c in self._COLUMNS) + " |"
         sep = "|---|" + "---:|" * len(self._COLUMNS)
@@ -827,7 +821,7 @@ class DatasetReport:
             label = r["name"] if r["obj_id"] is None else f"{r['name']} ({r['obj_id']})" + (" *" if r.get("metric") == "ADD-S" else "")
             if r["obj_id"] is None:
                 label = f"**{label}**"
-            lines.append("| " + label + " | " + " | ".join(fmt(r[k], kind) for _, k, kind in self._COLUMNS) + " |")
+            lines.append("| " + label + " | " + " | ".join(cell[kind](r[k]) for _, k, kind in self._COLUMNS) + " |")
         n_img = len(self.results)
         lines.append("")
         lines.append(
