@@ -1,15 +1,16 @@
-"""Regenerate the pictures under docs/ that are not screenshots.
+"""Regenerate the pictures under docs/ that are not screenshots, and a sim-vs-real figure for local use only.
 
     python scripts/figures.py synth  --models assets/objects --out docs/synth_examples.png
     python scripts/figures.py predictions --checkpoint assets/checkpoints/objects.safetensors \
         --data out/objects_test --split test --out docs/predictions_objects.png
 
-    python scripts/figures.py simreal --data ../shared/data/lmo --split test --out docs/sim_vs_real_lmo.png
+    python scripts/figures.py simreal --data ../shared/data/lmo --split test --out /tmp/sim_vs_real_lmo.png
 
 ``synth``: six generated scenes with their GT 3D boxes (green). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
-default (white head) light: what the renders teach against what the camera saw.
+default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
+not committed (nothing of ``../shared/data`` goes into the project).
 """
 
 from __future__ import annotations
