@@ -162,7 +162,7 @@ def test_drop_image_overlay_and_viewer(app_url):
                 nav.get_by_text("Ground truth").click()
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 page.get_by_test_id("stDataFrame").first.wait_for(timeout=60_000)
-                page.wait_for_timeout(4000)
+                page.wait_for_timeout(10000)  # the embedded scene fades in; at 4 s it was caught half drawn
                 page.screenshot(path=str(shots / "ground_truth.png"), full_page=True, timeout=180_000)
             # The Model page has no embedded viewer: the browser stops drawing WebGL there (software rendering
             # here is slow), while this session, and so its viewer scene, stays alive.
