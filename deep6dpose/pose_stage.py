@@ -54,6 +54,7 @@ STATE_FILE = "pose_stage_state.pt"
 MODEL_FILE = "model.safetensors"
 CACHE_DIR = "cache"
 _FIELDS = ("feats", "boxes", "labels", "R", "t", "K")
+_SMALL_FIELDS = _FIELDS[1:]  # everything but the features: kept in memory, in the .npz
 
 
 # ----------------------------------------------------------------------------------------------- features
@@ -238,7 +239,7 @@ def load_shards(paths: list[Path]) -> dict[str, torch.Tensor | MappedRows]:
     def read(p: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
         try:
             with np.load(p) as z:
-                small = {f: z[f] for f in _FIELDS if f != "feats"}
+                small = {f: z[f] for f in _SMALL_FIELDS}
             feats = np.load(feats_path(p), mmap_mode="r")
         except (OSError, ValueError, KeyError) as e:
             raise Deep6DPoseError(f"{p}: not a readable feature shard ({e}); delete it and rerun to rebuild it") from e
@@ -246,7 +247,7 @@ def load_shards(paths: list[Path]) -> dict[str, torch.Tensor | MappedRows]:
 
     parts = [read(p) for p in paths]
     out: dict[str, torch.Tensor | MappedRows] = {
-        f: torch.from_numpy(np.concatenate([small[f] for small, _ in parts])) for f in _FIELDS if f != "feats"}
+        f: torch.from_numpy(np.concatenate([small[f] for small, _ in parts])) for f in _SMALL_FIELDS}
     out["feats"] = MappedRows([feats for _, feats in parts])
     return out
 
