@@ -308,6 +308,57 @@ def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[di
     return rows
 
 
+def _data_names(data: Any) -> str:
+    """Folder names of a summary's ``data`` entry (a path or a list of paths)."""
+    items = data if isinstance(data, (list, tuple)) else [data] if data else []
+    return ", ".join(Path(str(d)).name for d in items)
+
+
+def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """The training history of a checkpoint, oldest first, one row per stage, for display.
+
+    A checkpoint trained from another (``--init``) keeps that one's summary under ``init``, and that one its own
+    ``init``, and so on; ``deep6dpose.pose_stage`` adds ``pose_stage`` and ``deep6dpose.calibrate`` adds
+    ``score_threshold`` to the summary they copy. This walks the chain.
+
+    Args:
+        summary: a checkpoint's ``summary`` metadata (``read_metadata(path)["summary"]``).
+
+    Returns:
+        Rows with ``run`` (1 = the first end-to-end run; the pose stage and threshold chosen after a run share its
+        number), ``stage`` (``end to end``, ``pose stage``,
+        ``score threshold``), ``steps`` (iterations, or epochs for the pose stage), ``hours``, ``lr``, ``seed``,
+        ``data`` (folder names) and ``result`` (what the stage ended with: last loss, held-out median rotation error,
+        chosen threshold). Empty for a summary without training records.
+    """
+    chain: list[Mapping[str, Any]] = []
+    node = summary
+    while isinstance(node, Mapping) and len(chain) < 100:
+        chain.append(node)
+        node = node.get("init")
+    rows: list[dict[str, Any]] = []
+    for n, rec in enumerate(reversed(chain), start=1):
+        if "iterations" in rec:
+            last = rec.get("last_losses") or {}
+            rows.append({"run": n, "stage": "end to end", "steps": f"{rec['iterations']} iterations",
+                         "hours": _fmt(rec.get("train_hours"), 2), "lr": rec.get("lr"), "seed": rec.get("seed"),
+                         "data": _data_names(rec.get("data")),
+                         "result": f"loss {last['loss']:.3f}" if isinstance(last.get("loss"), (int, float)) else ""})
+        ps = rec.get("pose_stage")
+        if isinstance(ps, Mapping):
+            re_deg = ps.get("val_median_re_deg")
+            rows.append({"run": n, "stage": "pose stage", "steps": f"{ps.get('epochs')} epochs",
+                         "hours": _fmt(ps["seconds"] / 3600.0, 2) if isinstance(ps.get("seconds"), (int, float))
+                         else None, "lr": ps.get("lr"), "seed": ps.get("seed"), "data": _data_names(ps.get("data")),
+                         "result": f"held-out median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else ""})
+        st = rec.get("score_threshold")
+        if isinstance(st, Mapping) and "value" in st:
+            rows.append({"run": n, "stage": "score threshold", "steps": f"{st.get('num_images')} images",
+                         "hours": None, "lr": None, "seed": None, "data": _data_names(st.get("data")),
+                         "result": f"{st['value']} (best {st.get('objective')}; was {st.get('previous')})"})
+    return rows
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Files the app offers
 # ----------------------------------------------------------------------------------------------------------------

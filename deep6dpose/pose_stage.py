@@ -264,7 +264,7 @@ def available_memory_bytes() -> int | None:
     return None
 
 
-def memory_warning(paths: list[Path], available: int | None) -> str | None:
+def memory_note(paths: list[Path], available: int | None) -> str | None:
     """A note when the cached features will not fit in the page cache, else None.
 
     The features are memory-mapped (:func:`load_shards`): a cache larger than the free memory is not killed but
@@ -474,8 +474,8 @@ def run(args: argparse.Namespace) -> Path:
     if bar:
         bar.close()
     n_val = min(args.val_shards, max(0, len(paths) - 1))
-    if (warning := memory_warning(paths, available_memory_bytes())) is not None:
-        print(warning, file=sys.stderr, flush=True)
+    if (note := memory_note(paths, available_memory_bytes())) is not None:
+        print(note, file=sys.stderr, flush=True)
     train_data = load_shards(paths[: len(paths) - n_val])
     val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
     print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",

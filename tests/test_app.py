@@ -332,7 +332,9 @@ def test_model_page_bad_checkpoint_message(fake):
 @pytest.fixture(scope="module")
 def real_checkpoint(tmp_path_factory):
     """A real (untrained, fast preset) checkpoint written by the library, with a loss history."""
-    summary = {"iterations": 3, "loss_history": {"iteration": [1, 2, 3], "loss": [3.0, 2.5, 2.0]}}
+    summary = {"iterations": 3, "train_hours": 0.5, "loss_history": {"iteration": [1, 2, 3], "loss": [3.0, 2.5, 2.0]},
+               "pose_stage": {"epochs": 2, "seconds": 1800.0, "val_median_re_deg": 21.25},
+               "init": {"iterations": 7, "train_hours": 1.0}}
     path = tmp_path_factory.mktemp("real_ckpt") / "tiny.safetensors"
     return write_untrained_checkpoint(path, [(1, "cube"), (2, "block")], {1: dict(CUBE), 2: dict(CUBE)}, K, (H, W),
                                       summary, imagenet=True)
@@ -353,6 +355,10 @@ def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatc
     assert [m.value for m in at.metric][:2] == ["2", f"{W}x{H}"]
     assert at.get("arrow_line_chart") or at.get("arrow_vega_lite_chart") or at.get("vega_lite_chart")
     assert list(at.dataframe[0].value["name"]) == ["cube", "block"]
+    history = at.dataframe[1].value
+    assert list(history["stage"]) == ["end to end", "end to end", "pose stage"]
+    assert list(history["steps"]) == ["7 iterations", "3 iterations", "2 epochs"]
+    assert any("Training history" in t and "2.0 h" in t for t in _texts(at.markdown))
 
 
 BUNDLED_SAMPLES = Path(__file__).resolve().parents[1] / "assets" / "samples"
@@ -405,6 +411,25 @@ def test_detection_rows_axis_angle_and_distance():
     assert row["rotation angle (deg)"] == pytest.approx(90.0) and row["rotation axis"] == "(+0.00, +0.00, +1.00)"
     assert row["distance (mm)"] == pytest.approx(np.linalg.norm([30, 40, 1200]), abs=0.05)
     assert (row["object"], row["obj_id"], row["t_z (mm)"]) == ("mug", 3, 1200.0)
+
+
+def test_training_rounds_walk_the_init_chain_oldest_first():
+    first = {"iterations": 1399, "train_hours": 1.534, "lr": 3e-4, "seed": 0, "data": "/runs/data/objects_train",
+             "last_losses": {"loss": 10.11}}
+    second = {"iterations": 1000, "train_hours": 0.75, "lr": 2e-4, "seed": 9, "data": ["/a/train4", "/a/train5"],
+              "init": first, "last_losses": {"loss": 5.08},
+              "pose_stage": {"epochs": 3, "seconds": 1015.0, "lr": 5e-4, "data": ["/a/train5"],
+                             "val_median_re_deg": 14.545},
+              "score_threshold": {"value": 0.8, "objective": "det_f1", "previous": 0.5, "data": "/a/objects_val",
+                                  "num_images": 200}}
+    rows = sup.training_rounds(second)
+    assert [(r["run"], r["stage"]) for r in rows] == [(1, "end to end"), (2, "end to end"), (2, "pose stage"),
+                                                      (2, "score threshold")]
+    assert rows[0]["steps"] == "1399 iterations" and rows[0]["hours"] == 1.53 and rows[0]["data"] == "objects_train"
+    assert rows[0]["result"] == "loss 10.110" and rows[1]["data"] == "train4, train5"
+    assert rows[2]["steps"] == "3 epochs" and rows[2]["hours"] == 0.28 and "14.5 deg" in rows[2]["result"]
+    assert rows[3]["result"] == "0.8 (best det_f1; was 0.5)" and rows[3]["data"] == "objects_val"
+    assert sup.training_rounds({}) == [] and sup.training_rounds(None) == []
 
 
 def test_detections_json_and_bop_csv_round_trip(tmp_path):

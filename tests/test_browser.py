@@ -1,6 +1,7 @@
 """End to end in a real browser: ``streamlit run app.py`` as a subprocess, Debian's chromium driven by Python
 Playwright drops an image on the uploader, waits for the overlay, follows the 3D-viewer link, and saves
-screenshots into ``docs/screenshots/`` (used by the README) when the repo bundles a checkpoint (else into tmp).
+screenshots into tmp. The README's ``docs/screenshots/`` are refreshed only on request, from the bundled checkpoint:
+``DEEP6DPOSE_SCREENSHOTS=docs/screenshots .venv/bin/python -m pytest tests/test_browser.py``.
 
 Skips when chromium is not installed (``apt-get install -y chromium``); ``playwright install`` is never used.
 """
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHOTS = ROOT / "docs" / "screenshots"
+SHOTS_ENV = "DEEP6DPOSE_SCREENSHOTS"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -117,8 +118,9 @@ def app_url(tmp_path_factory):
             if proc.poll() is not None or time.time() > deadline:
                 raise RuntimeError(f"streamlit did not start: {(tmp / 'streamlit.log').read_text()[-2000:]}")
             time.sleep(0.5)
-        # README screenshots come from the bundled checkpoint only; a stand-in checkpoint's go to tmp.
-        yield url, tmp, (SHOTS if ckpts is None else tmp / "screenshots")
+        # The checkout is written only when asked, and README screenshots come from the bundled checkpoint only.
+        asked = os.environ.get(SHOTS_ENV)
+        yield url, tmp, (ROOT / asked if asked and ckpts is None else tmp / "screenshots")
     finally:
         proc.terminate()  # the session's viser servers live in this process and end with it
         try:

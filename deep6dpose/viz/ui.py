@@ -545,6 +545,11 @@ def model_panel(checkpoint_path: Path | None) -> None:
         if curves:
             st.markdown("**Training losses**")
             st.line_chart(pd.DataFrame(curves, index=pd.Index(it, name="iteration")))
+    rounds = sup.training_rounds(summary)
+    if rounds:
+        hours = sum(r["hours"] or 0.0 for r in rounds)
+        st.markdown(f"**Training history**, oldest first ({hours:.1f} h of recorded training)")
+        st.dataframe(pd.DataFrame(rounds).convert_dtypes(), hide_index=True, key="model_rounds")
     if summary:
         with st.expander("Training summary", expanded=False):
             st.json(summary)
