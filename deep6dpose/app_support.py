@@ -318,18 +318,20 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     """The training history of a checkpoint, oldest first, one row per stage, for display.
 
     A checkpoint trained from another (``--init``) keeps that one's summary under ``init``, and that one its own
-    ``init``, and so on; ``deep6dpose.pose_stage`` adds ``pose_stage`` and ``deep6dpose.calibrate`` adds
-    ``score_threshold`` to the summary they copy. This walks the chain.
+    ``init``, and so on; ``deep6dpose.pose_stage`` adds ``pose_stage`` (an earlier one moves under its
+    ``previous``) and ``deep6dpose.calibrate`` adds ``score_threshold`` to the summary they copy. This walks both
+    chains.
 
     Args:
         summary: a checkpoint's ``summary`` metadata (``read_metadata(path)["summary"]``).
 
     Returns:
-        Rows with ``run`` (1 = the first end-to-end run; the pose stage and threshold chosen after a run share its
-        number), ``stage`` (``end to end``, ``pose stage``,
-        ``score threshold``), ``steps`` (iterations, or epochs for the pose stage), ``hours``, ``lr``, ``seed``,
-        ``data`` (folder names) and ``result`` (what the stage ended with: last loss, held-out median rotation error,
-        chosen threshold). Empty for a summary without training records.
+        Rows with ``run`` (1 = the first end-to-end run; the pose stages and threshold chosen after a run share its
+        number), ``stage`` (``end to end``, ``pose stage``, ``score threshold``), ``steps`` (iterations, or epochs
+        for the pose stage), ``hours``, ``lr``, ``seed``, ``data`` (folder names) and ``result`` (what the stage
+        ended with: last loss, validation median rotation error, chosen threshold; the pose stage validates on the
+        last shards of its own data, which earlier rounds may have trained on). Empty for a summary without
+        training records.
     """
     chain: list[Mapping[str, Any]] = []
     node = summary
@@ -344,13 +346,17 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
                          "hours": _fmt(rec.get("train_hours"), 2), "lr": rec.get("lr"), "seed": rec.get("seed"),
                          "data": _data_names(rec.get("data")),
                          "result": f"loss {last['loss']:.3f}" if isinstance(last.get("loss"), (int, float)) else ""})
+        stages: list[Mapping[str, Any]] = []  # a pose stage run on a pose stage keeps the earlier one as `previous`
         ps = rec.get("pose_stage")
-        if isinstance(ps, Mapping):
+        while isinstance(ps, Mapping) and len(stages) < 100:
+            stages.insert(0, ps)
+            ps = ps.get("previous")
+        for ps in stages:
             re_deg = ps.get("val_median_re_deg")
             rows.append({"run": n, "stage": "pose stage", "steps": f"{ps.get('epochs')} epochs",
                          "hours": _fmt(ps["seconds"] / 3600.0, 2) if isinstance(ps.get("seconds"), (int, float))
                          else None, "lr": ps.get("lr"), "seed": ps.get("seed"), "data": _data_names(ps.get("data")),
-                         "result": f"held-out median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else ""})
+                         "result": f"validation median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else ""})
         st = rec.get("score_threshold")
         if isinstance(st, Mapping) and "value" in st:
             rows.append({"run": n, "stage": "score threshold", "steps": f"{st.get('num_images')} images",

@@ -419,16 +419,18 @@ def test_training_rounds_walk_the_init_chain_oldest_first():
     second = {"iterations": 1000, "train_hours": 0.75, "lr": 2e-4, "seed": 9, "data": ["/a/train4", "/a/train5"],
               "init": first, "last_losses": {"loss": 5.08},
               "pose_stage": {"epochs": 3, "seconds": 1015.0, "lr": 5e-4, "data": ["/a/train5"],
-                             "val_median_re_deg": 14.545},
+                             "val_median_re_deg": 14.545, "previous": {"epochs": 6, "val_median_re_deg": 40.4}},
               "score_threshold": {"value": 0.8, "objective": "det_f1", "previous": 0.5, "data": "/a/objects_val",
                                   "num_images": 200}}
     rows = sup.training_rounds(second)
-    assert [(r["run"], r["stage"]) for r in rows] == [(1, "end to end"), (2, "end to end"), (2, "pose stage"),
-                                                      (2, "score threshold")]
-    assert rows[0]["steps"] == "1399 iterations" and rows[0]["hours"] == 1.53 and rows[0]["data"] == "objects_train"
+    assert [(r["run"], r["stage"], r["steps"]) for r in rows] == [
+        (1, "end to end", "1399 iterations"), (2, "end to end", "1000 iterations"), (2, "pose stage", "6 epochs"),
+        (2, "pose stage", "3 epochs"), (2, "score threshold", "200 images")]
+    assert rows[0]["hours"] == 1.53 and rows[0]["data"] == "objects_train"
     assert rows[0]["result"] == "loss 10.110" and rows[1]["data"] == "train4, train5"
-    assert rows[2]["steps"] == "3 epochs" and rows[2]["hours"] == 0.28 and "14.5 deg" in rows[2]["result"]
-    assert rows[3]["result"] == "0.8 (best det_f1; was 0.5)" and rows[3]["data"] == "objects_val"
+    assert rows[2]["hours"] is None and rows[2]["result"] == "validation median re 40.4 deg"
+    assert rows[3]["hours"] == 0.28 and rows[3]["result"] == "validation median re 14.5 deg"
+    assert rows[4]["result"] == "0.8 (best det_f1; was 0.5)" and rows[4]["data"] == "objects_val"
     assert sup.training_rounds({}) == [] and sup.training_rounds(None) == []
 
 
