@@ -314,6 +314,15 @@ def _data_names(data: Any) -> str:
     return ", ".join(Path(str(d)).name for d in items)
 
 
+def _oldest_first(record: Any, key: str, limit: int = 100) -> list[Mapping[str, Any]]:
+    """``record``, ``record[key]``, ``record[key][key]`` ... (while they are mappings, at most ``limit``), reversed."""
+    chain: list[Mapping[str, Any]] = []
+    while isinstance(record, Mapping) and len(chain) < limit:
+        chain.append(record)
+        record = record.get(key)
+    return chain[::-1]
+
+
 def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     """The training history of a checkpoint, oldest first, one row per stage, for display.
 
@@ -333,35 +342,28 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
         last shards of its own data, which earlier rounds may have trained on). Empty for a summary without
         training records.
     """
-    chain: list[Mapping[str, Any]] = []
-    node = summary
-    while isinstance(node, Mapping) and len(chain) < 100:
-        chain.append(node)
-        node = node.get("init")
     rows: list[dict[str, Any]] = []
-    for n, rec in enumerate(reversed(chain), start=1):
+
+    def add(n: int, stage: str, steps: str, data: Any, result: str, hours: float | None = None,
+            lr: float | None = None, seed: int | None = None) -> None:
+        rows.append({"run": n, "stage": stage, "steps": steps, "hours": _fmt(hours, 2), "lr": lr, "seed": seed,
+                     "data": _data_names(data), "result": result})
+
+    for n, rec in enumerate(_oldest_first(summary, "init"), start=1):
         if "iterations" in rec:
-            last = rec.get("last_losses") or {}
-            rows.append({"run": n, "stage": "end to end", "steps": f"{rec['iterations']} iterations",
-                         "hours": _fmt(rec.get("train_hours"), 2), "lr": rec.get("lr"), "seed": rec.get("seed"),
-                         "data": _data_names(rec.get("data")),
-                         "result": f"loss {last['loss']:.3f}" if isinstance(last.get("loss"), (int, float)) else ""})
-        stages: list[Mapping[str, Any]] = []  # a pose stage run on a pose stage keeps the earlier one as `previous`
-        ps = rec.get("pose_stage")
-        while isinstance(ps, Mapping) and len(stages) < 100:
-            stages.insert(0, ps)
-            ps = ps.get("previous")
-        for ps in stages:
-            re_deg = ps.get("val_median_re_deg")
-            rows.append({"run": n, "stage": "pose stage", "steps": f"{ps.get('epochs')} epochs",
-                         "hours": _fmt(ps["seconds"] / 3600.0, 2) if isinstance(ps.get("seconds"), (int, float))
-                         else None, "lr": ps.get("lr"), "seed": ps.get("seed"), "data": _data_names(ps.get("data")),
-                         "result": f"validation median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else ""})
+            loss = (rec.get("last_losses") or {}).get("loss")
+            add(n, "end to end", f"{rec['iterations']} iterations", rec.get("data"),
+                f"loss {loss:.3f}" if isinstance(loss, (int, float)) else "", rec.get("train_hours"), rec.get("lr"),
+                rec.get("seed"))
+        for ps in _oldest_first(rec.get("pose_stage"), "previous"):
+            re_deg, seconds = ps.get("val_median_re_deg"), ps.get("seconds")
+            add(n, "pose stage", f"{ps.get('epochs')} epochs", ps.get("data"),
+                f"validation median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else "",
+                seconds / 3600.0 if isinstance(seconds, (int, float)) else None, ps.get("lr"))
         st = rec.get("score_threshold")
         if isinstance(st, Mapping) and "value" in st:
-            rows.append({"run": n, "stage": "score threshold", "steps": f"{st.get('num_images')} images",
-                         "hours": None, "lr": None, "seed": None, "data": _data_names(st.get("data")),
-                         "result": f"{st['value']} (best {st.get('objective')}; was {st.get('previous')})"})
+            add(n, "score threshold", f"{st.get('num_images')} images", st.get("data"),
+                f"{st['value']} (best {st.get('objective')}; was {st.get('previous')})")
     return rows
 
 
