@@ -14,10 +14,12 @@ box-normalised depth, symmetry-aware loss). Every option is a named field, so an
 from __future__ import annotations
 
 import dataclasses
+import json
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from .errors import CheckpointError
+from .errors import CheckpointError, InputError
 
 Rotation = Literal["so3", "6d"]
 RotationFrame = Literal["egocentric", "allocentric"]
@@ -129,6 +131,45 @@ class ModelConfig:
     def replace(self, **changes: Any) -> "ModelConfig":
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+
+# The fields only the pose branch (pose head trunk, pose predictor, pose loss and decoding) reads. Changing them
+# leaves the backbone, FPN, RPN, box and mask heads and the pose branch's input (``pose_roi_size``) as they are.
+POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_class_specific", "rotation", "rotation_frame", "centre", "depth",
+                      "symmetry", "f_ref", "beta", "offset_weight")
+
+
+def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:
+    """``cfg`` with ``KEY=JSON`` overrides applied, as the ``--set`` options of the CLIs give them.
+
+    A value that is not valid JSON is taken as a string (``--set rotation=so3``). Fields typed as a ``Literal``
+    must take one of its values.
+
+    Args:
+        items: ``["rotation=\"so3\"", "pose_fc=[512,256]", ...]``; allowed: the field names that may be set
+            (None: any field).
+    Raises:
+        InputError: an item without ``=``, a field that does not exist or is not allowed, or a value outside a
+            ``Literal``'s options; the message names the item and what was expected.
+    """
+    hints = typing.get_type_hints(ModelConfig)
+    names = allowed if allowed is not None else tuple(hints)
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep or key not in names:
+            raise InputError(f"--set {item!r}: expected KEY=JSON with KEY one of {', '.join(names)}")
+        try:
+            value = json.loads(val)
+        except json.JSONDecodeError:
+            value = val
+        options = typing.get_args(hints[key])
+        if typing.get_origin(hints[key]) is Literal and value not in options:
+            raise InputError(f"--set {item!r}: {key} must be one of {', '.join(map(repr, options))}")
+        changes[key] = value
+    if not changes:
+        return cfg
+    return ModelConfig.from_dict({**cfg.to_dict(), **changes})
 
 
 def paper_config() -> ModelConfig:

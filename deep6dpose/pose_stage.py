@@ -24,6 +24,12 @@ features of a box) is then a fixed function of the image and the box and can be 
 
 The network, its inference and its outputs are unchanged: the result is still one end-to-end model, and
 ``python -m deep6dpose.train --init OUT/model.safetensors`` fine-tunes all of it again.
+
+Comparing pose heads on one detector: ``--fresh-pose-branch`` starts the pose branch from the network's
+initialisation (seeded by ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
+fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation representation and frame, centre,
+depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
+cache, since the features depend on the backbone weights only.
 """
 
 from __future__ import annotations
@@ -43,11 +49,12 @@ from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .cli import USER_ERRORS, run_cli
+from .config import POSE_BRANCH_FIELDS, with_overrides
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
 from .fileio import atomic_output
-from .model import Deep6DPose, decode_poses, pose_loss
+from .model import Deep6DPose, build_model, decode_poses, pose_loss
 from .train import symmetry_rotations, write_history
 
 STATE_FILE = "pose_stage_state.pt"
@@ -55,6 +62,35 @@ MODEL_FILE = "model.safetensors"
 CACHE_DIR = "cache"
 _FIELDS = ("feats", "boxes", "labels", "R", "t", "K")
 _SMALL_FIELDS = _FIELDS[1:]  # everything but the features: kept in memory, in the .npz
+POSE_PREFIXES = ("roi_heads.pose_head.", "roi_heads.pose_predictor.")
+
+
+# ----------------------------------------------------------------------------------------------- network
+def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[str] | None = None,
+                       seed: int = 0) -> Deep6DPose:
+    """The network of ``base`` in float32 eval mode, its pose branch kept or started afresh.
+
+    Args:
+        fresh: build ``roi_heads.pose_head`` and ``pose_predictor`` from the network's initialisation
+            (``torch.manual_seed(seed)`` first) instead of loading ``base``'s pose weights.
+        overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`; they need ``fresh``, as
+            ``base``'s pose weights do not fit other outputs.
+    Raises:
+        InputError: overrides without ``fresh``, or of another field (named in the message).
+    """
+    if not fresh:
+        if overrides:
+            raise InputError("--set changes the pose branch's outputs: it needs --fresh-pose-branch")
+        return model_from_checkpoint(base).float().eval()
+    cfg = with_overrides(base.config, overrides or [], allowed=POSE_BRANCH_FIELDS)
+    torch.manual_seed(seed)
+    model = build_model(cfg.replace(backbone_weights=None), num_classes=len(base.classes))
+    rest = {k: v for k, v in base.state_dict.items() if not k.startswith(POSE_PREFIXES)}
+    result = model.load_state_dict(rest, strict=False)
+    if result.unexpected_keys or any(not k.startswith(POSE_PREFIXES) for k in result.missing_keys):
+        # a foreign file: let the strict loader name what does not fit
+        model_from_checkpoint(base)
+    return model.float().eval()
 
 
 # ----------------------------------------------------------------------------------------------- features
@@ -418,6 +454,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
     p.add_argument("--out", required=True, help="output folder (cache/, state, model.safetensors, history)")
     p.add_argument("--resume", action="store_true", help="continue the training from OUT/pose_stage_state.pt")
+    p.add_argument("--cache", default=None, help="feature cache folder (default OUT/cache; runs on the same "
+                                                  "checkpoint and data can share one)")
+    p.add_argument("--fresh-pose-branch", action="store_true",
+                   help="start the pose head and predictor from the network's initialisation, not IN's weights")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="with --fresh-pose-branch: change a pose field of the config, e.g. --set rotation='\"so3\"' "
+                        f"(one of {', '.join(POSE_BRANCH_FIELDS)})")
     p.add_argument("--epochs", type=int, default=6)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -445,7 +488,7 @@ def run(args: argparse.Namespace) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = load_checkpoint(args.checkpoint)
-    model = model_from_checkpoint(base).float().eval()
+    model = pose_stage_network(base, args.fresh_pose_branch, args.set, args.seed)
     datasets = [BOPDataset(d, split=args.split) for d in args.data]
     ids = [o for o, _ in base.classes]
     unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
@@ -468,7 +511,7 @@ def run(args: argparse.Namespace) -> Path:
         from tqdm import tqdm
 
         bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
-    paths = build_cache(model, dataset, out / CACHE_DIR, args.shard_images, args.jitter, args.sigma_centre,
+    paths = build_cache(model, dataset, Path(args.cache) if args.cache else out / CACHE_DIR, args.shard_images, args.jitter, args.sigma_centre,
                         args.sigma_scale, args.seed, args.workers,
                         progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
     if bar:
@@ -482,12 +525,13 @@ def run(args: argparse.Namespace) -> Path:
           flush=True)
     summary = train_pose_branch(model, train_data, val_data, args, out)
 
-    state = dict(base.state_dict)
-    for prefix, mod in (("roi_heads.pose_head.", model.roi_heads.pose_head),
-                        ("roi_heads.pose_predictor.", model.roi_heads.pose_predictor)):
+    state = {k: v for k, v in base.state_dict.items() if not k.startswith(POSE_PREFIXES)}
+    for prefix, mod in zip(POSE_PREFIXES, (model.roi_heads.pose_head, model.roi_heads.pose_predictor)):
         for k, v in mod.state_dict().items():
             state[prefix + k] = v.detach().clone()
-    ckpt = Checkpoint(state_dict=state, config=base.config, classes=base.classes, models_info=base.models_info,
+    if args.fresh_pose_branch:
+        summary = {**summary, "fresh_pose_branch": True, "set": list(args.set)}
+    ckpt = Checkpoint(state_dict=state, config=model.cfg.replace(backbone_weights=base.config.backbone_weights), classes=base.classes, models_info=base.models_info,
                       K=base.K, image_size=base.image_size,
                       summary={**base.summary, "pose_stage": _stage_record(base.summary, str(args.checkpoint), summary)})
     save_checkpoint(out / MODEL_FILE, ckpt)
@@ -495,9 +539,10 @@ def run(args: argparse.Namespace) -> Path:
 
 
 def _stage_record(base_summary: dict[str, Any], source: str, summary: dict[str, Any]) -> dict[str, Any]:
-    """This run's ``pose_stage`` summary; an earlier pose stage of ``source`` is kept under ``previous``."""
+    """This run's ``pose_stage`` summary; an earlier pose stage of ``source`` is kept under ``previous`` unless this
+    run started the pose branch afresh (then none of its weights remain)."""
     record = {"from": source, **summary}
-    if "pose_stage" in base_summary:
+    if "pose_stage" in base_summary and not summary.get("fresh_pose_branch"):
         record["previous"] = base_summary["pose_stage"]
     return record
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import json
 import math
 import os
 import random
@@ -32,7 +31,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from .cli import run_cli
-from .config import ModelConfig, get_config
+from .config import ModelConfig, get_config, with_overrides
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError
@@ -186,19 +185,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def build_config(args: argparse.Namespace) -> ModelConfig:
-    cfg = get_config(args.config)
-    changes = {}
-    for item in args.set:
-        key, _, val = item.partition("=")
-        try:
-            changes[key] = json.loads(val)
-        except json.JSONDecodeError:
-            changes[key] = val
-    if changes:
-        d = cfg.to_dict()
-        d.update(changes)
-        cfg = ModelConfig.from_dict(d)
-    return cfg
+    return with_overrides(get_config(args.config), args.set)
 
 
 def classes_and_models(datasets: list[BOPDataset]) -> tuple[list[tuple[int, str]], dict[int, dict]]:

@@ -10,7 +10,8 @@ import torch
 from torch import nn
 
 from deep6dpose import geometry as G
-from deep6dpose.config import ModelConfig, fast_config, get_config, paper_config
+from deep6dpose.config import ModelConfig, fast_config, get_config, paper_config, with_overrides
+from deep6dpose.errors import InputError
 from deep6dpose.model import build_model, decode_poses, encode_pose_targets, pose_loss, weighted_loss
 
 torch.set_num_threads(2)
@@ -205,6 +206,18 @@ def test_config_round_trip_and_unknown_preset():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown config preset"):
         get_config("vgg")
+
+
+def test_overrides_parse_json_or_plain_strings_and_name_what_is_wrong():
+    cfg = with_overrides(fast_config(), ['rotation="so3"', "depth=focal", "pose_fc=[64,32]", "beta=2"])
+    assert (cfg.rotation, cfg.depth, cfg.pose_fc, cfg.beta, cfg.backbone) == ("so3", "focal", (64, 32), 2, "mobilenet_v2")
+    assert with_overrides(fast_config(), []) == fast_config()
+    with pytest.raises(InputError, match="'backbone=resnet': backbone must be one of 'vgg16', 'mobilenet_v2'"):
+        with_overrides(fast_config(), ["backbone=resnet"])
+    with pytest.raises(InputError, match="expected KEY=JSON with KEY one of rotation, depth$"):
+        with_overrides(fast_config(), ["fpn=false"], allowed=("rotation", "depth"))
+    with pytest.raises(InputError, match="'rotation'"):
+        with_overrides(fast_config(), ["rotation"])
 
 
 @pytest.mark.parametrize("iou, expect", [(None, [1, 2]), (0.7, [1])])

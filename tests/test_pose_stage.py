@@ -222,3 +222,47 @@ def test_shards_without_their_features_file_are_rebuilt(setup, tmp_path, capsys)
         with np.load(p) as z:
             assert "feats" not in z.files
             assert len(np.load(pose_stage.feats_path(p), mmap_mode="r")) == len(z["labels"])
+
+
+def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_detector(setup, tmp_path):
+    data, ckpt = setup
+    cache = tmp_path / "cache"
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "ours", "--cache", str(cache), "--epochs", "1")) == 0
+    assert not (tmp_path / "ours" / "cache").exists()
+    shards = sorted(cache.glob("shard_*.npz"))
+    mtimes = [s.stat().st_mtime_ns for s in shards]
+    paper_head = ["--set", 'rotation="so3"', "--set", "rotation_frame=egocentric", "--set", "centre=box_centre",
+                  "--set", "depth=focal", "--set", "pose_class_specific=false", "--set", "symmetry=none"]
+    out = tmp_path / "paper_head"
+    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", out, "--cache", str(cache),
+                               "--fresh-pose-branch", *paper_head)) == 0
+    assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the same features: nothing recomputed
+    base, new = load_checkpoint(ckpt), load_checkpoint(out / "model.safetensors")
+    cfg = new.config
+    assert (cfg.rotation, cfg.rotation_frame, cfg.centre, cfg.depth, cfg.pose_class_specific, cfg.symmetry) == (
+        "so3", "egocentric", "box_centre", "focal", False, "none")
+    assert cfg.backbone_weights == base.config.backbone_weights and cfg.pose_fc == base.config.pose_fc
+    for k, v in base.state_dict.items():
+        if not k.startswith(POSE_PREFIXES):
+            torch.testing.assert_close(new.state_dict[k], v, rtol=0, atol=0, msg=k)
+    model = model_from_checkpoint(new)  # the written file loads strictly into its own config
+    assert model.roi_heads.pose_predictor.fc.out_features == 3 + 1  # one shared so(3) + depth row
+    ps = new.summary["pose_stage"]
+    assert ps["fresh_pose_branch"] and ps["set"] == paper_head[1::2] and ps["finished"]
+    assert "previous" not in ps  # none of the earlier stage's pose weights remain
+
+
+def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_path, capsys):
+    data, ckpt = setup
+    base = load_checkpoint(ckpt)
+    a, b, c = (pose_stage.pose_stage_network(base, fresh=True, seed=s).state_dict() for s in (0, 0, 1))
+    pose_keys = [k for k in a if k.startswith(POSE_PREFIXES)]
+    assert pose_keys and all(torch.equal(a[k], b[k]) for k in pose_keys)
+    assert not all(torch.equal(a[k], c[k]) for k in pose_keys)
+    assert not all(torch.equal(a[k], base.state_dict[k].float()) for k in pose_keys)
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "rotation=so3")) == 2
+    assert "needs --fresh-pose-branch" in capsys.readouterr().err
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
+    assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "depth=metric")) == 2
+    assert "depth must be one of 'focal', 'box'" in capsys.readouterr().err
