@@ -358,6 +358,7 @@ def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatc
     history = at.dataframe[1].value
     assert list(history["stage"]) == ["end to end", "end to end", "pose stage"]
     assert list(history["steps"]) == ["7 iterations", "3 iterations", "2 epochs"]
+    assert list(history["hours"]) == ["1.0", "0.5", "0.5"] and list(history["lr"]) == ["", "", ""]  # blank, not None
     assert any("Training history" in t and "2.0 h" in t for t in _texts(at.markdown))
 
 
@@ -432,6 +433,9 @@ def test_training_rounds_walk_the_init_chain_oldest_first():
     assert rows[3]["hours"] == 0.28 and rows[3]["result"] == "validation median re 14.5 deg"
     assert rows[4]["result"] == "0.8 (best det_f1; was 0.5)" and rows[4]["data"] == "objects_val"
     assert sup.training_rounds({}) == [] and sup.training_rounds(None) == []
+    fresh = {**second, "pose_stage": {"epochs": 3, "fresh_pose_branch": True, "set": ['rotation="so3"', "depth=focal"]}}
+    assert [r["stage"] for r in sup.training_rounds(fresh)][2:] == [
+        'pose stage, fresh (rotation="so3", depth=focal)', "score threshold"]
 
 
 def test_detections_json_and_bop_csv_round_trip(tmp_path):

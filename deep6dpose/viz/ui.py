@@ -549,7 +549,8 @@ def model_panel(checkpoint_path: Path | None) -> None:
     if rounds:
         hours = sum(r["hours"] or 0.0 for r in rounds)
         st.markdown(f"**Training history**, oldest first ({hours:.1f} h of recorded training)")
-        st.dataframe(pd.DataFrame(rounds).convert_dtypes(), hide_index=True, key="model_rounds",
+        cells = [{k: "" if v is None else str(v) for k, v in r.items()} for r in rounds]  # a blank, not "None"
+        st.dataframe(pd.DataFrame(cells), hide_index=True, key="model_rounds",
                      height=35 * (len(rounds) + 1) + 3)  # every row without scrolling (35 px per row)
     if summary:
         with st.expander("Training summary", expanded=False):
