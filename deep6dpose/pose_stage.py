@@ -341,7 +341,12 @@ def _batch(data: dict[str, torch.Tensor | MappedRows], idx: torch.Tensor) -> dic
 
 @torch.no_grad()
 def validate(model: Deep6DPose, data: dict[str, torch.Tensor | MappedRows], batch_size: int) -> dict[str, float]:
-    """Mean pose loss and median rotation error (deg) of the pose branch on cached samples."""
+    """Mean pose loss and median rotation error (deg) of the pose branch on cached samples.
+
+    The loss is the training loss (symmetry-aware only with ``symmetry="min"``); the rotation error is always the
+    least over the declared symmetries (``roi_heads.set_symmetries``), so branches trained with either loss are
+    measured alike.
+    """
     heads, cfg = model.roi_heads, model.cfg
     sym = heads.sym_rotations if cfg.symmetry == "min" else None
     losses, errs, n = 0.0, [], len(data["labels"])
@@ -350,7 +355,7 @@ def validate(model: Deep6DPose, data: dict[str, torch.Tensor | MappedRows], batc
         pose = heads.pose_predictor(heads.pose_head(b["feats"]), b["labels"])
         losses += pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg).item() * len(pose)
         R, _ = decode_poses(pose, b["boxes"], b["K"], cfg)
-        errs.append(rotation_errors_deg(R, b["R"], b["labels"], sym))
+        errs.append(rotation_errors_deg(R, b["R"], b["labels"], heads.sym_rotations))
     if n == 0:
         return {}
     return {"val_loss_pose": losses / n, "val_median_re_deg": float(torch.cat(errs).median())}

@@ -266,3 +266,25 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "depth=metric")) == 2
     assert "depth must be one of 'focal', 'box'" in capsys.readouterr().err
+
+
+def test_validation_error_is_symmetry_aware_whatever_the_loss(setup):
+    data, ckpt = setup
+    base = load_checkpoint(ckpt)
+    model = pose_stage.pose_stage_network(base)
+    C, S = model.cfg.fpn_channels, model.cfg.pose_roi_size
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    R = torch.stack([torch.tensor(rot("x", a), dtype=torch.float32) for a in torch.linspace(0, 170, n).tolist()])
+    box = torch.tensor([[10.0, 10.0, 60.0, 70.0]])
+    batch = {"feats": torch.randn(n, C, S, S, generator=g), "boxes": box.repeat(n, 1),
+             "labels": torch.full((n,), 1), "R": R, "t": torch.tensor([0.0, 0.0, 800.0]).repeat(n, 1),
+             "K": torch.from_numpy(K_TINY).float().expand(n, 3, 3)}
+    every_turn = [torch.tensor(rot(ax, a), dtype=torch.float32) for ax in "xyz" for a in range(0, 360, 30)]
+    plain = pose_stage.validate(model, batch, 16)["val_median_re_deg"]
+    model.roi_heads.set_symmetries({1: every_turn}, len(base.classes) + 1)
+    measured = {}
+    for loss in ("min", "none"):
+        model.cfg = model.cfg.replace(symmetry=loss)
+        measured[loss] = pose_stage.validate(model, batch, 16)["val_median_re_deg"]
+    assert measured["min"] == pytest.approx(measured["none"]) and measured["none"] < plain
