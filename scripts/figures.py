@@ -6,16 +6,23 @@
 
     python scripts/figures.py simreal --data ../shared/data/lmo --split test --out /tmp/sim_vs_real_lmo.png
 
+    python scripts/figures.py compare --report "ours=eval/a/report.json" --report "paper=eval/b/report.json" \
+        --title "objects, held-out renders" --out docs/pose_heads.png
+
 ``synth``: six generated scenes with their GT 3D boxes (green). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
-not committed (nothing of ``../shared/data`` goes into the project).
+not committed (nothing of ``../shared/data`` goes into the project). ``compare``: the average rows of
+``deep6dpose.evaluate`` reports side by side (success rates in %, median rotation and depth errors), one bar per
+report.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import sys
 
 import cv2
@@ -93,6 +100,49 @@ def sim_vs_real_figure(data: str, split: str | None, out: str, image: int | None
     print(f"image index {image}: {len(tiles)} objects")
 
 
+COMPARED = {"rates": [("add_s", "ADD(-S)"), ("pose2d", "2D-pose"), ("proj5px", "2D proj < 5 px"),
+                       ("cm5deg5", "5cm5deg")],
+            "median_re_deg": "median rotation error (deg)", "median_te_z_mm": "median depth error (mm)"}
+
+
+def compare_figure(reports: list[str], title: str, out: str) -> None:
+    """Bars of the average rows of evaluate reports; ``reports`` are ``LABEL=PATH`` (a report.json)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels, rows = [], []
+    for item in reports:
+        label, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--report {item!r}: expected LABEL=PATH/report.json")
+        with open(path) as f:
+            rows.append(json.load(f)["average"])
+        labels.append(label)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4 + 0.25 * len(rows)), gridspec_kw={"width_ratios": [2.2, 1, 1]})
+    x = np.arange(len(COMPARED["rates"]))
+    width = 0.8 / len(rows)
+    for i, (label, row) in enumerate(zip(labels, rows)):
+        bars = axes[0].bar(x + (i - (len(rows) - 1) / 2) * width, [row[k] for k, _ in COMPARED["rates"]], width,
+                           label=label, color=f"C{i}")
+        axes[0].bar_label(bars, fmt="%.1f", fontsize=7)
+    axes[0].set_xticks(x, [name for _, name in COMPARED["rates"]])
+    axes[0].set_ylabel("% of GT instances")
+    for ax, key in zip(axes[1:], ("median_re_deg", "median_te_z_mm")):  # colours as in the legend
+        bars = ax.bar(np.arange(len(rows)), [row[key] for row in rows], color=[f"C{i}" for i in range(len(rows))])
+        ax.bar_label(bars, fmt="%.1f", fontsize=7)
+        ax.set_title(COMPARED[key], fontsize=9)
+        ax.set_xticks([])
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.06 + 0.05 * ((len(rows) + 1) // 2), 1, 1))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -111,9 +161,15 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--split", default=None)
     c.add_argument("--out", required=True)
     c.add_argument("--image", type=int, default=None, help="image index (default: the most objects well visible)")
+    m = sub.add_parser("compare")
+    m.add_argument("--report", action="append", required=True, metavar="LABEL=PATH", help="an evaluate report.json")
+    m.add_argument("--title", default="")
+    m.add_argument("--out", required=True)
     a = p.parse_args(argv)
     if a.what == "synth":
         synth_figure(a.models, a.out, a.seed)
+    elif a.what == "compare":
+        compare_figure(a.report, a.title, a.out)
     elif a.what == "simreal":
         sim_vs_real_figure(a.data, a.split, a.out, a.image)
     else:

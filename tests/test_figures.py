@@ -1,0 +1,37 @@
+"""scripts/figures.py compare: the average rows of evaluate reports drawn side by side."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _report(path: Path, add_s: float) -> str:
+    path.write_text(json.dumps({"average": {"add_s": add_s, "pose2d": 80.0, "proj5px": 10.0, "cm5deg5": 1.0,
+                                            "median_re_deg": 20.0, "median_te_z_mm": 40.0}}))
+    return str(path)
+
+
+def _compare(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "figures.py"), "compare", *args],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+
+
+def test_compare_draws_one_colour_per_report_and_names_a_bad_item(tmp_path):
+    a, b = _report(tmp_path / "a.json", 15.0), _report(tmp_path / "b.json", 3.0)
+    out = tmp_path / "cmp.png"
+    proc = _compare("--report", f"ours={a}", "--report", f"paper={b}", "--title", "t", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    img = cv2.imread(str(out))[:, :, ::-1]
+    assert img is not None and img.shape[1] > 1000
+    for colour in ((31, 119, 180), (255, 127, 14)):  # matplotlib's C0 and C1: one bar colour per report
+        assert (np.abs(img.astype(int) - colour).sum(axis=2) < 10).sum() > 500
+    bad = _compare("--report", a, "--out", str(tmp_path / "x.png"))
+    assert bad.returncode != 0 and "expected LABEL=PATH/report.json" in bad.stderr
