@@ -29,7 +29,8 @@ Comparing pose heads on one detector: ``--fresh-pose-branch`` starts the pose br
 initialisation (seeded by ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
 fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation representation and frame, centre,
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
-cache, since the features depend on the backbone weights only.
+cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
+``--branch-seed`` repeats a run with another initialisation and training order on the same cache.
 """
 
 from __future__ import annotations
@@ -403,7 +404,7 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
     last_save, t0 = time.time(), time.time()
     try:
         while st["epoch"] < args.epochs and not stop["flag"]:
-            perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 1000 + st["epoch"]))
+            perm = torch.randperm(n, generator=torch.Generator().manual_seed(_branch_seed(args) * 1000 + st["epoch"]))
             heads.pose_head.train()
             while st["step_in_epoch"] < steps_per_epoch and not stop["flag"]:
                 t_step = time.time()
@@ -480,11 +481,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-augment", action="store_true", help="no photometric augmentation of the cached images")
     p.add_argument("--workers", type=int, default=1, help="image-decoding processes while caching")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the cached sampling and augmentation (and, without "
+                                                        "--branch-seed, of the training)")
+    p.add_argument("--branch-seed", type=int, default=None,
+                   help="seed of the training order and a fresh branch's initialisation only: repeats on one cache")
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--checkpoint-every-min", type=float, default=5.0)
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
+
+
+def _branch_seed(args: argparse.Namespace) -> int:
+    """Seed of the training order and of a fresh branch's initialisation: ``--branch-seed``, else ``--seed``."""
+    return args.seed if args.branch_seed is None else args.branch_seed
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -493,7 +502,7 @@ def run(args: argparse.Namespace) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = load_checkpoint(args.checkpoint)
-    model = pose_stage_network(base, args.fresh_pose_branch, args.set, args.seed)
+    model = pose_stage_network(base, args.fresh_pose_branch, args.set, _branch_seed(args))
     datasets = [BOPDataset(d, split=args.split) for d in args.data]
     ids = [o for o, _ in base.classes]
     unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
@@ -534,6 +543,7 @@ def run(args: argparse.Namespace) -> Path:
     for prefix, mod in zip(POSE_PREFIXES, (model.roi_heads.pose_head, model.roi_heads.pose_predictor)):
         for k, v in mod.state_dict().items():
             state[prefix + k] = v.detach().clone()
+    summary = {**summary, "branch_seed": _branch_seed(args)}
     if args.fresh_pose_branch:
         summary = {**summary, "fresh_pose_branch": True, "set": list(args.set)}
     ckpt = Checkpoint(state_dict=state, config=model.cfg.replace(backbone_weights=base.config.backbone_weights), classes=base.classes, models_info=base.models_info,

@@ -250,6 +250,15 @@ def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_d
     ps = new.summary["pose_stage"]
     assert ps["fresh_pose_branch"] and ps["set"] == paper_head[1::2] and ps["finished"]
     assert "previous" not in ps  # none of the earlier stage's pose weights remain
+    # a repeat with another branch seed: the same cache, another initialisation and order
+    again = tmp_path / "paper_head_seed1"
+    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+                               "--fresh-pose-branch", "--branch-seed", "1", *paper_head)) == 0
+    assert [s.stat().st_mtime_ns for s in shards] == mtimes
+    repeat = load_checkpoint(again / "model.safetensors")
+    assert repeat.summary["pose_stage"]["branch_seed"] == 1 and ps["branch_seed"] == 0
+    assert not all(torch.equal(repeat.state_dict[k], new.state_dict[k]) for k in new.state_dict
+                   if k.startswith(POSE_PREFIXES))
 
 
 def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_path, capsys):
