@@ -26,7 +26,7 @@ The network, its inference and its outputs are unchanged: the result is still on
 ``python -m deep6dpose.train --init OUT/model.safetensors`` fine-tunes all of it again.
 
 Comparing pose heads on one detector: ``--fresh-pose-branch`` starts the pose branch from the network's
-initialisation (seeded by ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
+initialisation (seeded by ``--branch-seed``, else ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
 fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation representation and frame, centre,
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
 cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
@@ -384,6 +384,10 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
             raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume; the feature "
                                   f"cache is reused either way)")
         saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        branch = {"fresh_pose_branch": args.fresh_pose_branch, "set": list(args.set)}
+        if {k: saved.get(k, v) for k, v in branch.items()} != branch:  # states of older versions carry neither
+            raise Deep6DPoseError(f"--resume: {state_path} was started with --fresh-pose-branch "
+                                  f"{saved.get('fresh_pose_branch')} and --set {saved.get('set')}; resume with the same")
         heads.pose_head.load_state_dict(saved["pose_head"])
         heads.pose_predictor.load_state_dict(saved["pose_predictor"])
         opt.load_state_dict(saved["optimizer"])
@@ -393,7 +397,8 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
     def save() -> None:
         with atomic_output(state_path) as tmp:
             torch.save({"pose_head": heads.pose_head.state_dict(), "pose_predictor": heads.pose_predictor.state_dict(),
-                        "optimizer": opt.state_dict(), **st}, tmp)
+                        "optimizer": opt.state_dict(), "fresh_pose_branch": args.fresh_pose_branch,
+                        "set": list(args.set), **st}, tmp)
         write_history(out, st["history"])
 
     stop = {"flag": False}
@@ -525,7 +530,8 @@ def run(args: argparse.Namespace) -> Path:
         from tqdm import tqdm
 
         bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
-    paths = build_cache(model, dataset, Path(args.cache) if args.cache else out / CACHE_DIR, args.shard_images, args.jitter, args.sigma_centre,
+    cache_dir = Path(args.cache) if args.cache else out / CACHE_DIR
+    paths = build_cache(model, dataset, cache_dir, args.shard_images, args.jitter, args.sigma_centre,
                         args.sigma_scale, args.seed, args.workers,
                         progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
     if bar:

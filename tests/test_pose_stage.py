@@ -224,7 +224,7 @@ def test_shards_without_their_features_file_are_rebuilt(setup, tmp_path, capsys)
             assert len(np.load(pose_stage.feats_path(p), mmap_mode="r")) == len(z["labels"])
 
 
-def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_detector(setup, tmp_path):
+def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_detector(setup, tmp_path, capsys):
     data, ckpt = setup
     cache = tmp_path / "cache"
     assert pose_stage.main(cli(data, ckpt, tmp_path / "ours", "--cache", str(cache), "--epochs", "1")) == 0
@@ -259,6 +259,12 @@ def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_d
     assert repeat.summary["pose_stage"]["branch_seed"] == 1 and ps["branch_seed"] == 0
     assert not all(torch.equal(repeat.state_dict[k], new.state_dict[k]) for k in new.state_dict
                    if k.startswith(POSE_PREFIXES))
+    # resuming needs the same branch options: the saved state records them
+    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+                               "--resume")) == 2
+    assert "resume with the same" in capsys.readouterr().err
+    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+                               "--fresh-pose-branch", "--branch-seed", "1", "--resume", *paper_head)) == 0
 
 
 def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_path, capsys):
