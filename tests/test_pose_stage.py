@@ -18,7 +18,7 @@ from deep6dpose import pose_stage
 from deep6dpose.checkpoint import load_checkpoint, model_from_checkpoint
 from deep6dpose.data.bop import BOPDataset
 
-POSE_PREFIXES = ("roi_heads.pose_head.", "roi_heads.pose_predictor.")
+POSE_PREFIXES = pose_stage.POSE_PREFIXES
 
 
 @pytest.fixture(scope="module")
