@@ -137,6 +137,9 @@ class ModelConfig:
 # leaves the backbone, FPN, RPN, box and mask heads and the pose branch's input (``pose_roi_size``) as they are.
 POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_class_specific", "rotation", "rotation_frame", "centre", "depth",
                       "symmetry", "f_ref", "beta", "offset_weight")
+# Of those, the fields only the pose loss reads: the pose weights fit any value of them, so a pose stage that keeps
+# the trained branch may change them (``f_ref`` is not one: it is in the decoding of t_z).
+POSE_LOSS_FIELDS = ("symmetry", "beta", "offset_weight")
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

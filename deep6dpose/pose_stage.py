@@ -31,6 +31,8 @@ fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation rep
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
 cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
 ``--branch-seed`` repeats a run with another initialisation and training order on the same cache.
+Without ``--fresh-pose-branch``, ``--set`` may change the loss fields only (:data:`deep6dpose.config.POSE_LOSS_FIELDS`,
+e.g. ``--set beta=6`` to weigh depth more), which the trained weights fit whatever their value.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .cli import USER_ERRORS, run_cli
-from .config import POSE_BRANCH_FIELDS, with_overrides
+from .config import POSE_BRANCH_FIELDS, POSE_LOSS_FIELDS, with_overrides
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
@@ -74,15 +76,20 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
     Args:
         fresh: build ``roi_heads.pose_head`` and ``pose_predictor`` from the network's initialisation
             (``torch.manual_seed(seed)`` first) instead of loading ``base``'s pose weights.
-        overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`; they need ``fresh``, as
-            ``base``'s pose weights do not fit other outputs.
+        overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`. Without ``fresh`` only
+            the loss fields (:data:`deep6dpose.config.POSE_LOSS_FIELDS`) may change, as ``base``'s pose weights do
+            not fit other outputs.
     Raises:
-        InputError: overrides without ``fresh``, or of another field (named in the message).
+        InputError: an override of another field (named in the message), or of an output field without ``fresh``.
     """
     if not fresh:
-        if overrides:
-            raise InputError("--set changes the pose branch's outputs: it needs --fresh-pose-branch")
-        return model_from_checkpoint(base).float().eval()
+        outputs = [o for o in overrides or [] if o.partition("=")[0] not in POSE_LOSS_FIELDS]
+        if outputs:
+            raise InputError(f"--set {outputs[0]!r} changes the pose branch's outputs: it needs --fresh-pose-branch "
+                             f"(without it only {', '.join(POSE_LOSS_FIELDS)} may change)")
+        model = model_from_checkpoint(base).float().eval()
+        model.cfg = with_overrides(model.cfg, overrides or [], allowed=POSE_LOSS_FIELDS)
+        return model
     cfg = with_overrides(base.config, overrides or [], allowed=POSE_BRANCH_FIELDS)
     torch.manual_seed(seed)
     model = build_model(cfg.replace(backbone_weights=None), num_classes=len(base.classes))
@@ -470,8 +477,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--fresh-pose-branch", action="store_true",
                    help="start the pose head and predictor from the network's initialisation, not IN's weights")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
-                   help="with --fresh-pose-branch: change a pose field of the config, e.g. --set rotation='\"so3\"' "
-                        f"(one of {', '.join(POSE_BRANCH_FIELDS)})")
+                   help="change a pose field of the config, e.g. --set beta=6: with --fresh-pose-branch one of "
+                        f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the loss fields "
+                        f"{', '.join(POSE_LOSS_FIELDS)}")
     p.add_argument("--epochs", type=int, default=6)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -551,7 +559,9 @@ def run(args: argparse.Namespace) -> Path:
             state[prefix + k] = v.detach().clone()
     summary = {**summary, "branch_seed": _branch_seed(args)}
     if args.fresh_pose_branch:
-        summary = {**summary, "fresh_pose_branch": True, "set": list(args.set)}
+        summary = {**summary, "fresh_pose_branch": True}
+    if args.fresh_pose_branch or args.set:
+        summary = {**summary, "set": list(args.set)}
     ckpt = Checkpoint(state_dict=state, config=model.cfg.replace(backbone_weights=base.config.backbone_weights), classes=base.classes, models_info=base.models_info,
                       K=base.K, image_size=base.image_size,
                       summary={**base.summary, "pose_stage": _stage_record(base.summary, str(args.checkpoint), summary)})

@@ -103,9 +103,12 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     assert [s.stat().st_mtime_ns for s in shards] == mtimes
     # a stage started from a pose-stage checkpoint keeps the earlier stage's record
     again = tmp_path / "again"
-    assert pose_stage.main(cli(data, out / "model.safetensors", again)) == 0
-    chained = load_checkpoint(again / "model.safetensors").summary["pose_stage"]
+    assert pose_stage.main(cli(data, out / "model.safetensors", again, "--set", "beta=4")) == 0
+    chained_ckpt = load_checkpoint(again / "model.safetensors")
+    chained = chained_ckpt.summary["pose_stage"]
     assert chained["from"] == str(out / "model.safetensors") and chained["previous"]["steps"] == ps["steps"]
+    # a warm start may change a loss weight: it is recorded, and stored in the config
+    assert chained["set"] == ["beta=4"] and chained_ckpt.config.beta == 4 and "set" not in ps
 
 
 def test_a_stopped_run_resumes_to_the_same_weights(setup, tmp_path, monkeypatch):
@@ -275,8 +278,11 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert pose_keys and all(torch.equal(a[k], b[k]) for k in pose_keys)
     assert not all(torch.equal(a[k], c[k]) for k in pose_keys)
     assert not all(torch.equal(a[k], base.state_dict[k].float()) for k in pose_keys)
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "rotation=so3")) == 2
-    assert "needs --fresh-pose-branch" in capsys.readouterr().err
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "beta=6", "--set", "rotation=so3")) == 2
+    assert "'rotation=so3'" in (err := capsys.readouterr().err) and "needs --fresh-pose-branch" in err
+    warm = pose_stage.pose_stage_network(base, overrides=["beta=6", "symmetry=none"])
+    assert (warm.cfg.beta, warm.cfg.symmetry, warm.roi_heads.cfg.beta) == (6, "none", 6)
+    assert all(torch.equal(warm.state_dict()[k], base.state_dict[k].float()) for k in pose_keys)
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
     assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "depth=metric")) == 2
