@@ -66,7 +66,7 @@ def load_model_points(models_dir: str | Path, obj_ids: Sequence[int]) -> dict[in
     return {int(o): np.asarray(load_ply(Path(models_dir) / f"obj_{int(o):06d}.ply").vertices, np.float64) for o in obj_ids}
 
 
-def _dataset_model_points(dataset: Any, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
+def dataset_model_points(dataset: Any, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
     """Evaluation points of a dataset: ``<root>/models_eval`` (BOP's decimated eval models) when present, else its models."""
     root = getattr(dataset, "root", None)
     if root is not None and (Path(root) / "models_eval").is_dir():
@@ -151,7 +151,7 @@ def evaluate_dataset(
             dets = _best_per_object(dets)
         missing = sorted({g.obj_id for g in gts} - set(points))
         if missing:
-            points.update(_dataset_model_points(dataset, missing))
+            points.update(dataset_model_points(dataset, missing))
         res = evaluate_image(
             dets, gts, K, models_info, points, iou_threshold=iou_threshold, min_visib_fract=min_visib_fract,
             scene_id=int(scene_id), im_id=int(im_id),
