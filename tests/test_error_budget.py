@@ -16,7 +16,10 @@ from deep6dpose import error_budget as B
 from deep6dpose import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.structures import Detection
-from test_evaluate import tiny_bop  # noqa: F401  (the fixture)
+import test_evaluate
+
+
+tiny_bop = test_evaluate.tiny_bop  # the fixture: test_evaluate's tiny BOP dataset
 
 
 class KnownErrors:
