@@ -336,8 +336,8 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
 
     Returns:
         Rows with ``run`` (1 = the first end-to-end run; the pose stages and threshold chosen after a run share its
-        number), ``stage`` (``end to end``, ``pose stage`` (``pose stage, fresh (KEY=JSON, ...)`` for one that
-        started the pose branch afresh, with its ``--set``), ``score threshold``), ``steps`` (iterations, or epochs
+        number), ``stage`` (``end to end``, ``pose stage`` (``pose stage, fresh`` for one that started the pose
+        branch afresh; either followed by ``(KEY=JSON, ...)``, its ``--set``), ``score threshold``), ``steps`` (iterations, or epochs
         for the pose stage), ``hours``, ``lr``, ``seed``, ``data`` (folder names) and ``result`` (what the stage
         ended with: last loss, validation median rotation error, chosen threshold; the pose stage validates on the
         last shards of its own data, which earlier rounds may have trained on). Empty for a summary without
@@ -360,7 +360,9 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
             re_deg, seconds = ps.get("val_median_re_deg"), ps.get("seconds")
             stage = "pose stage"
             if ps.get("fresh_pose_branch"):  # started from the initialisation, maybe with other pose outputs
-                stage += f", fresh ({', '.join(ps['set'])})" if ps.get("set") else ", fresh"
+                stage += ", fresh"
+            if ps.get("set"):  # other pose fields (a warm start: loss fields only)
+                stage += f" ({', '.join(ps['set'])})"
             add(n, stage, f"{ps.get('epochs')} epochs", ps.get("data"),
                 f"validation median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else "",
                 seconds / 3600.0 if isinstance(seconds, (int, float)) else None, ps.get("lr"))

@@ -436,6 +436,8 @@ def test_training_rounds_walk_the_init_chain_oldest_first():
     fresh = {**second, "pose_stage": {"epochs": 3, "fresh_pose_branch": True, "set": ['rotation="so3"', "depth=focal"]}}
     assert [r["stage"] for r in sup.training_rounds(fresh)][2:] == [
         'pose stage, fresh (rotation="so3", depth=focal)', "score threshold"]
+    warm = {**second, "pose_stage": {"epochs": 3, "set": ["beta=6"]}}
+    assert [r["stage"] for r in sup.training_rounds(warm)][2] == "pose stage (beta=6)"
 
 
 def test_detections_json_and_bop_csv_round_trip(tmp_path):
