@@ -82,15 +82,15 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
     Raises:
         InputError: an override of another field (named in the message), or of an output field without ``fresh``.
     """
+    cfg = with_overrides(base.config, overrides or [], allowed=POSE_BRANCH_FIELDS)
     if not fresh:
         outputs = [o for o in overrides or [] if o.partition("=")[0] not in POSE_LOSS_FIELDS]
         if outputs:
             raise InputError(f"--set {outputs[0]!r} changes the pose branch's outputs: it needs --fresh-pose-branch "
                              f"(without it only {', '.join(POSE_LOSS_FIELDS)} may change)")
         model = model_from_checkpoint(base).float().eval()
-        model.cfg = with_overrides(model.cfg, overrides or [], allowed=POSE_LOSS_FIELDS)
+        model.cfg = cfg.replace(backbone_weights=None)  # as model_from_checkpoint builds it
         return model
-    cfg = with_overrides(base.config, overrides or [], allowed=POSE_BRANCH_FIELDS)
     torch.manual_seed(seed)
     model = build_model(cfg.replace(backbone_weights=None), num_classes=len(base.classes))
     rest = {k: v for k, v in base.state_dict.items() if not k.startswith(POSE_PREFIXES)}

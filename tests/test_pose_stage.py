@@ -280,6 +280,8 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert not all(torch.equal(a[k], base.state_dict[k].float()) for k in pose_keys)
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "beta=6", "--set", "rotation=so3")) == 2
     assert "'rotation=so3'" in (err := capsys.readouterr().err) and "needs --fresh-pose-branch" in err
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "fpn_channels=64")) == 2
+    assert "KEY one of pose_convs" in capsys.readouterr().err  # not a pose field at all: named as such
     warm = pose_stage.pose_stage_network(base, overrides=["beta=6", "symmetry=none"])
     assert (warm.cfg.beta, warm.cfg.symmetry, warm.roi_heads.cfg.beta) == (6, "none", 6)
     assert all(torch.equal(warm.state_dict()[k], base.state_dict[k].float()) for k in pose_keys)
