@@ -116,7 +116,8 @@ def budget_markdown(budget: Mapping[str, Any], names: Mapping[int, str] | None =
              "over objects:", "", "| pose used | " + " | ".join(head) + " | average |",
              "|---|" + "---:|" * (len(objs) + 1)]
     for k in SWAPS:
-        cells = [f"{budget['per_object'][o][k]:.1f}" for o in objs] + [f"{budget['recall'][k]:.1f}"]
+        avg = budget["recall"][k]
+        cells = [f"{budget['per_object'][o][k]:.1f}" for o in objs] + ["n/a" if avg is None else f"{avg:.1f}"]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -102,3 +102,9 @@ def test_swapped_poses_keep_the_viewing_ray():
     Rd, td = s["gt_depth"]
     assert Rd is R and td[2] == pytest.approx(550.0) and np.allclose(td[:2] / td[2], t[:2] / t[2])
     assert s["gt_rotation_and_depth"][0] is R_gt and np.allclose(s["gt_rotation_and_depth"][1], td)
+
+
+def test_an_empty_report_gives_an_empty_budget():
+    budget = B.error_budget([], [], {}, {})
+    assert budget["n_gt"] == 0 and budget["recall"] == dict.fromkeys(B.SWAPS)
+    assert "| predicted | n/a |" in B.budget_markdown(budget)
