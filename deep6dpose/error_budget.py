@@ -122,19 +122,13 @@ def budget_markdown(budget: Mapping[str, Any], names: Mapping[int, str] | None =
     return "\n".join(lines) + "\n"
 
 
-def report_names(eval_dir: str | Path) -> dict[int, str]:
-    """obj_id -> name of the objects rows of an ``evaluate`` report (empty when it has none)."""
-    try:
-        rows = json.loads((Path(eval_dir) / "report.json").read_text(encoding="utf-8")).get("objects", [])
-    except (OSError, json.JSONDecodeError):
-        return {}
-    return {int(r["obj_id"]): str(r["name"]) for r in rows if r.get("obj_id") is not None}
+def read_report(eval_dir: str | Path) -> dict[str, Any]:
+    """``report.json`` of an ``evaluate`` output folder.
 
-
-def budget_for_run(eval_dir: str | Path, dataset: BOPDataset) -> dict[str, Any]:
-    """:func:`error_budget` of an ``evaluate`` output folder and the dataset it evaluated."""
-    eval_dir = Path(eval_dir)
-    path = eval_dir / "report.json"
+    Raises:
+        InputError: the file is missing, not JSON, or has no ``gt_rows`` (named with its path).
+    """
+    path = Path(eval_dir) / "report.json"
     try:
         report = json.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
@@ -143,13 +137,28 @@ def budget_for_run(eval_dir: str | Path, dataset: BOPDataset) -> dict[str, Any]:
         raise InputError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
     if "gt_rows" not in report:
         raise InputError(f"{path}: no gt_rows: not a report of python -m deep6dpose.evaluate")
-    estimates = read_bop_csv(eval_dir / "results.csv")
+    return report
+
+
+def report_names(report: Mapping[str, Any]) -> dict[int, str]:
+    """obj_id -> name of the objects rows of a report (empty when it has none)."""
+    return {int(r["obj_id"]): str(r["name"]) for r in report.get("objects", []) if r.get("obj_id") is not None}
+
+
+def budget_for_run(eval_dir: str | Path, dataset: BOPDataset, report: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """:func:`error_budget` of an ``evaluate`` output folder and the dataset it evaluated.
+
+    Args:
+        report: the folder's ``report.json`` when already read (:func:`read_report`), else it is read here.
+    """
+    report = read_report(eval_dir) if report is None else report
+    estimates = read_bop_csv(Path(eval_dir) / "results.csv")
     keys = {(int(r["scene_id"]), int(r["im_id"])) for r in report["gt_rows"] if r["det_index"] is not None}
     index = {tuple(map(int, k)): i for i, k in enumerate(dataset.images)}
     gt_poses: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
     for key in sorted(keys):
         if key not in index:
-            raise InputError(f"scene {key[0]} image {key[1]} of {path} is not in --data")
+            raise InputError(f"scene {key[0]} image {key[1]} of {Path(eval_dir) / 'report.json'} is not in --data")
         for g in dataset.gt(index[key], load_masks=False):
             gt_poses[(*key, g.gt_id)] = (g.R, g.t)
     obj_ids = sorted({int(r["obj_id"]) for r in report["gt_rows"]})
@@ -169,8 +178,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     def work() -> None:
         if not Path(args.data).is_dir():
             raise InputError(f"--data {args.data}: folder not found")
-        budget = budget_for_run(args.eval, BOPDataset(args.data, split=args.split, models=args.models))
-        print(budget_markdown(budget, names=report_names(args.eval)), end="")
+        report = read_report(args.eval)
+        budget = budget_for_run(args.eval, BOPDataset(args.data, split=args.split, models=args.models), report)
+        print(budget_markdown(budget, names=report_names(report)), end="")
         if args.out:
             atomic_write_text(args.out, json.dumps(budget, indent=2))
 
