@@ -92,6 +92,7 @@ class ModelConfig:
     pose_roi_size: int = 14
     pose_convs: tuple[int, ...] = (128, 128)
     pose_fc: tuple[int, ...] = (1024, 1024, 256)
+    pose_dropout: float = 0.0  # dropout after each FC layer of the pose head, in training only (the paper: none)
     pose_class_specific: bool = True
     rotation: Rotation = "6d"
     rotation_frame: RotationFrame = "allocentric"
@@ -135,11 +136,12 @@ class ModelConfig:
 
 # The fields only the pose branch (pose head trunk, pose predictor, pose loss and decoding) reads. Changing them
 # leaves the backbone, FPN, RPN, box and mask heads and the pose branch's input (``pose_roi_size``) as they are.
-POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_class_specific", "rotation", "rotation_frame", "centre", "depth",
+POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_specific", "rotation", "rotation_frame", "centre", "depth",
                       "symmetry", "f_ref", "beta", "offset_weight")
-# Of those, the fields only the pose loss reads: the pose weights fit any value of them, so a pose stage that keeps
-# the trained branch may change them (``f_ref`` is not one: it is in the decoding of t_z).
-POSE_LOSS_FIELDS = ("symmetry", "beta", "offset_weight")
+# Of those, the fields only training reads (the pose loss, and the head's dropout): the pose weights fit any value of
+# them, so a pose stage that keeps the trained branch may change them (``f_ref`` is not one: it is in the decoding
+# of t_z).
+POSE_LOSS_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

@@ -36,6 +36,7 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from . import geometry
 from .config import ModelConfig, get_config
+from .errors import InputError
 
 _DEPTH_BOX_REF_MM = 100.0  # reference size of the "box" depth code: log(t_z * s / (f * 100 mm))
 
@@ -148,14 +149,18 @@ class MaskPredictor(nn.Module):
 
 
 class PoseHead(nn.Module):
-    """Optional 3x3 convs on the pooled RoI, a 7x7 average pool, then FC layers with ReLU.
+    """Optional 3x3 convs on the pooled RoI, a 7x7 average pool, then FC layers with ReLU (each followed by
+    dropout with probability ``dropout`` when it is > 0; active in training mode only, no weights).
 
     The paper's head is ``pose_convs=()`` and ``pose_fc=(4096, 4096, 384)`` on 7x7x512 conv5_3 features.
     Input (N, C, S, S) -> output (N, pose_fc[-1]).
     """
 
-    def __init__(self, in_channels: int, roi_size: int, convs: tuple[int, ...], fc: tuple[int, ...]) -> None:
+    def __init__(self, in_channels: int, roi_size: int, convs: tuple[int, ...], fc: tuple[int, ...],
+                 dropout: float = 0.0) -> None:
         super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise InputError(f"pose_dropout must be in [0, 1), got {dropout!r}")
         layers: list[nn.Module] = []
         c = in_channels
         for w in convs:
@@ -170,12 +175,19 @@ class PoseHead(nn.Module):
             d = w
         self.fc = nn.Sequential(*fcs)
         self.out_dim = d
+        # functional, so the weights keep their names with and without it (a warm start may switch it on)
+        self.dropout = float(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
         x = self.convs(x)
         if x.shape[-1] != self.pool_to:
             x = Fn.adaptive_avg_pool2d(x, self.pool_to)
-        return self.fc(x.flatten(1))
+        x = x.flatten(1)
+        for layer in self.fc:
+            x = layer(x)
+            if self.dropout > 0 and isinstance(layer, nn.ReLU):
+                x = Fn.dropout(x, self.dropout, self.training)
+        return x
 
 
 class PosePredictor(nn.Module):
@@ -466,7 +478,7 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
         mask_predictor=mask_pred,
     )
     old = model.roi_heads
-    pose_head = PoseHead(c, cfg.pose_roi_size, cfg.pose_convs, cfg.pose_fc)
+    pose_head = PoseHead(c, cfg.pose_roi_size, cfg.pose_convs, cfg.pose_fc, cfg.pose_dropout)
     model.roi_heads = PoseRoIHeads(
         old.box_roi_pool, old.box_head, old.box_predictor,
         cfg.box_fg_iou_thresh, cfg.box_bg_iou_thresh, cfg.box_batch_size_per_image, cfg.box_positive_fraction,

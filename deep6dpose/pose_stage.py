@@ -31,13 +31,15 @@ fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation rep
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
 cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
 ``--branch-seed`` repeats a run with another initialisation and training order on the same cache.
-Without ``--fresh-pose-branch``, ``--set`` may change the loss fields only (:data:`deep6dpose.config.POSE_LOSS_FIELDS`,
-e.g. ``--set beta=6`` to weigh depth more), which the trained weights fit whatever their value.
+Without ``--fresh-pose-branch``, ``--set`` may change the training-only fields (:data:`deep6dpose.config.POSE_LOSS_FIELDS`,
+e.g. ``--set beta=6`` to weigh depth more, ``--set pose_dropout=0.3``), which the trained weights fit whatever their
+value.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import math
 import signal
@@ -88,9 +90,9 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
         if outputs:
             raise InputError(f"--set {outputs[0]!r} changes the pose branch's outputs: it needs --fresh-pose-branch "
                              f"(without it only {', '.join(POSE_LOSS_FIELDS)} may change)")
-        model = model_from_checkpoint(base).float().eval()
-        model.cfg = cfg.replace(backbone_weights=None)  # as model_from_checkpoint builds it
-        return model
+        # built with the overridden config (the loss reads it, the head's dropout is set when it is built), then
+        # given base's weights, which fit it: these fields change no weight
+        return model_from_checkpoint(dataclasses.replace(base, config=cfg)).float().eval()
     torch.manual_seed(seed)
     model = build_model(cfg.replace(backbone_weights=None), num_classes=len(base.classes))
     rest = {k: v for k, v in base.state_dict.items() if not k.startswith(POSE_PREFIXES)}

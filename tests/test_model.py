@@ -12,7 +12,7 @@ from torch import nn
 from deep6dpose import geometry as G
 from deep6dpose.config import ModelConfig, fast_config, get_config, paper_config, with_overrides
 from deep6dpose.errors import InputError
-from deep6dpose.model import build_model, decode_poses, encode_pose_targets, pose_loss, weighted_loss
+from deep6dpose.model import PoseHead, build_model, decode_poses, encode_pose_targets, pose_loss, weighted_loss
 
 torch.set_num_threads(2)
 
@@ -250,3 +250,19 @@ def test_predictor_overrides_class_agnostic_nms_and_rejects_bad_values(tmp_path)
     assert Predictor(load_checkpoint(path), class_agnostic_nms=False).config.class_agnostic_nms is None
     with pytest.raises(InputError, match="class_agnostic_nms"):
         Predictor.from_checkpoint(path, class_agnostic_nms=1.5)
+
+
+def test_pose_dropout_acts_in_training_only_and_keeps_the_weight_names():
+    torch.manual_seed(0)
+    plain = PoseHead(8, 14, (8,), (32, 16))
+    drop = PoseHead(8, 14, (8,), (32, 16), dropout=0.5)
+    assert list(drop.state_dict()) == list(plain.state_dict())  # a warm start may switch it on
+    drop.load_state_dict(plain.state_dict())
+    x = torch.randn(4, 8, 14, 14)
+    plain.eval(), drop.eval()
+    assert torch.equal(drop(x), plain(x))  # inference: no dropout
+    drop.train()
+    a, b = drop(x), drop(x)
+    assert not torch.equal(a, b) and (a == 0).float().mean() > 0.2  # about half the last layer's units dropped
+    with pytest.raises(InputError, match=r"pose_dropout must be in \[0, 1\), got 1.5"):
+        build_model(small_fast(pose_dropout=1.5), num_classes=2)

@@ -282,8 +282,11 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert "'rotation=so3'" in (err := capsys.readouterr().err) and "needs --fresh-pose-branch" in err
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "fpn_channels=64")) == 2
     assert "KEY one of pose_convs" in capsys.readouterr().err  # not a pose field at all: named as such
-    warm = pose_stage.pose_stage_network(base, overrides=["beta=6", "symmetry=none"])
+    warm = pose_stage.pose_stage_network(base, overrides=["beta=6", "symmetry=none", "pose_dropout=0.3"])
     assert (warm.cfg.beta, warm.cfg.symmetry, warm.roi_heads.cfg.beta) == (6, "none", 6)
+    assert warm.roi_heads.pose_head.dropout == 0.3 and warm.cfg.pose_dropout == 0.3  # built into the head
+    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "pose_dropout=1.5")) == 2
+    assert "pose_dropout must be in [0, 1), got 1.5" in capsys.readouterr().err
     assert all(torch.equal(warm.state_dict()[k], base.state_dict[k].float()) for k in pose_keys)
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
     assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
