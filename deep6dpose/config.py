@@ -136,8 +136,8 @@ class ModelConfig:
 
 # The fields only the pose branch (pose head trunk, pose predictor, pose loss and decoding) reads. Changing them
 # leaves the backbone, FPN, RPN, box and mask heads and the pose branch's input (``pose_roi_size``) as they are.
-POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_specific", "rotation", "rotation_frame", "centre", "depth",
-                      "symmetry", "f_ref", "beta", "offset_weight")
+POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_specific", "rotation", "rotation_frame",
+                      "centre", "depth", "symmetry", "f_ref", "beta", "offset_weight")
 # Of those, the fields only training reads (the pose loss, and the head's dropout): the pose weights fit any value of
 # them, so a pose stage that keeps the trained branch may change them (``f_ref`` is not one: it is in the decoding
 # of t_z).
