@@ -361,7 +361,7 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
             stage = "pose stage"
             if ps.get("fresh_pose_branch"):  # started from the initialisation, maybe with other pose outputs
                 stage += ", fresh"
-            if ps.get("set"):  # other pose fields (a warm start: loss fields only)
+            if ps.get("set"):  # other pose fields (a warm start: training-only fields)
                 stage += f" ({', '.join(ps['set'])})"
             add(n, stage, f"{ps.get('epochs')} epochs", ps.get("data"),
                 f"validation median re {re_deg:.1f} deg" if isinstance(re_deg, (int, float)) else "",

@@ -141,7 +141,7 @@ POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_speci
 # Of those, the fields only training reads (the pose loss, and the head's dropout): the pose weights fit any value of
 # them, so a pose stage that keeps the trained branch may change them (``f_ref`` is not one: it is in the decoding
 # of t_z).
-POSE_LOSS_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
+POSE_TRAINING_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

@@ -31,9 +31,9 @@ fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation rep
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
 cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
 ``--branch-seed`` repeats a run with another initialisation and training order on the same cache.
-Without ``--fresh-pose-branch``, ``--set`` may change the training-only fields (:data:`deep6dpose.config.POSE_LOSS_FIELDS`,
-e.g. ``--set beta=6`` to weigh depth more, ``--set pose_dropout=0.3``), which the trained weights fit whatever their
-value.
+Without ``--fresh-pose-branch``, ``--set`` may change the training-only fields
+(:data:`deep6dpose.config.POSE_TRAINING_FIELDS`, e.g. ``--set beta=6`` to weigh depth more, ``--set pose_dropout=0.3``),
+which the trained weights fit whatever their value.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .cli import USER_ERRORS, run_cli
-from .config import POSE_BRANCH_FIELDS, POSE_LOSS_FIELDS, with_overrides
+from .config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
@@ -79,17 +79,17 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
         fresh: build ``roi_heads.pose_head`` and ``pose_predictor`` from the network's initialisation
             (``torch.manual_seed(seed)`` first) instead of loading ``base``'s pose weights.
         overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`. Without ``fresh`` only
-            the loss fields (:data:`deep6dpose.config.POSE_LOSS_FIELDS`) may change, as ``base``'s pose weights do
+            the training-only fields (:data:`deep6dpose.config.POSE_TRAINING_FIELDS`) may change, as ``base``'s pose weights do
             not fit other outputs.
     Raises:
         InputError: an override of another field (named in the message), or of an output field without ``fresh``.
     """
     cfg = with_overrides(base.config, overrides or [], allowed=POSE_BRANCH_FIELDS)
     if not fresh:
-        outputs = [o for o in overrides or [] if o.partition("=")[0] not in POSE_LOSS_FIELDS]
+        outputs = [o for o in overrides or [] if o.partition("=")[0] not in POSE_TRAINING_FIELDS]
         if outputs:
             raise InputError(f"--set {outputs[0]!r} changes the pose branch's outputs: it needs --fresh-pose-branch "
-                             f"(without it only {', '.join(POSE_LOSS_FIELDS)} may change)")
+                             f"(without it only {', '.join(POSE_TRAINING_FIELDS)} may change)")
         # built with the overridden config (the loss reads it, the head's dropout is set when it is built), then
         # given base's weights, which fit it: these fields change no weight
         return model_from_checkpoint(dataclasses.replace(base, config=cfg)).float().eval()
@@ -480,8 +480,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="start the pose head and predictor from the network's initialisation, not IN's weights")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="change a pose field of the config, e.g. --set beta=6: with --fresh-pose-branch one of "
-                        f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the loss fields "
-                        f"{', '.join(POSE_LOSS_FIELDS)}")
+                        f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the training-only fields "
+                        f"{', '.join(POSE_TRAINING_FIELDS)}")
     p.add_argument("--epochs", type=int, default=6)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
