@@ -79,8 +79,8 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
         fresh: build ``roi_heads.pose_head`` and ``pose_predictor`` from the network's initialisation
             (``torch.manual_seed(seed)`` first) instead of loading ``base``'s pose weights.
         overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`. Without ``fresh`` only
-            the training-only fields (:data:`deep6dpose.config.POSE_TRAINING_FIELDS`) may change, as ``base``'s pose weights do
-            not fit other outputs.
+            the training-only fields (:data:`deep6dpose.config.POSE_TRAINING_FIELDS`) may change, as ``base``'s
+            pose weights do not fit other outputs.
     Raises:
         InputError: an override of another field (named in the message), or of an output field without ``fresh``.
     """
