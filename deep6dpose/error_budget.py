@@ -34,7 +34,7 @@ from .data.bop import BOPDataset
 from .errors import InputError
 from .evaluate import dataset_model_points
 from .fileio import atomic_write_text
-from .metrics import add, adi, read_bop_csv
+from .metrics import add_or_adi, read_bop_csv
 
 SWAPS = ("predicted", "gt_rotation", "gt_translation", "gt_depth", "gt_rotation_and_depth")
 
@@ -94,9 +94,10 @@ def error_budget(
             raise InputError(f"scene {key[0]} image {key[1]}: no ground truth gt_id {row['gt_id']} in --data")
         R, t = np.asarray(dets[row["det_index"]]["R"], np.float64), np.asarray(dets[row["det_index"]]["t"], np.float64)
         R_gt, t_gt = (np.asarray(x, np.float64) for x in gt)
-        metric = adi if row["add_s_metric"] == "adi" else add
+        symmetric = row["add_s_metric"] == "adi"
         pts = np.asarray(model_points[int(row["obj_id"])], np.float64)
-        errors = {k: metric(Rs, ts, R_gt, t_gt, pts) for k, (Rs, ts) in swapped_poses(R, t, R_gt, t_gt).items()}
+        errors = {k: add_or_adi(Rs, ts, R_gt, t_gt, pts, symmetric)
+                  for k, (Rs, ts) in swapped_poses(R, t, R_gt, t_gt).items()}
         if not np.isclose(errors["predicted"], row["add_s"], rtol=1e-4, atol=1e-3):
             raise InputError(f"scene {key[0]} image {key[1]} gt_id {row['gt_id']}: ADD(-S) {errors['predicted']:.3f} "
                              f"mm here but {row['add_s']:.3f} mm in the report: --data is not the evaluated dataset")
@@ -176,8 +177,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     def work() -> None:
-        if not Path(args.data).is_dir():
-            raise InputError(f"--data {args.data}: folder not found")
         report = read_report(args.eval)
         budget = budget_for_run(args.eval, BOPDataset(args.data, split=args.split, models=args.models), report)
         print(budget_markdown(budget, names=report_names(report)), end="")
