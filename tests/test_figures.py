@@ -29,8 +29,10 @@ def test_compare_draws_one_colour_per_report_and_names_a_bad_item(tmp_path):
     out = tmp_path / "cmp.png"
     proc = _compare("--report", f"ours={a}", "--report", f"paper={b}", "--title", "t", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    img = cv2.imread(str(out))[:, :, ::-1]
-    assert img is not None and img.shape[1] > 1000
+    bgr = cv2.imread(str(out))
+    assert bgr is not None, f"{out} is not a readable image"
+    img = bgr[:, :, ::-1]
+    assert img.shape[1] > 1000
     for colour in ((31, 119, 180), (255, 127, 14)):  # matplotlib's C0 and C1: one bar colour per report
         assert (np.abs(img.astype(int) - colour).sum(axis=2) < 10).sum() > 500
     bad = _compare("--report", a, "--out", str(tmp_path / "x.png"))

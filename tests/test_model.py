@@ -195,10 +195,14 @@ def test_images_without_objects_train_and_infer():
 
 
 def test_weighted_loss_uses_the_paper_weights():
-    cfg = paper_config()
-    one = torch.tensor(1.0)
-    losses = {k: one for k in ["loss_classifier", "loss_box_reg", "loss_mask", "loss_pose", "loss_objectness", "loss_rpn_box_reg"]}
-    assert weighted_loss(losses, cfg).item() == pytest.approx(1 + 1 + 2 + 2 + 1 + 1)
+    # Distinct powers of ten per loss, so a weight applied to the wrong term changes the sum.
+    names = ["loss_classifier", "loss_box_reg", "loss_mask", "loss_pose", "loss_objectness", "loss_rpn_box_reg"]
+    losses = {k: torch.tensor(10.0 ** i) for i, k in enumerate(names)}
+    assert paper_config().loss_weights == (1.0, 1.0, 2.0, 2.0)
+    assert weighted_loss(losses, paper_config()).item() == pytest.approx(1 * 1 + 1 * 10 + 2 * 100 + 2 * 1000 + 1e4 + 1e5)
+    # Four different weights: a1 L_cls + a2 L_box + a3 L_mask + a4 L_pose, the RPN terms at weight 1.
+    cfg = paper_config().replace(loss_weights=(3.0, 5.0, 7.0, 11.0))
+    assert weighted_loss(losses, cfg).item() == pytest.approx(3 * 1 + 5 * 10 + 7 * 100 + 11 * 1000 + 1e4 + 1e5)
 
 
 def test_config_round_trip_and_unknown_preset():
