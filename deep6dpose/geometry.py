@@ -5,7 +5,8 @@ millimetres, and to pixels with the intrinsic matrix ``K = [[fx, 0, cx], [0, fy,
 convention: the centre of pixel (0, 0) is at coordinate (0, 0)).
 
 All functions are batch-first: leading dimensions ``...`` broadcast. They take torch tensors (any device and
-float dtype, differentiable) or numpy arrays (computed in float64, returned as numpy).
+float dtype, differentiable) or numpy arrays, lists and Python scalars (computed in float64, returned as numpy);
+a scalar beside tensors takes their dtype and device.
 """
 
 from __future__ import annotations
@@ -25,14 +26,33 @@ _EPS_SMALL_ANGLE2 = 1e-6  # theta^2 below which the Taylor branch of exp/log is 
 _NEAR_PI = 1e-2  # pi - theta below which the log map reads the axis from the symmetric part of R
 
 
+def _is_number(a: Any) -> bool:
+    """A Python or numpy real scalar (bools are flags, not numbers)."""
+    return isinstance(a, (int, float, np.integer, np.floating)) and not isinstance(a, (bool, np.bool_))
+
+
 def _numpy_in_numpy_out(fn: F) -> F:
-    """Let a torch function accept numpy arrays: numpy in (any array argument) gives numpy out, float64."""
+    """Let a torch function take numpy arrays, lists and Python scalars as well as tensors.
+
+    Without a tensor among the arguments, every array-like argument (numpy array, list, tuple, scalar) becomes a
+    float64 tensor and the result comes back as numpy. With one, the scalars and array-likes become tensors of the
+    first floating tensor's dtype and device (so ``recover_translation(uv, 1000.0, K)`` works in both worlds).
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        if not any(isinstance(a, np.ndarray) for a in list(args) + list(kwargs.values())):
-            return fn(*args, **kwargs)
-        conv = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64)) if isinstance(a, (np.ndarray, list, tuple)) else a
+        values = list(args) + list(kwargs.values())
+        tensors = [a for a in values if isinstance(a, torch.Tensor)]
+        array_like = lambda a: isinstance(a, (np.ndarray, list, tuple)) or _is_number(a)
+        if tensors:
+            if not any(array_like(a) for a in values):
+                return fn(*args, **kwargs)
+            ref = next((t for t in tensors if t.is_floating_point()), tensors[0])
+            dtype = ref.dtype if ref.is_floating_point() else torch.get_default_dtype()
+            conv = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=ref.device) \
+                if array_like(a) else a
+            return fn(*[conv(a) for a in args], **{k: conv(v) for k, v in kwargs.items()})
+        conv = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64)) if array_like(a) else a
         out = fn(*[conv(a) for a in args], **{k: conv(v) for k, v in kwargs.items()})
         return out.numpy() if isinstance(out, torch.Tensor) else out
 
@@ -196,15 +216,20 @@ def recover_translation(uv: torch.Tensor, t_z: torch.Tensor, K: torch.Tensor) ->
 
     Args:
         uv: (..., 2) pixel coordinates (u0, v0) of the projected object origin (the paper uses the box centre).
-        t_z: (...) depth of the object origin, mm.
+        t_z: (...) depth of the object origin, mm (a scalar is broadcast to every point).
         K: (..., 3, 3) intrinsics, pixels, in the same image coordinates as ``uv``.
     Returns:
         t: (..., 3) translation in mm.
+
+    Example:
+        >>> K = np.array([[500.0, 0, 320.0], [0, 400.0, 100.0], [0, 0, 1]])
+        >>> recover_translation(np.array([420.0, 300.0]), 1000.0, K)
+        array([ 200.,  500., 1000.])
     """
     fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
     tx = (uv[..., 0] - cx) * t_z / fx
     ty = (uv[..., 1] - cy) * t_z / fy
-    return torch.stack([tx, ty, t_z], dim=-1)
+    return torch.stack(torch.broadcast_tensors(tx, ty, t_z), dim=-1)
 
 
 @_numpy_in_numpy_out
@@ -253,27 +278,71 @@ BOX3D_EDGES: tuple[tuple[int, int], ...] = tuple(
 )
 
 
+# Physical range of a camera, in pixels: a focal length below 1 px or above 1e6 px (a 0.5 deg field of view on
+# an 8k sensor) is a unit mistake or hostile input, and breaks the geometry downstream (SVD of 1e300 values).
+FOCAL_MIN_PX = 1.0
+FOCAL_MAX_PX = 1e6
+# Largest principal point coordinate and skew magnitude (px) accepted without an image size.
+PRINCIPAL_MAX_PX = 1e6
+# Largest image side (px) a camera may describe (``camera.json`` width / height, checkpoint ``image_size``).
+MAX_IMAGE_SIDE = 65536
+
+
+def check_image_size(size: Any, name: str = "image_size") -> tuple[int, int]:
+    """Validate an image size ``(height, width)`` in pixels: two integers in ``[1, MAX_IMAGE_SIDE]``.
+
+    Args:
+        size: ``(height, width)``; integral floats (``480.0``) are accepted, bools and strings are not.
+        name: the field name to use in error messages.
+    Returns:
+        ``(height, width)`` as ints.
+    Raises:
+        InputError: not two numbers, not integers, or outside ``[1, MAX_IMAGE_SIDE]``.
+    """
+    if isinstance(size, (str, bytes)) or not hasattr(size, "__len__") or len(size) != 2:
+        raise InputError(f"{name} must be (height, width) in pixels, got {size!r:.80}")
+    out = []
+    for what, v in zip(("height", "width"), size):
+        if not _is_number(v) or not math.isfinite(float(v)) or float(v) != int(v):
+            raise InputError(f"{name} {what} must be an integer number of pixels, got {v!r:.40}")
+        if not 1 <= int(v) <= MAX_IMAGE_SIDE:
+            raise InputError(f"{name} {what} must be between 1 and {MAX_IMAGE_SIDE} px, got {int(v)}")
+        out.append(int(v))
+    return out[0], out[1]
+
+
 def check_intrinsics(K: Any, image_size: tuple[int, int] | None = None, name: str = "K") -> np.ndarray:
     """Validate a camera intrinsic matrix and return it as a (3, 3) float64 array.
+
+    The one place where intrinsics are checked: every reader of ``cam_K``, ``camera.json``, checkpoint ``K`` and
+    user input goes through it.
 
     Args:
         K: 3x3 matrix or 9 values (row-major, as BOP's ``cam_K``).
         image_size: optional (height, width); the principal point must then lie within one image size of it.
         name: the field name to use in error messages.
     Raises:
-        InputError: non-finite values, non-positive focal lengths, non-zero skew row, or a far-away principal point.
+        InputError: non-finite values, non-positive focal lengths or ones outside ``[FOCAL_MIN_PX,
+            FOCAL_MAX_PX]``, a principal point or skew beyond ``PRINCIPAL_MAX_PX``, a non-zero skew row, or a
+            principal point far from the image.
     """
     try:
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, OverflowError):
         raise InputError(f"{name} must be a 3x3 intrinsic matrix (or 9 values), got {np.shape(K)}") from None
     if not np.all(np.isfinite(K)):
         raise InputError(f"{name} has non-finite values (NaN or inf): {K.tolist()}")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if fx <= 0 or fy <= 0:
         raise InputError(f"{name} must have positive focal lengths, got fx={fx}, fy={fy}")
+    if not (FOCAL_MIN_PX <= fx <= FOCAL_MAX_PX and FOCAL_MIN_PX <= fy <= FOCAL_MAX_PX):
+        raise InputError(f"{name} focal lengths must be between {FOCAL_MIN_PX:g} and {FOCAL_MAX_PX:g} px, got "
+                         f"fx={fx:g}, fy={fy:g}")
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
         raise InputError(f"{name} must look like [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if max(abs(cx), abs(cy), abs(K[0, 1])) > PRINCIPAL_MAX_PX:
+        raise InputError(f"{name} principal point ({cx:g}, {cy:g}) and skew {K[0, 1]:g} must be within "
+                         f"{PRINCIPAL_MAX_PX:g} px")
     if image_size is not None:
         h, w = image_size
         if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):

@@ -99,6 +99,30 @@ def test_recover_translation_hand_computed_with_cx_ne_cy():
     np.testing.assert_allclose(t, [200.0, 500.0, 1000.0])
 
 
+def test_python_scalars_are_accepted_beside_numpy_and_torch():
+    K = np.array([[500.0, 0, 320.0], [0, 400.0, 100.0], [0, 0, 1]])
+    t = G.recover_translation(np.array([420.0, 300.0]), 1000.0, K)  # a Python-float depth
+    assert isinstance(t, np.ndarray) and t.dtype == np.float64
+    np.testing.assert_allclose(t, [200.0, 500.0, 1000.0])
+    np.testing.assert_allclose(G.recover_translation(np.array([420.0, 300.0]), 1000, K), t)  # an int depth
+    np.testing.assert_allclose(G.recover_translation(np.array([420.0, 300.0]), np.float32(1000.0), K), t)
+    batch = G.recover_translation(np.array([[420.0, 300.0], [320.0, 100.0]]), 1000.0, K)  # one depth, two points
+    np.testing.assert_allclose(batch, [[200.0, 500.0, 1000.0], [0.0, 0.0, 1000.0]])
+    np.testing.assert_allclose(G.recover_translation([420.0, 300.0], 1000.0, K.tolist()), t)  # lists only
+    # beside tensors, a scalar takes their dtype and device
+    tt = G.recover_translation(torch.tensor([420.0, 300.0], dtype=torch.float32), 1000.0,
+                               torch.tensor(K, dtype=torch.float32))
+    assert isinstance(tt, torch.Tensor) and tt.dtype == torch.float32
+    np.testing.assert_allclose(tt.numpy(), t, rtol=1e-6)
+    # the other wrapped functions: lists and scalars in, numpy out, same values as with arrays
+    r = [0.0, 0.0, math.pi / 2]
+    np.testing.assert_allclose(G.so3_exp(r), G.so3_exp(np.array(r)))
+    np.testing.assert_allclose(G.ray_rotation([0.0, 0.0, 5]), np.eye(3), atol=1e-12)
+    uv = G.project_points([[0.0, 0.0, 0.0]], np.eye(3).tolist(), [0.0, 0.0, 1000.0], K)
+    np.testing.assert_allclose(uv, [[320.0, 100.0]])
+    assert isinstance(G.matrix_to_rot6d(np.eye(3).tolist()), np.ndarray)
+
+
 def test_projection_of_recovered_translation_lands_on_box_centre():
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
     uv = np.array([[100.0, 400.0], [600.0, 30.0]])
@@ -141,11 +165,39 @@ def test_box3d_corners_from_models_info_and_extents():
         ([[500, 0, 5000], [0, 500, 240], [0, 0, 1]], "far outside"),
         ([[500, 0, 320], [0, 500, 240], [0, 1, 1]], "look like"),
         ([1, 2, 3], "3x3"),
+        ([[1e30, 0, 320], [0, 500, 240], [0, 0, 1]], r"focal lengths must be between 1 and 1e\+06 px"),
+        ([[1e300, 0, 320], [0, 1e300, 240], [0, 0, 1]], r"focal lengths must be between 1 and 1e\+06 px"),
+        ([[1e-30, 0, 320], [0, 500, 240], [0, 0, 1]], r"focal lengths must be between 1 and 1e\+06 px"),
+        ([[500, 0, 320], [0, 0.5, 240], [0, 0, 1]], r"focal lengths must be between"),
+        ([[500, 1e12, 320], [0, 500, 240], [0, 0, 1]], "skew"),
     ],
 )
 def test_check_intrinsics_rejects(K, match):
     with pytest.raises(InputError, match=match):
         G.check_intrinsics(K, (480, 640))
+
+
+def test_check_intrinsics_focal_range_ends_are_accepted():
+    for f in (G.FOCAL_MIN_PX, G.FOCAL_MAX_PX):
+        K = G.check_intrinsics([[f, 0, 320], [0, f, 240], [0, 0, 1]], (480, 640))
+        assert K[0, 0] == f
+    with pytest.raises(InputError, match="principal point"):  # no image size: still bounded
+        G.check_intrinsics([[500, 0, 1e9], [0, 500, 240], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("size, match", [
+    ((0, 640), "height must be between 1 and 65536"), ((480, 1e30), "width must be between 1 and 65536"),
+    ((480, 640.5), "width must be an integer"), ((480, "640"), "width must be an integer"),
+    ((True, 640), "height must be an integer"), ((480,), r"\(height, width\)"), ("480x640", r"\(height, width\)"),
+    ((480, float("nan")), "width must be an integer"),
+])
+def test_check_image_size_rejects(size, match):
+    with pytest.raises(InputError, match=match):
+        G.check_image_size(size)
+
+
+def test_check_image_size_accepts_integral_values():
+    assert G.check_image_size([480, 640.0]) == (480, 640) and G.check_image_size((np.int64(1), 65536)) == (1, 65536)
 
 
 def test_scale_intrinsics_keeps_pixel_centres():
