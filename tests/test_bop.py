@@ -309,6 +309,14 @@ MALFORMED = [
     ("scene_gt_info.json", lambda d: d["0"].pop(), r"scene_gt_info\.json: im_id 0 has 2 entries, scene_gt\.json has 3"),
     ("camera.json", lambda d: d.pop("fx"), r"camera\.json: missing key 'fx'"),
     ("camera.json", lambda d: d.update(height=float("inf")), r"camera\.json: height must be finite"),
+    ("camera.json", lambda d: d.update(width=1e30),
+     r"camera\.json: width must be an integer number of pixels in \[1, 65536\], got 1e\+30"),
+    ("camera.json", lambda d: d.update(height=480.5), r"camera\.json: height must be an integer number of pixels"),
+    ("camera.json", lambda d: d.update(fx=1e30), r"camera\.json: camera focal lengths must be between 1 and 1e\+06 px"),
+    ("scene_camera.json", lambda d: d["4"].update(cam_K=[1e30, 0, 320, 0, 500, 240, 0, 0, 1]),
+     r"scene_camera\.json: im_id 4, cam_K focal lengths must be between 1 and 1e\+06 px, got fx=1e\+30"),
+    ("scene_camera.json", lambda d: d["4"].update(cam_K=[500, 0, 320, 0, 1e-30, 240, 0, 0, 1]),
+     r"scene_camera\.json: im_id 4, cam_K focal lengths must be between 1 and 1e\+06 px, got fx=500, fy=1e-30"),
     ("models/models_info.json", lambda d: d["2"].pop("diameter"), r"models_info\.json: obj_id 2, missing key 'diameter'"),
     ("models/models_info.json", lambda d: d["3"].update(symmetries_discrete=[[1, 0, 0]]),
      r"models_info\.json: obj_id 3, symmetries_discrete\[0\] must have 16 values, got 3"),
@@ -326,6 +334,40 @@ def test_malformed_files_raise_bop_format_error(tiny_bop, file, edit, message):
         _edit_json(path, edit)
     with pytest.raises(BOPFormatError, match=message):
         bop.BOPDataset(tiny_bop.root)
+
+
+DEEP = 100_000  # levels of nesting: far beyond Python's recursion limit
+
+
+@pytest.mark.parametrize("file", ["scene_gt.json", "scene_camera.json", "scene_gt_info.json", "camera.json",
+                                  "models/models_info.json"])
+@pytest.mark.parametrize("opener", ["[", '{"0": ['])
+def test_deeply_nested_json_is_refused_by_name(tiny_bop, file, opener):
+    path = (tiny_bop.root / file) if file in ("camera.json", "models/models_info.json") else tiny_bop.split_dir / "000000" / file
+    path.write_text("[" * DEEP + "]" * DEEP if opener == "[" else '{"0": ' + "[" * DEEP + "]" * DEEP + "}")
+    with pytest.raises(BOPFormatError, match=r"JSON nested too deeply") as e:
+        bop.BOPDataset(tiny_bop.root)
+    assert str(e.value).startswith(str(path))
+    with pytest.raises(BOPFormatError, match="nested too deeply"):
+        bop.load_json(path)
+
+
+def test_unusable_dataset_paths_get_messages(tiny_bop, tmp_path, monkeypatch):
+    with pytest.raises(BOPFormatError, match=r"~nosuchuser_d6d/data: cannot expand '~nosuchuser_d6d': no such user"):
+        bop.BOPDataset("~nosuchuser_d6d/data")
+    long_name = tmp_path / ("d" * 300)
+    with pytest.raises(BOPFormatError, match=r"a file or folder name of 300 bytes is too long \(the file system allows 255\)"):
+        bop.BOPDataset(long_name)
+    with pytest.raises(BOPFormatError, match="too long"):
+        bop.BOPDataset(tiny_bop.root, models=long_name)
+    with pytest.raises(BOPFormatError, match="too long"):
+        bop.load_scene_gt(long_name / "scene_gt.json")
+    with pytest.raises(BOPFormatError, match="path too long"):
+        bop.BOPDataset("/".join(["x" * 200] * 30))
+    with pytest.raises(BOPFormatError, match="NUL byte"):
+        bop.BOPDataset(str(tiny_bop.root) + "\x00x")
+    monkeypatch.setenv("HOME", str(tiny_bop.root.parent))  # "~/..." is expanded
+    assert len(bop.BOPDataset(f"~/{tiny_bop.root.name}")) == len(bop.BOPDataset(tiny_bop.root))
 
 
 def test_missing_image_and_mask_files(tiny_bop):

@@ -29,9 +29,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..fileio import atomic_write_bytes
+from ..fileio import atomic_write_bytes, check_path_name, parse_json, user_path
 from ..errors import BOPFormatError, InputError
-from ..geometry import check_intrinsics
+from ..geometry import MAX_IMAGE_SIDE, check_intrinsics
 from ..structures import GTInstance
 
 PathLike = str | os.PathLike
@@ -100,15 +100,16 @@ def save_json(path: PathLike, content: Mapping | list) -> None:
 
 
 def load_json(path: PathLike) -> Any:
-    """Load a JSON file; a missing or unparsable file raises :class:`BOPFormatError` naming it."""
-    path = Path(path)
+    """Load a JSON file; a missing, unreadable or unparsable file (nesting too deep for the parser included)
+    raises :class:`BOPFormatError` naming it."""
+    path = check_path_name(path, BOPFormatError)
     if not path.is_file():
         raise BOPFormatError(f"{path}: file not found")
     try:
-        with open(path, "r", encoding="utf-8") as f:
-            return json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BOPFormatError(f"{path}: not valid JSON ({e})") from e
+        data = path.read_bytes()
+    except OSError as e:
+        raise BOPFormatError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    return parse_json(data, str(path), BOPFormatError)
 
 
 def _int_key(path: Path, key: str, what: str) -> int:
@@ -477,14 +478,24 @@ def load_camera(path: PathLike) -> dict:
     """
     path = Path(path)
     data = load_json(path)
+    if not isinstance(data, dict):
+        raise BOPFormatError(f"{path}: expected an object with fx, fy, cx, cy, width, height, got {type(data).__name__}")
     vals = {}
     for k in ("fx", "fy", "cx", "cy", "width", "height"):
         vals[k] = float(_numbers(path, "", k, _require(path, "", data, k), 1)[0])
     for k in ("fx", "fy", "width", "height"):
         if vals[k] <= 0:
             raise BOPFormatError(f"{path}: {k} must be > 0, got {vals[k]}")
+    for k in ("width", "height"):
+        if vals[k] != int(vals[k]) or vals[k] > MAX_IMAGE_SIDE:
+            raise BOPFormatError(f"{path}: {k} must be an integer number of pixels in [1, {MAX_IMAGE_SIDE}], "
+                                 f"got {vals[k]:g}")
     depth_scale = float(_numbers(path, "", "depth_scale", data.get("depth_scale", 1.0), 1)[0])
     K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
+    try:
+        K = check_intrinsics(K, (int(vals["height"]), int(vals["width"])), name="camera")
+    except InputError as e:
+        raise BOPFormatError(f"{path}: {e}") from None
     return {"K": K, "width": int(vals["width"]), "height": int(vals["height"]), "depth_scale": depth_scale,
             **{k: vals[k] for k in ("fx", "fy", "cx", "cy")}}
 
@@ -883,7 +894,7 @@ class BOPDataset:
 
     def __init__(self, path: PathLike, split: str | None = None, models: PathLike | Mapping[int, Mapping] | None = None,
                  dataset_name: str | None = None) -> None:
-        path = Path(path)
+        path = user_path(path, BOPFormatError)  # "~/data", "~nosuchuser/x", over-long names: a message each
         if not path.is_dir():
             raise BOPFormatError(f"{path}: dataset folder not found")
         if split is not None:
@@ -913,7 +924,7 @@ class BOPDataset:
         elif isinstance(models, Mapping):
             self.models_info = {int(k): dict(v) for k, v in models.items()}
         else:
-            self.models_dir = Path(models)
+            self.models_dir = user_path(models, BOPFormatError)
             self.models_info = load_models_info(self.models_dir / "models_info.json")
         self.camera = load_camera(self.root / "camera.json") if (self.root / "camera.json").is_file() else None
 
