@@ -2,7 +2,8 @@
 
 A user error (:class:`~deep6dpose.errors.Deep6DPoseError`, which includes malformed input and BOP files, or a
 missing file) ends the command with ``error: <message naming the file or field>`` on stderr and exit status 2,
-never a traceback; anything else is a bug and keeps its traceback.
+never a traceback; anything else is a bug and keeps its traceback. Every command runs under the thread policy of
+:mod:`deep6dpose.threads` (a malformed ``DEEP6DPOSE_*`` thread override is a user error too).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Callable
 
 from .errors import Deep6DPoseError, InputError
+from .threads import ensure_configured
 
 USER_ERRORS: tuple[type[BaseException], ...] = (Deep6DPoseError, FileNotFoundError)
 
@@ -26,6 +28,7 @@ def run_cli(work: Callable[[], str | None], errors: tuple[type[BaseException], .
         0 on success, 2 after a user error (its message printed as ``error: ...`` on stderr).
     """
     try:
+        ensure_configured()
         message = work()
     except errors as e:
         print(f"error: {e}", file=sys.stderr)
