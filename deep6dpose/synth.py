@@ -16,8 +16,11 @@ In memory, for on-the-fly training::
 What a scene holds (what the network must survive on real photos): several target objects (several instances of
 one object where allowed), mutual occlusions, objects partly leaving the frame, distractors (coloured primitives
 and random blob meshes that are no target), random directional light + ambient, a photo (random crop, flip and
-colour shift of scikit-image's bundled photos) or procedural background (noise, gradients, random shapes), then
-colour jitter, blur, sensor noise and JPEG compression.
+colour shift of scikit-image's bundled photos, or of the user's photos with ``--backgrounds DIR``, e.g. a COCO
+folder or what ``scripts/backgrounds.sh`` collects) or procedural background (noise, gradients, random shapes),
+then colour jitter, blur, sensor noise and JPEG compression (and, on request, colour temperature, hue and
+saturation, motion blur and JPEG artefacts). Each image's random choices (background file and crop, camera
+effects) are written to ``OUT/<split>/<scene_id>/scene_synth.json`` (im_id -> choices), beside BOP's files.
 
 Pose convention: an object's view is sampled in its allocentric frame (as if it sat on the optical axis) and then
 rotated onto its viewing ray, so the sampled view angle is what the camera sees wherever the object lands in the
@@ -58,6 +61,10 @@ LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / L
 _PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry", "retina",
                "stereo_motorcycle", "cat")
 _PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
+_PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
+_PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts")
+_OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
+                               "jpeg_artefacts": 0.0}
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
 _N_DISTRACTOR_MESHES = 16
 
@@ -77,7 +84,20 @@ class SynthOptions:
             (LM-O's photos contain the other LINEMOD objects). With it, half the distractors are such meshes.
         truncation: fraction of the image size by which object centres may lie outside the frame.
         photo_background: probability of a photo background (else procedural).
-        blur, noise: probabilities of a Gaussian blur and of sensor noise. jpg_quality: JPEG quality of the CLI.
+        backgrounds: folders of photos (read recursively: jpg, jpeg, png, webp, any case) that replace
+            scikit-image's bundled photos as photo backgrounds, e.g. a COCO or VOC image folder, or the folders
+            that ``scripts/backgrounds.sh`` fills. Each image draws a folder, then one of its files (both
+            uniformly: give sets that should weigh the same as separate folders), a
+            random crop of 35-100 % of its largest frame-shaped window, horizontal (p 0.5) and vertical (p 0.2)
+            flips and a colour shift; the choice is recorded per image in ``scene_synth.json``.
+        blur, noise: probabilities of a Gaussian blur (sigma 0.4-1.3 px) and of Gaussian sensor noise (sigma
+            1-8 grey levels). jpg_quality: JPEG quality of the CLI.
+        color_temperature: probability of a white-balance error: the image is tinted as a black body of
+            2500-10000 K (uniform in mired) against 6500 K.
+        hsv: probability of a hue shift (up to +-12 degrees) and a saturation gain (0.7-1.3).
+        motion_blur: probability of a linear motion blur (3-9 px long, any direction).
+        jpeg_artefacts: probability of a JPEG round trip at quality 25-80 inside the generator (before the
+            CLI writes the image at ``jpg_quality``).
         max_faces: meshes with more triangles are decimated to this many for rendering (their silhouettes move
             by well under a millimetre on LM-O; rendering cost on a CPU rasteriser grows with triangle count).
         images_per_scene: images per BOP scene folder (CLI).
@@ -94,8 +114,13 @@ class SynthOptions:
     distractor_models: str | None = None
     truncation: float = 0.1
     photo_background: float = 0.6
+    backgrounds: tuple[str, ...] = ()
     blur: float = 0.4
     noise: float = 0.6
+    color_temperature: float = 0.0
+    hsv: float = 0.0
+    motion_blur: float = 0.0
+    jpeg_artefacts: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 4000
     images_per_scene: int = 1000
@@ -124,6 +149,20 @@ class SynthOptions:
             raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
         if self.images_per_scene < 1:
             raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
+        for name in _PROBABILITIES:
+            v = getattr(self, name)
+            if not 0.0 <= float(v) <= 1.0:
+                raise InputError(f"SynthOptions.{name} is a probability in [0, 1], got {v}")
+            setattr(self, name, float(v))
+        if isinstance(self.backgrounds, (str, os.PathLike)):
+            self.backgrounds = (self.backgrounds,)
+        self.backgrounds = tuple(str(b) for b in self.backgrounds)
+        for b in self.backgrounds:
+            if not Path(b).is_dir():
+                raise InputError(f"SynthOptions.backgrounds: {b} is not a folder")
+            if not any(_is_photo_name(q) for q in Path(b).rglob("*")):
+                raise InputError(f"SynthOptions.backgrounds: {b} holds no photos "
+                                 f"(expected {', '.join(_PHOTO_SUFFIXES)} files, searched recursively)")
         if self.distractor_models is not None:
             self.distractor_models = str(self.distractor_models)
             if not sorted(Path(self.distractor_models).glob("obj_*.ply")):
@@ -138,8 +177,12 @@ class SynthOptions:
 
     def to_json(self) -> dict:
         d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-        if d["distractor_models"] is None:  # datasets made before the option existed resume unchanged
+        # Options at their "off" value are left out, so datasets made before they existed resume unchanged.
+        if d["distractor_models"] is None:
             del d["distractor_models"]
+        for name, off in _OFF_VALUES.items():
+            if d[name] == off:
+                del d[name]
         return d
 
 
@@ -171,12 +214,17 @@ class Sample:
     Attributes:
         index: global image index. rgb: (H, W, 3) uint8. K: (3, 3) intrinsics, pixels.
         instances: target instances (distractors are not listed), in ``gt_id`` order.
+        meta: the per-image random choices (JSON-able): ``background`` (type; for photos the source, ``folder``
+            index into :attr:`SynthOptions.backgrounds` and ``file`` relative to it, ``size_wh``, ``crop_xyxy`` in
+            the photo's pixels, ``flip_h``, ``flip_v``, colour ``gain`` / ``bias``) and ``camera`` (the
+            post-processing drawn; None for an effect not applied). The CLI writes it to ``scene_synth.json``.
     """
 
     index: int
     rgb: np.ndarray
     K: np.ndarray
     instances: list[SampleInstance] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -284,7 +332,8 @@ def _distractor_bank(n: int) -> list[_Mesh]:
     return out
 
 
-def _load_photos() -> list[np.ndarray]:
+def _load_photos() -> list[tuple[str, np.ndarray]]:
+    """(name, (h, w, 3) uint8 RGB) of scikit-image's bundled photos."""
     import skimage.data
 
     photos = []
@@ -300,8 +349,126 @@ def _load_photos() -> list[np.ndarray]:
             im = (np.clip(im, 0, 1) * 255).astype(np.uint8) if im.dtype.kind == "f" else im.astype(np.uint8)
         if im.ndim == 2:
             im = np.repeat(im[:, :, None], 3, axis=2)
-        photos.append(np.ascontiguousarray(im[:, :, :3]))
+        photos.append((name, np.ascontiguousarray(im[:, :, :3])))
     return photos
+
+
+def _is_photo_name(path: Path) -> bool:
+    return path.suffix.lower() in _PHOTO_SUFFIXES and path.is_file()
+
+
+@dataclass
+class _PhotoFile:
+    root: int  # index into SynthOptions.backgrounds
+    rel: str  # POSIX path relative to that folder
+    path: Path
+    width: int  # pixels of the stored image (EXIF orientation ignored, as when decoding)
+    height: int
+
+
+def scan_backgrounds(folders: Sequence[str | os.PathLike]) -> list[_PhotoFile]:
+    """The photos of background folders, read recursively, in a fixed order (folder order, then path).
+
+    Each file's header is read (not its pixels); files that are not readable images are skipped with a
+    :class:`UserWarning` naming them.
+
+    Args:
+        folders: folders of ``.jpg`` / ``.jpeg`` / ``.png`` / ``.webp`` files (any case), searched recursively.
+    Returns:
+        one entry per readable photo.
+    Raises:
+        InputError: a folder is missing or holds no readable photo (named).
+    """
+    import warnings
+
+    from PIL import Image
+
+    out = []
+    for i, folder in enumerate(folders):
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise InputError(f"--backgrounds {folder}: not a folder")
+        files = sorted((q for q in folder.rglob("*") if _is_photo_name(q)), key=lambda q: q.relative_to(folder).as_posix())
+        n_before = len(out)
+        for q in files:
+            try:
+                with Image.open(q) as im:
+                    w, h = im.size
+                if w < 1 or h < 1:
+                    raise ValueError(f"size {w}x{h}")
+            except Exception as e:  # noqa: BLE001 - PIL raises many kinds for broken files
+                warnings.warn(f"--backgrounds: skipped {q}: not a readable image ({type(e).__name__}: {e})", stacklevel=2)
+                continue
+            out.append(_PhotoFile(i, q.relative_to(folder).as_posix(), q, int(w), int(h)))
+        if len(out) == n_before:
+            raise InputError(f"--backgrounds {folder}: no readable photos (expected {', '.join(_PHOTO_SUFFIXES)} "
+                             "files, searched recursively)")
+    return out
+
+
+class _PhotoFolder:
+    """Decoded background photos on demand, downscaled at decode time, kept in a memory-bounded LRU cache.
+
+    A photo whose pixels cannot be decoded (a truncated file whose header was fine) is skipped with a warning
+    and replaced by the next readable one, so the choice stays a function of the index and the files.
+    """
+
+    def __init__(self, files: list[_PhotoFile], min_side: int, cache_bytes: int = 256 << 20) -> None:
+        from collections import OrderedDict
+
+        self.files = files
+        roots = sorted({f.root for f in files})
+        self.starts = [next(i for i, f in enumerate(files) if f.root == r) for r in roots]  # files are in root order
+        self.counts = [sum(f.root == r for f in files) for r in roots]
+        self.min_side = int(min_side)
+        self.cache_bytes = int(cache_bytes)
+        self._cache: "OrderedDict[int, np.ndarray]" = OrderedDict()
+        self._bytes = 0
+        self._bad: set[int] = set()
+
+    def _decode(self, k: int) -> np.ndarray | None:
+        import cv2
+
+        f = self.files[k]
+        factor = 1
+        while factor < 8 and min(f.width, f.height) // (2 * factor) >= self.min_side:
+            factor *= 2
+        flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}[factor] | cv2.IMREAD_IGNORE_ORIENTATION
+        try:
+            bgr = cv2.imread(str(f.path), flags)
+        except cv2.error:
+            bgr = None
+        if bgr is None or bgr.ndim != 3 or bgr.shape[0] < 1 or bgr.shape[1] < 1:
+            return None
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+
+    def get(self, k: int) -> tuple[int, np.ndarray]:
+        """(index actually used, (h, w, 3) uint8 RGB) for photo ``k``.
+
+        Raises:
+            InputError: no photo of the folders can be decoded.
+        """
+        import warnings
+
+        for step in range(len(self.files)):
+            j = (k + step) % len(self.files)
+            if j in self._bad:
+                continue
+            if j in self._cache:
+                self._cache.move_to_end(j)
+                return j, self._cache[j]
+            img = self._decode(j)
+            if img is None:
+                self._bad.add(j)
+                warnings.warn(f"--backgrounds: skipped {self.files[j].path}: its pixels cannot be decoded", stacklevel=2)
+                continue
+            self._cache[j] = img
+            self._bytes += img.nbytes
+            while self._bytes > self.cache_bytes and len(self._cache) > 1:
+                self._bytes -= self._cache.popitem(last=False)[1].nbytes
+            return j, img
+        raise InputError("--backgrounds: none of the photos can be decoded")
 
 
 def _procedural_background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -389,6 +556,8 @@ class SceneGenerator:
         self.obj_ids = sorted(found)
         self._renderer: Renderer | None = None
         self._radius: dict[Any, float] = {}
+        # listed (headers read) here, so that a bad folder fails before anything is rendered or written
+        self._background_files = scan_backgrounds(self.options.backgrounds) if self.options.backgrounds else []
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -425,9 +594,16 @@ class SceneGenerator:
             r.add_mesh(("distractor_model", i), centred)
             self._model_distractors.append(("distractor_model", i))
             self._radius[("distractor_model", i)] = float(np.linalg.norm(centred.vertices, axis=1).max())
-        self._photos = _load_photos()
-        for i, p in enumerate(self._photos):
-            r.add_texture(("photo", i), p)
+        if o.backgrounds:  # the user's photos replace the bundled ones
+            self._photo_names, self._photos = [], []
+            self._folder = _PhotoFolder(self._background_files, min_side=max(o.width, o.height))
+        else:
+            self._folder = None
+            loaded = _load_photos()
+            self._photo_names = [n for n, _ in loaded]
+            self._photos = [p for _, p in loaded]
+            for i, p in enumerate(self._photos):
+                r.add_texture(("photo", i), p)
         self._renderer = r
         return r
 
@@ -503,22 +679,45 @@ class SceneGenerator:
         light = Light(direction=d, color=rng.uniform(0.85, 1.15, 3), ambient=rng.uniform(0.15, 0.5),
                       diffuse=rng.uniform(0.5, 0.95), specular=rng.uniform(0.0, 0.5), shininess=rng.uniform(4, 64))
 
-        if self._photos and rng.random() < o.photo_background:
-            k = int(rng.integers(len(self._photos)))
-            ph, pw = self._photos[k].shape[:2]
+        n_photos = len(self._folder.files) if self._folder is not None else len(self._photos)
+        meta: dict[str, Any] = {}
+        if n_photos and rng.random() < o.photo_background:
+            if self._folder is not None:  # a folder, then one of its files, uniformly
+                starts, counts = self._folder.starts, self._folder.counts
+                fi = int(rng.integers(len(starts))) if len(starts) > 1 else 0
+                k, image = self._folder.get(starts[fi] + int(rng.integers(counts[fi])))
+                f = self._folder.files[k]
+                ph, pw = f.height, f.width
+                source: dict[str, Any] = {"source": "folder", "folder": f.root, "file": f.rel}
+            else:
+                k = int(rng.integers(n_photos))
+                ph, pw = self._photos[k].shape[:2]
+                source = {"source": "skimage", "file": self._photo_names[k]}
             scale = rng.uniform(0.35, 1.0)
             cw = min(pw, ph * W / H) * scale
             ch = cw * H / W
             x0, y0 = rng.uniform(0, pw - cw), rng.uniform(0, ph - ch)
             crop = [x0, y0, x0 + cw, y0 + ch]
-            if rng.random() < 0.5:
+            flip_h, flip_v = bool(rng.random() < 0.5), bool(rng.random() < 0.2)
+            if flip_h:
                 crop[0], crop[2] = crop[2], crop[0]
-            if rng.random() < 0.2:
+            if flip_v:
                 crop[1], crop[3] = crop[3], crop[1]
-            bg = Background(("photo", k), crop=crop, gain=rng.uniform(0.6, 1.3, 3), bias=rng.uniform(-0.1, 0.1, 3))
+            gain, bias = rng.uniform(0.6, 1.3, 3), rng.uniform(-0.1, 0.1, 3)
+            if self._folder is not None:  # decoded downscaled: the crop in the decoded image's pixels
+                sx, sy = image.shape[1] / pw, image.shape[0] / ph
+                bg = Background(image, crop=[crop[0] * sx, crop[1] * sy, crop[2] * sx, crop[3] * sy], gain=gain, bias=bias)
+            else:
+                bg = Background(("photo", k), crop=crop, gain=gain, bias=bias)
+            meta["background"] = {"type": "photo", **source, "size_wh": [int(pw), int(ph)],
+                                  "crop_xyxy": [round(float(x0), 2), round(float(y0), 2), round(float(x0 + cw), 2),
+                                                round(float(y0 + ch), 2)],
+                                  "flip_h": flip_h, "flip_v": flip_v,
+                                  "gain": [round(float(g), 4) for g in gain], "bias": [round(float(b), 4) for b in bias]}
         else:
             # Half resolution: the GPU stretches it (cheaper to draw, and the blur hides the upscaling).
             bg = Background(_procedural_background(rng, H // 2, W // 2))
+            meta["background"] = {"type": "procedural"}
 
         objects = targets + distractors
         out = r.render(objects, K, background=bg, light=light)
@@ -546,30 +745,96 @@ class SceneGenerator:
                        "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0}
             instances.append(SampleInstance(obj_id, R, t, full[i], visib, gt_info))
 
-        rgb = self._post_process(out.rgb, rng)
-        return Sample(index=int(index), rgb=rgb, K=K, instances=instances)
+        rgb, meta["camera"] = self._post_process(out.rgb, rng)
+        return Sample(index=int(index), rgb=rgb, K=K, instances=instances, meta=meta)
 
-    @staticmethod
-    def _post_process(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Colour jitter (per-channel gain / gamma via a lookup table), Gaussian blur and sensor noise."""
+    def _post_process(self, rgb: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+        """The camera: colour jitter (per-channel gain / bias / gamma, colour temperature, via one lookup table),
+        hue and saturation, Gaussian and motion blur, sensor noise, JPEG artefacts.
+
+        Returns:
+            (H, W, 3) uint8 image and what was applied (JSON-able; None for an effect not drawn).
+        """
         import cv2
 
+        o = self.options
         gain = rng.uniform(0.75, 1.25) * rng.uniform(0.9, 1.1, 3)
         bias = rng.uniform(-20, 20) + rng.uniform(-8, 8, 3)
         gamma = rng.uniform(0.8, 1.25)
+        info: dict[str, Any] = {"gamma": round(float(gamma), 4), "gain": [round(float(g), 4) for g in gain],
+                                "bias": [round(float(b), 3) for b in bias]}
+        # Options off draw nothing, so that images made without them stay byte-identical.
+        if o.color_temperature > 0:
+            kelvin = None
+            if rng.random() < o.color_temperature:
+                kelvin = 1e6 / rng.uniform(100.0, 400.0)  # 10000 K .. 2500 K, uniform in mired
+                gain = gain * _white_balance_gains(kelvin)
+            info["color_temperature_K"] = None if kelvin is None else round(float(kelvin), 1)
         x = np.arange(256, dtype=np.float64)[:, None] / 255.0
         lut = np.clip(255.0 * x ** gamma * gain + bias, 0, 255).astype(np.uint8)  # (256, 3)
         out = cv2.LUT(rgb, lut.reshape(256, 1, 3))
-        if rng.random() < 0.4:
-            out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.4, 1.3))
-        if rng.random() < 0.6:
+        if o.hsv > 0:
+            hs = None
+            if rng.random() < o.hsv:
+                dh, gs = int(rng.integers(-6, 7)), float(rng.uniform(0.7, 1.3))  # hue in OpenCV's 0-180 units
+                hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
+                lut_h = ((np.arange(256) + dh) % 180).astype(np.uint8)
+                lut_s = np.clip(np.arange(256) * gs, 0, 255).astype(np.uint8)
+                hsv[..., 0] = cv2.LUT(hsv[..., 0], lut_h)
+                hsv[..., 1] = cv2.LUT(hsv[..., 1], lut_s)
+                out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+                hs = [2 * dh, round(gs, 4)]
+            info["hue_deg_saturation_gain"] = hs
+        info["blur_sigma"] = None
+        if rng.random() < o.blur:
+            sigma = rng.uniform(0.4, 1.3)
+            out = cv2.GaussianBlur(out, (0, 0), sigma)
+            info["blur_sigma"] = round(float(sigma), 4)
+        if o.motion_blur > 0:
+            mb = None
+            if rng.random() < o.motion_blur:
+                length, angle = int(rng.integers(3, 10)), float(rng.uniform(0, 180))
+                k = np.zeros((length, length), np.float32)
+                c, d = (length - 1) / 2, (length - 1) / 2
+                dx, dy = d * math.cos(math.radians(angle)), d * math.sin(math.radians(angle))
+                cv2.line(k, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1)
+                out = cv2.filter2D(out, -1, k / k.sum(), borderType=cv2.BORDER_REFLECT)
+                mb = [length, round(angle, 2)]
+            info["motion_blur_px_deg"] = mb
+        info["noise_sigma"] = None
+        if rng.random() < o.noise:
             sigma = rng.uniform(1.0, 8.0)
             # cv2's RNG is fast; seeding it from our generator keeps the noise deterministic.
             cv2.setRNGSeed(int(rng.integers(2**31)))
             noise = np.empty(out.shape, np.int16)
             cv2.randn(noise, 0, sigma)
             out = cv2.add(out, noise, dtype=cv2.CV_8U)
-        return out
+            info["noise_sigma"] = round(float(sigma), 4)
+        if o.jpeg_artefacts > 0:
+            q = None
+            if rng.random() < o.jpeg_artefacts:
+                q = int(rng.integers(25, 81))
+                _, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q])
+                out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            info["jpeg_quality"] = q
+        return out, info
+
+
+def _white_balance_gains(kelvin: float) -> np.ndarray:
+    """(3,) RGB gains that tint a 6500 K-balanced image as a black body of ``kelvin`` (mean gain 1).
+
+    Uses Tanner Helland's fit of the black-body colour (1000-40000 K).
+    """
+
+    def rgb(k: float) -> np.ndarray:
+        t = k / 100.0
+        r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+        g = 99.4708025861 * math.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
+        b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * math.log(t - 10) - 305.0447927307)
+        return np.clip([r, g, b], 1.0, 255.0)
+
+    g = rgb(kelvin) / rgb(6500.0)
+    return g / g.mean()
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -591,12 +856,14 @@ def _write_files(split_dir: Path, sample: Sample, options: SynthOptions) -> tupl
         "camera": {"cam_K": sample.K, "depth_scale": 1.0},
         "gt": [{"obj_id": i.obj_id, "cam_R_m2c": i.R, "cam_t_m2c": i.t} for i in sample.instances],
         "gt_info": [i.gt_info for i in sample.instances],
+        "synth": sample.meta,
     }
     return scene_id, im_id, entries
 
 
 class _SceneJSON:
-    """The three JSON files of one scene, kept in memory and rewritten atomically, ``scene_gt.json`` last.
+    """The JSON files of one scene, kept in memory and rewritten atomically, ``scene_gt.json`` last: BOP's three
+    and ``scene_synth.json`` (im_id -> the image's random choices, :attr:`Sample.meta`; not a BOP file).
 
     (``data/bop.py``'s :class:`SceneWriter` writes images itself in ``add_image``; here the image files are
     written by the worker processes, so only the JSON side is needed, with the same ordering guarantee.)
@@ -606,7 +873,7 @@ class _SceneJSON:
         from .data import bop
 
         self.dir = scene_dir
-        self.camera, self.gt, self.gt_info = {}, {}, {}
+        self.camera, self.gt, self.gt_info, self.synth = {}, {}, {}, {}
         if (scene_dir / "scene_gt.json").is_file():
             self.gt = bop.load_scene_gt(scene_dir / "scene_gt.json")
             if (scene_dir / "scene_camera.json").is_file():
@@ -615,10 +882,14 @@ class _SceneJSON:
                 self.gt_info = {k: v for k, v in bop.load_scene_gt_info(scene_dir / "scene_gt_info.json").items() if k in self.gt}
             # Images lacking camera or info entries (an interrupted flush) are redone.
             self.gt = {k: v for k, v in self.gt.items() if k in self.camera and k in self.gt_info}
+            if (scene_dir / "scene_synth.json").is_file():
+                synth = bop.load_json(scene_dir / "scene_synth.json")
+                self.synth = {int(k): v for k, v in synth.items() if int(k) in self.gt}
         self.dirty = False
 
     def add(self, im_id: int, entries: dict) -> None:
         self.camera[im_id], self.gt[im_id], self.gt_info[im_id] = entries["camera"], entries["gt"], entries["gt_info"]
+        self.synth[im_id] = entries["synth"]
         self.dirty = True
 
     def flush(self) -> None:
@@ -629,6 +900,7 @@ class _SceneJSON:
         self.dir.mkdir(parents=True, exist_ok=True)
         bop.save_scene_camera(self.dir / "scene_camera.json", self.camera)
         bop.save_scene_gt_info(self.dir / "scene_gt_info.json", self.gt_info)
+        bop.save_json(self.dir / "scene_synth.json", self.synth)
         bop.save_scene_gt(self.dir / "scene_gt.json", self.gt)  # readers index by scene_gt: it goes last
         self.dirty = False
 
@@ -788,6 +1060,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distractors", type=int, nargs=2, default=list(d.distractors), metavar=("MIN", "MAX"))
     p.add_argument("--distractor-models", default=None, metavar="DIR",
                    help="BOP models folder whose meshes also serve as unannotated distractors, at their real size")
+    p.add_argument("--backgrounds", action="append", default=[], metavar="DIR",
+                   help="folder of photos (read recursively; repeatable) replacing the bundled background photos")
+    p.add_argument("--photo-background", type=float, default=d.photo_background,
+                   help="probability of a photo background (else procedural)")
+    p.add_argument("--blur", type=float, default=d.blur, help="probability of a Gaussian blur")
+    p.add_argument("--noise", type=float, default=d.noise, help="probability of Gaussian sensor noise")
+    p.add_argument("--color-temperature", type=float, default=d.color_temperature,
+                   help="probability of a white-balance error (2500-10000 K)")
+    p.add_argument("--hsv", type=float, default=d.hsv, help="probability of a hue shift and saturation gain")
+    p.add_argument("--motion-blur", type=float, default=d.motion_blur, help="probability of a linear motion blur")
+    p.add_argument("--jpeg-artefacts", type=float, default=d.jpeg_artefacts,
+                   help="probability of a JPEG round trip at quality 25-80")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -809,7 +1093,10 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         max_instances_per_object=a.max_instances_per_object, distance=tuple(a.distance),
                         elevation=tuple(a.elevation), distractors=tuple(a.distractors),
                         distractor_models=a.distractor_models, jpg_quality=a.jpg_quality,
-                        max_faces=a.max_faces, images_per_scene=a.images_per_scene)
+                        max_faces=a.max_faces, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
+                        photo_background=a.photo_background, blur=a.blur, noise=a.noise,
+                        color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
+                        jpeg_artefacts=a.jpeg_artefacts)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -192,3 +192,169 @@ def test_model_distractors_are_drawn_at_their_size_and_never_annotated(models, t
     assert opts.to_json()["distractor_models"] == str(d) and "distractor_models" not in OPTS.to_json()
     with pytest.raises(InputError, match="distractor_models .*obj_XXXXXX.ply"):
         SynthOptions(distractor_models=str(tmp_path / "nothing"))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Photo backgrounds from folders, camera effects, per-image metadata
+# --------------------------------------------------------------------------------------------------------------
+
+
+def ramp(w: int, h: int) -> np.ndarray:
+    """(h, w, 3) uint8: red grows with x, green with y (so that a crop or a flip shows in the pixels)."""
+    xs, ys = np.meshgrid(np.linspace(0, 255, w), np.linspace(0, 255, h))
+    return np.stack([xs, ys, np.full_like(xs, 128)], -1).round().astype(np.uint8)
+
+
+@pytest.fixture()
+def photo_dir(tmp_path) -> Path:
+    d = tmp_path / "photos"
+    (d / "a" / "b").mkdir(parents=True)
+    (d / "c").mkdir()
+    cv2.imwrite(str(d / "a" / "b" / "ramp.PNG"), ramp(400, 300)[:, :, ::-1])
+    cv2.imwrite(str(d / "c" / "big.png"), ramp(1200, 900)[:, :, ::-1])  # decoded downscaled (x 1/4)
+    (d / "a" / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg at all")
+    (d / "notes.txt").write_text("not a photo")
+    (d / "logo.svg").write_text("<svg/>")
+    return d
+
+
+BG_OPTS = SynthOptions(**{**OPTS.__dict__, "objects_per_image": (0, 0), "distractors": (0, 0), "blur": 0.0,
+                          "noise": 0.0, "photo_background": 1.0})
+
+
+def test_backgrounds_read_recursively_broken_files_skipped_by_name(models, photo_dir):
+    with pytest.warns(UserWarning, match=r"skipped .*broken\.jpg"):
+        gen = SceneGenerator(models, SynthOptions(**{**BG_OPTS.__dict__, "backgrounds": (str(photo_dir),)}), seed=0)
+    assert [f.rel for f in gen._background_files] == ["a/b/ramp.PNG", "c/big.png"]
+    gen.close()
+
+
+def test_empty_or_unreadable_background_folders_are_refused_by_name(models, tmp_path, photo_dir):
+    empty = tmp_path / "empty_photos"
+    (empty / "sub").mkdir(parents=True)
+    (empty / "sub" / "readme.txt").write_text("no photos here")
+    with pytest.raises(InputError, match="empty_photos holds no photos"):
+        SynthOptions(backgrounds=(str(empty),))
+    with pytest.raises(InputError, match="nowhere is not a folder"):
+        SynthOptions(backgrounds=(str(tmp_path / "nowhere"),))
+    bad = tmp_path / "bad_photos"
+    bad.mkdir()
+    (bad / "x.jpg").write_bytes(b"garbage")
+    with pytest.warns(UserWarning, match="x.jpg"), pytest.raises(InputError, match="bad_photos: no readable photos"):
+        SceneGenerator(models, SynthOptions(backgrounds=(str(photo_dir), str(bad))), seed=0)
+    with pytest.raises(InputError, match="SynthOptions.hsv is a probability"):
+        SynthOptions(hsv=1.5)
+
+
+def test_background_pixels_follow_the_recorded_crop_and_flip(models, photo_dir):
+    """Re-create each background from what scene_synth records (file, crop, flips, colour shifts, camera LUT)."""
+    opts = SynthOptions(**{**BG_OPTS.__dict__, "backgrounds": (str(photo_dir),)})
+    with pytest.warns(UserWarning):
+        gen = SceneGenerator(models, opts, seed=5)
+    W, H = opts.width, opts.height
+    seen_files, seen_flips = set(), set()
+    for i in range(10):
+        s = gen.generate(i)
+        bg, cam = s.meta["background"], s.meta["camera"]
+        assert bg["type"] == "photo" and bg["source"] == "folder" and bg["folder"] == 0
+        assert cam["blur_sigma"] is None and cam["noise_sigma"] is None
+        pw, ph = bg["size_wh"]
+        assert (pw, ph) in ((400, 300), (1200, 900))
+        x0, y0, x1, y1 = bg["crop_xyxy"]
+        assert 0 <= x0 < x1 <= pw and 0 <= y0 < y1 <= ph
+        assert (x1 - x0) / (y1 - y0) == pytest.approx(W / H, rel=1e-3)
+        if bg["flip_h"]:
+            x0, x1 = x1, x0
+        if bg["flip_v"]:
+            y0, y1 = y1, y0
+        # texture sampling at the pixel centres, on the ramp (bilinear interpolation is exact on it)
+        u = x0 + (np.arange(W) + 0.5) / W * (x1 - x0) - 0.5
+        v = y0 + (np.arange(H) + 0.5) / H * (y1 - y0) - 0.5
+        r = np.clip(u / (pw - 1), 0, 1)[None, :].repeat(H, 0)
+        g = np.clip(v / (ph - 1), 0, 1)[:, None].repeat(W, 1)
+        photo = np.stack([r, g, np.full_like(r, 128 / 255)], -1)
+        shifted = np.clip(photo * bg["gain"] + bg["bias"], 0, 1)
+        x = np.round(shifted * 255) / 255
+        expect = np.clip(255 * x ** cam["gamma"] * np.array(cam["gain"]) + cam["bias"], 0, 255)
+        ok = (expect > 4) & (expect < 251)
+        ok[:2], ok[-2:], ok[:, :2], ok[:, -2:] = False, False, False, False
+        err = np.abs(s.rgb.astype(np.float64) - np.floor(expect))[ok]
+        assert ok.sum() > 0.3 * ok.size and np.percentile(err, 99) <= 3.0, (i, bg, np.percentile(err, 99))
+        seen_files.add(bg["file"])
+        seen_flips.add((bg["flip_h"], bg["flip_v"]))
+    gen.close()
+    assert seen_files == {"a/b/ramp.PNG", "c/big.png"} and len(seen_flips) >= 2
+
+
+def test_every_new_option_is_recorded_and_a_seed_reproduces_a_scene_bit_for_bit(models, photo_dir, tmp_path):
+    opts = SynthOptions(**{**OPTS.__dict__, "backgrounds": (str(photo_dir), str(photo_dir / "c")),
+                           "photo_background": 0.9, "color_temperature": 0.7, "hsv": 0.7, "motion_blur": 0.6,
+                           "jpeg_artefacts": 0.6, "blur": 0.5, "noise": 0.5})
+    outs = []
+    for name in ("a", "b"):
+        with pytest.warns(UserWarning, match="broken.jpg"):
+            generate_dataset(models, tmp_path / name, 7, seed=9, options=opts, workers=1, progress=False)
+        outs.append(_files(tmp_path / name))
+    assert outs[0].keys() == outs[1].keys() and all(outs[0][k] == outs[1][k] for k in outs[0])
+    root = tmp_path / "a"
+    cfg = bop.load_json(root / "synth_train_synth.json")["options"]
+    for k in ("backgrounds", "photo_background", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
+              "blur", "noise"):
+        assert cfg[k] == (list(getattr(opts, k)) if k == "backgrounds" else getattr(opts, k)), k
+    metas = {}
+    for scene_dir in sorted((root / "train_synth").iterdir()):
+        for im_id, m in bop.load_json(scene_dir / "scene_synth.json").items():
+            metas[int(scene_dir.name) * opts.images_per_scene + int(im_id)] = m
+    assert sorted(metas) == list(range(7))
+    cams = [m["camera"] for m in metas.values()]
+    for key in ("color_temperature_K", "hue_deg_saturation_gain", "motion_blur_px_deg", "jpeg_quality",
+                "blur_sigma", "noise_sigma"):
+        assert any(c[key] is not None for c in cams) and any(c[key] is None for c in cams), key
+    photos = [m["background"] for m in metas.values() if m["background"]["type"] == "photo"]
+    assert photos and all({"folder", "file", "crop_xyxy", "flip_h", "flip_v"} <= set(b) for b in photos)
+    assert {(b["folder"], b["file"]) for b in photos} <= {(0, "a/b/ramp.PNG"), (0, "c/big.png"), (1, "big.png")}
+    assert len(bop.BOPDataset(root, split="train_synth")) == 7  # the BOP side still loads
+    # in memory, the same image as the CLI's, and the recorded choices with it
+    with pytest.warns(UserWarning):
+        gen = SceneGenerator(models, opts, seed=9)
+    s = gen.generate(4)
+    gen.close()
+    assert s.meta == metas[4]
+    scene, im = divmod(4, opts.images_per_scene)
+    assert np.array_equal(s.instances[0].mask_visib,
+                          bop.load_mask(bop.mask_path(root / "train_synth" / f"{scene:06d}", im, 0, visib=True)))
+
+
+def test_default_options_leave_the_new_keys_out(models):
+    j = SynthOptions().to_json()
+    assert not {"backgrounds", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts"} & set(j)
+    gen = SceneGenerator(models, OPTS, seed=2)
+    cam = gen.generate(0).meta["camera"]
+    gen.close()
+    assert set(cam) == {"gamma", "gain", "bias", "blur_sigma", "noise_sigma"}
+
+
+def test_blur_and_noise_options_take_effect(models):
+    """SynthOptions.blur / noise are read: 0 never applies them, 1 always does (seen in the pixels)."""
+    def sharpness(opts: SynthOptions) -> tuple[list[float], list[dict]]:
+        gen = SceneGenerator(models, opts, seed=3)
+        samples = [gen.generate(i) for i in range(4)]
+        gen.close()
+        return [float(cv2.Laplacian(s.rgb, cv2.CV_64F).var()) for s in samples], [s.meta["camera"] for s in samples]
+
+    base = {**OPTS.__dict__, "blur": 0.0, "noise": 0.0}
+    sharp, cam0 = sharpness(SynthOptions(**base))
+    blurred, cam1 = sharpness(SynthOptions(**{**base, "blur": 1.0}))
+    noisy, cam2 = sharpness(SynthOptions(**{**base, "noise": 1.0}))
+    assert all(c["blur_sigma"] is None and c["noise_sigma"] is None for c in cam0)
+    assert all(c["blur_sigma"] is not None for c in cam1) and all(c["noise_sigma"] is not None for c in cam2)
+    assert all(b < s for b, s in zip(blurred, sharp)) and all(n > s for n, s in zip(noisy, sharp))
+
+
+def test_white_balance_gains():
+    from deep6dpose.synth import _white_balance_gains
+
+    assert np.allclose(_white_balance_gains(6500.0), 1.0)
+    warm, cold = _white_balance_gains(3000.0), _white_balance_gains(10000.0)
+    assert warm[0] > warm[1] > warm[2] and cold[2] > cold[1] > cold[0]
+    assert warm.mean() == pytest.approx(1.0) and cold.mean() == pytest.approx(1.0)
