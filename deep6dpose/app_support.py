@@ -15,6 +15,7 @@ import os
 import tempfile
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -34,6 +35,7 @@ ASSETS = REPO_ROOT / "assets"
 CHECKPOINTS_DIR = ASSETS / "checkpoints"
 SAMPLES_DIR = ASSETS / "samples"
 OBJECTS_DIR = ASSETS / "objects"
+SHARED_DATA_DIR = REPO_ROOT.parent / "shared" / "data"  # real datasets next to the repository, when present
 
 
 T = TypeVar("T")
@@ -233,18 +235,27 @@ def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
-    """One table row per detection: object, score, rotation (axis-angle, degrees), t (mm), distance (mm)."""
+    """One table row per detection, the pose first: object, score, t (mm), rotation (axis-angle, degrees),
+    distance (mm), obj_id; and, when detections carry them, how the pose was obtained (``pose``: regress / pnp)
+    and the PnP ``inliers``. Unknown values are None (the app shows them blank)."""
+    extra = [f for f in ("pose_source", "inliers") if any(hasattr(d, f) for d in detections)]
     rows = []
     for i, d in enumerate(detections):
         axis, angle = axis_angle_deg(d.R)
         t = np.asarray(d.t, np.float64).reshape(3)
-        rows.append({
-            "#": i, "object": d.name, "obj_id": int(d.obj_id), "score": round(float(d.score), 3),
+        row: dict[str, Any] = {
+            "#": i, "object": d.name, "score": round(float(d.score), 3),
+            "t_x (mm)": round(float(t[0]), 1), "t_y (mm)": round(float(t[1]), 1), "t_z (mm)": round(float(t[2]), 1),
             "rotation angle (deg)": round(angle, 1),
             "rotation axis": f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})",
-            "t_x (mm)": round(float(t[0]), 1), "t_y (mm)": round(float(t[1]), 1), "t_z (mm)": round(float(t[2]), 1),
-            "distance (mm)": round(float(np.linalg.norm(t)), 1),
-        })
+            "distance (mm)": round(float(np.linalg.norm(t)), 1), "obj_id": int(d.obj_id),
+        }
+        if "pose_source" in extra:
+            row["pose"] = getattr(d, "pose_source", None) or None
+        if "inliers" in extra:
+            n = getattr(d, "inliers", None)
+            row["inliers"] = None if n is None or (getattr(d, "pose_source", None) not in (None, "pnp")) else int(n)
+        rows.append(row)
     return rows
 
 
@@ -289,11 +300,24 @@ def _fmt(v: Any, nd: int = 1) -> Any:
     return v
 
 
-def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[dict[str, Any]]:
+def metrics_rows(result: Any, names: Mapping[int, str] | None = None,
+                 detections: Sequence[Detection] | None = None) -> list[dict[str, Any]]:
     """Per-GT rows of a :class:`deep6dpose.metrics.ImageResult` for display: matched, IoUs, re, te, ADD(-S) + pass,
-    2D-pose, 5cm5deg; dz is the depth part of te."""
+    2D-pose, 5cm5deg; dz is the depth part of te. Unknown values (an unmatched instance's errors) are None.
+
+    ``detections``: the image's detections (``det_index`` refers to them); when they carry ``pose_source`` /
+    ``inliers``, the matched one's are added as ``pose`` and ``inliers``."""
+    dets = list(detections or [])
+    extra = [f for f in ("pose_source", "inliers") if any(hasattr(d, f) for d in dets)]
     rows = []
     for r in result.rows:
+        det = dets[r.det_index] if r.det_index is not None and r.det_index < len(dets) else None
+        more: dict[str, Any] = {}
+        if "pose_source" in extra:
+            more["pose"] = (getattr(det, "pose_source", None) or None) if det is not None else None
+        if "inliers" in extra:
+            n = getattr(det, "inliers", None) if det is not None else None
+            more["inliers"] = None if n is None or getattr(det, "pose_source", None) not in (None, "pnp") else int(n)
         rows.append({
             "gt": r.gt_id, "object": (names or {}).get(r.obj_id, f"obj {r.obj_id}"), "obj_id": r.obj_id,
             "matched": bool(r.matched), "score": _fmt(r.score, 3),
@@ -304,7 +328,7 @@ def metrics_rows(result: Any, names: Mapping[int, str] | None = None) -> list[di
             "2D-pose IoU": _fmt(r.pose2d_iou, 3), "2D-pose pass": bool(r.pose2d_pass),
             "5cm5deg pass": bool(r.cm5deg5_pass),
             "visib_fract": _fmt(r.visib_fract, 2),
-        })
+        } | more)
     return rows
 
 
@@ -410,16 +434,196 @@ def sample_datasets(folder: Path | None = None) -> list[Path]:
     return sorted(p for p in Path(folder).iterdir() if p.is_dir() and any(p.glob("*/00*/scene_gt.json")))
 
 
-def model_points(meshes_or_dataset: Any, obj_ids: Iterable[int], max_points: int = 2000) -> dict[int, np.ndarray]:
-    """Model vertices (mm) per object for the ADD metrics, subsampled to at most ``max_points`` (deterministic)."""
-    out = {}
+class _ModelsFolder:
+    """A BOP models folder seen as :func:`deep6dpose.evaluate.dataset_model_points` sees a dataset: its ``root`` is
+    the folder's parent (where ``models_eval`` would be) and ``model(obj_id)`` reads ``obj_{obj_id:06d}.ply``."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.root = self.folder.parent
+
+    def model(self, obj_id: int) -> Any:
+        from .data.bop import load_ply
+
+        return load_ply(self.folder / f"obj_{int(obj_id):06d}.ply")
+
+
+def evaluation_points(source: Any, obj_ids: Iterable[int]) -> tuple[dict[int, np.ndarray], list[int]]:
+    """Model points (mm) for the ADD metrics, exactly as :mod:`deep6dpose.evaluate` takes them.
+
+    Args:
+        source: a :class:`deep6dpose.data.bop.BOPDataset` (its ``<root>/models_eval`` when present, else its
+            models' vertices, all of them: :func:`deep6dpose.evaluate.dataset_model_points`), or a BOP models folder
+            (the same rule with the folder's parent as the root).
+        obj_ids: the objects needed.
+    Returns:
+        ({obj_id: (N, 3) float64 mm}, the obj_ids for which no model file was found).
+    """
+    from .evaluate import dataset_model_points
+
+    src = _ModelsFolder(Path(source)) if isinstance(source, (str, os.PathLike)) else source
+    out: dict[int, np.ndarray] = {}
+    missing: list[int] = []
     for oid in obj_ids:
-        mesh = meshes_or_dataset.model(oid) if hasattr(meshes_or_dataset, "model") else meshes_or_dataset[oid]
-        v = np.asarray(mesh.vertices, np.float64)
-        if len(v) > max_points:
-            v = v[np.linspace(0, len(v) - 1, max_points).astype(np.int64)]
-        out[int(oid)] = v
-    return out
+        try:
+            out.update(dataset_model_points(src, [int(oid)]))
+        except Deep6DPoseError:  # no such file, or no models folder at all: the caller falls back
+            missing.append(int(oid))
+    return out, missing
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Each checkpoint's own object models
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def folder_objects(folder: str | os.PathLike) -> tuple[dict[int, dict], dict[int, str]]:
+    """The objects of a BOP models folder: (``models_info`` {obj_id: info}, names {obj_id: name} where known).
+
+    Names are ``models_info``'s ``name`` fields, else those of a known dataset named as the folder's parent
+    (``lmo/models`` -> the LINEMOD names); objects without a known name are left out of the names.
+
+    Raises:
+        BOPFormatError: no or a malformed ``models_info.json``.
+    """
+    from .data.bop import known_object_names, load_models_info
+
+    folder = Path(folder)
+    info_path = folder / "models_info.json"
+    if not info_path.is_file():
+        raise BOPFormatError(f"{folder}: no models_info.json (expected a BOP models folder)")
+    infos = load_models_info(info_path)
+    table = known_object_names(folder.resolve().parent.name)
+    names = {o: str(i.get("name") or table.get(o)) for o, i in infos.items() if i.get("name") or table.get(o)}
+    return infos, names
+
+
+def _norm_name(name: Any) -> str | None:
+    """A comparable object name; None for unknown or placeholder names (``obj_000001``)."""
+    n = " ".join(str(name or "").lower().replace("_", " ").split())
+    return None if not n or (n.startswith("obj ") and n[4:].isdigit()) else n
+
+
+def object_set_problems(names: Mapping[int, str], models_info: Mapping[Any, Mapping[str, Any]],
+                        other_info: Mapping[Any, Mapping[str, Any]], other_names: Mapping[int, str] | None = None,
+                        obj_ids: Iterable[int] | None = None, where: str = "the folder",
+                        rtol: float = 0.01) -> list[str]:
+    """How another object set differs from a checkpoint's, object by object: ids, names and diameters.
+
+    Two sets that share ids can hold different objects (the bundled ``objects`` and LM-O both have ids 1-8), so a
+    set counts as the checkpoint's only when every object's name (where both are known) and diameter agree.
+
+    Args:
+        names: the checkpoint's {obj_id: name}. models_info: its {obj_id: info} (``diameter`` mm; int or str keys).
+        other_info: the other set's {obj_id: info}. other_names: its {obj_id: name} where known.
+        obj_ids: the objects to compare (default: the checkpoint's). where: how messages name the other set.
+        rtol: relative tolerance on the diameters.
+    Returns:
+        One line per differing object, e.g. ``"obj_id 1: 'ape', 102.1 mm in the folder; 'mug', 121.8 mm in the
+        checkpoint"``; empty when the sets agree.
+    """
+    def get(m: Mapping[Any, Any] | None, k: int) -> Any:
+        return None if m is None else m.get(k, m.get(str(k)))
+
+    ids = sorted({int(k) for k in names} | {int(k) for k in models_info}) if obj_ids is None else sorted(obj_ids)
+    problems = []
+    for o in ids:
+        mine, theirs = get(models_info, o), get(other_info, o)
+        my_name = get(names, o) or (mine or {}).get("name")
+        if theirs is None:
+            problems.append(f"obj_id {o} ({my_name or 'unnamed'}): not in {where}")
+            continue
+        their_name = get(other_names, o) or theirs.get("name")
+        d1 = float((mine or {}).get("diameter", float("nan")))
+        d2 = float(theirs.get("diameter", float("nan")))
+        name_differs = None not in (_norm_name(my_name), _norm_name(their_name)) and \
+            _norm_name(my_name) != _norm_name(their_name)
+        if mine is None:
+            problems.append(f"obj_id {o} ({their_name or 'unnamed'} in {where}): not among the checkpoint's objects")
+        elif name_differs or not math.isclose(d1, d2, rel_tol=rtol):
+            problems.append(f"obj_id {o}: {their_name or 'unnamed'!r}, {d2:.1f} mm in {where}; "
+                            f"{my_name or 'unnamed'!r}, {d1:.1f} mm in the checkpoint")
+    return problems
+
+
+def shown_path(p: str | os.PathLike) -> str:
+    """A folder as the app shows it: relative to the repository when it is inside the repository's parent."""
+    p = Path(p).resolve()
+    try:
+        return os.path.relpath(p, REPO_ROOT) if p.is_relative_to(REPO_ROOT.parent) else str(p)
+    except ValueError:  # another drive
+        return str(p)
+
+
+@dataclass
+class ObjectModels:
+    """Where the app takes a checkpoint's object models from.
+
+    Attributes:
+        folder: a BOP models folder holding exactly the checkpoint's objects (ids, names, diameters checked), or
+            None: 3D boxes from the checkpoint's ``models_info`` stand in for the meshes.
+        how: ``"bundled"`` (``assets/objects``), ``"found"`` (found automatically), ``"chosen"`` (the user's
+            folder) or ``"boxes"``.
+        note: one line saying which and why, for the sidebar.
+        problems: why a folder the user chose was refused (:func:`object_set_problems`).
+    """
+
+    folder: Path | None
+    how: str
+    note: str
+    problems: list[str] = field(default_factory=list)
+
+
+def candidate_models_folders(checkpoint_stem: str, shared_data: Path | None = None) -> list[Path]:
+    """Folders searched for a checkpoint's object models, in order: ``assets/objects``, then
+    ``../shared/data/<checkpoint name>/models`` and any other ``../shared/data/*/models`` next to the repository."""
+    shared = Path(shared_data if shared_data is not None else SHARED_DATA_DIR)
+    out = [Path(OBJECTS_DIR), shared / checkpoint_stem / "models"]
+    if shared.is_dir():
+        out += sorted(p for p in shared.glob("*/models") if p not in out)
+    return [p for p in out if (p / "models_info.json").is_file()]
+
+
+def _matching(folder: Path, names: Mapping[int, str], models_info: Mapping[Any, Mapping]) -> list[str]:
+    try:
+        infos, their_names = folder_objects(folder)
+    except Deep6DPoseError as e:
+        return [str(e)]
+    problems = object_set_problems(names, models_info, infos, their_names, where=shown_path(folder))
+    if not problems and not any((folder / f"obj_{int(o):06d}.ply").is_file() for o in names):
+        problems.append(f"{shown_path(folder)}: no obj_*.ply mesh of the checkpoint's objects")
+    return problems
+
+
+def resolve_object_models(checkpoint_stem: str, names: Mapping[int, str], models_info: Mapping[Any, Mapping],
+                          user_folder: str | os.PathLike | None = None,
+                          shared_data: Path | None = None) -> ObjectModels:
+    """The checkpoint's own object models: the user's folder when given (and it holds the checkpoint's objects),
+    else the first of :func:`candidate_models_folders` that does, else none (3D boxes).
+
+    Args:
+        checkpoint_stem: the checkpoint's file name without suffix (``lmo``). names, models_info: its objects.
+        user_folder: a folder the user typed (blank or None: search). shared_data: ``../shared/data`` by default.
+    """
+    if user_folder is not None and str(user_folder).strip():
+        p = Path(str(user_folder).strip()).expanduser()
+        if not p.is_dir():
+            return ObjectModels(None, "boxes", f"{p}: not a folder; 3D boxes from the checkpoint's models_info "
+                                               "stand in for the meshes")
+        problems = _matching(p, names, models_info)
+        if problems:
+            return ObjectModels(None, "boxes", f"{shown_path(p)} does not hold this checkpoint's objects; 3D boxes "
+                                               "from its models_info stand in for the meshes", problems)
+        return ObjectModels(p, "chosen", f"Object models: {shown_path(p)} (your folder)")
+    for p in candidate_models_folders(checkpoint_stem, shared_data):
+        if not _matching(p, names, models_info):
+            bundled = p.resolve() == Path(OBJECTS_DIR).resolve()
+            return ObjectModels(p, "bundled" if bundled else "found",
+                                f"Object models: {shown_path(p)} ({'bundled' if bundled else 'found automatically'})")
+    looked = ", ".join(shown_path(p) for p in [Path(OBJECTS_DIR),
+                                                Path(shared_data or SHARED_DATA_DIR) / checkpoint_stem / "models"])
+    return ObjectModels(None, "boxes", f"No meshes of these objects found (looked in {looked}): 3D boxes from the "
+                                       "checkpoint's models_info stand in for them")
 
 
 class ProgressDataset:
@@ -463,6 +667,13 @@ def im_id_from_name(name: str) -> int | None:
     """BOP image files are named by their im_id (``000003.png`` -> 3); None for other names."""
     stem = Path(name).stem
     return int(stem) if stem.isdigit() else None
+
+
+def scene_id_from_name(name: str) -> int | None:
+    """The scene of an image named as a BOP path (``test/000002/000003.png`` or ``000002/rgb/000003.png``, the
+    bundled samples' names) -> 2; None when the name holds no 6-digit scene folder."""
+    parts = [q for q in Path(name).parts[:-1] if q != "rgb"]
+    return int(parts[-1]) if parts and parts[-1].isdigit() and len(parts[-1]) == 6 else None
 
 
 def report_csv(report: Any) -> str:

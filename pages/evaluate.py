@@ -10,4 +10,5 @@ if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
 threshold = ui.sidebar_threshold(predictor)
-ui.evaluate_panel(predictor, threshold, checkpoint_path)
+objects = ui.sidebar_object_models(predictor)
+ui.evaluate_panel(predictor, threshold, checkpoint_path, objects)

@@ -11,12 +11,13 @@ if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
 threshold = ui.sidebar_threshold(predictor)
-case = ui.gt_source_picker(predictor)
+objects = ui.sidebar_object_models(predictor)
+case = ui.gt_source_picker(predictor, objects)
 if case is None:
     st.stop()
 viewer_on = ui.viewer_enabled()
-models_dir = ui.meshes_folder(case.models_dir) if viewer_on else None
 result = ui.gt_compare(predictor, case, threshold)
 if viewer_on and result is not None:
     st.divider()
-    ui.viewer_panel(case.image, case.K, result, case.gts, case.models_info, case.names, case.title, models_dir)
+    ui.viewer_panel(case.image, case.K, result, case.gts, predictor.models_info, case.names, case.title,
+                    objects.folder, gt_models_dir=case.models_dir, gt_models_info=case.models_info)

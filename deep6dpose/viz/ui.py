@@ -7,6 +7,7 @@ shown with ``st.error`` naming the file and the problem, never as a traceback.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from collections.abc import Sequence
@@ -25,11 +26,62 @@ CHECKPOINTS_ENV = "DEEP6DPOSE_CHECKPOINTS"  # folder of bundled checkpoints (def
 VIEWER_ENV = "DEEP6DPOSE_VIEWER"  # "0" switches the 3D viewer off by default
 _UPLOADED = "Upload a checkpoint ..."
 DEFAULT_CHECKPOINT = "objects.safetensors"  # the bundled objects' model, matching assets/samples
+KEEP = "_keep_"  # prefix of the session-state copies of widget values that outlive a page switch
 
 
 def checkpoints_dir() -> Path:
     """Folder of the bundled checkpoints: ``$DEEP6DPOSE_CHECKPOINTS`` or ``assets/checkpoints``."""
     return Path(os.environ.get(CHECKPOINTS_ENV) or sup.CHECKPOINTS_DIR)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Settings that persist across pages
+# ------------------------------------------------------------------------------------------------------------
+# Streamlit drops a widget's key from the session state when a run does not draw that widget, and a widget drawn
+# by another page is another widget: the sidebar's settings would reset on every page change. Each persistent
+# widget's value is therefore also kept under a plain (non-widget) key, ``KEEP + key``, updated by the widget's
+# on_change callback, and written back under the widget key before the widget is drawn.
+
+
+def _keep(key: str) -> None:
+    """on_change callback: copy a widget's new value to its persistent key."""
+    st.session_state[KEEP + key] = st.session_state[key]
+
+
+def kept(key: str, default: Any = None) -> Any:
+    """The persistent value of widget ``key`` (``default`` when it was never set)."""
+    return st.session_state.get(KEEP + key, default)
+
+
+def set_kept(key: str, value: Any) -> None:
+    """Change a persistent widget value from code (takes effect when the widget is next drawn)."""
+    st.session_state[KEEP + key] = value
+
+
+def persistent(key: str, default: Any, valid: Any = None, on_change: Any = None) -> dict[str, Any]:
+    """Restore widget ``key`` from its persistent copy (``default`` the first time, or when ``valid(value)`` is
+    false) and return the keyword arguments the widget is drawn with (``key``, ``on_change``).
+
+    Call it just before drawing the widget, and give the widget no default value of its own.
+    """
+    ss = st.session_state
+    value = ss.get(KEEP + key, default)
+    if valid is not None and not valid(value):
+        value = default
+    ss[KEEP + key] = value
+    ss[key] = value
+
+    def changed() -> None:
+        _keep(key)
+        if on_change is not None:
+            on_change()
+
+    return {"key": key, "on_change": changed}
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Checkpoint, threshold, object models
+# ------------------------------------------------------------------------------------------------------------
 
 
 @st.cache_resource(show_spinner="Loading the checkpoint ...", max_entries=4)
@@ -47,40 +99,128 @@ def show_error(e: BaseException, what: str = "") -> None:
     st.error(f"{what}: {msg}" if what and what not in msg else msg)
 
 
+def _named(msg: str, path: Path, label: str) -> str:
+    """A message about ``path`` with the file named as the user knows it (an upload's temporary path hidden)."""
+    msg = msg.replace(str(path), label)
+    return msg if msg.startswith(label) else f"{label}: {msg}"
+
+
+def _ckpt_upload_changed() -> None:
+    """The checkpoint uploader was cleared or given another file: forget the file uploaded before."""
+    if st.session_state.get("ckpt_upload") is None:
+        st.session_state.pop("_ckpt_uploaded", None)
+
+
 def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
-    """The sidebar's checkpoint picker (bundled files or an upload). Returns (predictor or None, its path)."""
+    """The sidebar's checkpoint picker (bundled files or an upload), kept across pages.
+
+    Returns:
+        (predictor or None, its path). The checkpoint's name is :func:`checkpoint_label`.
+    """
+    ss = st.session_state
     bundled = sup.bundled_checkpoints(checkpoints_dir())
     options = [p.name for p in bundled] + [_UPLOADED]
-    default = options.index(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT in options else 0
-    choice = st.sidebar.selectbox("Checkpoint", options, index=default, key="ckpt_choice",
+    default = DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT in options else options[0]
+    choice = st.sidebar.selectbox("Checkpoint", options, **persistent("ckpt_choice", default, lambda v: v in options),
                                   help="Bundled checkpoints from assets/checkpoints, or your own .safetensors file")
     path: Path | None = None
     if choice == _UPLOADED:
-        up = st.sidebar.file_uploader("Checkpoint file (.safetensors)", type=["safetensors"], key="ckpt_upload")
-        if up is None:
+        up = st.sidebar.file_uploader("Checkpoint file (.safetensors)", type=["safetensors"], key="ckpt_upload",
+                                      on_change=_ckpt_upload_changed)
+        earlier = ss.get("_ckpt_uploaded")
+        if up is not None:
+            path, label = sup.store_upload(up.getvalue(), up.name), up.name
+            ss["_ckpt_uploaded"] = (str(path), label)
+        elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
+            path, label = Path(earlier[0]), earlier[1]
+            st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
+        else:
+            ss["_ckpt_active"] = None
             return None, None
-        path = sup.store_upload(up.getvalue(), up.name)
-        label = up.name
     else:
         path = bundled[options.index(choice)]
         label = path.name
+    ss["_ckpt_active"] = (str(path), label)
     try:
         predictor = load_predictor(str(path), path.stat().st_mtime_ns)
     except Deep6DPoseError as e:
-        st.sidebar.error(f"{label}: {e}" if label not in str(e) else str(e))
+        st.sidebar.error(_named(str(e), path, label))
         return None, path
     except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
-        st.sidebar.error(f"{label}: cannot load checkpoint ({type(e).__name__}: {e})")
+        st.sidebar.error(_named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label))
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
                        f"{predictor.image_size[0]} px")
     return predictor, path
 
 
+def checkpoint_label() -> str | None:
+    """The chosen checkpoint's file name as the user knows it (an upload's own name), or None."""
+    active = st.session_state.get("_ckpt_active")
+    return active[1] if active else None
+
+
+def calibrated_threshold(predictor: Any) -> float:
+    """The checkpoint's own score threshold (``Predictor.score_threshold``: its config's ``box_score_thresh``,
+    which ``deep6dpose.calibrate`` sets), as the slider shows it."""
+    return round(float(np.clip(predictor.score_threshold, 0.05, 1.0)), 2)
+
+
+def _threshold_set_by_user() -> None:
+    st.session_state["_thr_explicit"] = True
+
+
+def _use_calibrated(value: float) -> None:
+    set_kept("score_threshold", value)
+    st.session_state["_thr_explicit"] = False
+
+
 def sidebar_threshold(predictor: Any) -> float:
-    """Sidebar slider for the minimum detection score, starting at the checkpoint's own threshold."""
-    return st.sidebar.slider("Score threshold", 0.05, 1.0, float(np.clip(predictor.score_threshold, 0.05, 1.0)),
-                             0.05, key="score_threshold")
+    """Sidebar slider for the minimum detection score, kept across pages.
+
+    It starts at the checkpoint's calibrated threshold; choosing another checkpoint moves it to that one's
+    calibrated threshold (and says so), unless the user has moved the slider, in which case their value stays and
+    the caption names the calibrated one with a button to go back to it.
+    """
+    ss = st.session_state
+    calibrated = calibrated_threshold(predictor)
+    active = ss.get("_ckpt_active")
+    name = Path(active[1]).stem if active else "the checkpoint"
+    switched = "_thr_for" in ss and ss["_thr_for"] != active
+    if ss.get("_thr_for") != active:
+        if not ss.get("_thr_explicit") or kept("score_threshold") is None:
+            set_kept("score_threshold", calibrated)
+        ss["_thr_for"] = active
+    value = st.sidebar.slider("Score threshold", 0.05, 1.0, step=0.05,
+                              **persistent("score_threshold", calibrated, on_change=_threshold_set_by_user))
+    if abs(value - calibrated) < 1e-9:
+        st.sidebar.caption(f"{'Set to ' if switched else ''}{name}'s calibrated threshold ({calibrated:.2f})")
+    else:
+        st.sidebar.caption(f"Your threshold; {name}'s calibrated one is {calibrated:.2f}")
+        st.sidebar.button(f"Use {calibrated:.2f}", key="thr_calibrated", on_click=_use_calibrated,
+                          args=(calibrated,))
+    return float(value)
+
+
+def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
+    """Where the checkpoint's object models come from (for the 3D viewer, the overlays and the metrics), shown
+    in the sidebar: found automatically (``assets/objects`` for the bundled objects, ``../shared/data/<name>/models``
+    next to the repository), or a folder the user types (kept per checkpoint); otherwise 3D boxes from the
+    checkpoint's ``models_info``. A folder is only used when its objects are the checkpoint's (ids, names,
+    diameters), so another set's meshes are never drawn by id."""
+    active = st.session_state.get("_ckpt_active")
+    stem = Path(active[1]).stem if active else ""
+    key = f"models_dir_{hashlib.sha1(str(active).encode()).hexdigest()[:10]}"
+    with st.sidebar.expander("Object models", expanded=False):
+        typed = st.text_input("BOP models folder (blank: found automatically)", **persistent(key, ""),
+                              help="A folder with models_info.json and obj_000001.ply ... of this checkpoint's "
+                                   "objects (e.g. $DATA/lmo/models)")
+        found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        for line in found.problems[:8]:
+            st.caption(line)
+    (st.sidebar.warning if found.problems or (typed.strip() and found.folder is None) else st.sidebar.caption)(
+        found.note)
+    return found
 
 
 @dataclass
@@ -94,13 +234,13 @@ class OverlayOptions:
 
 
 def sidebar_overlay_options() -> OverlayOptions:
-    """Sidebar checkboxes for the overlay layers."""
+    """Sidebar checkboxes for the overlay layers (kept across pages)."""
     with st.sidebar.expander("Overlay", expanded=False):
         return OverlayOptions(
-            show_masks=st.checkbox("Masks", True, key="ov_masks"),
-            show_boxes=st.checkbox("2D boxes", True, key="ov_boxes"),
-            show_box3d=st.checkbox("3D boxes", True, key="ov_box3d"),
-            show_axes=st.checkbox("Object axes (x y z = R G B)", True, key="ov_axes"),
+            show_masks=st.checkbox("Masks", **persistent("ov_masks", True)),
+            show_boxes=st.checkbox("2D boxes", **persistent("ov_boxes", True)),
+            show_box3d=st.checkbox("3D boxes", **persistent("ov_box3d", True)),
+            show_axes=st.checkbox("Object axes (x y z = R G B)", **persistent("ov_axes", True)),
         )
 
 
@@ -123,25 +263,100 @@ class IntrinsicsChoice:
         return K, f"checkpoint default scaled to {image_size[1]}x{image_size[0]}"
 
 
+_K_MODES = ["checkpoint default", "edit fx fy cx cy", "camera file"]
+
+
+def _k_file_changed() -> None:
+    """The camera-file uploader was cleared or given another file: forget the file uploaded before."""
+    if st.session_state.get("k_file") is None:
+        st.session_state.pop("_k_file", None)
+
+
 def sidebar_intrinsics(predictor: Any, example_size: tuple[int, int] | None) -> IntrinsicsChoice:
-    """Sidebar widgets for K. ``example_size`` (h, w): the first image's size, to prefill the edited values."""
+    """Sidebar widgets for K, kept across pages. ``example_size`` (h, w): the first image's size, to prefill the
+    edited values the first time they are shown."""
+    ss = st.session_state
     with st.sidebar.expander("Camera intrinsics", expanded=False):
-        mode = st.radio("K from", ["checkpoint default", "edit fx fy cx cy", "camera file"], key="k_mode",
+        mode = st.radio("K from", _K_MODES, **persistent("k_mode", _K_MODES[0], lambda v: v in _K_MODES),
                         help="The default is the training camera scaled to each image's size.")
         if mode == "edit fx fy cx cy":
             K0 = sup.default_intrinsics(predictor.default_K, predictor.image_size, example_size or predictor.image_size)
             c1, c2 = st.columns(2)
-            fx = c1.number_input("fx (px)", value=float(K0[0, 0]), format="%.2f", key="k_fx")
-            fy = c2.number_input("fy (px)", value=float(K0[1, 1]), format="%.2f", key="k_fy")
-            cx = c1.number_input("cx (px)", value=float(K0[0, 2]), format="%.2f", key="k_cx")
-            cy = c2.number_input("cy (px)", value=float(K0[1, 2]), format="%.2f", key="k_cy")
+            fx = c1.number_input("fx (px)", format="%.2f", **persistent("k_fx", float(K0[0, 0])))
+            fy = c2.number_input("fy (px)", format="%.2f", **persistent("k_fy", float(K0[1, 1])))
+            cx = c1.number_input("cx (px)", format="%.2f", **persistent("k_cx", float(K0[0, 2])))
+            cy = c2.number_input("cy (px)", format="%.2f", **persistent("k_cy", float(K0[1, 2])))
             return IntrinsicsChoice("edit", values=(fx, fy, cx, cy))
         if mode == "camera file":
-            up = st.file_uploader("scene_camera.json or camera.json", type=["json"], key="k_file")
+            up = st.file_uploader("scene_camera.json or camera.json", type=["json"], key="k_file",
+                                  on_change=_k_file_changed)
             if up is not None:
-                return IntrinsicsChoice("file", camera_file=(up.name, up.getvalue()))
-            st.caption("No file yet: using the checkpoint default.")
+                ss["_k_file"] = (up.name, up.getvalue())
+            elif ss.get("_k_file") is not None:  # uploaded on another page
+                st.caption(f"Using {ss['_k_file'][0]}, uploaded earlier (drop another file to replace it).")
+            else:
+                st.caption("No file yet: using the checkpoint default.")
+            if ss.get("_k_file") is not None:
+                return IntrinsicsChoice("file", camera_file=ss["_k_file"])
         return IntrinsicsChoice("default")
+
+
+def sidebar_upload_scene_id() -> int:
+    """The BOP ``scene_id`` written in the results CSV of uploaded images (a bundled sample's name holds its own)."""
+    with st.sidebar.expander("Downloads", expanded=False):
+        return int(st.number_input("scene_id of uploaded images (BOP CSV)", min_value=0, step=1,
+                                   **persistent("upload_scene_id", 0),
+                                   help="The im_id is read from a BOP file name (000003.png), else the image's "
+                                        "place in the batch."))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Tables
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _cell(v: Any) -> str:
+    """How a non-blank cell of a column with blanks is written (the values are already rounded)."""
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def table_data(rows: Sequence[dict[str, Any]]) -> Any:
+    """Rows as a DataFrame for ``st.dataframe``, unknown values (None / NaN) shown as blank cells, not ``None``.
+
+    The DataFrame keeps its values (numbers stay numbers); columns with a blank are given a pandas ``Styler``
+    format, whose display text Streamlit shows.
+    """
+    import pandas as pd
+
+    df = pd.DataFrame(list(rows))
+    blanks = [c for c in df.columns if df[c].isna().any()]
+    if not blanks:
+        return df
+    return df.style.format(_cell, subset=blanks, na_rep="")
+
+
+def show_table(rows: Sequence[dict[str, Any]], key: str, column_config: dict[str, Any] | None = None,
+               container: Any = None, **kwargs: Any) -> None:
+    """``st.dataframe`` of ``rows`` with blank cells for unknown values, without the index."""
+    (container or st).dataframe(table_data(rows), hide_index=True, key=key, column_config=column_config, **kwargs)
+
+
+# The detection table: narrow columns so that the pose (t in mm, rotation) shows without scrolling sideways.
+DETECTION_COLUMNS: dict[str, Any] = {
+    "#": st.column_config.NumberColumn("#", width=40),
+    "object": st.column_config.TextColumn("object", width="small"),
+    "score": st.column_config.NumberColumn("score", width=60, format="%.3f"),
+    "t_x (mm)": st.column_config.NumberColumn("t_x (mm)", width=80, format="%.1f"),
+    "t_y (mm)": st.column_config.NumberColumn("t_y (mm)", width=80, format="%.1f"),
+    "t_z (mm)": st.column_config.NumberColumn("t_z (mm)", width=80, format="%.1f"),
+    "rotation angle (deg)": st.column_config.NumberColumn("angle (deg)", width=85, format="%.1f",
+                                                          help="rotation angle of the axis-angle rotation"),
+    "rotation axis": st.column_config.TextColumn("axis", width=145, help="rotation axis (unit vector, camera frame)"),
+    "distance (mm)": st.column_config.NumberColumn("distance (mm)", width=100, format="%.1f"),
+    "obj_id": st.column_config.NumberColumn("obj_id", width=55),
+    "pose": st.column_config.TextColumn("pose", width=65, help="regress: the pose branch; pnp: PnP on coordinates"),
+    "inliers": st.column_config.NumberColumn("inliers", width=60, help="PnP inliers"),
+}
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -154,9 +369,10 @@ class _SessionToken:
 
 
 def viewer_enabled() -> bool:
-    """Sidebar toggle for the 3D viewer (default on unless ``$DEEP6DPOSE_VIEWER`` is 0 / false / off)."""
+    """Sidebar toggle for the 3D viewer (default on unless ``$DEEP6DPOSE_VIEWER`` is 0 / false / off), kept
+    across pages."""
     default = os.environ.get(VIEWER_ENV, "1").strip() not in ("0", "false", "no", "off")
-    return st.sidebar.toggle("3D viewer", default, key="viewer_on",
+    return st.sidebar.toggle("3D viewer", **persistent("viewer_on", default),
                              help="An interactive viser scene of one image (own port, private to this session)")
 
 
@@ -174,29 +390,22 @@ def session_viewer() -> Any:
     return registry().get(sid, owner=token)
 
 
-def meshes_folder(default: Path | None = None) -> Path | None:
-    """The BOP models folder the viewer takes meshes from (sidebar text field, default the bundled objects)."""
-    dflt = default if default is not None else (sup.OBJECTS_DIR if sup.OBJECTS_DIR.is_dir() else None)
-    with st.sidebar.expander("3D viewer meshes", expanded=False):
-        txt = st.text_input("BOP models folder", value=str(dflt or ""), key=f"viewer_models_{dflt}",
-                            help="Folder with obj_000001.ply ...; objects without a mesh are shown as 3D boxes")
-    if not txt.strip():
-        return None
-    p = Path(txt.strip()).expanduser()
-    if not p.is_dir():
-        st.sidebar.warning(f"{p}: not a folder; the viewer shows 3D boxes instead of meshes")
-        return None
-    return p
-
-
 def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detection],
                  gts: Sequence[GTInstance] | None, models_info: Any, names: dict[int, str] | None,
-                 title: str, models_dir: Path | None, height: int = 520) -> None:
-    """Show one image's scene in this session's viewer, with a link and an embedded view."""
+                 title: str, models_dir: Path | None, gt_models_dir: Path | None = None,
+                 gt_models_info: Any = None, height: int = 520) -> None:
+    """Show one image's scene in this session's viewer, with a link and an embedded view.
+
+    Args:
+        models_dir / models_info: the checkpoint's object models (meshes folder, or None for 3D boxes) for the
+            detections. gt_models_dir / gt_models_info: the ground truth's (its dataset's), default the
+            checkpoint's. names: obj_id -> name for the ground-truth labels.
+    """
     try:
         viewer = session_viewer()
         viewer.show(image, K, detections, gts=gts, meshes=models_dir, models_info=models_info, names=names,
-                    title=title)
+                    title=title, gt_meshes=gt_models_dir if gt_models_dir is not None else models_dir,
+                    gt_models_info=gt_models_info if gt_models_info is not None else models_info)
     except Deep6DPoseError as e:
         show_error(e, "3D viewer")
         return
@@ -245,8 +454,11 @@ def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: f
 
 
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
-                  options: OverlayOptions) -> list[ImageRun]:
-    """Decode, predict and show each (name, bytes) file: overlay, detections table, downloads, timing."""
+                  options: OverlayOptions, upload_scene_id: int = 0) -> list[ImageRun]:
+    """Decode, predict and show each (name, bytes) file: overlay, detections table, downloads, timing.
+
+    ``upload_scene_id``: the BOP ``scene_id`` the CSV gives an uploaded image (a bundled sample's name holds its
+    own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
     import logging
 
@@ -282,19 +494,23 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 c2.markdown(f"**{len(dets)} detection{'s' if len(dets) != 1 else ''}** in {dt * 1000:.0f} ms "
                             f"(score >= {threshold:.2f})  \nK: {k_note} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
                             f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})")
-                if dets:
-                    c2.dataframe(sup.detection_rows(dets), hide_index=True, key=f"table_{i}")
-                else:
+                if not dets:
                     c2.info("No object found above the score threshold.")
                 stem = Path(name).stem
-                im_id = sup.im_id_from_name(name) or 0
+                scene_id = sup.scene_id_from_name(name)
+                scene_id = upload_scene_id if scene_id is None else scene_id
+                im_id = sup.im_id_from_name(name)
+                im_id = i if im_id is None else im_id  # a photo's place in the batch
                 c2.download_button("Overlay PNG", sup.encode_png(overlay), f"{stem}_overlay.png", "image/png",
                                    key=f"dl_png_{i}", on_click="ignore")
                 c2.download_button("Detections JSON", sup.detections_json(dets, K, name, (h, w), dt),
                                    f"{stem}_detections.json", "application/json", key=f"dl_json_{i}",
                                    on_click="ignore")
-                c2.download_button("BOP results CSV", sup.bop_results_csv(dets, 0, im_id, dt),
-                                   f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore")
+                c2.download_button("BOP results CSV", sup.bop_results_csv(dets, scene_id, im_id, dt),
+                                   f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
+                                   help=f"scene_id {scene_id}, im_id {im_id}")
+                if dets:  # the whole width, so the pose columns show without scrolling sideways
+                    show_table(sup.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS)
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
     return runs
@@ -307,7 +523,14 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
 @dataclass
 class GTCase:
-    """One image with its ground truth, from whichever source the user picked."""
+    """One image with its ground truth, from whichever source the user picked.
+
+    Attributes:
+        models_info, names: the ground truth's objects (its dataset's; the checkpoint's for uploaded files).
+        models_dir: meshes of those objects, or None (3D boxes).
+        points_source: what the ADD(-S) model points are read from (:func:`deep6dpose.app_support.evaluation_points`:
+            a dataset or a models folder), or None (3D-box corners).
+    """
 
     title: str
     image: np.ndarray
@@ -316,27 +539,43 @@ class GTCase:
     models_info: dict
     names: dict[int, str]
     models_dir: Path | None = None
-    model_points: dict[int, np.ndarray] | None = None
+    points_source: Any = None
     scene_id: int = 0
     im_id: int = 0
 
 
 @st.cache_resource(show_spinner="Reading the BOP dataset ...", max_entries=4, ttl=3600)
-def load_dataset(path: str, split: str | None, models: str | None, _stamp: float) -> Any:
-    """A :class:`deep6dpose.data.bop.BOPDataset` (read-only), cached per folder and modification time."""
+def load_dataset(path: str, split: str | None, models: str | None, stamp: float, objects_key: str = "",
+                 _models_info: dict | None = None) -> Any:
+    """A :class:`deep6dpose.data.bop.BOPDataset` (read-only), cached per folder, modification time and the
+    objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``)."""
     from ..data.bop import BOPDataset
 
-    return BOPDataset(path, split=split or None, models=models or None)
+    return BOPDataset(path, split=split or None, models=models or _models_info or None)
 
 
-def _dataset(path: str, split: str | None = None) -> Any:
-    """Open a BOP folder; without a models folder of its own the bundled objects supply ``models_info``."""
+def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: str | None = None) -> Any:
+    """Open a BOP folder. Without a models folder of its own it is read with the checkpoint's objects: their
+    meshes folder when known (:func:`sidebar_object_models`), else the checkpoint's ``models_info``."""
     p = Path(path).expanduser()
     if not p.is_dir():
         raise InputError(f"{p}: folder not found (expected a BOP dataset root or split folder)")
     has_models = (p / "models" / "models_info.json").is_file() or (p.parent / "models" / "models_info.json").is_file()
-    models = None if has_models or not (sup.OBJECTS_DIR / "models_info.json").is_file() else str(sup.OBJECTS_DIR)
-    return load_dataset(str(p.resolve()), split, models, p.stat().st_mtime)
+    models, info, key = None, None, ""
+    if not has_models:
+        if objects.folder is not None:
+            models = str(objects.folder)
+        else:
+            info = {int(k): dict(v) for k, v in predictor.models_info.items()}
+            key = str(st.session_state.get("_ckpt_active"))
+    return load_dataset(str(p.resolve()), split, models, p.stat().st_mtime, key, info)
+
+
+def _names(predictor: Any, ds: Any) -> dict[int, str]:
+    """The dataset's object names, where they are placeholders (``obj_000001``) the checkpoint's."""
+    names = {int(o): str(n) for o, n in predictor.names.items()}
+    names.update({int(o): str(n) for o, n in ds.names.items() if not str(n).startswith("obj_") or int(o) not in names})
+    return names
 
 
 def _browse(ds: Any, predictor: Any, key: str) -> GTCase | None:
@@ -348,44 +587,45 @@ def _browse(ds: Any, predictor: Any, key: str) -> GTCase | None:
     im_ids = [im for s, im in ds.images if s == scene_id]
     im_id = c2.selectbox("Image", im_ids, key=f"{key}_im")
     i = ds.images.index((scene_id, im_id))
-    names = {**predictor.names, **ds.names}  # GT rows are named as the dataset names them
     return GTCase(title=f"{ds.split_dir.name}/{scene_id:06d}/{im_id:06d}", image=ds.rgb(i), K=ds.K(i), gts=ds.gt(i),
-                  models_info={**predictor.models_info, **ds.models_info}, names=names, models_dir=ds.models_dir,
-                  model_points=None, scene_id=scene_id, im_id=im_id)
+                  models_info={**predictor.models_info, **ds.models_info}, names=_names(predictor, ds),
+                  models_dir=ds.models_dir, points_source=ds, scene_id=scene_id, im_id=im_id)
 
 
-def gt_source_picker(predictor: Any) -> GTCase | None:
+def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
     """Source radio + the widgets of the chosen source; returns the image with its GT, or None (nothing yet /
-    an error already shown)."""
+    an error already shown). ``objects``: the checkpoint's object models (:func:`sidebar_object_models`)."""
     samples = sup.sample_datasets()
     opts = (["Bundled sample"] if samples else []) + ["Upload image + BOP files", "Local BOP folder"]
-    src = st.radio("Source", opts, horizontal=True, key="gt_source")
+    src = st.radio("Source", opts, horizontal=True, **persistent("gt_source", opts[0], lambda v: v in opts))
     try:
         if src == "Bundled sample":
             path = samples[0] if len(samples) == 1 else st.selectbox("Sample", samples, format_func=lambda p: p.name)
-            return _browse(_dataset(str(path)), predictor, "sample")
+            return _browse(open_dataset(str(path), predictor, objects), predictor, "sample")
         if src == "Local BOP folder":
             c1, c2 = st.columns([3, 1])
-            path = c1.text_input("BOP dataset folder (root or split folder, e.g. /data/lmo)", key="gt_path")
-            split = c2.text_input("Split (optional)", key="gt_split")
+            path = c1.text_input("BOP dataset folder (root or split folder, e.g. $DATA/lmo)",
+                                 **persistent("gt_path", ""))
+            split = c2.text_input("Split (optional)", **persistent("gt_split", ""))
             if not path.strip():
                 st.caption("A folder with 6-digit scene folders holding scene_gt.json, scene_camera.json and rgb/.")
                 return None
-            return _browse(_dataset(path.strip(), split.strip() or None), predictor, "local")
-        return _uploaded_case(predictor)
+            return _browse(open_dataset(path.strip(), predictor, objects, split.strip() or None), predictor, "local")
+        return _uploaded_case(predictor, objects)
     except Deep6DPoseError as e:
         show_error(e)
         return None
 
 
-def _uploaded_case(predictor: Any) -> GTCase | None:
+def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
     c1, c2, c3 = st.columns(3)
     up_img = c1.file_uploader("Image", type=["png", "jpg", "jpeg"], key="gt_image")
     up_gt = c2.file_uploader("scene_gt.json", type=["json"], key="gt_scene_gt")
     up_cam = c3.file_uploader("scene_camera.json or camera.json", type=["json"], key="gt_scene_camera")
     if up_img is None or up_gt is None or up_cam is None:
         st.caption("Upload the image and its scene's scene_gt.json and scene_camera.json (BOP format). The image's "
-                   "im_id is read from its file name (000003.png -> 3) or set below.")
+                   "im_id is read from its file name (000003.png -> 3) or set below. Its objects are taken to be "
+                   "the checkpoint's.")
         return None
     image, notes = sup.decode_image(up_img.getvalue(), up_img.name)
     for note in notes:
@@ -395,40 +635,40 @@ def _uploaded_case(predictor: Any) -> GTCase | None:
     K, _ = sup.parse_camera_file(up_cam.getvalue(), up_cam.name, im_id=im_id, image_size=image.shape[:2])
     gts, im_id = sup.parse_scene_gt_file(up_gt.getvalue(), up_gt.name, predictor.models_info, K, image.shape[:2],
                                          im_id=im_id)
-    models_dir = sup.OBJECTS_DIR if sup.OBJECTS_DIR.is_dir() else None
     return GTCase(title=f"{up_img.name} (im_id {im_id})", image=image, K=K, gts=gts,
-                  models_info=dict(predictor.models_info), names=predictor.names, models_dir=models_dir,
-                  scene_id=0, im_id=im_id)
+                  models_info=dict(predictor.models_info), names=predictor.names, models_dir=objects.folder,
+                  points_source=objects.folder, scene_id=0, im_id=im_id)
 
 
 def _points_for(case: GTCase, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
-    """Model points (mm) for the ADD metrics: the case's meshes, else the 3D-box corners (a coarse stand-in)."""
+    """Model points (mm) for the ADD metrics, those :mod:`deep6dpose.evaluate` uses (the dataset's
+    ``models_eval``, else its models); the 3D-box corners (a coarse stand-in, said so) where there is no model."""
     from ..geometry import box3d_corners
-    from .viewer3d import load_meshes
 
-    pts: dict[int, np.ndarray] = dict(case.model_points or {})
-    missing = [o for o in obj_ids if o not in pts]
-    if missing and case.models_dir is not None:
-        pts.update(sup.model_points(load_meshes(case.models_dir, missing), [o for o in missing
-                                                                             if (case.models_dir / f"obj_{o:06d}.ply").is_file()]))
-    still = [o for o in obj_ids if o not in pts]
-    for o in still:
+    pts, missing = sup.evaluation_points(case.points_source, obj_ids) if case.points_source is not None else ({}, list(obj_ids))
+    for o in missing:
         pts[o] = box3d_corners(case.models_info[o])
-    if still:
-        st.caption(f"No mesh for objects {still}: ADD(-S) uses their 3D-box corners.")
+    if missing:
+        st.caption(f"No model of objects {missing}: ADD(-S) uses their 3D-box corners.")
     return pts
+
+
+def object_mismatch(predictor: Any, case: GTCase) -> list[str]:
+    """How the ground truth's objects differ from the checkpoint's (ids, names, diameters), one line each."""
+    ids = sorted({g.obj_id for g in case.gts})
+    return sup.object_set_problems(predictor.names, predictor.models_info, case.models_info, case.names, obj_ids=ids,
+                                   where="the ground truth")
 
 
 def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection] | None:
     """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table."""
-    import hashlib
-
     from ..metrics import evaluate_image
     from .overlay import draw_detections, draw_gt_vs_pred
 
-    unknown = sorted({g.obj_id for g in case.gts} - set(predictor.names))
-    if unknown:
-        st.warning(f"Ground-truth objects {unknown} are not among the checkpoint's objects: they cannot be found.")
+    problems = object_mismatch(predictor, case)
+    if problems:
+        st.warning("The ground truth's objects are not all this checkpoint's, so these cannot be found: "
+                   + "; ".join(problems))
     missing_info = sorted({g.obj_id for g in case.gts} - set(case.models_info))
     if missing_info:
         st.error(f"{case.title}: no models_info (diameter) for objects {missing_info}")
@@ -442,15 +682,18 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection
     except Deep6DPoseError as e:
         show_error(e, case.title)
         return None
+    # Each set's boxes from its own models_info: the ground truth's from its dataset, the prediction's from the
+    # checkpoint (two sets may share ids).
+    both = draw_gt_vs_pred(case.image, [], case.gts, case.K, case.models_info, names=case.names)
+    both = draw_gt_vs_pred(both, dets, [], case.K, predictor.models_info)
     c1, c2 = st.columns(2)
     c1.image(draw_detections(case.image, dets, case.K, predictor.models_info), caption="Prediction", width="stretch")
-    c2.image(draw_gt_vs_pred(case.image, dets, case.gts, case.K, case.models_info, names=case.names),
-             caption="Ground truth (green) vs. prediction (red)", width="stretch")
+    c2.image(both, caption="Ground truth (green) vs. prediction (red)", width="stretch")
     n_match = sum(r.matched for r in res.rows)
     n_add = sum(r.add_pass for r in res.rows)
     st.markdown(f"**{case.title}**: {len(dets)} detections in {dt * 1000:.0f} ms; {n_match} / {len(res.rows)} "
                 f"ground-truth instances matched, {n_add} pass ADD(-S), {len(res.false_positives)} false positives.")
-    st.dataframe(sup.metrics_rows(res, case.names), hide_index=True, key="gt_metrics")
+    show_table(sup.metrics_rows(res, case.names, dets), key="gt_metrics")
     return dets
 
 
@@ -459,22 +702,31 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection
 # ------------------------------------------------------------------------------------------------------------
 
 
-def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | None) -> None:
-    """Dataset folder + options, a Run button with a progress bar, then the paper-style table, chart, downloads."""
+def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | None,
+                   objects: sup.ObjectModels | None = None) -> None:
+    """Dataset folder + options, a Run button with a progress bar, then the paper-style table, chart, downloads.
+
+    ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
     import pandas as pd
 
     from ..evaluate import evaluate_dataset
 
+    objects = objects or sup.ObjectModels(None, "boxes", "")
     samples = sup.sample_datasets()
     c1, c2, c3 = st.columns([3, 1, 1])
-    path = c1.text_input("BOP dataset folder", value=str(samples[0]) if samples else "", key="eval_path")
-    split = c2.text_input("Split (optional)", key="eval_split")
-    max_images = int(c3.number_input("Max images", min_value=1, value=20, step=1, key="eval_max"))
+    path = c1.text_input("BOP dataset folder", **persistent("eval_path", str(samples[0]) if samples else ""))
+    split = c2.text_input("Split (optional)", **persistent("eval_split", ""))
+    max_images = int(c3.number_input("Max images", min_value=1, step=1, **persistent("eval_max", 20)))
     best = st.checkbox("Keep only the best detection per object (single-instance datasets such as LINEMOD)",
-                       key="eval_best")
+                       **persistent("eval_best", False))
     if st.button("Run evaluation", type="primary", key="eval_run"):
         try:
-            ds = _dataset(path.strip(), split.strip() or None)
+            ds = open_dataset(path.strip(), predictor, objects, split.strip() or None)
+            problems = sup.object_set_problems(predictor.names, predictor.models_info, ds.models_info,
+                                               _names(predictor, ds), obj_ids=ds.obj_ids, where="the dataset")
+            if problems:
+                st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
+                           + "; ".join(problems))
             n = min(max_images, len(ds.images))
             bar = st.progress(0.0, text=f"0 / {n} images")
             wrapped = sup.ProgressDataset(ds, lambda i, total: bar.progress(i / total, text=f"{i} / {total} images"),
@@ -491,10 +743,11 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     st.subheader(f"{Path(rpath).name}: {n} images, {dt:.1f} s")
     st.markdown(report.to_markdown())
     rows = report.object_rows()
-    if rows:
+    if rows:  # the bars in the table's order (by obj_id), labelled as its rows are
         df = pd.DataFrame({"ADD(-S) %": [r["add_s"] for r in rows], "5cm5deg %": [r["cm5deg5"] for r in rows],
-                           "2D-pose %": [r["pose2d"] for r in rows]}, index=[r["name"] for r in rows])
-        st.bar_chart(df, stack=False)
+                           "2D-pose %": [r["pose2d"] for r in rows]},
+                          index=pd.Index([f"{r['name']} ({r['obj_id']})" for r in rows], name="object"))
+        st.bar_chart(df, stack=False, sort=False)
     c1, c2, c3 = st.columns(3)
     c1.download_button("Report (Markdown)", report.to_markdown(), "report.md", "text/markdown", on_click="ignore",
                        key="eval_dl_md")
@@ -519,12 +772,13 @@ def model_panel(checkpoint_path: Path | None) -> None:
     if checkpoint_path is None:
         st.info("Choose or upload a checkpoint in the sidebar.")
         return
+    label = checkpoint_label() or Path(checkpoint_path).name
     try:
         meta = read_metadata(checkpoint_path)
     except Deep6DPoseError as e:
-        show_error(e)
+        st.error(_named(str(e), Path(checkpoint_path), label))
         return
-    st.subheader(Path(checkpoint_path).name)
+    st.subheader(label)
     classes = meta.get("classes", [])
     info = meta.get("models_info", {})
     summary = dict(meta.get("summary") or {})

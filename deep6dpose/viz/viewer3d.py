@@ -133,6 +133,7 @@ class ViewerServer:
         self._show_pred = gui.add_checkbox("Predicted poses", True)
         self._show_gt = gui.add_checkbox("Ground truth", True)
         self._show_image = gui.add_checkbox("Camera image", True)
+        self._show_gt.visible = False  # shown with a scene that has ground truth
         self._show_pred.on_update(lambda _: self._apply_visibility())
         self._show_gt.on_update(lambda _: self._apply_visibility())
         self._show_image.on_update(lambda _: self._apply_visibility())
@@ -161,16 +162,21 @@ class ViewerServer:
              gts: Sequence[GTInstance] | None = None,
              meshes: Mapping[int, Any] | str | os.PathLike | None = None,
              models_info: Mapping[Any, Mapping[str, float]] | None = None,
-             names: Mapping[int, str] | None = None, title: str = "") -> None:
+             names: Mapping[int, str] | None = None, title: str = "",
+             gt_meshes: Mapping[int, Any] | str | os.PathLike | None = None,
+             gt_models_info: Mapping[Any, Mapping[str, float]] | None = None) -> None:
         """Replace the scene by one image's: camera frustum with the image, predicted and GT objects.
 
         Args:
             image: (H, W, 3) uint8 RGB. K: (3, 3) its intrinsics, pixels.
             detections: predicted instances (R model-to-camera, t mm). gts: ground truth, shown semi-transparent.
-            meshes: {obj_id: Mesh with vertices in mm} or a BOP models folder; objects without a mesh get the
-                wireframe 3D box of their ``models_info`` entry (nothing when that is missing too).
-            models_info: obj_id -> BOP ``models_info`` entry (mm). names: obj_id -> name for GT labels.
-            title: a line shown in the viewer's panel (e.g. the file name).
+            meshes: the detections' object models: {obj_id: Mesh with vertices in mm} or a BOP models folder;
+                objects without a mesh get the wireframe 3D box of their ``models_info`` entry (nothing when that
+                is missing too).
+            models_info: obj_id -> BOP ``models_info`` entry (mm) of the detections' objects.
+            names: obj_id -> name for GT labels. title: a line shown in the viewer's panel (e.g. the file name).
+            gt_meshes, gt_models_info: the same for the ground truth, whose objects are its dataset's (another set
+                than the checkpoint's may share its ids); default ``meshes`` and ``models_info``.
         Raises:
             InputError: malformed image or K. RuntimeError: the server was stopped.
         """
@@ -178,11 +184,23 @@ class ViewerServer:
         h, w = img.shape[:2]
         K = check_intrinsics(K, (h, w))
         gts = list(gts or [])
+        same_gt_set = gt_meshes is None and gt_models_info is None
+        if gt_meshes is None:
+            gt_meshes = meshes
+        if gt_models_info is None:
+            gt_models_info = models_info
         if meshes is not None and not isinstance(meshes, Mapping):
-            ids = sorted({d.obj_id for d in detections} | {g.obj_id for g in gts})
-            meshes = load_meshes(meshes, ids)
+            folder = meshes
+            ids = sorted({d.obj_id for d in detections} | ({g.obj_id for g in gts} if same_gt_set else set()))
+            meshes = load_meshes(folder, ids)
+            if gt_meshes is folder:
+                gt_meshes = meshes
+        if gt_meshes is not None and not isinstance(gt_meshes, Mapping):
+            gt_meshes = load_meshes(gt_meshes, sorted({g.obj_id for g in gts}))
         meshes = meshes or {}
-        signature = _scene_signature(img, K, detections, gts, meshes, models_info, names, title)
+        gt_meshes = gt_meshes or {}
+        signature = _scene_signature(img, K, detections, gts, meshes, models_info, names, title, gt_meshes,
+                                     gt_models_info)
         if signature == self._signature and not self._stopped:
             return
         depths = [float(d.t[2]) for d in detections] + [float(g.t[2]) for g in gts]
@@ -214,7 +232,7 @@ class ViewerServer:
                 label = (names or {}).get(g.obj_id, f"obj {g.obj_id}")
                 name = f"/camera/gt/{g.gt_id:02d}_{_safe(label)}"
                 self.objects["gt"][name] = self._add_object(
-                    name, g.obj_id, g.R, g.t, meshes, models_info, GT_COLOR, _GT_OPACITY, None)
+                    name, g.obj_id, g.R, g.t, gt_meshes, gt_models_info, GT_COLOR, _GT_OPACITY, None)
             # Look at the objects from the side and above, so the frustum's image does not hide them.
             cam0 = self._server.initial_camera
             cam0.up = (0.0, -1.0, 0.0)
@@ -224,6 +242,7 @@ class ViewerServer:
                 f"**{title or 'image'}** ({w}x{h} px)  \n{len(detections)} predicted"
                 + (f", {len(gts)} ground truth (green)" if gts else "")
             )
+            self._show_gt.visible = bool(gts)  # no "Ground truth" toggle for a scene without ground truth
             self._apply_visibility()
             self._signature = signature
 
@@ -270,7 +289,8 @@ class ViewerServer:
 
 
 def _scene_signature(img: np.ndarray, K: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance],
-                     meshes: Mapping[int, Any], models_info: Any, names: Any, title: str) -> str:
+                     meshes: Mapping[int, Any], models_info: Any, names: Any, title: str,
+                     gt_meshes: Mapping[int, Any] | None = None, gt_models_info: Any = None) -> str:
     """Digest of everything a scene shows (image, K, poses, which meshes, labels)."""
     import hashlib
 
@@ -284,7 +304,10 @@ def _scene_signature(img: np.ndarray, K: np.ndarray, detections: Sequence[Detect
         h.update(f"gt{g.obj_id}|{g.gt_id}".encode())
         h.update(np.asarray(g.R, np.float64).tobytes() + np.asarray(g.t, np.float64).tobytes())
     h.update(repr(sorted((k, id(v)) for k, v in meshes.items())).encode())
-    h.update(repr((sorted((str(k), sorted(v.items())) for k, v in (models_info or {}).items()), names, title)).encode())
+    h.update(repr(sorted((k, id(v)) for k, v in (gt_meshes or {}).items())).encode())
+    for info in (models_info, gt_models_info):
+        h.update(repr(sorted((str(k), sorted((kk, repr(vv)) for kk, vv in v.items())) for k, v in (info or {}).items())).encode())
+    h.update(repr((names, title)).encode())
     return h.hexdigest()
 
 
