@@ -2,9 +2,9 @@
 
     python scripts/figures.py synth  --models assets/objects --out docs/synth_examples.png
     python scripts/figures.py predictions --checkpoint assets/checkpoints/objects.safetensors \
-        --data out/objects_test --split test --out docs/predictions_objects.png
+        --data $DATA/objects_test --split test --out docs/predictions_objects.png
 
-    python scripts/figures.py simreal --data ../shared/data/lmo --split test --out /tmp/sim_vs_real_lmo.png
+    python scripts/figures.py simreal --data $LMO --split test --out /tmp/sim_vs_real_lmo.png
 
     python scripts/figures.py compare --report "ours=eval/a/report.json" --report "paper=eval/b/report.json" \
         --title "objects, held-out renders" --out docs/pose_heads.png
@@ -13,7 +13,7 @@
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
-not committed (nothing of ``../shared/data`` goes into the project). ``compare``: the average rows of
+not committed (nothing of the LM-O data, ``$LMO``, goes into the project). ``compare``: the average rows of
 ``deep6dpose.evaluate`` reports side by side (success rates in %, median rotation and depth errors), one bar per
 report.
 """
