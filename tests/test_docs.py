@@ -1,0 +1,76 @@
+"""The commands the docs print still parse: every ``deep6dpose-*`` line in a bash block of README.md and docs/.
+
+A renamed or removed option would otherwise leave the recipe of the bundled checkpoints silently wrong. Shell
+variables set inside a block (``T="..."``) are expanded, ``$DATA``-style placeholders become dummy paths; the
+arguments are only parsed, nothing runs (error_budget has no separate parser: its main must fail on the missing
+folder with a user error, exit status 2, not with an argparse usage error).
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _commands(path: Path) -> list[tuple[str, list[str]]]:
+    """(a label, argv) for each ``.venv/bin/deep6dpose-*`` command in the bash blocks of ``path``."""
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", path.read_text(encoding="utf-8"), flags=re.S):
+        env = {"DATA": "/nonexistent/data", "RUNS": "/nonexistent/runs", "LMO": "/nonexistent/lmo",
+               "EVAL": "/nonexistent/eval"}
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split(" # ")[0].strip()
+            assign = re.fullmatch(r'([A-Z_]+)="(.*)"', line)
+            if assign:
+                env[assign[1]] = assign[2]
+                continue
+            if not line.startswith(".venv/bin/deep6dpose-"):
+                continue
+            line = re.sub(r"\$([A-Z_]+)", lambda m: env.get(m[1], m[0]), line)
+            argv = shlex.split(line)
+            out.append((f"{path.name}: {line[:80]}", argv))
+    return out
+
+
+COMMANDS = [c for doc in DOCS for c in _commands(doc)]
+
+
+def test_the_recipe_and_the_readme_are_covered():
+    names = {argv[0].rsplit("/", 1)[1] for _, argv in COMMANDS}
+    assert {"deep6dpose-synth", "deep6dpose-train", "deep6dpose-pose-stage", "deep6dpose-calibrate",
+            "deep6dpose-evaluate", "deep6dpose-error-budget"} <= names
+    assert sum("training.md" in label for label, _ in COMMANDS) >= 10
+
+
+@pytest.mark.parametrize("argv", [argv for _, argv in COMMANDS], ids=[label for label, _ in COMMANDS])
+def test_documented_command_parses(argv: list[str]) -> None:
+    tool, args = argv[0].rsplit("/", 1)[1], argv[1:]
+    if tool == "deep6dpose-train":
+        from deep6dpose.train import parse_args
+    elif tool == "deep6dpose-pose-stage":
+        from deep6dpose.pose_stage import parse_args
+    elif tool == "deep6dpose-synth":
+        from deep6dpose.synth import build_parser
+        parse_args = build_parser().parse_args
+    elif tool == "deep6dpose-calibrate":
+        from deep6dpose.calibrate import build_parser
+        parse_args = build_parser().parse_args
+    elif tool == "deep6dpose-evaluate":
+        from deep6dpose.evaluate import build_parser
+        parse_args = build_parser().parse_args
+    elif tool == "deep6dpose-error-budget":
+        from deep6dpose.error_budget import main
+        assert main(args) == 2  # parsed, then refused: the --eval folder does not exist
+        return
+    else:
+        pytest.fail(f"unknown tool {tool}")
+    try:
+        parse_args(args)
+    except SystemExit as e:  # argparse: unknown option, bad value
+        pytest.fail(f"{' '.join(argv)}: does not parse (exit {e.code})")
