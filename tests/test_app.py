@@ -34,14 +34,15 @@ T2 = np.array([150.0, 50.0, 700.0])  # a second GT object it misses
 class FakePredictor:
     """Stands in for :class:`deep6dpose.inference.Predictor`: finds object 1 at pose (I, T1) in any image."""
 
-    def __init__(self):
-        self.classes = [(1, "cube"), (2, "block")]
-        self.models_info = {1: dict(CUBE), 2: dict(CUBE)}
+    def __init__(self, classes=None, models_info=None, score_threshold=0.5, R=None):
+        self.classes = list(classes or [(1, "cube"), (2, "block")])
+        self.models_info = dict(models_info or {1: dict(CUBE), 2: dict(CUBE)})
         self.default_K = K.copy()
         self.image_size = (H, W)
-        self.score_threshold = 0.5
+        self.score_threshold = score_threshold
         self.summary = {}
         self.calls = 0
+        self.R = np.eye(3) if R is None else np.asarray(R, float)  # the rotation of what it finds
 
     @property
     def names(self):
@@ -57,7 +58,7 @@ class FakePredictor:
         mask = np.zeros((h, w), bool)
         x1, y1, x2, y2 = np.round(box).astype(int)
         mask[max(0, y1):y2, max(0, x1):x2] = True
-        return [Detection(1, "cube", 0.93, box, mask, np.eye(3), T1.copy())]
+        return [Detection(1, self.names[1], 0.93, box, mask, self.R.copy(), T1.copy())]
 
 
 def _png(a: np.ndarray, **kw) -> bytes:
@@ -544,3 +545,214 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
     assert len(df) == len(BOPDataset(BUNDLED_SAMPLES).gt(0))
     assert {"matched", "box IoU", "mask IoU", "re (deg)", "te (mm)", "ADD(-S) (mm)", "threshold (mm)",
             "ADD(-S) pass", "2D-pose pass", "5cm5deg pass"} <= set(df.columns)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Settings that persist across pages; each checkpoint's own threshold and objects
+# ---------------------------------------------------------------------------------------------------------------
+
+LMO_INFO = {1: {**CUBE, "diameter": 102.1}, 5: {**CUBE, "diameter": 201.4}}  # ids and diameters of LM-O objects
+LMO_CLASSES = [(1, "ape"), (5, "can")]
+
+
+@pytest.fixture
+def two_checkpoints(monkeypatch, tmp_path, sample_dataset):
+    """Two bundled 'checkpoints' with their own objects and calibrated thresholds: ``cubes`` (the sample
+    dataset's cube and block, 0.5) and ``lmo`` (LM-O's ape and can, 0.75)."""
+    ckpts = tmp_path / "ckpts"
+    ckpts.mkdir()
+    predictors = {"cubes.safetensors": FakePredictor(score_threshold=0.5),
+                  "lmo.safetensors": FakePredictor(LMO_CLASSES, LMO_INFO, score_threshold=0.75)}
+    for name in predictors:
+        (ckpts / name).write_bytes(b"fake")
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setattr(sup, "SAMPLES_DIR", sample_dataset)
+    monkeypatch.setattr(sup, "SHARED_DATA_DIR", tmp_path / "no_shared", raising=False)  # (absent in old versions)
+    monkeypatch.setattr(ui, "DEFAULT_CHECKPOINT", "cubes.safetensors")
+    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: predictors[Path(path).name])
+    return predictors
+
+
+def _sidebar_captions(at) -> list[str]:
+    return _texts(at.sidebar.caption)
+
+
+def test_checkpoint_threshold_and_camera_persist_across_pages(two_checkpoints):
+    at = _app()
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    at.slider(key="score_threshold").set_value(0.6).run()
+    at.radio(key="k_mode").set_value("edit fx fy cx cy").run()
+    at.number_input(key="k_fx").set_value(412.5).run()
+    at.checkbox(key="ov_masks").uncheck().run()
+    for page in ("pages/ground_truth.py", "pages/evaluate.py", "pages/model.py", "pages/predict.py"):
+        at.switch_page(page).run()
+        assert not at.exception, (page, at.exception)
+        assert at.selectbox(key="ckpt_choice").value == "lmo.safetensors", page
+        if page != "pages/model.py":  # the Model page has no threshold
+            assert at.slider(key="score_threshold").value == pytest.approx(0.6), page
+    # Back on Predict: the camera and the overlay options are as they were left.
+    assert at.radio(key="k_mode").value == "edit fx fy cx cy"
+    assert at.number_input(key="k_fx").value == pytest.approx(412.5)
+    assert at.checkbox(key="ov_masks").value is False
+    _upload(at, "a.png", _rgb_png())
+    assert any("fx 412.5" in t and "score >= 0.60" in t for t in _texts(at.markdown))
+
+
+def test_switching_checkpoint_sets_its_calibrated_threshold(two_checkpoints):
+    at = _app()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.5)
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.75)
+    assert any("Set to lmo's calibrated threshold (0.75)" in t for t in _sidebar_captions(at))
+    # Switching on another page, then coming back, gives the same.
+    at.selectbox(key="ckpt_choice").set_value("cubes.safetensors").run()
+    at.switch_page("pages/model.py").run()
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    at.switch_page("pages/ground_truth.py").run()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.75)
+    # A threshold the user set is kept when the checkpoint changes; the caption names the calibrated one.
+    at.slider(key="score_threshold").set_value(0.6).run()
+    at.selectbox(key="ckpt_choice").set_value("cubes.safetensors").run()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.6)
+    assert any("cubes's calibrated one is 0.50" in t for t in _sidebar_captions(at))
+    at.button(key="thr_calibrated").click().run()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.5)
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    assert at.slider(key="score_threshold").value == pytest.approx(0.75)
+
+
+def _write_models(folder: Path, infos: dict, size: float, n_extra: int = 0, seed: int = 0) -> None:
+    """A BOP models folder: models_info.json (without names) and one cube mesh per object, with ``n_extra``
+    random vertices on the cube's faces (so two folders give different model points)."""
+    from deep6dpose.data import bop
+
+    folder.mkdir(parents=True)
+    bop.save_models_info(folder / "models_info.json", infos)
+    v = box3d_corners({"min_x": -size / 2, "min_y": -size / 2, "min_z": -size / 2,
+                       "size_x": size, "size_y": size, "size_z": size})
+    rng = np.random.default_rng(seed)
+    extra = rng.uniform(-size / 2, size / 2, (n_extra, 3))
+    extra[np.arange(n_extra), rng.integers(0, 3, n_extra)] = size / 2
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    for o in infos:
+        bop.save_ply(folder / f"obj_{o:06d}.ply", np.vstack([v, extra]).astype(np.float32), faces)
+
+
+@pytest.fixture
+def lmo_data(two_checkpoints, tmp_path, monkeypatch):
+    """``<shared>/data/lmo`` next to the repository, as LM-O lays it out: models/ (no names in models_info, so
+    they are LINEMOD's by the folder's name), models_eval/ (other points), camera.json and one test scene whose
+    image 3 has the ape (obj 1) at the pose the fake predictor finds, rotated by 30 degrees about z."""
+    from deep6dpose.data import bop
+
+    shared = tmp_path / "shared" / "data"
+    root = shared / "lmo"
+    _write_models(root / "models", LMO_INFO, 80.0, n_extra=300, seed=1)
+    _write_models(root / "models_eval", LMO_INFO, 80.0, n_extra=40, seed=2)
+    bop.save_camera(root / "camera.json", K, W, H)
+    scene = root / "test" / "000002"
+    (scene / "rgb").mkdir(parents=True)
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    bop.save_scene_gt(scene / "scene_gt.json", {3: [{"obj_id": 1, "cam_R_m2c": Rz, "cam_t_m2c": T1}]})
+    bop.save_scene_camera(scene / "scene_camera.json", {3: {"cam_K": K}})
+    bop.save_image(scene / "rgb" / "000003.png", np.random.default_rng(3).integers(0, 255, (H, W, 3), np.uint8))
+    monkeypatch.setattr(sup, "SHARED_DATA_DIR", shared, raising=False)
+    return root
+
+
+@pytest.fixture
+def ply_reads(monkeypatch):
+    """Every model file read (the viewer's meshes, the metrics' points), resolved."""
+    from deep6dpose.data import bop
+
+    seen: list[Path] = []
+    real = bop.load_ply
+
+    def spy(path):
+        seen.append(Path(path).resolve())
+        return real(path)
+
+    monkeypatch.setattr(bop, "load_ply", spy)
+    return seen
+
+
+def _under(paths, folder: Path) -> list[Path]:
+    return [p for p in paths if p.is_relative_to(folder.resolve())]
+
+
+def test_lmo_viewer_uses_lmo_meshes_never_the_bundled_objects(lmo_data, ply_reads, monkeypatch):
+    from deep6dpose.viz.viewer3d import registry
+
+    monkeypatch.setenv(ui.VIEWER_ENV, "1")
+    at = _app()
+    try:
+        at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+        _upload(at, "photo.png", _rgb_png())
+        assert not at.error, _texts(at.error)
+        (sid,) = registry().sessions()
+        assert list(registry().get(sid).objects["pred"].values()) == ["mesh"]
+        assert not _under(ply_reads, sup.OBJECTS_DIR)
+        assert _under(ply_reads, lmo_data / "models") == [(lmo_data / "models" / "obj_000001.ply").resolve()]
+        assert any("Object models: " in t and "lmo/models (found automatically)" in t for t in _sidebar_captions(at))
+        # Without the LM-O models (no ../shared), the viewer draws the checkpoint's 3D boxes and says why.
+        ply_reads.clear()
+        monkeypatch.setattr(sup, "SHARED_DATA_DIR", lmo_data.parent / "elsewhere")
+        at.run()
+        assert any("3D boxes" in t for t in _sidebar_captions(at)), _sidebar_captions(at)
+        assert list(registry().get(sid).objects["pred"].values()) == ["box3d"] and not ply_reads
+        # A folder of another object set is refused, by names and diameters although the ids exist there.
+        key = next(w.key for w in at.sidebar.text_input if w.key.startswith("models_dir_"))
+        at.sidebar.text_input(key=key).input(str(sup.OBJECTS_DIR)).run()
+        (warning,) = _texts(at.sidebar.warning)
+        assert "does not hold this checkpoint's objects" in warning
+        assert any("'mug'" in t and "'ape'" in t for t in _sidebar_captions(at)), _sidebar_captions(at)
+        assert list(registry().get(sid).objects["pred"].values()) == ["box3d"] and not ply_reads
+    finally:
+        registry().stop_all()
+
+
+def _gt_table_add(at) -> float:
+    df = at.dataframe[0].value.set_index("object")
+    return float(df.loc["ape", "ADD(-S) (mm)"])
+
+
+def test_lmo_metrics_use_lmo_models_eval_as_evaluate_does(lmo_data, ply_reads):
+    """On every ground-truth route, ADD(-S) of the lmo checkpoint is computed on LM-O's models_eval points, as
+    ``deep6dpose.evaluate`` takes them, never on the bundled objects' meshes that share the ids."""
+    from deep6dpose.data.bop import BOPDataset
+    from deep6dpose.evaluate import evaluate_dataset
+
+    expected = evaluate_dataset(two_lmo := FakePredictor(LMO_CLASSES, LMO_INFO, 0.75), BOPDataset(lmo_data),
+                                progress=False).results[0].rows[0].add_s
+    assert two_lmo.calls == 1 and expected > 1.0
+    at = _app()
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Local BOP folder").run()
+    at.text_input(key="gt_path").input(str(lmo_data)).run()
+    assert not at.error and not at.warning, (_texts(at.error), _texts(at.warning))
+    assert _gt_table_add(at) == pytest.approx(expected, abs=0.05)
+    # The upload route: the image and its BOP files, the objects the checkpoint's (found in ../shared).
+    at.radio(key="gt_source").set_value("Upload image + BOP files").run()
+    scene = lmo_data / "test" / "000002"
+    at.file_uploader(key="gt_image").upload("000003.png", (scene / "rgb" / "000003.png").read_bytes(), "image/png")
+    at.file_uploader(key="gt_scene_camera").upload("scene_camera.json", (scene / "scene_camera.json").read_bytes(),
+                                                   "application/json")
+    at.file_uploader(key="gt_scene_gt").upload("scene_gt.json", (scene / "scene_gt.json").read_bytes(),
+                                               "application/json").run()
+    assert not at.error, _texts(at.error)
+    assert _gt_table_add(at) == pytest.approx(expected, abs=0.05)
+    assert _under(ply_reads, lmo_data / "models_eval") and not _under(ply_reads, sup.OBJECTS_DIR)
+
+
+def test_ground_truth_of_another_object_set_is_named_by_names_and_diameters(lmo_data):
+    """The cubes checkpoint shares obj_id 1 with LM-O: the warning says that the objects differ."""
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Local BOP folder").run()
+    at.text_input(key="gt_path").input(str(lmo_data)).run()
+    (warning,) = _texts(at.warning)
+    assert "obj_id 1: 'ape', 102.1 mm in the ground truth; 'cube', 138.6 mm in the checkpoint" in warning
