@@ -11,13 +11,32 @@ recorded: the RoI heads' cost grows with it.
 
     .venv/bin/python benchmarks/bench_inference.py --threads 2 --checkpoint /tmp/objects.safetensors \
         --out-json out/bench_inference.json --out-md out/bench_inference.md
+
+Threads follow :mod:`deep6dpose.threads` (``--threads`` is its maximum, ``--thread-policy`` its policy; the flags
+win over the ``DEEP6DPOSE_*`` variables here); the record keeps the thread count of every timed call.
+
+``--busy N`` measures something else: one model (the ``--checkpoint``, else the first of ``--presets``) under
+each thread policy of ``--policies``, first on its own ("quiet"), then beside N plain Python busy loops (one
+core each; bounded in time and killed at the end). Each policy runs in a fresh subprocess, since OpenMP reads
+``OMP_WAIT_POLICY`` once, when torch loads it. ``old`` is the behaviour before the thread policy (``--threads``
+threads, OpenMP's default wait policy); ``new`` is the library's default; ``SPEC+VAR=VALUE`` adds environment
+variables (``new+DEEP6DPOSE_OMP_WAIT_POLICY=default``). ``--rounds R`` alternates the policies R times and pools
+their calls, so drift of the machine hits all of them alike:
+
+    .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds 2 --checkpoint assets/checkpoints/objects.safetensors \
+        --out-json out/bench_inference_busy.json --out-md out/bench_inference_busy.md
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -113,9 +132,13 @@ def measure(name: str, call: Callable[[int], int], model: Any, predictor: Any | 
             iterations: int, breakdown_iterations: int, sync: Callable[[], None] | None) -> dict[str, Any]:
     """Time ``call(i)`` (runs image i, returns its number of detections) and break one more pass into stages."""
     dets: list[int] = []
+    used = getattr(call, "threads_used", None)
+    n0 = len(used) if used is not None else 0
     ts = common.time_calls(lambda i: dets.append(call(i)), list(range(n_inputs)), warmup, iterations, sync)
     row: dict[str, Any] = {"name": name, **common.summarize(ts), "detections_per_image": float(np.mean(dets[warmup:]))}
     row["fps"] = 1e3 / row["median_ms"]
+    if used is not None:
+        row["threads_per_call"] = count_threads(used[n0 + warmup:])
     if breakdown_iterations > 0:
         timer = common.StageTimer(stages_of(model, predictor), sync)
         totals = []
@@ -135,14 +158,44 @@ def measure(name: str, call: Callable[[int], int], model: Any, predictor: Any | 
     return row
 
 
-def predictor_call(predictor: Any, rgbs: list[np.ndarray], Ks: list[np.ndarray], thr: float | None) -> Callable[[int], int]:
+class PolicyCall:
+    """``call(i)`` -> detections of image i, run under a :class:`deep6dpose.threads.ThreadPolicy` (``apply``:
+    entered here; False: the callee, a Predictor with a ``thread_policy``, applies it itself); ``threads_used``
+    gets the intra-op thread count of every call."""
+
+    def __init__(self, run: Callable[[int], int], policy: Any | None, apply: bool = True) -> None:
+        self.run, self.policy, self.apply = run, policy, apply
+        self.threads_used: list[int] = []
+
+    def __call__(self, i: int) -> int:
+        import torch
+
+        if self.policy is not None and self.apply:
+            with self.policy.call():
+                n = self.run(i)
+        else:
+            n = self.run(i)
+        pol = self.policy
+        self.threads_used.append(pol.last_threads if pol is not None and pol.policy != "off"
+                                 else torch.get_num_threads())
+        return n
+
+
+def count_threads(used: list[int]) -> dict[str, int]:
+    """Thread count -> calls (JSON keys are strings)."""
+    return {str(k): v for k, v in sorted(Counter(used).items())}
+
+
+def predictor_call(predictor: Any, rgbs: list[np.ndarray], Ks: list[np.ndarray], thr: float | None,
+                   policy: Any | None = None) -> PolicyCall:
     def call(i: int) -> int:
         return len(predictor(rgbs[i], K=Ks[i], score_threshold=thr))
 
-    return call
+    own = getattr(predictor, "thread_policy", None)  # a Predictor that applies the policy itself: not twice
+    return PolicyCall(call, own, apply=False) if own is not None else PolicyCall(call, policy)
 
 
-def stock_call(model: Any, rgbs: list[np.ndarray], device: str) -> Callable[[int], int]:
+def stock_call(model: Any, rgbs: list[np.ndarray], device: str, policy: Any | None = None) -> PolicyCall:
     import torch
 
     def call(i: int) -> int:
@@ -151,7 +204,7 @@ def stock_call(model: Any, rgbs: list[np.ndarray], device: str) -> Callable[[int
             out = model([x])[0]
         return int(out["scores"].numel())
 
-    return call
+    return PolicyCall(call, policy)
 
 
 def profile_table(call: Callable[[int], int], n_inputs: int, iterations: int, path: str, row_limit: int = 30) -> list[dict]:
@@ -178,7 +231,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help="split folder of --images (default: the only one)")
     p.add_argument("--num-images", type=int, default=10, help="distinct images, cycled (default 10)")
     p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="image size (default 480 640)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="maximum torch threads of the thread policy (default: the usable cores; with --busy, also "
+                        "the thread count of the old policy, default torch's)")
+    p.add_argument("--thread-policy", choices=["adaptive", "fixed", "off"], default=None,
+                   help="deep6dpose.threads policy (default: the library's, adaptive; off: torch's own count)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--iterations", type=int, default=20, help="timed calls per fast-preset row (default 20)")
@@ -203,26 +260,229 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reference", action="store_true", help="skip torchvision's maskrcnn_resnet50_fpn")
     p.add_argument("--profile-out", default=None, help="write a torch.profiler operator table of the checkpoint row "
                    "(else the first row) to this file")
+    g = p.add_argument_group("busy machine (--busy N)")
+    g.add_argument("--busy", type=int, default=0, metavar="N",
+                   help="time quiet and beside N busy-loop processes, per thread policy (see the module docstring)")
+    g.add_argument("--policies", nargs="+", default=["old", "new"], metavar="SPEC",
+                   help="old, new, or either +VAR=VALUE+... (environment of that policy's process; default: old new)")
+    g.add_argument("--rounds", type=int, default=1, help="alternate the policies this many times, pooling the calls")
+    g.add_argument("--busy-settle", type=float, default=1.0, help="seconds between starting the loops and timing")
+    g.add_argument("--busy-seconds", type=float, default=900.0,
+                   help="each loop ends by itself after this long (it is killed when its phase ends anyway)")
+    g.add_argument("--worker", choices=["old", "new"], default=None, help=argparse.SUPPRESS)
+    g.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out-json", default="out/bench_inference.json")
     p.add_argument("--out-md", default="out/bench_inference.md")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
-    import torch
+def apply_thread_flags(max_threads: int | None, policy: str | None) -> Any:
+    """Configure :mod:`deep6dpose.threads` from the flags, which win over the ``DEEP6DPOSE_*`` variables here."""
+    from deep6dpose import threads
 
-    torch.set_num_threads(a.threads)
-    device = "cuda" if a.device == "auto" and torch.cuda.is_available() else ("cpu" if a.device == "auto" else a.device)
-    sync = torch.cuda.synchronize if device.startswith("cuda") else None
+    env = dict(os.environ)
+    if policy:
+        env.pop(threads.ENV_POLICY, None)
+    if max_threads:
+        env.pop(threads.ENV_THREADS, None)
+    if (env.get(threads.ENV_POLICY, "").strip().lower() or policy) == "off" and max_threads:
+        import torch
+
+        torch.set_num_threads(max_threads)
+    return threads.configure_threads(max_threads, policy, environ=env)
+
+
+def bench_images(a: argparse.Namespace) -> tuple[list[np.ndarray], list[np.ndarray], str]:
     size = (a.size[0], a.size[1])
     try:
-        rgbs, Ks, source = common.load_images(a.images, a.num_images, size, a.split)
+        return common.load_images(a.images, a.num_images, size, a.split)
     except FileNotFoundError:
         if a.images:
             raise
         rgbs, Ks = common.random_texture_images(a.num_images, size)
-        source = f"random texture ({size[1]}x{size[0]}): no test set found"
+        return rgbs, Ks, f"random texture ({size[1]}x{size[0]}): no test set found"
+
+
+# ----------------------------------------------------------------------------------------------- --busy N
+# variables that decide how threads run: a policy's process starts without them, then gets its spec's
+THREAD_ENV = ("OMP_WAIT_POLICY", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
+
+
+def parse_policy(spec: str) -> tuple[str, dict[str, str]]:
+    """``"new+DEEP6DPOSE_OMP_WAIT_POLICY=default"`` -> ``("new", {"DEEP6DPOSE_OMP_WAIT_POLICY": "default"})``."""
+    base, *sets = spec.split("+")
+    if base not in ("old", "new"):
+        raise SystemExit(f"--policies {spec}: starts with old or new, got {base!r}")
+    env = {}
+    for kv in sets:
+        key, eq, val = kv.partition("=")
+        if not key or not eq:
+            raise SystemExit(f"--policies {spec}: {kv!r} is not VAR=VALUE")
+        env[key] = val
+    return base, env
+
+
+def policy_env(base: str, extra: dict[str, str]) -> dict[str, str]:
+    """The environment of a policy's process: this one's without the thread variables, then ``extra``."""
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_ENV and not k.startswith("DEEP6DPOSE_")}
+    if base == "old":
+        env["DEEP6DPOSE_THREAD_POLICY"] = "off"  # importing deep6dpose leaves OMP_WAIT_POLICY unset
+    env.update(extra)
+    env["PYTHONPATH"] = os.pathsep.join([str(common.ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env
+
+
+def _timed_phase(call: PolicyCall, n_inputs: int, iterations: int, start: int, policy: Any) -> dict[str, Any]:
+    ts, busy = [], []
+    k0 = len(call.threads_used)
+    for k in range(iterations):
+        t = time.perf_counter()
+        call((start + k) % n_inputs)
+        ts.append(time.perf_counter() - t)
+        busy.append(getattr(policy, "last_busy_cores", None))
+    return {**common.summarize(ts), "all_ms": [1e3 * t for t in ts], "threads": call.threads_used[k0:],
+            "busy_cores_estimate": busy, "loadavg_after": list(os.getloadavg())}
+
+
+def busy_worker(a: argparse.Namespace) -> int:
+    """One policy's process: warm up, time ``--iterations`` calls alone, then beside ``--busy`` loops."""
+    import torch
+
+    from deep6dpose import threads
+
+    if a.worker == "old":
+        if a.threads:
+            torch.set_num_threads(a.threads)
+        policy = threads.configure_threads(policy="off")
+    else:
+        policy = threads.configure_threads(a.threads)
+    device = "cuda" if a.device == "auto" and torch.cuda.is_available() else ("cpu" if a.device == "auto" else a.device)
+    rgbs, Ks, source = bench_images(a)
+    if a.checkpoint:
+        from deep6dpose.inference import Predictor
+
+        pr = Predictor.from_checkpoint(a.checkpoint, device=device)
+        name, thr = f"{pr.config.name}, trained ({Path(a.checkpoint).name})", a.score_threshold
+    else:
+        preset = a.presets[0] if a.presets else "fast"
+        pr = random_predictor(preset, a.num_classes, device)
+        name, thr = f"{preset}, random weights", a.random_score_threshold
+    call = predictor_call(pr, rgbs, Ks, thr, policy)
+    n = len(rgbs)
+    for i in range(a.warmup):
+        call(i % n)
+    cond = common.conditions()
+    quiet = _timed_phase(call, n, a.iterations, a.warmup, policy)
+    with common.busy_processes(a.busy, a.busy_seconds) as procs:
+        time.sleep(a.busy_settle)
+        running = [p.poll() is None for p in procs]
+        busy = _timed_phase(call, n, a.iterations, a.warmup + a.iterations, policy)
+        pids = [p.pid for p in procs]
+    busy.update(loops=a.busy, loop_pids=pids, loops_running_when_timed=running,
+                loop_returncodes=[p.returncode for p in procs])
+    rec = {"policy": a.worker, "model": name, "images": source, "conditions": cond,
+           "thread_policy": policy.as_dict(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+           "env": {k: os.environ[k] for k in sorted(os.environ) if k in THREAD_ENV or k.startswith("DEEP6DPOSE_")},
+           "quiet": quiet, "busy": busy}
+    Path(a.worker_out).parent.mkdir(parents=True, exist_ok=True)
+    common.atomic_write_text(a.worker_out, json.dumps(rec, indent=2, default=float) + "\n")
+    return 0
+
+
+def _alive_loops(pids: list[int]) -> list[int]:
+    """Those of ``pids`` that are still busy-loop processes (a reused pid is not one)."""
+    alive = []
+    for pid in pids:
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if common.BUSY_MARKER.encode() in cmd:
+            alive.append(pid)
+    return alive
+
+
+def _threads_cell(used: list[int]) -> str:
+    c = Counter(used)
+    return str(next(iter(c))) if len(c) == 1 else ", ".join(f"{k} ({v})" for k, v in sorted(c.items()))
+
+
+def busy_main(a: argparse.Namespace, argv: list[str]) -> int:
+    """Run every policy of ``--policies`` in its own process, ``--rounds`` times alternating; pool and report."""
+    if a.busy < 1 or a.rounds < 1 or a.iterations < 1:
+        raise SystemExit("--busy, --rounds and --iterations must be >= 1")
+    specs = [(spec, *parse_policy(spec)) for spec in a.policies]
+    load_before = list(os.getloadavg())
+    runs: dict[str, list[dict[str, Any]]] = {spec: [] for spec, _, _ in specs}
+    with tempfile.TemporaryDirectory(prefix="bench_busy_") as tmp:
+        for r in range(a.rounds):
+            for k, (spec, base, extra) in enumerate(specs):
+                out = Path(tmp) / f"round{r}_policy{k}.json"
+                cmd = [sys.executable, str(Path(__file__).resolve()), *argv, "--worker", base, "--worker-out", str(out)]
+                proc = subprocess.run(cmd, env=policy_env(base, extra), cwd=common.ROOT, capture_output=True,
+                                      text=True, check=False)
+                if proc.returncode != 0:
+                    raise SystemExit(f"policy {spec}, round {r + 1}: its process failed (exit {proc.returncode}):\n"
+                                     f"{proc.stderr[-4000:]}")
+                runs[spec].append(json.loads(out.read_text()))
+    all_pids = [pid for rs in runs.values() for w in rs for pid in w["busy"]["loop_pids"]]
+    rows = []
+    for spec, base, extra in specs:
+        ws = runs[spec]
+        row: dict[str, Any] = {"policy": spec, "base": base, "env": ws[0]["env"], "model": ws[0]["model"],
+                               "thread_policy": ws[0]["thread_policy"], "omp_wait_policy": ws[0]["omp_wait_policy"]}
+        for phase in ("quiet", "busy"):
+            ms = [t for w in ws for t in w[phase]["all_ms"]]
+            used = [t for w in ws for t in w[phase]["threads"]]
+            row[phase] = {**common.summarize([t / 1e3 for t in ms]), "threads_per_call": count_threads(used),
+                          "round_medians_ms": [w[phase]["median_ms"] for w in ws]}
+            row[phase]["threads_cell"] = _threads_cell(used)
+        row["busy_over_quiet"] = row["busy"]["median_ms"] / row["quiet"]["median_ms"]
+        rows.append(row)
+    c = runs[specs[0][0]][0]["conditions"]
+    load_after = list(os.getloadavg())
+    rec = {"command": common.command_line(), "busy_loops": a.busy, "rounds": a.rounds, "iterations": a.iterations,
+           "warmup": a.warmup, "image_size": f"{a.size[1]}x{a.size[0]}", "images": runs[specs[0][0]][0]["images"],
+           "conditions": {k: c[k] for k in ("cpu_model", "cpus", "cpus_usable", "torch", "torchvision", "python",
+                                             "cuda", "time_utc")},
+           "loadavg_before": load_before, "loadavg_after": load_after, "rows": rows, "runs": runs,
+           "busy_pids_alive_after": _alive_loops(all_pids)}
+    gpu = f", GPU {c['cuda']}" if c.get("cuda") else ", no GPU"
+    md = [f"Latency per image of `{rows[0]['model']}`, {a.size[1]}x{a.size[0]}, alone (quiet) and beside {a.busy} "
+          f"busy loop{'s' if a.busy > 1 else ''} (plain Python, one core each); {a.iterations} calls per phase x "
+          f"{a.rounds} round{'s' if a.rounds > 1 else ''} per policy, each policy in its own process, after "
+          f"{a.warmup} warm-up calls; images {rec['images']}; {c['cpu_model']}, {c['cpus_usable']} usable cores, "
+          f"torch {c['torch']}{gpu}; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after.", "",
+          "| policy | OMP_WAIT_POLICY | threads quiet | threads busy | quiet median ms | quiet p90 ms "
+          "| busy median ms | busy p90 ms | busy / quiet |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        q, b = r["quiet"], r["busy"]
+        md.append(f"| {r['policy']} | {r['omp_wait_policy'] or 'unset'} | {q['threads_cell']} | {b['threads_cell']} | "
+                  f"{q['median_ms']:.0f} | {q['p90_ms']:.0f} | {b['median_ms']:.0f} | {b['p90_ms']:.0f} | "
+                  f"{r['busy_over_quiet']:.2f}x |")
+    md += ["", "Threads: the intra-op thread count per call (calls in parentheses when it changed). `old`: torch's "
+           "count, OpenMP's default wait policy; `new`: deep6dpose.threads' default policy."]
+    common.write_outputs(rec, md, a.out_json, a.out_md)
+    if rec["busy_pids_alive_after"]:
+        print(f"warning: busy loops still running: {rec['busy_pids_alive_after']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    if a.worker:
+        return busy_worker(a)
+    if a.busy:
+        return busy_main(a, list(sys.argv[1:] if argv is None else argv))
+    import torch
+
+    policy = apply_thread_flags(a.threads, a.thread_policy)
+    device = "cuda" if a.device == "auto" and torch.cuda.is_available() else ("cpu" if a.device == "auto" else a.device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else None
+    size = (a.size[0], a.size[1])
+    rgbs, Ks, source = bench_images(a)
     cond = common.conditions()
     bd = a.breakdown_iterations if a.breakdown_iterations is not None else min(a.iterations, 10)
     n = len(rgbs)
@@ -244,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
                 # a test-time-only setting (the RoIs the box head sees); it can change the outputs
                 pr.model.rpn._post_nms_top_n["testing"] = proposals
                 name += f", rpn_post_nms_top_n_test={proposals}"
-            call = predictor_call(pr, rgbs, Ks, a.score_threshold)
+            call = predictor_call(pr, rgbs, Ks, a.score_threshold, policy)
             if optimize:
                 calls[name] = call
             row = measure(name, call, pr.model, pr, n, a.warmup, a.iterations, bd, sync)
@@ -257,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
         pr = random_predictor(preset, a.num_classes, device)
         name = f"{preset}, random weights"
         thr = a.random_score_threshold
-        calls[name] = predictor_call(pr, rgbs, Ks, thr)
+        calls[name] = predictor_call(pr, rgbs, Ks, thr, policy)
         fast = parse_variant(preset)[0] == "fast"
         it = a.iterations if fast else a.slow_iterations
         row = measure(name, calls[name], pr.model, pr, n, a.warmup if fast else min(a.warmup, 2), it,
@@ -273,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
         name = "torchvision maskrcnn_resnet50_fpn (stock defaults)"
         if tuple(a.reference_size) != (800, 1333):
             name = f"torchvision maskrcnn_resnet50_fpn (resize {a.reference_size[0]}/{a.reference_size[1]})"
-        ref = measure(name, stock_call(m, rgbs, device), m, None, n, min(a.warmup, 2), a.slow_iterations,
+        ref = measure(name, stock_call(m, rgbs, device, policy), m, None, n, min(a.warmup, 2), a.slow_iterations,
                       min(bd, a.slow_iterations, 3), sync)
         ref.update(kind="reference", preset="maskrcnn_resnet50_fpn", weights="random", score_threshold=0.05,
                    note=f"resizes to min_size {a.reference_size[0]} / max_size {a.reference_size[1]} internally; 91 classes")
@@ -297,6 +557,10 @@ def main(argv: list[str] | None = None) -> int:
         sp = f"{r['speedup_vs_stock']:.1f}x" if "speedup_vs_stock" in r else ("1.0x" if r is ref else "n/a")
         md.append(f"| {r['name']} | {r['median_ms']:.0f} | {r['p90_ms']:.0f} | {r['fps']:.1f} | "
                   f"{r['detections_per_image']:.1f} | {sp} |")
+    varied = [r for r in rows if len(r.get("threads_per_call", {})) > 1]
+    if varied:
+        md += ["", "Threads per timed call (the thread policy adapted to the load): " + "; ".join(
+            f"{r['name']}: " + ", ".join(f"{k} threads x{v}" for k, v in r["threads_per_call"].items()) for r in varied)]
     if any("stages_ms" in r for r in rows):
         names = [k for k in STAGE_ORDER if any(k in r.get("stages_ms", {}) for r in rows)]
         md += ["", "Stage breakdown (ms per image, mean of the stage pass; `other` = total minus the stages):", "",

@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -54,17 +55,30 @@ def conditions() -> dict[str, Any]:
         "torchvision": torchvision.__version__,
         "python": platform.python_version(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "thread_policy": _thread_policy(),
         "loadavg": list(os.getloadavg()),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     return rec
 
 
+def _thread_policy() -> dict[str, Any] | None:
+    from deep6dpose import threads
+
+    pol = threads.current_policy()
+    return None if pol is None else pol.as_dict()
+
+
 def conditions_line(c: dict[str, Any]) -> str:
     """One Markdown sentence of the conditions."""
     gpu = f", GPU {c['cuda']}" if c.get("cuda") else ", no GPU"
+    pol = c.get("thread_policy")
+    policy = f" (thread policy {pol['policy']})" if pol else ""
+    wait = f", OMP_WAIT_POLICY {c.get('omp_wait_policy') or 'unset'}" if "omp_wait_policy" in c else ""
     return (f"{c['cpu_model']}, {c['cpus_usable']} usable cores, torch {c['torch']} with "
-            f"{c['torch_threads']} threads{gpu}; load average {c['loadavg'][0]:.2f} at the start (shared machine).")
+            f"{c['torch_threads']} threads{policy}{wait}{gpu}; load average {c['loadavg'][0]:.2f} at the start "
+            "(shared machine).")
 
 
 # ----------------------------------------------------------------------------------------------- images
@@ -205,6 +219,34 @@ def torch_sync() -> Callable[[], None] | None:
     import torch
 
     return torch.cuda.synchronize if torch.cuda.is_available() else None
+
+
+# ----------------------------------------------------------------------------------------------- load
+BUSY_MARKER = "deep6dpose-bench-busy-loop"
+"""Last argument of every busy-loop process, so they can be told apart from anything else."""
+BUSY_LOOP = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
+
+
+@contextlib.contextmanager
+def busy_processes(n: int, seconds: float) -> Iterator[list[subprocess.Popen]]:
+    """Run ``n`` plain Python busy loops (one core each) while the block runs; kill and reap them after it.
+
+    Each loop also ends by itself after ``seconds`` (a bound in case this process is killed before cleaning up).
+    The processes' command lines end with :data:`BUSY_MARKER`.
+    """
+    procs: list[subprocess.Popen] = []
+    try:
+        for _ in range(n):
+            procs.append(subprocess.Popen([sys.executable, "-S", "-c", BUSY_LOOP, f"{seconds:.1f}", BUSY_MARKER],
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL))
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for p in procs:
+            p.wait(timeout=30)
 
 
 # ----------------------------------------------------------------------------------------------- output

@@ -8,6 +8,7 @@ runs it for real. Images come from ``assets/samples`` (bundled), so the tests ne
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -109,3 +110,72 @@ def test_variant_specs_parse_into_config_changes():
     assert bench_inference.parse_variant("paper") == ("paper", {})
     with pytest.raises(SystemExit, match="no_such_field"):
         bench_inference.parse_variant("fast+no_such_field=1")
+
+
+def _loop_alive(pid: int) -> bool:
+    sys.path.insert(0, str(BENCH))
+    import common
+
+    try:
+        return common.BUSY_MARKER.encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
+def test_busy_processes_run_while_the_block_runs_and_are_reaped_after():
+    sys.path.insert(0, str(BENCH))
+    import common
+
+    with common.busy_processes(2, seconds=120) as procs:
+        assert len(procs) == 2 and all(p.poll() is None for p in procs)
+        assert all(_loop_alive(p.pid) for p in procs)
+    assert all(p.returncode is not None for p in procs)  # killed and waited for, long before their 120 s
+    assert not any(_loop_alive(p.pid) for p in procs)
+    with pytest.raises(RuntimeError, match="boom"), common.busy_processes(1, seconds=120) as procs:
+        raise RuntimeError("boom")
+    assert procs[0].returncode is not None and not _loop_alive(procs[0].pid)
+
+
+def test_bench_inference_busy_mode_reports_both_policies_and_cleans_up(tmp_path):
+    rec, md, _ = _run("bench_inference", tmp_path, "--busy", "1", "--policies", "old", "new+DEEP6DPOSE_THREADS=1",
+                      "--threads", "1", "--images", str(SAMPLES), "--size", "96", "128", "--num-images", "1",
+                      "--warmup", "0", "--iterations", "2", "--presets", "fast", "--busy-settle", "0.2")
+    old, new = rec["rows"]
+    assert (old["policy"], new["policy"]) == ("old", "new+DEEP6DPOSE_THREADS=1")
+    # old: torch's own count and OpenMP's default wait policy; new: the library's policy with the spec's override
+    assert old["thread_policy"]["policy"] == "off" and old["omp_wait_policy"] is None
+    assert old["env"] == {"DEEP6DPOSE_THREAD_POLICY": "off"}
+    assert new["thread_policy"]["policy"] == "adaptive" and new["thread_policy"]["max_threads"] == 1
+    assert new["omp_wait_policy"] == "PASSIVE" and new["env"]["DEEP6DPOSE_THREADS"] == "1"
+    for row in (old, new):
+        assert row["quiet"]["n"] == row["busy"]["n"] == 2 and row["quiet"]["median_ms"] > 0
+        assert row["busy_over_quiet"] == pytest.approx(row["busy"]["median_ms"] / row["quiet"]["median_ms"])
+        assert row["quiet"]["threads_per_call"] == row["busy"]["threads_per_call"] == {"1": 2}
+    pids = []
+    for spec, (run,) in rec["runs"].items():
+        b = run["busy"]
+        assert b["loops"] == 1 and len(b["loop_pids"]) == 1 and b["loops_running_when_timed"] == [True]
+        assert b["loop_returncodes"][0] is not None  # killed by the worker, not left to run out
+        assert "OMP_NUM_THREADS" not in run["env"]  # a policy's process starts without the caller's thread variables
+        pids += b["loop_pids"]
+    assert rec["busy_pids_alive_after"] == [] and not any(_loop_alive(pid) for pid in pids)
+    assert "| old | unset | 1 | 1 |" in md and "| new+DEEP6DPOSE_THREADS=1 | PASSIVE | 1 | 1 |" in md
+
+
+def test_policy_specs_parse_into_environments(monkeypatch):
+    sys.path.insert(0, str(BENCH))
+    import bench_inference
+
+    assert bench_inference.parse_policy("old") == ("old", {})
+    assert bench_inference.parse_policy("new+DEEP6DPOSE_OMP_WAIT_POLICY=default+GOMP_SPINCOUNT=1000") == (
+        "new", {"DEEP6DPOSE_OMP_WAIT_POLICY": "default", "GOMP_SPINCOUNT": "1000"})
+    with pytest.raises(SystemExit, match="old or new"):
+        bench_inference.parse_policy("fast")
+    with pytest.raises(SystemExit, match="VAR=VALUE"):
+        bench_inference.parse_policy("new+OMP_WAIT_POLICY")
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    monkeypatch.setenv("DEEP6DPOSE_THREADS", "3")
+    env = bench_inference.policy_env("old", {"OMP_WAIT_POLICY": "PASSIVE"})
+    assert env["OMP_WAIT_POLICY"] == "PASSIVE" and env["DEEP6DPOSE_THREAD_POLICY"] == "off"
+    assert "DEEP6DPOSE_THREADS" not in env and env["PYTHONPATH"].split(os.pathsep)[0] == str(ROOT)
