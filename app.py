@@ -7,6 +7,10 @@ moves between pages).
 
 import streamlit as st
 
+from deep6dpose.threads import ensure_configured
+
+ensure_configured()  # the thread policy of the library and CLIs (docs/performance.md), before a page runs the model
+
 st.set_page_config(page_title="deep6dpose", page_icon=":material/view_in_ar:", layout="wide")
 
 page = st.navigation([
