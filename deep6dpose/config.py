@@ -26,6 +26,7 @@ RotationFrame = Literal["egocentric", "allocentric"]
 Centre = Literal["box_centre", "offset"]
 Depth = Literal["focal", "box"]
 Symmetry = Literal["none", "min"]
+PoseSource = Literal["regress", "pnp", "auto"]
 
 
 @dataclass
@@ -105,6 +106,28 @@ class ModelConfig:
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 2.0, 2.0)
     beta: float = 1.5
     offset_weight: float = 1.0
+    # Object-coordinate head (not in the paper): a sibling of the mask head on the mask branch's RoI features
+    # (``mask_roi_pool``) that predicts, for each of (S * coords_upsample)^2 cells of a box, the model coordinates
+    # (x, y, z, mm, normalised by the object's extent) of the surface seen there; the pose is then solved by
+    # PnP-RANSAC on the cells of the predicted mask (:mod:`deep6dpose.pnp`). Off in the paper preset.
+    coords_head: bool = False
+    coords_layers: tuple[int, ...] = (128, 128, 128, 128)
+    coords_upsample: int = 2
+    coords_class_specific: bool = True
+    coords_weight: float = 1.0  # weight of the coordinate loss (L1 on visible cells, normalised coordinates)
+    # Which pose a detection reports: "regress" (the pose head, the paper), "pnp" (PnP on the predicted
+    # coordinates, the regressed pose when PnP finds fewer than ``pnp_min_inliers`` inliers), "auto" ("pnp" when
+    # the network has a coordinate head, else "regress").
+    pose_source: PoseSource = "regress"
+    pnp_min_inliers: int = 12
+    pnp_reprojection_px: float = 3.0  # RANSAC inlier threshold, pixels of the network's input image
+
+    @property
+    def resolved_pose_source(self) -> Literal["regress", "pnp"]:
+        """``pose_source`` with ``"auto"`` resolved: ``"pnp"`` when the network has a coordinate head."""
+        if self.pose_source == "auto":
+            return "pnp" if self.coords_head else "regress"
+        return self.pose_source  # type: ignore[return-value]
 
     @property
     def pose_out_dim(self) -> int:
@@ -142,6 +165,11 @@ POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_speci
 # them, so a pose stage that keeps the trained branch may change them (``f_ref`` is not one: it is in the decoding
 # of t_z).
 POSE_TRAINING_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
+# The fields of the coordinate head and of solving the pose from it (read by ``deep6dpose.coords_stage``).
+COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_weight",
+                 "pose_source", "pnp_min_inliers", "pnp_reprojection_px")
+# Of those, the ones only inference reads: any trained coordinate head works with any value of them.
+POSE_SOLVER_FIELDS = ("pose_source", "pnp_min_inliers", "pnp_reprojection_px")
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

@@ -15,6 +15,7 @@ convolution weights are stored channels-last (NHWC), the layout oneDNN is fastes
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import threading
@@ -30,6 +31,7 @@ from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
 from .errors import InputError
 from .images import read_image
 from .model import fuse_frozen_batchnorm
+from .pnp import solve_pose
 from .structures import Detection
 
 __all__ = ["Predictor", "Detection"]
@@ -56,10 +58,19 @@ class Predictor:
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True,
-                 class_agnostic_nms: float | bool | None = None) -> None:
+                 class_agnostic_nms: float | bool | None = None, pose_source: str | None = None) -> None:
         """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
-        classes off; an IoU in (0, 1] turns it on with that threshold."""
+        classes off; an IoU in (0, 1] turns it on with that threshold.
+        pose_source: None keeps the checkpoint's ``config.pose_source``; ``"regress"``, ``"pnp"`` or ``"auto"``
+        override it (``"pnp"`` needs a checkpoint with a coordinate head)."""
         self.device = _pick_device(device)
+        if pose_source is not None:
+            if pose_source not in ("regress", "pnp", "auto"):
+                raise InputError(f"pose_source must be 'regress', 'pnp' or 'auto', got {pose_source!r}")
+            if pose_source == "pnp" and not ckpt.config.coords_head:
+                raise InputError("pose_source 'pnp' needs a checkpoint with a coordinate head (config.coords_head); "
+                                 "this one has none")
+            ckpt = dataclasses.replace(ckpt, config=ckpt.config.replace(pose_source=pose_source))
         self.model = model_from_checkpoint(ckpt).to(self.device).eval()
         if class_agnostic_nms is not None:
             iou = None if class_agnostic_nms is False else float(class_agnostic_nms)
@@ -88,9 +99,15 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True,
-                        class_agnostic_nms: float | bool | None = None) -> "Predictor":
+                        class_agnostic_nms: float | bool | None = None, pose_source: str | None = None) -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
-        return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms)
+        return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms,
+                   pose_source=pose_source)
+
+    @property
+    def pose_source(self) -> str:
+        """``"pnp"`` (poses from the predicted coordinates, the regressed pose where PnP fails) or ``"regress"``."""
+        return self.config.resolved_pose_source
 
     @property
     def names(self) -> dict[int, str]:
@@ -151,23 +168,39 @@ class Predictor:
                 self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
             outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
         t2 = time.perf_counter()
-        results = [self._to_detections(o, sc, thr) for o, sc in zip(outs, scales)]
+        results = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
         self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1}
         return results
 
-    def _to_detections(self, out: dict[str, torch.Tensor], scale: tuple[float, float, int, int], thr: float) -> list[Detection]:
+    def _to_detections(self, out: dict[str, torch.Tensor], scale: tuple[float, float, int, int], thr: float,
+                       K_net: np.ndarray) -> list[Detection]:
         sx, sy, h, w = scale
         keep = out["scores"] >= thr
-        boxes = out["boxes"][keep].cpu().numpy().astype(np.float64)
+        boxes_net = out["boxes"][keep].cpu().numpy().astype(np.float64)
+        boxes = boxes_net.copy()
         boxes[:, [0, 2]] /= sx
         boxes[:, [1, 3]] /= sy
         masks = out["masks"][keep, 0].cpu().numpy()
+        coords = out["coords"][keep].cpu().numpy().astype(np.float64) if "coords" in out else None
+        coords_mask = out["coords_mask"][keep].cpu().numpy().astype(np.float64) if "coords_mask" in out else None
+        use_pnp = coords is not None and coords_mask is not None and self.pose_source == "pnp"
+        cfg = self.config
         dets = []
         for j, (lab, score) in enumerate(zip(out["labels"][keep].tolist(), out["scores"][keep].tolist())):
             m = masks[j]
             if m.shape != (h, w):
                 m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
             obj_id, name = self.classes[lab - 1]
+            R = out["R"][keep][j].cpu().numpy().astype(np.float64)
+            t = out["t"][keep][j].cpu().numpy().astype(np.float64)
+            source, inliers = "regress", 0
+            if use_pnp:
+                # the pose is physical (mm): solved in the network's pixels with its K, it holds for the caller's
+                res = solve_pose(coords[j], coords_mask[j], boxes_net[j], K_net, cfg.pnp_min_inliers,
+                                 cfg.pnp_reprojection_px)
+                inliers = res.inliers
+                if res.ok:
+                    R, t, source = res.R, res.t, "pnp"
             dets.append(
                 Detection(
                     obj_id=obj_id,
@@ -175,8 +208,12 @@ class Predictor:
                     score=float(score),
                     box=boxes[j],
                     mask=m >= 0.5,
-                    R=out["R"][keep][j].cpu().numpy().astype(np.float64),
-                    t=out["t"][keep][j].cpu().numpy().astype(np.float64),
+                    R=R,
+                    t=t,
+                    pose_source=source,
+                    inliers=int(inliers),
+                    coords=None if coords is None else coords[j],
+                    coords_mask=None if coords_mask is None else coords_mask[j],
                 )
             )
         return dets

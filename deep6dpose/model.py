@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
+import math
 import os
 from collections import OrderedDict
 from typing import Any
@@ -31,6 +32,7 @@ from torchvision.models.detection.mask_rcnn import MaskRCNNHeads
 from torchvision.models.detection.roi_heads import RoIHeads
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import MultiScaleRoIAlign, nms
+from torchvision.ops.poolers import initLevelMapper
 from torchvision.ops import misc as misc_nn_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
@@ -216,6 +218,73 @@ class PosePredictor(nn.Module):
         return out[torch.arange(x.shape[0], device=x.device), labels]
 
 
+class CoordsPredictor(nn.Module):
+    """The coordinate head's output layer: one deconvolution (stride ``upsample``), then 1x1 convs to 3 channels per
+    class (class-specific) or 3 in all, the object coordinates normalised by each object's extent.
+
+    ``centre`` and ``size`` ((num_classes, 3), mm; persistent buffers, so a checkpoint carries them) map the
+    normalised output ``n`` to model coordinates ``centre + n * size``: the centre and the size of the object's
+    bounding box in its model frame (``models_info``'s ``min_x .. size_z``), set by :meth:`set_extents` before
+    training. Row 0 (background) is never used.
+    """
+
+    def __init__(self, in_channels: int, dim: int, num_classes: int, upsample: int, class_specific: bool) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.groups = num_classes if class_specific else 1
+        self.deconv = nn.ConvTranspose2d(in_channels, dim, upsample, stride=upsample)
+        self.coords = nn.Conv2d(dim, 3 * self.groups, 1)
+        nn.init.kaiming_normal_(self.deconv.weight, mode="fan_out", nonlinearity="relu")
+        nn.init.zeros_(self.deconv.bias)
+        nn.init.normal_(self.coords.weight, std=0.001)  # start at the centre of every object
+        nn.init.zeros_(self.coords.bias)
+        self.register_buffer("centre", torch.zeros(num_classes, 3))
+        self.register_buffer("size", torch.ones(num_classes, 3))
+
+    def set_extents(self, extents: dict[int, tuple[Any, Any]]) -> None:
+        """Per class label: ``(min (3,), size (3,))`` of the model's bounding box in mm."""
+        for label, (lo, size) in extents.items():
+            lo_t = torch.as_tensor(lo, dtype=torch.float32).reshape(3)
+            size_t = torch.as_tensor(size, dtype=torch.float32).reshape(3).clamp_min(1e-3)
+            self.centre[label] = lo_t + size_t / 2
+            self.size[label] = size_t
+
+    def forward(self, x: Tensor, labels: Tensor) -> Tensor:
+        """x: (N, C, S, S) head features; labels: (N,) -> (N, 3, S * upsample, S * upsample) normalised coords."""
+        out = self.coords(Fn.relu(self.deconv(x)))
+        n, _, h, w = out.shape
+        out = out.view(n, self.groups, 3, h, w)
+        if self.groups == 1:
+            return out[:, 0]
+        return out[torch.arange(n, device=x.device), labels]
+
+    def to_model_frame(self, normalised: Tensor, labels: Tensor) -> Tensor:
+        """(N, 3, H, W) normalised coordinates -> (N, H, W, 3) model coordinates in mm."""
+        c = self.centre[labels][:, :, None, None]
+        s = self.size[labels][:, :, None, None]
+        return (c + normalised * s).permute(0, 2, 3, 1)
+
+    def normalise(self, coords_mm: Tensor, labels: Tensor) -> Tensor:
+        """(N, H, W, 3) model coordinates in mm -> (N, 3, H, W) normalised, the inverse of :meth:`to_model_frame`."""
+        c = self.centre[labels][:, None, None, :]
+        s = self.size[labels][:, None, None, :]
+        return ((coords_mm - c) / s).permute(0, 3, 1, 2)
+
+
+def coords_loss(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """L1 between predicted and target normalised coordinates, mean over the valid (visible) cells and 3 channels.
+
+    Args:
+        pred, target: (N, 3, H, W) normalised coordinates; valid: (N, H, W) bool, the cells where the object is
+            visible. Returns a scalar (0 with a graph when no cell is valid).
+    """
+    m = valid[:, None].to(pred.dtype)
+    n = m.sum() * 3
+    if n == 0:
+        return pred.sum() * 0.0
+    return ((pred - target).abs() * m).sum() / n
+
+
 # ----------------------------------------------------------------------------------------------- pose coding
 def _rotation_matrix(rot: Tensor, cfg: ModelConfig) -> Tensor:
     return geometry.so3_exp(rot) if cfg.rotation == "so3" else geometry.rot6d_to_matrix(rot)
@@ -339,11 +408,15 @@ class PoseRoIHeads(RoIHeads):
     """
 
     def __init__(self, *args: Any, pose_roi_pool: nn.Module, pose_head: PoseHead, pose_predictor: PosePredictor,
-                 cfg: ModelConfig, **kwargs: Any) -> None:
+                 cfg: ModelConfig, coords_head: nn.Module | None = None,
+                 coords_predictor: CoordsPredictor | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.pose_roi_pool = pose_roi_pool
         self.pose_head = pose_head
         self.pose_predictor = pose_predictor
+        # the object-coordinate branch (cfg.coords_head): it reads the mask branch's pooled features
+        self.coords_head = coords_head
+        self.coords_predictor = coords_predictor
         self.cfg = cfg
         # (num_classes, S, 3, 3) symmetry rotations per class for the "min" loss; derived from models_info
         # before training (set_symmetries), so not saved with the weights.
@@ -408,7 +481,24 @@ class PoseRoIHeads(RoIHeads):
             pose = self.pose_predictor(feats, lab_all)
             for r, p in zip(result, pose.split([len(b) for b in boxes])):
                 r["pose"] = p
+            if self.coords_predictor is not None and self.coords_head is not None:
+                self._predict_coords(features, boxes, image_shapes, result, lab_all)
         return result, losses
+
+    def _predict_coords(self, features: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]],
+                        result: list[dict[str, Tensor]], labels: Tensor) -> None:
+        """Adds ``coords`` (N, S, S, 3) model coordinates (mm) and ``coords_mask`` (N, S, S) mask probabilities on
+        the same grid of S x S cells over each box (the mask head's output, before it is pasted into the image)."""
+        assert self.coords_head is not None and self.coords_predictor is not None
+        norm = self.coords_predictor(self.coords_head(self.mask_roi_pool(features, boxes, image_shapes)), labels)
+        coords = self.coords_predictor.to_model_frame(norm, labels)
+        size = coords.shape[1:3]
+        for r, c in zip(result, coords.split([len(b) for b in boxes])):
+            m = r["masks"]  # (n, 1, M, M) probabilities (torchvision's maskrcnn_inference)
+            if tuple(m.shape[-2:]) != tuple(size):
+                m = Fn.interpolate(m, size=size, mode="bilinear", align_corners=False)
+            r["coords"] = c
+            r["coords_mask"] = m[:, 0]
 
 
 class Deep6DPose(MaskRCNN):
@@ -432,7 +522,9 @@ class Deep6DPose(MaskRCNN):
             images: list of (3, H, W) float tensors in [0, 1]; Ks: list of (3, 3) intrinsics of those images.
         Returns:
             per image a dict: ``boxes`` (N, 4) x1, y1, x2, y2 px, ``labels`` (N,), ``scores`` (N,),
-            ``masks`` (N, 1, H, W) probabilities, ``R`` (N, 3, 3), ``t`` (N, 3) mm.
+            ``masks`` (N, 1, H, W) probabilities, ``R`` (N, 3, 3), ``t`` (N, 3) mm (the regressed pose); with a
+            coordinate head also ``coords`` (N, S, S, 3) model coordinates (mm) and ``coords_mask`` (N, S, S) mask
+            probabilities on an S x S grid of cells over each box (see :mod:`deep6dpose.pnp`).
         """
         out = self.forward(images)
         for r, K in zip(out, Ks):
@@ -453,6 +545,7 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
     backbone = build_backbone(cfg)
     c = backbone.out_channels
     names = ["0"] if not cfg.fpn else ["0", "1", "2"]
+    strides = (16,) if not cfg.fpn else (8, 16, 32)  # of the pooled feature maps (see build_backbone)
     anchor_sizes = cfg.anchor_sizes
     aspect = (cfg.aspect_ratios,) * len(anchor_sizes)
     anchors = AnchorGenerator(sizes=anchor_sizes, aspect_ratios=aspect)
@@ -489,12 +582,32 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
         pose_predictor=PosePredictor(pose_head.out_dim, n, cfg),
         cfg=cfg,
     )
+    if cfg.coords_head:
+        model.roi_heads.coords_head = MaskRCNNHeads(c, cfg.coords_layers, 1)
+        model.roi_heads.coords_predictor = CoordsPredictor(cfg.coords_layers[-1], cfg.coords_layers[-1], n,
+                                                           cfg.coords_upsample, cfg.coords_class_specific)
+    for pool in (model.roi_heads.box_roi_pool, model.roi_heads.mask_roi_pool, model.roi_heads.pose_roi_pool):
+        fix_pooler_scales(pool, strides)
     model.roi_heads.set_symmetries({}, n)
     model.transform = NativeResolutionTransform(
         min_size=1, max_size=1, image_mean=list(cfg.image_mean), image_std=list(cfg.image_std)
     )
     model.num_object_classes = num_classes
     return model
+
+
+def fix_pooler_scales(pool: MultiScaleRoIAlign, strides: tuple[int, ...]) -> None:
+    """Set a pooler's feature-map scales from the backbone's strides, once, when the model is built.
+
+    torchvision's :class:`~torchvision.ops.MultiScaleRoIAlign` otherwise infers them from the first batch it sees
+    (rounding feature size / image size to a power of two) and keeps them: a first image so wide and thin that
+    the rounding goes wrong (640x33, say) would fix scales of 1/4 or 4 for every later image, and the heads would
+    pool the wrong pixels from then on. With the scales set, no input changes later outputs.
+    """
+    pool.scales = [1.0 / s for s in strides]
+    lvl_min, lvl_max = int(round(math.log2(strides[0]))), int(round(math.log2(strides[-1])))
+    pool.map_levels = initLevelMapper(lvl_min, lvl_max, canonical_scale=pool.canonical_scale,
+                                      canonical_level=pool.canonical_level)
 
 
 def weighted_loss(losses: dict[str, Tensor], cfg: ModelConfig) -> Tensor:
@@ -539,5 +652,6 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["build_model", "Deep6DPose", "PoseRoIHeads", "decode_poses", "encode_pose_targets", "pose_loss",
+__all__ = ["build_model", "Deep6DPose", "PoseRoIHeads", "CoordsPredictor", "coords_loss", "fix_pooler_scales",
+           "decode_poses", "encode_pose_targets", "pose_loss",
            "weighted_loss", "count_parameters", "build_backbone", "fuse_frozen_batchnorm"]

@@ -23,6 +23,12 @@ class Detection:
         mask: (H, W) bool instance mask in the input image's resolution.
         R: (3, 3) float rotation, model to camera.
         t: (3,) float translation, mm.
+        pose_source: which part of the network gave ``R`` and ``t``: ``"regress"`` (the pose head) or ``"pnp"``
+            (PnP-RANSAC on the predicted object coordinates, :mod:`deep6dpose.pnp`).
+        inliers: PnP's RANSAC inliers (0 when PnP did not run; with fewer than the config's ``pnp_min_inliers``
+            the pose is the regressed one and ``pose_source`` says so).
+        coords: (S, S, 3) float predicted model coordinates (mm) on the S x S grid of cells over ``box``, or None
+            without a coordinate head; coords_mask: (S, S) mask probabilities on the same cells, or None.
     """
 
     obj_id: int
@@ -32,6 +38,10 @@ class Detection:
     mask: np.ndarray
     R: np.ndarray
     t: np.ndarray
+    pose_source: str = "regress"
+    inliers: int = 0
+    coords: np.ndarray | None = None
+    coords_mask: np.ndarray | None = None
 
 
 @dataclass

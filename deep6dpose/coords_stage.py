@@ -1,0 +1,508 @@
+"""Train the object-coordinate head on cached RoI features of the frozen detector.
+
+``python -m deep6dpose.coords_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+
+The coordinate head (:class:`deep6dpose.model.CoordsPredictor`, a sibling of the mask head) predicts for every cell
+of a box the model coordinates of the surface seen there, and the pose is solved from them by PnP
+(:mod:`deep6dpose.pnp`). Its input is the mask branch's pooled RoI features (``roi_heads.mask_roi_pool``), a fixed
+function of the image and the box once the detector is frozen, so, as ``deep6dpose.pose_stage`` does for the pose
+head, this stage
+
+1. runs the frozen network of ``IN`` over every training image (photometric augmentation, full frames) and pools
+   the features of ``--jitter`` perturbed boxes per visible ground-truth instance; renders the annotated objects at
+   their ground-truth poses (:mod:`deep6dpose.coords`: model coordinates of each visible pixel, of the pose's
+   canonical symmetric equivalent, :mod:`deep6dpose.symmetry`) and samples them on each box's grid of cells. Shards
+   of ``--shard-images`` images go to ``OUT/cache/shard_*.npz`` (targets) beside ``shard_*.feats.npy`` (float16
+   features), each written atomically; a rerun skips finished shards with the same key.
+2. trains ``roi_heads.coords_head`` and ``roi_heads.coords_predictor`` (warm-started from the mask head's weights,
+   which already know the object's outline) with L1 on the visible cells (:func:`deep6dpose.model.coords_loss`),
+   AdamW with warm-up and cosine decay. The last ``--val-shards`` shards are held out: each epoch logs their loss
+   and the median translation and rotation errors of PnP on the predicted coordinates (on the ground-truth visible
+   cells). State goes to ``OUT/coords_stage_state.pt`` every ``--checkpoint-every-min`` minutes and after every
+   epoch; ``--resume`` continues.
+3. writes ``OUT/model.safetensors``: ``IN`` plus the coordinate head, with ``coords_head`` on and ``pose_source``
+   set to ``--pose-source`` (default ``"pnp"``); its summary keeps ``IN``'s and adds ``coords_stage``.
+
+Every other weight of ``IN`` is unchanged, so detections, masks and the regressed poses stay as they were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from .cli import USER_ERRORS, run_cli
+from .config import ModelConfig
+from .coords import instance_coordinates, render_depth, sample_on_boxes
+from .data.bop import BOPDataset
+from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from .errors import Deep6DPoseError, InputError
+from .fileio import atomic_output
+from .model import Deep6DPose, build_model, coords_loss
+from .pnp import solve_pose
+from .pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
+from .symmetry import canonical_pose
+from .train import lr_factor, write_history
+
+STATE_FILE = "coords_stage_state.pt"
+MODEL_FILE = "model.safetensors"
+CACHE_DIR = "cache"
+COORDS_PREFIXES = ("roi_heads.coords_head.", "roi_heads.coords_predictor.")
+_SMALL = ("boxes", "labels", "coords", "valid", "R", "t", "K")
+_VERSION = 2  # of the shard layout and targets; part of every shard's key
+
+
+# ----------------------------------------------------------------------------------------------- network
+def coords_network(base: Checkpoint, cfg: ModelConfig, from_mask_head: bool = True, seed: int = 0) -> Deep6DPose:
+    """The network of ``base`` with a coordinate head (float32, eval mode).
+
+    ``base``'s own coordinate head is kept when it has one of the same shape (a warm start); otherwise the head is
+    new, started from the mask head's convolutions and deconvolution when ``from_mask_head`` (their shapes match
+    when ``coords_layers`` equals ``mask_layers``), and the object extents are set from ``base.models_info``.
+    """
+    torch.manual_seed(seed)
+    model = build_model(cfg.replace(backbone_weights=None), num_classes=len(base.classes))
+    result = model.load_state_dict(base.state_dict, strict=False)
+    foreign = [k for k in result.missing_keys if not k.startswith(COORDS_PREFIXES)] + list(result.unexpected_keys)
+    if foreign:
+        raise Deep6DPoseError(f"checkpoint weights do not fit its config: {len(foreign)} tensors (first: {foreign[0]})")
+    heads = model.roi_heads
+    assert heads.coords_head is not None and heads.coords_predictor is not None
+    if any(k.startswith(COORDS_PREFIXES) for k in result.missing_keys):
+        if from_mask_head:
+            mask_state = heads.mask_head.state_dict()
+            own = heads.coords_head.state_dict()
+            if all(k in mask_state and mask_state[k].shape == v.shape for k, v in own.items()):
+                heads.coords_head.load_state_dict(mask_state)
+            dec = heads.mask_predictor.deconv
+            if dec.weight.shape == heads.coords_predictor.deconv.weight.shape:
+                heads.coords_predictor.deconv.load_state_dict(dec.state_dict())
+        heads.coords_predictor.set_extents(model_extents(base))
+    return model.float().eval()
+
+
+def model_extents(base: Checkpoint) -> dict[int, tuple[list[float], list[float]]]:
+    """Per class label: the model's bounding box ``(min (3,), size (3,))`` mm from ``models_info``.
+
+    Raises:
+        InputError: an object whose ``models_info`` lacks ``min_x .. size_z`` (named).
+    """
+    out = {}
+    for label, (obj_id, _) in enumerate(base.classes, start=1):
+        info = base.models_info.get(obj_id, {})
+        try:
+            lo = [float(info[f"min_{a}"]) for a in "xyz"]
+            size = [float(info[f"size_{a}"]) for a in "xyz"]
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"models_info of obj_id {obj_id} needs min_x, min_y, min_z, size_x, size_y, size_z "
+                             f"(the model's bounding box, mm) to normalise its coordinates") from None
+        out[label] = (lo, size)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- cache
+class _MeshRenderer:
+    """A renderer of the datasets' models at their image size, made in the thread that uses it."""
+
+    def __init__(self) -> None:
+        self._r: Any = None
+        self._size: tuple[int, int] | None = None
+        self._loaded: set[tuple[int, int]] = set()
+
+    def depth(self, dataset: BOPDataset, ds_index: int, obj_ids: list[int], R: np.ndarray, t: np.ndarray,
+              K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        from .render import Renderer
+
+        if self._size != size:
+            if self._r is not None:
+                self._r.release()
+            self._r, self._size, self._loaded = Renderer(size[1], size[0]), size, set()
+        for o in obj_ids:
+            if (ds_index, o) not in self._loaded:
+                self._r.add_mesh((ds_index, o), dataset.model(o))
+                self._loaded.add((ds_index, o))
+        return render_depth(self._r, [((ds_index, o), R[k], t[k]) for k, o in enumerate(obj_ids)], K)
+
+    def close(self) -> None:
+        if self._r is not None:
+            self._r.release()
+            self._r = None
+
+
+def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], args: argparse.Namespace,
+              out_size: int) -> str:
+    """What a shard depends on: network, images, sampling options, seed, target grid and layout version."""
+    h = hashlib.sha256()
+    for i in indices:
+        b, j = dataset._index[i]
+        ds = dataset.bops[b]
+        h.update(f"{ds.split_dir.resolve()}:{ds.images[j][0]}:{ds.images[j][1]}:{i};".encode())
+    aug = type(dataset.augment).__name__ if dataset.augment is not None else "none"
+    return (f"v{_VERSION} net={fingerprint[:16]} images={h.hexdigest()[:16]} jitter={args.jitter} "
+            f"sigma={args.sigma_centre},{args.sigma_scale} seed={args.seed} augment={aug} grid={out_size} "
+            f"min_visib={dataset.min_visib_fract}")
+
+
+def _stored_key(path: Path) -> str | None:
+    try:
+        with np.load(path) as z:
+            key, rows = str(z["key"]), len(z["labels"])
+        if len(np.load(feats_path(path), mmap_mode="r")) != rows:
+            return None
+    except (OSError, ValueError, KeyError):
+        return None
+    return key
+
+
+@torch.no_grad()
+def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, models_info: dict[int, dict], classes: list[int],
+                cache_dir: Path, args: argparse.Namespace, progress: Callable[[int, int], None] | None = None
+                ) -> list[Path]:
+    """Write the shards of features and coordinate targets (see the module docstring); returns their paths."""
+    assert model.roi_heads.coords_predictor is not None
+    cfg = model.cfg
+    out_size = cfg.mask_roi_size * cfg.coords_upsample
+    n_shards = math.ceil(len(dataset) / args.shard_images)
+    paths = [cache_dir / f"shard_{k:05d}.npz" for k in range(n_shards)]
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint = network_fingerprint(model)
+    renderer = _MeshRenderer()
+    try:
+        for k, path in enumerate(paths):
+            idx = list(range(k * args.shard_images, min(len(dataset), (k + 1) * args.shard_images)))
+            key = shard_key(fingerprint, dataset, idx, args, out_size)
+            if path.is_file() and _stored_key(path) == key:
+                if progress:
+                    progress(k + 1, n_shards)
+                continue
+            loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=args.workers,
+                                collate_fn=collate_fn)
+            parts: dict[str, list[np.ndarray]] = {f: [] for f in ("feats",) + _SMALL}
+            for pos, ((image, ), (tgt, )) in enumerate(loader):
+                m = len(tgt["boxes"])
+                if m == 0:
+                    continue
+                b, _ = dataset._index[idx[pos]]
+                H, W = image.shape[-2:]
+                obj_ids = [int(o) for o in tgt["obj_ids"]]
+                R, t, K = tgt["R"].numpy(), tgt["t"].numpy(), tgt["K"].numpy().astype(np.float64)
+                depth, inst = renderer.depth(dataset.bops[b], b, obj_ids, R, t, K, (H, W))
+                infos = [models_info.get(o) for o in obj_ids]
+                per = instance_coordinates(depth, inst, K, list(zip(R, t)), list(tgt["masks"].numpy().astype(bool)),
+                                           infos)
+                rng = np.random.default_rng([args.seed, int(tgt["image_id"])])
+                boxes = jitter_boxes(tgt["boxes"].numpy(), args.jitter, rng, args.sigma_centre, args.sigma_scale,
+                                     (H, W))
+                image_list, _ = model.transform([image])
+                feats = model.roi_heads.mask_roi_pool(model.backbone(image_list.tensors), [torch.from_numpy(boxes)],
+                                                      image_list.image_sizes)
+                for i, (coords, valid) in enumerate(per):
+                    sel = boxes[i * args.jitter:(i + 1) * args.jitter]
+                    tg, ok = sample_on_boxes(coords, valid, sel, out_size)
+                    Rc, tc = canonical_pose(R[i], t[i], infos[i])
+                    parts["coords"].append(tg.astype(np.float16))
+                    parts["valid"].append(ok)
+                    parts["R"].append(np.repeat(Rc[None].astype(np.float32), args.jitter, 0))
+                    parts["t"].append(np.repeat(tc[None].astype(np.float32), args.jitter, 0))
+                parts["feats"].append(feats.numpy().astype(np.float16))
+                parts["boxes"].append(boxes)
+                parts["labels"].append(np.repeat(tgt["labels"].numpy(), args.jitter))
+                parts["K"].append(np.repeat(K[None].astype(np.float32), m * args.jitter, 0))
+            if parts["feats"]:
+                arrays = {f: np.concatenate(v) for f, v in parts.items()}
+            else:
+                c, s = model.backbone.out_channels, cfg.mask_roi_size
+                arrays = {"feats": np.zeros((0, c, s, s), np.float16), "boxes": np.zeros((0, 4), np.float32),
+                          "labels": np.zeros(0, np.int64), "coords": np.zeros((0, out_size, out_size, 3), np.float16),
+                          "valid": np.zeros((0, out_size, out_size), bool), "R": np.zeros((0, 3, 3), np.float32),
+                          "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
+            with atomic_output(feats_path(path), suffix=".npy") as tmp:  # first: the .npz with its key marks it done
+                np.save(tmp, arrays.pop("feats"))
+            with atomic_output(path, suffix=".npz") as tmp:
+                np.savez(tmp, key=np.array(key), **arrays)
+            if progress:
+                progress(k + 1, n_shards)
+    finally:
+        renderer.close()
+    return paths
+
+
+def load_shards(paths: list[Path]) -> dict[str, Any]:
+    """Features memory-mapped (:class:`deep6dpose.pose_stage.MappedRows`), the targets in memory."""
+    if not paths:
+        return {}
+    small, feats = [], []
+    for p in paths:
+        try:
+            with np.load(p) as z:
+                small.append({f: z[f] for f in _SMALL})
+            feats.append(np.load(feats_path(p), mmap_mode="r"))
+        except (OSError, ValueError, KeyError) as e:
+            raise Deep6DPoseError(f"{p}: not a readable coordinate shard ({e}); delete it and rerun") from e
+    out: dict[str, Any] = {f: torch.from_numpy(np.concatenate([s[f] for s in small])) for f in _SMALL}
+    out["feats"] = MappedRows(feats)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- training
+def _forward(model: Deep6DPose, feats: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    heads = model.roi_heads
+    assert heads.coords_head is not None and heads.coords_predictor is not None
+    return heads.coords_predictor(heads.coords_head(feats), labels)
+
+
+def _loss(model: Deep6DPose, data: dict[str, Any], idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    feats = data["feats"][idx].float()
+    labels = data["labels"][idx]
+    pred = _forward(model, feats, labels)
+    assert model.roi_heads.coords_predictor is not None
+    target = model.roi_heads.coords_predictor.normalise(data["coords"][idx].float(), labels)
+    return coords_loss(pred, target, data["valid"][idx]), pred, labels
+
+
+@torch.no_grad()
+def validate(model: Deep6DPose, data: dict[str, Any], batch_size: int, max_pnp: int = 600) -> dict[str, float]:
+    """Mean coordinate loss, and PnP on the predicted coordinates of the ground-truth visible cells of (at most
+    ``max_pnp``) held-out boxes: median translation error (mm), median rotation error (deg, against the canonical
+    pose, so symmetry-aware) and the fraction of boxes PnP solved."""
+    n = len(data.get("labels", []))
+    if n == 0:
+        return {}
+    heads = model.roi_heads
+    assert heads.coords_predictor is not None
+    losses, te, re, solved, tried = 0.0, [], [], 0, 0
+    pick = set(np.linspace(0, n - 1, min(n, max_pnp)).round().astype(int).tolist())
+    for s in range(0, n, batch_size):
+        idx = torch.arange(s, min(n, s + batch_size))
+        loss, pred, labels = _loss(model, data, idx)
+        losses += loss.item() * len(idx)
+        coords = heads.coords_predictor.to_model_frame(pred, labels).numpy()
+        for j, i in enumerate(idx.tolist()):
+            if i not in pick:
+                continue
+            tried += 1
+            r = solve_pose(coords[j], data["valid"][i].numpy().astype(float), data["boxes"][i].numpy(),
+                           data["K"][i].numpy().astype(np.float64))
+            if not r.ok:
+                continue
+            solved += 1
+            R_gt, t_gt = data["R"][i].numpy().astype(np.float64), data["t"][i].numpy().astype(np.float64)
+            te.append(float(np.linalg.norm(r.t - t_gt)))
+            cos = (np.trace(r.R.T @ R_gt) - 1) / 2
+            re.append(math.degrees(math.acos(min(1.0, max(-1.0, cos)))))
+    return {"val_loss_coords": losses / n, "val_pnp_median_te_mm": float(np.median(te)) if te else float("nan"),
+            "val_pnp_median_re_deg": float(np.median(re)) if re else float("nan"),
+            "val_pnp_solved": solved / max(tried, 1)}
+
+
+def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], args: argparse.Namespace,
+                 out: Path) -> dict[str, Any]:
+    """Train the coordinate head on cached samples; resumable through ``OUT/coords_stage_state.pt``.
+
+    SIGTERM / SIGINT finish the current step, save and return. Returns the stage summary.
+    """
+    heads = model.roi_heads
+    assert heads.coords_head is not None and heads.coords_predictor is not None
+    params = [p for m in (heads.coords_head, heads.coords_predictor) for p in m.parameters()]
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    n = len(train["labels"])
+    steps_per_epoch = n // args.batch_size
+    if steps_per_epoch == 0:
+        raise Deep6DPoseError(f"{n} cached training samples are fewer than one batch of {args.batch_size}")
+    total = steps_per_epoch * args.epochs
+    st: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "step": 0, "history": [], "seconds": 0.0}
+    state_path = out / STATE_FILE
+
+    def modules_state() -> dict[str, Any]:
+        return {"coords_head": heads.coords_head.state_dict(), "coords_predictor": heads.coords_predictor.state_dict()}
+
+    if args.resume:
+        if not state_path.is_file():
+            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume; the cache is "
+                                  f"reused either way)")
+        saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        heads.coords_head.load_state_dict(saved["coords_head"])
+        heads.coords_predictor.load_state_dict(saved["coords_predictor"])
+        opt.load_state_dict(saved["optimizer"])
+        st = {k: saved[k] for k in st}
+        print(f"resumed from {state_path} at epoch {st['epoch']}, step {st['step']}", flush=True)
+
+    def save() -> None:
+        with atomic_output(state_path) as tmp:
+            torch.save({**modules_state(), "optimizer": opt.state_dict(), **st}, tmp)
+        write_history(out, st["history"])
+
+    stop = {"flag": False}
+    previous = {sig: signal.signal(sig, lambda *_: stop.__setitem__("flag", True))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    history = st["history"]
+    last_save, t0 = time.time(), time.time()
+    deadline = t0 + args.time_limit_min * 60 if args.time_limit_min else None
+    try:
+        while st["epoch"] < args.epochs and not stop["flag"]:
+            perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 1000 + st["epoch"]))
+            heads.coords_head.train()
+            while st["step_in_epoch"] < steps_per_epoch and not stop["flag"]:
+                if deadline is not None and time.time() > deadline:
+                    stop["flag"] = True
+                    break
+                t_step = time.time()
+                s = st["step_in_epoch"] * args.batch_size
+                for g in opt.param_groups:
+                    g["lr"] = args.lr * lr_factor(st["step"], total, [], args.warmup, "cosine")
+                loss, _, _ = _loss(model, train, perm[s:s + args.batch_size])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 10.0)
+                opt.step()
+                st["step"] += 1
+                st["step_in_epoch"] += 1
+                st["seconds"] += time.time() - t_step
+                if st["step"] % args.log_every == 0 or st["step"] == 1:
+                    history.append({"iteration": st["step"], "epoch": st["epoch"], "lr": opt.param_groups[0]["lr"],
+                                    "loss_coords": loss.item(),
+                                    "samples_per_s": args.batch_size / max(time.time() - t_step, 1e-9)})
+                if time.time() - last_save > args.checkpoint_every_min * 60:
+                    save()
+                    last_save = time.time()
+            if st["step_in_epoch"] >= steps_per_epoch:
+                heads.coords_head.eval()
+                v = validate(model, val, args.batch_size)
+                if history:
+                    history[-1].update(v)
+                print(f"epoch {st['epoch'] + 1}/{args.epochs}: step {st['step']}, train loss "
+                      f"{history[-1]['loss_coords']:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
+                      + f", {time.time() - t0:.0f} s", flush=True)
+                st["epoch"] += 1
+                st["step_in_epoch"] = 0
+            save()
+            last_save = time.time()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    heads.coords_head.eval()
+    last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
+    return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,
+            "val_samples": len(val.get("labels", [])), "seconds": round(st["seconds"], 1),
+            "batch_size": args.batch_size, "lr": args.lr, "jitter": args.jitter, "data": [str(d) for d in args.data],
+            **last_val}
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.coords_stage", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
+    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
+    p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
+    p.add_argument("--out", required=True, help="output folder (cache/, state, model.safetensors, history)")
+    p.add_argument("--resume", action="store_true", help="continue the training from OUT/coords_stage_state.pt")
+    p.add_argument("--cache", default=None, help="cache folder (default OUT/cache)")
+    p.add_argument("--pose-source", default="pnp", choices=("regress", "pnp", "auto"),
+                   help="the pose_source written into the output checkpoint")
+    p.add_argument("--no-mask-init", action="store_true", help="start a new head from random weights, not the mask "
+                                                                "head's")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=100, help="linear warm-up steps, then cosine decay")
+    p.add_argument("--jitter", type=int, default=2, help="perturbed boxes per ground-truth instance")
+    p.add_argument("--sigma-centre", type=float, default=0.05)
+    p.add_argument("--sigma-scale", type=float, default=0.07)
+    p.add_argument("--shard-images", type=int, default=250)
+    p.add_argument("--val-shards", type=int, default=1, help="last shards held out for validation")
+    p.add_argument("--min-visib-fract", type=float, default=0.1)
+    p.add_argument("--no-augment", action="store_true", help="no photometric augmentation of the cached images")
+    p.add_argument("--workers", type=int, default=1, help="image-decoding processes while caching")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--checkpoint-every-min", type=float, default=5.0)
+    p.add_argument("--time-limit-min", type=float, default=0.0, help="stop training (and save) after this long; 0: "
+                                                                      "no limit")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> Path:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = load_checkpoint(args.checkpoint)
+    cfg = base.config.replace(coords_head=True)
+    if not base.config.coords_head:
+        cfg = cfg.replace(coords_layers=tuple(base.config.mask_layers), coords_upsample=base.config.mask_upsample)
+    cfg = cfg.replace(pose_source=args.pose_source)
+    model = coords_network(base, cfg, from_mask_head=not args.no_mask_init, seed=args.seed)
+    datasets = [BOPDataset(d, split=args.split) for d in args.data]
+    ids = [o for o, _ in base.classes]
+    unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
+    if unknown:
+        raise InputError(f"--data has obj_ids {unknown} that {args.checkpoint} does not know (classes {ids})")
+    for ds in datasets:
+        for o in ds.obj_ids:
+            if not ds.model_path(o).is_file():
+                raise InputError(f"--data {ds.root}: no model {ds.model_path(o)} to render coordinate targets from")
+    for p_ in model.parameters():
+        p_.requires_grad_(False)
+    assert model.roi_heads.coords_head is not None and model.roi_heads.coords_predictor is not None
+    for mod in (model.roi_heads.coords_head, model.roi_heads.coords_predictor):
+        for p_ in mod.parameters():
+            p_.requires_grad_(True)
+    dataset = PoseDetectionDataset(datasets, ids, min_visib_fract=args.min_visib_fract, min_px_visib=16,
+                                   augment=None if args.no_augment else PhotometricAugment(), seed=args.seed)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
+    cache_dir = Path(args.cache) if args.cache else out / CACHE_DIR
+    paths = build_cache(model, dataset, base.models_info, ids, cache_dir, args,
+                        progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
+    if bar:
+        bar.close()
+    n_val = min(args.val_shards, max(0, len(paths) - 1))
+    avail = available_memory_bytes()
+    need = sum(p.stat().st_size + feats_path(p).stat().st_size for p in paths)
+    if avail is not None and need > 0.9 * avail:
+        print(f"note: the cache is ~{need / 2**30:.1f} GiB and {avail / 2**30:.1f} GiB are free: features are read "
+              f"from disk", file=sys.stderr, flush=True)
+    train_data = load_shards(paths[: len(paths) - n_val])
+    val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
+    print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",
+          flush=True)
+    summary = train_coords(model, train_data, val_data, args, out)
+
+    state = dict(base.state_dict)
+    for prefix, mod in zip(COORDS_PREFIXES, (model.roi_heads.coords_head, model.roi_heads.coords_predictor)):
+        for k, v in mod.state_dict().items():
+            state[prefix + k] = v.detach().clone()
+    record = {"from": str(args.checkpoint), **summary}
+    if "coords_stage" in base.summary:
+        record["previous"] = base.summary["coords_stage"]
+    ckpt = Checkpoint(state_dict=state, config=cfg.replace(backbone_weights=base.config.backbone_weights),
+                      classes=base.classes, models_info=base.models_info, K=base.K, image_size=base.image_size,
+                      summary={**base.summary, "coords_stage": record})
+    save_checkpoint(out / MODEL_FILE, ckpt)
+    return out / MODEL_FILE
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    return run_cli(lambda: f"wrote {run(args)}", errors=USER_ERRORS + (ValueError,))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""One well-defined pose per symmetric object: the symmetric equivalent closest to a fixed reference.
+
+A symmetric object looks the same in several poses: ``(R @ R_s, t + R @ t_s)`` for every symmetry ``(R_s, t_s)``
+of its model (``x -> R_s x + t_s``, BOP's ``models_info.json``). A per-pixel target such as the model coordinates
+of the surface seen there is then ambiguous; as in GDR-Net and EPOS, each ground-truth pose is first mapped to the
+equivalent whose rotation is closest to the identity (the largest ``trace(R @ R_s)``), so that equivalent poses give
+one and the same target. Continuous symmetries (rotation about an axis) are solved in closed form rather than by
+sampling angles, so the choice is exact: the angle ``theta`` about axis ``a`` that maximises
+``trace(M @ Rot(a, theta))`` is ``atan2(B, A)`` with ``A = trace(M) - a^T M a`` and ``B = trace(M @ [a]_x)``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["canonical_pose", "axis_rotation"]
+
+
+def axis_rotation(axis: np.ndarray, theta: float) -> np.ndarray:
+    """(3, 3) rotation by ``theta`` (rad) about the unit ``axis`` (3,) (Rodrigues)."""
+    a = np.asarray(axis, dtype=np.float64).reshape(3)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
+
+
+def _discrete(info: Mapping[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    out = [(np.eye(3), np.zeros(3))]
+    for s in info.get("symmetries_discrete", []) or []:
+        T = np.asarray(s, dtype=np.float64).reshape(4, 4)
+        out.append((T[:3, :3], T[:3, 3]))
+    return out
+
+
+def canonical_pose(R: np.ndarray, t: np.ndarray, info: Mapping[str, Any] | None) -> tuple[np.ndarray, np.ndarray]:
+    """The equivalent of the pose ``(R, t)`` under the object's symmetries whose rotation is closest to identity.
+
+    Args:
+        R: (3, 3) ``cam_R_m2c``; t: (3,) ``cam_t_m2c`` mm; info: the object's ``models_info`` entry (its
+            ``symmetries_discrete`` as 16 values or (4, 4) mm, its ``symmetries_continuous`` with ``axis`` and
+            ``offset``); None or no symmetry: the pose is returned as it is.
+    Returns:
+        ``(R_c, t_c)``, float64: an equivalent pose (the model looks the same), the same for every equivalent input
+        up to float rounding. Only the first continuous symmetry is used (BOP objects declare at most one axis).
+
+    Example:
+        >>> import numpy as np
+        >>> info = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+        >>> R = axis_rotation(np.array([1.0, 0, 0]), 0.3) @ axis_rotation(np.array([0, 0, 1.0]), 2.0)
+        >>> Rc, _ = canonical_pose(R, np.zeros(3), info)
+        >>> Rc2, _ = canonical_pose(R @ axis_rotation(np.array([0, 0, 1.0]), 1.1), np.zeros(3), info)
+        >>> bool(np.allclose(Rc, Rc2))
+        True
+    """
+    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    if not info:
+        return R, t
+    discrete = _discrete(info)
+    continuous = info.get("symmetries_continuous", []) or []
+    if len(discrete) == 1 and not continuous:
+        return R, t
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for R_d, t_d in discrete:
+        R_s, t_s = R_d, t_d
+        if continuous:
+            a = np.asarray(continuous[0]["axis"], dtype=np.float64).reshape(3)
+            a = a / np.linalg.norm(a)
+            o = np.asarray(continuous[0].get("offset", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
+            M = R_d @ R  # trace(R @ Rc @ R_d) = trace(R_d @ R @ Rc)
+            k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+            A = np.trace(M) - a @ M @ a
+            B = np.trace(M @ k)
+            R_c = axis_rotation(a, math.atan2(B, A))
+            t_c = o - R_c @ o  # rotation about the axis line through `offset`
+            R_s, t_s = R_c @ R_d, R_c @ t_d + t_c  # x -> R_c (R_d x + t_d) + t_c
+        R_eq = R @ R_s
+        score = float(np.trace(R_eq))
+        if best is None or score > best[0] + 1e-9:
+            best = (score, R_eq, t + R @ t_s)
+    assert best is not None
+    return best[1], best[2]

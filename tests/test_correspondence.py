@@ -1,0 +1,154 @@
+"""The dense-correspondence pose path: symmetric canonical poses, coordinate targets, PnP, the coordinate head."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deep6dpose.coords import cell_centres, instance_coordinates, model_coordinates, sample_on_boxes
+from deep6dpose.data.bop import load_models_info, load_ply
+from deep6dpose.pnp import solve_pose
+from deep6dpose.symmetry import axis_rotation, canonical_pose
+
+ROOT = Path(__file__).resolve().parents[1]
+OBJECTS = ROOT / "assets" / "objects"
+SHARED_LMO = ROOT.parent / "shared" / "data" / "lmo" / "models"
+
+
+def _rot(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _rot_err_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1))))
+
+
+# ----------------------------------------------------------------------------------------------- symmetry
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_canonical_pose_is_the_same_for_equivalent_poses_discrete(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    flip = np.eye(4)
+    flip[:3, :3] = axis_rotation(np.array([0.0, 0, 1]), np.pi)
+    flip[:3, 3] = [2.0, -1.0, 0.0]  # with an offset, as BOP's symmetries may have
+    info = {"symmetries_discrete": [flip.reshape(-1).tolist()]}
+    R, t = _rot(rng), rng.normal(size=3) * 50 + [0, 0, 800]
+    R2, t2 = R @ flip[:3, :3], t + R @ flip[:3, 3]  # the same object seen in the equivalent pose
+    a, b = canonical_pose(R, t, info), canonical_pose(R2, t2, info)
+    assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-9)
+    # and it is one of the two
+    assert np.allclose(a[0], R) or np.allclose(a[0], R2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_canonical_pose_is_the_same_for_equivalent_poses_continuous(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    axis, offset = np.array([0.0, 1.0, 0.0]), np.array([5.0, 0.0, -3.0])
+    info = {"symmetries_continuous": [{"axis": axis.tolist(), "offset": offset.tolist()}]}
+    R, t = _rot(rng), np.array([10.0, -20.0, 700.0])
+    Rs = axis_rotation(axis, rng.uniform(0, 2 * np.pi))
+    ts = offset - Rs @ offset
+    a = canonical_pose(R, t, info)
+    b = canonical_pose(R @ Rs, t + R @ ts, info)
+    assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-6)
+    # the canonical one is at least as close to the identity as any sampled equivalent
+    for th in np.linspace(0, 2 * np.pi, 37):
+        assert np.trace(a[0]) >= np.trace(R @ axis_rotation(axis, th)) - 1e-9
+
+
+def test_canonical_pose_without_symmetry_is_the_pose() -> None:
+    R, t = _rot(np.random.default_rng(3)), np.array([1.0, 2.0, 3.0])
+    for info in (None, {}, {"diameter": 100.0}):
+        Rc, tc = canonical_pose(R, t, info)
+        assert np.array_equal(Rc, R) and np.array_equal(tc, t)
+
+
+# ----------------------------------------------------------------------------------------------- targets
+def test_model_coordinates_back_project_R_X_plus_t() -> None:
+    K = np.array([[500.0, 0, 32], [0, 510, 24], [0, 0, 1]])
+    R, t = _rot(np.random.default_rng(4)), np.array([5.0, -3.0, 400.0])
+    X = np.random.default_rng(5).uniform(-30, 30, (50, 3))
+    cam = X @ R.T + t
+    uv = cam @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    # a depth map with exactly those points at integer pixels: put each point's z where it projects
+    depth = np.zeros((48, 64), np.float32)
+    pix = np.round(uv).astype(int)
+    ok = (pix[:, 0] >= 0) & (pix[:, 0] < 64) & (pix[:, 1] >= 0) & (pix[:, 1] < 48)
+    # back-projection is exact for the pixel's own ray: move each point onto the ray of its pixel centre
+    for (u, v), p in zip(pix[ok], cam[ok]):
+        depth[v, u] = p[2]
+    coords = model_coordinates(depth, K, R, t)
+    for (u, v) in pix[ok]:
+        z = depth[v, u]
+        x_cam = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        assert np.allclose(coords[v, u], R.T @ (x_cam - t), atol=1e-3)
+        assert np.allclose(R @ coords[v, u] + t, x_cam, atol=1e-3)  # R X + t back-projected
+
+
+def test_sample_on_boxes_reads_the_pixel_of_each_cell_centre() -> None:
+    coords = np.arange(20 * 30 * 3, dtype=np.float32).reshape(20, 30, 3)
+    valid = np.ones((20, 30), bool)
+    valid[:, 25:] = False
+    box = np.array([[2.0, 3.0, 30.0, 17.0]])
+    tgt, ok = sample_on_boxes(coords, valid, box, 7)
+    x, y = cell_centres(box, 7)
+    for i in range(7):
+        for j in range(7):
+            u, v = int(np.floor(x[0, j])), int(np.floor(y[0, i]))
+            assert np.array_equal(tgt[0, i, j], coords[v, u])
+            assert ok[0, i, j] == valid[v, u]
+    # cells outside the image are invalid
+    tgt, ok = sample_on_boxes(coords, valid, np.array([[-20.0, -20.0, 10.0, 10.0]]), 4)
+    assert not ok[0, 0, 0]
+
+
+# ----------------------------------------------------------------------------------------------- PnP
+def _render_case(K: np.ndarray, size: tuple[int, int], R: np.ndarray, t: np.ndarray, obj: int = 1, S: int = 28):
+    pytest.importorskip("moderngl")
+    from deep6dpose.render import Renderer
+
+    mesh = load_ply(OBJECTS / f"obj_{obj:06d}.ply")
+    H, W = size
+    with Renderer(W, H) as r:
+        r.add_mesh(obj, mesh)
+        out = r.render([(obj, R, t)], K)
+    (coords, valid), = instance_coordinates(out.depth, out.instance, K, [(R, t)], [None], [None])
+    ys, xs = np.nonzero(valid)
+    box = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float64)
+    tgt, ok = sample_on_boxes(coords, valid, box, S)
+    return tgt[0], ok[0], box[0]
+
+
+@pytest.mark.parametrize("K, size", [
+    (np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]]), (480, 640)),
+    (np.array([[1200.0, 0, 700.0], [0, 1190.0, 380.0], [0, 0, 1]]), (720, 1280)),
+    (np.array([[300.0, 0, 160.0], [0, 300.0, 120.0], [0, 0, 1]]), (240, 320)),
+])
+def test_pnp_from_exact_rendered_coordinates_recovers_the_pose(K: np.ndarray, size: tuple[int, int]) -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        R = _rot(rng)
+        t = np.array([rng.uniform(-40, 40), rng.uniform(-30, 30), rng.uniform(500, 900)])
+        tgt, ok, box = _render_case(K, size, R, t)
+        res = solve_pose(tgt, ok.astype(float), box, K, reprojection_px=1.0)
+        assert res.ok and res.inliers >= 0.95 * ok.sum()
+        assert np.linalg.norm(res.t - t) < 1.0  # mm
+        assert _rot_err_deg(res.R, R) < 0.1  # deg
+
+
+def test_pnp_with_too_few_points_fails() -> None:
+    K = np.array([[572.0, 0, 320], [0, 573, 240], [0, 0, 1]])
+    coords = np.zeros((28, 28, 3))
+    mask = np.zeros((28, 28))
+    mask[0, :5] = 1.0  # 5 cells
+    res = solve_pose(coords, mask, np.array([0.0, 0.0, 28.0, 28.0]), K)
+    assert not res.ok and res.R is None and res.points == 5
