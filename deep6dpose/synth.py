@@ -409,11 +409,14 @@ def scan_backgrounds(folders: Sequence[str | os.PathLike]) -> list[_PhotoFile]:
 class _PhotoFolder:
     """Decoded background photos on demand, downscaled at decode time, kept in a memory-bounded LRU cache.
 
-    A photo whose pixels cannot be decoded (a truncated file whose header was fine) is skipped with a warning
-    and replaced by the next readable one, so the choice stays a function of the index and the files.
+    Decoding a large photo costs far more than rendering an image (0.3-1.5 s for a 4K JPEG or PNG on a loaded
+    CPU), so the cache (1 GiB by default) is sized to hold a few hundred wallpapers and textures: each is decoded
+    once per process. A photo whose pixels cannot be decoded (a truncated file whose header was fine) is skipped
+    with a warning and replaced by the next readable one, so the choice stays a function of the index and the
+    files.
     """
 
-    def __init__(self, files: list[_PhotoFile], min_side: int, cache_bytes: int = 256 << 20) -> None:
+    def __init__(self, files: list[_PhotoFile], min_side: int, cache_bytes: int = 1 << 30) -> None:
         from collections import OrderedDict
 
         self.files = files
@@ -427,6 +430,8 @@ class _PhotoFolder:
         self._bad: set[int] = set()
 
     def _decode(self, k: int) -> np.ndarray | None:
+        """(h, w, 3) uint8 RGB of photo ``k``, reduced at decode time by the power of two (at most 8) that keeps
+        its shorter side >= ``min_side``; None when it cannot be decoded."""
         import cv2
 
         f = self.files[k]

@@ -114,6 +114,7 @@ def copy_atomic(src, dst: Path) -> None:
                 shutil.copyfileobj(g, f)
         else:
             f.write(src)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
     os.replace(tmp, dst)
 
 
