@@ -260,7 +260,8 @@ def _check_value(where: str, field_name: str, value: Any, hint: Any) -> None:
             raise InputError(f"config field {where!r} must be finite, got {value!r}")
         lo, hi = CONFIG_LIMITS.get(field_name, _DEFAULT_LIMITS[hint])
         if not lo <= value <= hi:
-            raise InputError(f"config field {where!r} must be between {lo:g} and {hi:g}, got {value:g}")
+            fmt = lambda x: str(x) if isinstance(x, int) else f"{x:g}"
+            raise InputError(f"config field {where!r} must be between {fmt(lo)} and {fmt(hi)}, got {fmt(value)}")
         return
     raise InputError(f"config field {where!r}: this deep6dpose cannot check a field of type {hint!r}")
 
@@ -371,12 +372,12 @@ def validate_config(cfg: ModelConfig | Mapping[str, Any], num_classes: int = 1) 
                          f"'box_fg_iou_thresh' {out.box_fg_iou_thresh}")
     est, budget = estimate_head_memory(out, num_classes), head_memory_budget_bytes()
     if est["total"] > budget:
-        parts = ", ".join(f"{k} {v / 2**20:.0f}" for k, v in est.items() if k != "total")
+        part = max((k for k in est if k != "total"), key=est.__getitem__)
         raise InputError(f"the heads of this config would need about {est['total'] / 2**20:.0f} MiB for one image "
-                         f"({parts} MiB; box_detections_per_img {out.box_detections_per_img}, mask_roi_size "
-                         f"{out.mask_roi_size} x mask_upsample {out.mask_upsample}, pose_roi_size {out.pose_roi_size}, "
-                         f"max_size {out.max_size}), more than the budget of {budget / 2**20:.0f} MiB "
-                         f"(${HEAD_MEMORY_ENV})")
+                         f"(the largest part: {part}, {est[part] / 2**20:.0f} MiB), more than the budget of "
+                         f"{budget / 2**20:.0f} MiB (${HEAD_MEMORY_ENV}); box_detections_per_img "
+                         f"{out.box_detections_per_img}, RoI sizes {out.roi_size} / {out.mask_roi_size} (x "
+                         f"{out.mask_upsample}) / {out.pose_roi_size}, max_size {out.max_size}")
     return out
 
 

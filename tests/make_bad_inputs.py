@@ -50,6 +50,9 @@ EXIF_STORED_W, EXIF_STORED_H, EXIF_MARKER = 96, 64, 16
 # against them.
 K_GOOD = [572.4114, 0.0, 325.2611, 0.0, 573.57043, 242.04899, 0.0, 0.0, 1.0]  # LM-O's camera, 640 x 480
 IMAGE_SIZE_FOR_K = (480, 640)  # (h, w) the intrinsics files are checked against
+# Nesting depth of the deeply nested JSON files: 30 times Python's default recursion limit, yet under 100 KB
+# (tests build 100 000 levels in temporary files).
+DEEP_LEVELS = 30_000
 
 # name -> (what it is, what the reader must do)
 MANIFEST: dict[str, tuple[str, str]] = {
@@ -73,6 +76,13 @@ MANIFEST: dict[str, tuple[str, str]] = {
     "intrinsics/K_far_principal_point.json": ("scene_camera.json with cx = 5000 for a 640x480 image",
                                               "refused for that image: principal point far outside"),
     "intrinsics/camera_zero_fx.json": ("camera.json with fx = 0", "refused: fx must be > 0"),
+    "intrinsics/K_huge_focal.json": ("scene_camera.json with fx = 1e30", "refused: focal lengths in [1, 1e6] px"),
+    "intrinsics/K_tiny_focal.json": ("scene_camera.json with fx = 1e-30", "refused: focal lengths in [1, 1e6] px"),
+    "intrinsics/K_absurd_focal.json": ("scene_camera.json with fx = fy = 1e300 (an SVD failure in the viewer)",
+                                       "refused: focal lengths in [1, 1e6] px"),
+    "intrinsics/camera_huge_width.json": ("camera.json with width 1e30", "refused: width in [1, 65536] px"),
+    "intrinsics/camera_deeply_nested.json": (f"camera.json of {DEEP_LEVELS} nested arrays",
+                                             "refused: JSON nested too deeply"),
     "gt/unparsable.json": ("scene_gt.json cut in the middle", "refused: not valid JSON"),
     "gt/missing_keys.json": ("scene_gt.json without cam_t_m2c", "refused: missing key 'cam_t_m2c'"),
     "gt/not_rotation.json": ("scene_gt.json whose cam_R_m2c is diag(2, 1, 1)", "refused: not a rotation matrix"),
@@ -80,6 +90,8 @@ MANIFEST: dict[str, tuple[str, str]] = {
                            "refused: not a rotation matrix"),
     "gt/unknown_obj_id.json": ("scene_gt.json naming obj_id 99", "refused: obj_id 99 is not in models_info"),
     "gt/t_in_metres.json": ("scene_gt.json with cam_t_m2c in metres", "refused: looks like metres"),
+    "gt/deeply_nested.json": (f"scene_gt.json whose im_id 0 is {DEEP_LEVELS} nested arrays",
+                              "refused: JSON nested too deeply"),
     "checkpoints/random_bytes.safetensors": ("4 KiB of random bytes", "refused: not a safetensors file"),
     "checkpoints/truncated.safetensors": ("a deep6dpose checkpoint cut inside its weights", "refused: truncated"),
     "checkpoints/wrong_classes.safetensors": ("metadata lists 2 classes, head weights are for 5",
@@ -90,6 +102,22 @@ MANIFEST: dict[str, tuple[str, str]] = {
                                         "refused without unpickling: PyTorch pickle"),
     "checkpoints/malicious_pickle.pkl": ("raw pickle that creates a marker file when loaded",
                                          "refused without unpickling: PyTorch pickle"),
+    "checkpoints/detections_1e6.safetensors": ("config box_detections_per_img = 1000000 (drove a server past 12 GB)",
+                                               "refused at load: box_detections_per_img in [1, 1000]"),
+    "checkpoints/mask_roi_1024.safetensors": ("config mask_roi_size = 1024", "refused at load: mask_roi_size in [1, 64]"),
+    "checkpoints/pose_roi_1024.safetensors": ("config pose_roi_size = 1024 (took 7 GB and 33 s)",
+                                              "refused at load: pose_roi_size in [1, 64]"),
+    "checkpoints/max_size_string.safetensors": ("config max_size = \"640\" (a string)",
+                                                "refused at load: max_size must be an integer"),
+    "checkpoints/image_size_zero.safetensors": ("metadata image_size = [0, 640]", "refused at load: image_size height"),
+    "checkpoints/heads_over_budget.safetensors": ("every config field in range, but 1000 detections of 512x512 masks "
+                                                  "of 1024 channels", "refused at load: over the head-memory budget"),
+    "checkpoints/header_list.safetensors": ("safetensors header that is a JSON list", "refused: malformed header"),
+    "checkpoints/header_no_offsets.safetensors": ("a tensor entry without data_offsets", "refused: malformed header"),
+    "checkpoints/header_metadata_int.safetensors": ("__metadata__ is an integer", "refused: malformed header"),
+    "checkpoints/header_offsets_int.safetensors": ("a tensor's data_offsets is an integer", "refused: malformed header"),
+    "checkpoints/metadata_deeply_nested.safetensors": (f"the deep6dpose metadata is {DEEP_LEVELS} nested arrays",
+                                                       "refused: JSON nested too deeply"),
 }
 
 
@@ -182,7 +210,19 @@ def intrinsics() -> dict[str, bytes]:
         "intrinsics/K_far_principal_point.json": _scene_camera(with_(2, 5000.0)),
         "intrinsics/camera_zero_fx.json": _json({"cx": 325.3, "cy": 242.0, "depth_scale": 1.0, "fx": 0.0,
                                                  "fy": 573.6, "height": 480, "width": 640}),
+        "intrinsics/K_huge_focal.json": _scene_camera(with_(0, 1e30)),
+        "intrinsics/K_tiny_focal.json": _scene_camera(with_(0, 1e-30)),
+        "intrinsics/K_absurd_focal.json": _scene_camera([1e300, 0.0, 325.2611, 0.0, 1e300, 242.04899, 0.0, 0.0, 1.0]),
+        "intrinsics/camera_huge_width.json": _json({"cx": 325.3, "cy": 242.0, "depth_scale": 1.0, "fx": 572.4,
+                                                    "fy": 573.6, "height": 480, "width": 1e30}),
+        "intrinsics/camera_deeply_nested.json": deep_json().encode(),
     }
+
+
+def deep_json(levels: int = DEEP_LEVELS, prefix: str = "", suffix: str = "") -> str:
+    """``prefix`` + ``levels`` nested JSON arrays + ``suffix``: valid JSON that Python's recursive parser cannot
+    read (``RecursionError``)."""
+    return prefix + "[" * levels + "]" * levels + suffix
 
 
 def _gt(R: list[float], t: list[float], obj_id: int = 1, drop: str | None = None) -> dict:
@@ -203,6 +243,7 @@ def ground_truth() -> dict[str, bytes]:
         "gt/unknown_obj_id.json": _json({"0": [_gt(eye, [10.0, -20.0, 650.0], 99)]}),
         "gt/t_in_metres.json": _json({"0": [_gt(eye, [0.01, -0.02, 0.65], 1), _gt(eye, [-0.08, 0.04, 0.72], 2)],
                                       "1": [_gt(eye, [0.0, 0.0, 0.8], 3)]}),
+        "gt/deeply_nested.json": deep_json(prefix='{"0": ', suffix="}").encode(),
     }
 
 
@@ -260,20 +301,46 @@ def _class_head_shapes(num_classes: int) -> dict[str, tuple[int, ...]]:
     return {k: s for k, s in a.items() if b[k] != s}
 
 
-def _metadata(num_classes: int) -> dict[str, str]:
+# The config fields every committed checkpoint declares: those of the fast preset when the corpus was made, so
+# fields added to ModelConfig later (they take their defaults when missing) do not change the corpus bytes.
+_CONFIG_FIELDS = (
+    "name", "backbone", "backbone_weights", "fpn", "fpn_channels", "frozen_backbone_blocks", "max_size", "image_mean",
+    "image_std", "anchor_sizes", "aspect_ratios", "rpn_pre_nms_top_n_train", "rpn_post_nms_top_n_train",
+    "rpn_pre_nms_top_n_test", "rpn_post_nms_top_n_test", "rpn_batch_size_per_image", "roi_size",
+    "box_batch_size_per_image", "box_positive_fraction", "box_fg_iou_thresh", "box_bg_iou_thresh", "box_head_dim",
+    "box_score_thresh", "box_nms_thresh", "box_detections_per_img", "class_agnostic_nms", "mask_roi_size",
+    "mask_layers", "mask_upsample", "mask_class_specific", "pose_roi_size", "pose_convs", "pose_fc", "pose_dropout",
+    "pose_class_specific", "rotation", "rotation_frame", "centre", "depth", "symmetry", "f_ref", "loss_weights",
+    "beta", "offset_weight",
+)
+
+
+def _metadata(num_classes: int, config: dict | None = None, **changes) -> dict[str, str]:
+    """The ``deep6dpose`` metadata of a checkpoint for ``num_classes`` classes (fast preset); ``config`` changes
+    config fields, ``changes`` top-level fields."""
     from deep6dpose.checkpoint import FORMAT, FORMAT_VERSION, _META_KEY
     from deep6dpose.config import fast_config
 
     info = {"diameter": 100.0, "min_x": -30.0, "min_y": -30.0, "min_z": -40.0, "size_x": 60.0, "size_y": 60.0,
             "size_z": 80.0}
+    cfg = fast_config().replace(backbone_weights=None).to_dict()
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
-        "config": fast_config().replace(backbone_weights=None).to_dict(),
+        "config": {**{k: cfg[k] for k in _CONFIG_FIELDS}, **(config or {})},
         "classes": [{"obj_id": i + 1, "name": f"thing{i}"} for i in range(num_classes)],
         "models_info": {str(i + 1): info for i in range(num_classes)},
         "K": np.asarray(K_GOOD).reshape(3, 3).tolist(), "image_size": [480, 640], "summary": {"iterations": 0},
+        **changes,
     }
     return {_META_KEY: json.dumps(meta, sort_keys=True)}
+
+
+def _raw_safetensors(header: object, data: bytes = b"\0" * 12) -> bytes:
+    """A file laid out as safetensors (8-byte little-endian header length, JSON header, data) with any header,
+    as a hostile writer would make it (the safetensors library only writes valid ones)."""
+    h = json.dumps(header, sort_keys=True).encode()
+    assert h[:1] in (b"{", b"[") and len(h) % 256 != 0x80  # not mistaken for a pickle by its first byte
+    return struct.pack("<Q", len(h)) + h + data
 
 
 def checkpoints() -> dict[str, bytes]:
@@ -286,7 +353,28 @@ def checkpoints() -> dict[str, bytes]:
              "backbone.body.0.0.weight": rng.standard_normal((32, 3, 3, 3)).astype(np.float16)}
     full = _safetensors(small, _metadata(2))
     payload = pickle.dumps(_OpenMarker(), protocol=2)
+    from deep6dpose.checkpoint import _META_KEY
+
+    def cfg(**config) -> bytes:
+        return _safetensors(small, _metadata(2, config=config))
+
+    tensor = {"dtype": "F32", "shape": [3], "data_offsets": [0, 12]}
+    meta_ok = _metadata(2)
     return {
+        "checkpoints/detections_1e6.safetensors": cfg(box_detections_per_img=1_000_000),
+        "checkpoints/mask_roi_1024.safetensors": cfg(mask_roi_size=1024),
+        "checkpoints/pose_roi_1024.safetensors": cfg(pose_roi_size=1024),
+        "checkpoints/max_size_string.safetensors": cfg(max_size="640"),
+        "checkpoints/image_size_zero.safetensors": _safetensors(small, _metadata(2, image_size=[0, 640])),
+        "checkpoints/heads_over_budget.safetensors": cfg(box_detections_per_img=1000, mask_roi_size=64,
+                                                         mask_upsample=8, mask_layers=[1024, 1024]),
+        "checkpoints/header_list.safetensors": _raw_safetensors([tensor, meta_ok]),
+        "checkpoints/header_no_offsets.safetensors": _raw_safetensors(
+            {"__metadata__": meta_ok, "w": {"dtype": "F32", "shape": [3]}}),
+        "checkpoints/header_metadata_int.safetensors": _raw_safetensors({"__metadata__": 5, "w": tensor}),
+        "checkpoints/header_offsets_int.safetensors": _raw_safetensors(
+            {"__metadata__": meta_ok, "w": {**tensor, "data_offsets": 12}}),
+        "checkpoints/metadata_deeply_nested.safetensors": _safetensors(small, {_META_KEY: deep_json()}),
         "checkpoints/random_bytes.safetensors": raw.tobytes(),
         "checkpoints/truncated.safetensors": full[: len(full) - 1000],
         "checkpoints/wrong_classes.safetensors": wrong,

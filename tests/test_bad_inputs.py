@@ -21,6 +21,7 @@ import ast
 import io
 import json
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -74,8 +75,24 @@ BAD_INTRINSICS = {
     "K_negative_focal.json": "cam_K must have positive focal lengths",
     "K_nan_focal.json": "cam_K must be finite numbers",
     "K_inf_focal.json": "cam_K must be finite numbers",
+    "K_huge_focal.json": "cam_K focal lengths must be between 1 and 1e+06 px, got fx=1e+30",
+    "K_tiny_focal.json": "cam_K focal lengths must be between 1 and 1e+06 px, got fx=1e-30",
+    "K_absurd_focal.json": "cam_K focal lengths must be between 1 and 1e+06 px, got fx=1e+300, fy=1e+300",
     "camera_zero_fx.json": "fx must be > 0",
+    "camera_huge_width.json": "width must be an integer number of pixels in [1, 65536], got 1e+30",
+    "camera_deeply_nested.json": "JSON nested too deeply",
 }
+# What check_intrinsics says of each file's K on its own (None: the K is valid, another field is at fault).
+RAW_K = {
+    "K_zero_focal.json": "positive focal lengths", "K_negative_focal.json": "positive focal lengths",
+    "K_nan_focal.json": "non-finite", "K_inf_focal.json": "non-finite", "camera_zero_fx.json": "positive focal lengths",
+    "K_huge_focal.json": "focal lengths must be between", "K_tiny_focal.json": "focal lengths must be between",
+    "K_absurd_focal.json": "focal lengths must be between", "camera_huge_width.json": None,
+    "camera_deeply_nested.json": None,
+}
+# The app's camera-file upload parses the JSON itself before the BOP loaders see it (app_support.parse_camera_file),
+# and does not yet catch RecursionError there.
+APP_CAMERA_XFAIL = {"camera_deeply_nested.json"}
 FAR_PP = "K_far_principal_point.json"
 BAD_GT = {
     "unparsable.json": "not valid JSON",
@@ -84,6 +101,7 @@ BAD_GT = {
     "reflection.json": "cam_R_m2c is not a rotation matrix",
     "unknown_obj_id.json": "obj_id 99 is not in models_info",
     "t_in_metres.json": "cam_t_m2c looks like metres",
+    "deeply_nested.json": "JSON nested too deeply",
 }
 BAD_CHECKPOINTS = {
     "random_bytes.safetensors": "not a safetensors file",
@@ -92,6 +110,17 @@ BAD_CHECKPOINTS = {
     "foreign.safetensors": "not a deep6dpose checkpoint",
     "malicious_pickle.pt": "PyTorch pickle file",
     "malicious_pickle.pkl": "PyTorch pickle file",
+    "detections_1e6.safetensors": "config field 'box_detections_per_img' must be between 1 and 1000, got 1000000",
+    "mask_roi_1024.safetensors": "config field 'mask_roi_size' must be between 1 and 64, got 1024",
+    "pose_roi_1024.safetensors": "config field 'pose_roi_size' must be between 1 and 64, got 1024",
+    "max_size_string.safetensors": "config field 'max_size' must be an integer, got '640'",
+    "image_size_zero.safetensors": "metadata 'image_size' height must be between 1 and 65536 px, got 0",
+    "heads_over_budget.safetensors": "more than the budget of 2048 MiB",
+    "header_list.safetensors": "malformed safetensors header: expected a JSON object of tensors, got list",
+    "header_no_offsets.safetensors": "malformed safetensors header: tensor 'w' lacks 'data_offsets'",
+    "header_metadata_int.safetensors": "malformed safetensors header: '__metadata__' must be an object of strings",
+    "header_offsets_int.safetensors": "malformed safetensors header: tensor 'w': data_offsets must be [begin, end]",
+    "metadata_deeply_nested.safetensors": "metadata: JSON nested too deeply",
 }
 
 
@@ -178,12 +207,46 @@ def _raw_cam_K(name: str) -> np.ndarray:
 def test_bad_intrinsics_are_refused(name):
     path = BAD / "intrinsics" / name
     loader = bop.load_camera if name.startswith("camera") else bop.load_scene_camera
-    with pytest.raises(BOPFormatError, match=BAD_INTRINSICS[name]) as e:
+    with pytest.raises(BOPFormatError, match=re.escape(BAD_INTRINSICS[name])) as e:
         loader(path)
     assert str(e.value).startswith(str(path))
-    with pytest.raises(InputError, match="positive focal lengths|non-finite") as e:
-        check_intrinsics(_raw_cam_K(name), (H_K, W_K), name="cam_K")
-    assert str(e.value).startswith("cam_K")
+    if RAW_K[name] is not None:  # the one check of K says the same of the bare matrix
+        with pytest.raises(InputError, match=RAW_K[name]) as e:
+            check_intrinsics(_raw_cam_K(name), (H_K, W_K), name="cam_K")
+        assert str(e.value).startswith("cam_K")
+
+
+def test_deeply_nested_json_at_every_boundary(tmp_path):
+    """100 000 levels (the corpus files have 30 000): scene_gt.json, scene_camera.json, camera.json and checkpoint
+    metadata give one Deep6DPoseError naming the file, never RecursionError."""
+    from deep6dpose.errors import Deep6DPoseError
+    from safetensors.numpy import save_file
+
+    deep = mbi.deep_json(100_000)
+    cases = {"scene_gt.json": bop.load_scene_gt, "scene_camera.json": bop.load_scene_camera,
+             "camera.json": bop.load_camera, "models_info.json": bop.load_models_info,
+             "scene_gt_info.json": bop.load_scene_gt_info}
+    for name, loader in cases.items():
+        path = tmp_path / name
+        path.write_text(deep)
+        with pytest.raises(BOPFormatError, match="JSON nested too deeply") as e:
+            loader(path)
+        assert str(e.value).startswith(str(path))
+    ckpt = tmp_path / "deep.safetensors"
+    save_file({"w": np.zeros(3, np.float32)}, str(ckpt), metadata={"deep6dpose": deep})
+    with pytest.raises(Deep6DPoseError, match="metadata: JSON nested too deeply") as e:
+        load_checkpoint(ckpt)
+    assert str(e.value).startswith(str(ckpt))
+
+
+def test_unusable_folder_names_give_messages(tmp_path):
+    """``~nosuchuser/data`` raised RuntimeError and a 300-character name OSError where BOP folders are opened."""
+    for path, text in [("~nosuchuser_d6d/data", "cannot expand '~nosuchuser_d6d': no such user"),
+                       (str(tmp_path / ("f" * 300)), "a file or folder name of 300 bytes is too long")]:
+        with pytest.raises(BOPFormatError, match=re.escape(text)):
+            bop.BOPDataset(path)
+        with pytest.raises(BOPFormatError, match=re.escape(text)):
+            bop.BOPDataset(REPO / "assets" / "samples", models=path)
 
 
 def test_far_principal_point_is_refused_for_its_image():
@@ -219,7 +282,7 @@ def test_bad_checkpoints_are_refused(name, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # where the malicious pickles would create their marker
     path = BAD / "checkpoints" / name
     for load in (load_checkpoint, Predictor.from_checkpoint):
-        with pytest.raises(CheckpointError, match=BAD_CHECKPOINTS[name]) as e:
+        with pytest.raises(CheckpointError, match=re.escape(BAD_CHECKPOINTS[name])) as e:
             load(path)
         assert str(path) in str(e.value)
     assert not (tmp_path / mbi.PICKLE_MARKER).exists()
@@ -421,7 +484,12 @@ def test_predict_page_converts_unusual_images(name, fake_app):
         assert fake_app.shapes[-1] == (mbi.EXIF_STORED_W, mbi.EXIF_STORED_H, 3)
 
 
-@pytest.mark.parametrize("name", sorted(BAD_INTRINSICS) + [FAR_PP])
+def _app_camera_cases() -> list:
+    return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="app_support parses the upload's JSON itself"))
+            if n in APP_CAMERA_XFAIL else n for n in sorted(BAD_INTRINSICS) + [FAR_PP]]
+
+
+@pytest.mark.parametrize("name", _app_camera_cases())
 def test_predict_page_bad_camera_file_message_then_good_one(name, fake_app):
     at = _app()
     at.radio(key="k_mode").set_value("camera file")
@@ -464,7 +532,7 @@ def test_ground_truth_page_bad_gt_file_message_then_good_one(name, fake_app):
     assert bool(at.dataframe[0].value["matched"].iloc[0])
 
 
-@pytest.mark.parametrize("name", sorted(BAD_INTRINSICS) + [FAR_PP])
+@pytest.mark.parametrize("name", _app_camera_cases())
 def test_ground_truth_page_bad_camera_file(name, fake_app):
     at = _app()
     at.switch_page("pages/ground_truth.py")

@@ -201,7 +201,7 @@ def test_presets_pass_the_validator():
 @pytest.mark.parametrize("value", [1_000_000, 1e6, 1001, 0, -5])
 def test_huge_detections_per_image_is_refused_at_load(tmp_path, value):
     path = _write(tmp_path / "m.safetensors", _meta(config_box_detections_per_img=value))
-    want = "must be an integer" if isinstance(value, float) else "must be between 1 and 1000"
+    want = "must be an integer, got 1000000.0" if isinstance(value, float) else f"must be between 1 and 1000, got {value}"
     for load in (load_checkpoint, read_metadata):
         with pytest.raises(CheckpointError, match=rf"config field 'box_detections_per_img' {want}") as e:
             load(path)
@@ -273,7 +273,7 @@ def test_heads_over_the_memory_budget_are_refused(tmp_path, monkeypatch):
     with pytest.raises(CheckpointError, match=r"the heads of this config would need about \d+ MiB .* more than "
                                               r"the budget of 2048 MiB \(\$DEEP6DPOSE_HEAD_MEMORY_MB\)") as e:
         load_checkpoint(path)
-    assert str(e.value).startswith(str(path))
+    assert str(e.value).startswith(str(path)) and "the largest part: mask" in str(e.value)
     est = C.estimate_head_memory(fast_config().replace(box_detections_per_img=1000, mask_roi_size=64, mask_upsample=8,
                                                        mask_layers=(1024, 1024)), 2)
     assert est["mask"] > 1000 * 1024 * 512 * 512 * 4  # at least the deconvolution's output
