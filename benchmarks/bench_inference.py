@@ -23,7 +23,8 @@ threads, OpenMP's default wait policy); ``new`` is the library's default; ``SPEC
 variables (``new+DEEP6DPOSE_OMP_WAIT_POLICY=default``). ``--rounds R`` alternates the policies R times and pools
 their calls, so drift of the machine hits all of them alike:
 
-    .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds 2 --checkpoint assets/checkpoints/objects.safetensors \
+    .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds 2 \
+        --checkpoint assets/checkpoints/objects.safetensors \
         --out-json out/bench_inference_busy.json --out-md out/bench_inference_busy.md
 """
 
@@ -559,8 +560,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['detections_per_image']:.1f} | {sp} |")
     varied = [r for r in rows if len(r.get("threads_per_call", {})) > 1]
     if varied:
-        md += ["", "Threads per timed call (the thread policy adapted to the load): " + "; ".join(
-            f"{r['name']}: " + ", ".join(f"{k} threads x{v}" for k, v in r["threads_per_call"].items()) for r in varied)]
+        per = [f"{r['name']}: " + ", ".join(f"{k} threads x{v}" for k, v in r["threads_per_call"].items())
+               for r in varied]
+        md += ["", "Threads per timed call (the thread policy adapted to the load): " + "; ".join(per)]
     if any("stages_ms" in r for r in rows):
         names = [k for k in STAGE_ORDER if any(k in r.get("stages_ms", {}) for r in rows)]
         md += ["", "Stage breakdown (ms per image, mean of the stage pass; `other` = total minus the stages):", "",

@@ -1,4 +1,4 @@
-"""How many CPU threads torch runs inference with, and how its OpenMP threads wait: a policy that degrades gracefully.
+"""How many CPU threads torch runs inference with, and how OpenMP threads wait: a policy that degrades gracefully.
 
 Why: a forward pass is hundreds of parallel operators, and the OpenMP threads of each one meet at a barrier
 when it ends. While another process (a training job, the Streamlit or viser server, a browser) holds one of
@@ -17,14 +17,15 @@ The ``adaptive`` policy (the default):
    ``OMP_NUM_THREADS``; the cores this process may run on (``os.sched_getaffinity``, capped by a cgroup v2
    CPU quota when there is one).
 3. **Per call** (:meth:`ThreadPolicy.call`, which :class:`~deep6dpose.inference.Predictor` wraps around each
-   network pass; it restores the thread's previous count afterwards): the maximum minus the cores other processes kept busy since the previous call, never below
-   1, applied with ``torch.set_num_threads``. "Busy" comes from the per-CPU counters of ``/proc/stat`` (the
-   CPUs of the affinity set only) minus this process's own CPU time (``os.times``); processes with a positive
-   nice value are not counted unless this process is niced too (they yield to it). After a pause longer than
-   :data:`MAX_WINDOW_S` the counters describe the past, so the number of runnable tasks of ``/proc/loadavg``
-   minus this process's own running threads is used instead. ``os.getloadavg`` is not used: it is a one-minute
-   average that includes this process's own threads, so it lags and counts the model against itself.
-   Without ``/proc`` (not Linux) the count stays at the maximum.
+   network pass; it restores the thread's previous count afterwards): the maximum minus the cores other
+   processes kept busy since the previous call, never below 1, applied with ``torch.set_num_threads``.
+   "Busy" comes from the per-CPU counters of ``/proc/stat`` (the CPUs of the affinity set only) minus this
+   process's own CPU time (``os.times``); processes with a positive nice value are not counted unless this
+   process is niced too (they yield to it). After a pause longer than :data:`MAX_WINDOW_S` the counters
+   describe the past, so the number of runnable tasks of ``/proc/loadavg`` minus this process's own running
+   threads is used instead. ``os.getloadavg`` is not used: it is a one-minute average that includes this
+   process's own threads, so it lags and counts the model against itself. Without ``/proc`` (not Linux) the
+   count stays at the maximum.
 4. **Inter-op threads**: 1 (eager inference never uses torch's inter-op pool), set once per process when torch
    still allows it.
 
