@@ -222,6 +222,88 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# The ground-truth figure
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _tag_rect(image_shape: tuple[int, ...], text: str, anchor: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The (x1, y1, x2, y2) pixels :func:`deep6dpose.viz.overlay.draw_label` fills for ``text`` at ``anchor``."""
+    import cv2
+
+    h, w = image_shape[:2]
+    scale = max(0.4, np.hypot(h, w) / 1600)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, max(1, round(scale * 2)))
+    x = int(np.clip(anchor[0], 0, max(0, w - tw - 4)))
+    y = int(np.clip(anchor[1], th + base + 2, h - 1))
+    return x, y - th - base - 2, x + tw + 4, y
+
+
+def place_labels(image_shape: tuple[int, ...], labels: Sequence[tuple[str, tuple[int, int]]],
+                 max_moves: int = 8) -> list[tuple[int, int]]:
+    """Anchors for tags that do not cover one another: each tag goes to its own anchor, or, where an earlier
+    tag is, one tag height lower, then higher, ... (``max_moves`` tries each way), staying inside the image.
+
+    Args:
+        image_shape: (H, W, ...) of the image drawn on. labels: (text, (x, y) bottom-left anchor) in drawing order.
+    Returns:
+        One (x, y) anchor per label, for :func:`deep6dpose.viz.overlay.draw_label`.
+    """
+    placed: list[tuple[int, int, int, int]] = []
+    out = []
+
+    def free(r: tuple[int, int, int, int]) -> bool:
+        return all(r[2] <= q[0] or q[2] <= r[0] or r[3] <= q[1] or q[3] <= r[1] for q in placed)
+
+    for text, (x, y) in labels:
+        rect = _tag_rect(image_shape, text, (x, y))
+        step = rect[3] - rect[1] + 1
+        best = (x, y)
+        for k in [0] + [s * m for m in range(1, max_moves + 1) for s in (1, -1)]:
+            cand = (x, y + k * step)
+            r = _tag_rect(image_shape, text, cand)
+            if r[1] == rect[1] + k * step and free(r):  # not pushed back by the image edge onto another tag
+                best, rect = cand, r
+                break
+        else:
+            rect = _tag_rect(image_shape, text, best)
+        placed.append(rect)
+        out.append(best)
+    return out
+
+
+def gt_vs_pred_image(image: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance], K: np.ndarray,
+                     gt_models_info: Mapping[Any, Mapping[str, Any]], models_info: Mapping[Any, Mapping[str, Any]],
+                     names: Mapping[int, str] | None = None) -> np.ndarray:
+    """The ground-truth figure: GT 3D boxes green, predicted red, each from its own set's ``models_info`` (the
+    dataset's and the checkpoint's may share ids), labels laid out so that none covers another.
+
+    Args:
+        image: (H, W, 3) uint8 RGB. K: (3, 3) pixels. names: obj_id -> name of the GT objects.
+    Returns:
+        (H, W, 3) uint8 RGB, a new array.
+    """
+    from .viz.overlay import draw_gt_vs_pred, draw_label
+
+    out = draw_gt_vs_pred(image, [], gts, K, gt_models_info, show_labels=False)
+    out = draw_gt_vs_pred(out, detections, [], K, models_info, show_labels=False)
+    h = out.shape[0]
+    labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]] = []
+    for g in gts:
+        b = np.asarray(g.box, np.float64).reshape(4)
+        if np.all(np.isfinite(b)) and b[2] > b[0]:
+            anchor = (b[0], b[3]) if b[3] < h - 20 else (b[0], b[1])
+            labels.append((f"GT {(names or {}).get(g.obj_id, f'obj {g.obj_id}')}",
+                           (int(round(anchor[0])), int(round(anchor[1]))), (0, 140, 0)))
+    for d in detections:
+        b = np.asarray(d.box, np.float64).reshape(4)
+        if np.all(np.isfinite(b)):
+            labels.append((f"{d.name} {d.score:.2f}", (int(round(b[0])), int(round(b[1]))), (200, 0, 0)))
+    for (text, _, color), anchor in zip(labels, place_labels(out.shape, [(t, a) for t, a, _ in labels])):
+        draw_label(out, text, anchor, color)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Tables and downloads
 # ----------------------------------------------------------------------------------------------------------------
 

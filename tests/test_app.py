@@ -319,7 +319,17 @@ def test_evaluate_page_runs_and_offers_report(fake, sample_dataset):
     assert fake.calls == 2  # both images
     labels = [b.proto.label for b in at.get("download_button")]
     assert labels == ["Report (Markdown)", "Report (JSON)", "BOP results CSV"]
-    assert at.get("arrow_vega_lite_chart") or at.get("vega_lite_chart")  # the per-object bar chart
+    (chart,) = at.get("arrow_vega_lite_chart") or at.get("vega_lite_chart")  # the per-object bar chart
+    # ... its bars in the table's order (obj_id), not sorted by name ("block" < "cube"), labelled as the table.
+    spec = json.loads(chart.proto.spec)
+    assert spec["encoding"]["x"].get("sort", "default") is None, spec["encoding"]["x"]
+    assert md.index("cube (1)") < md.index("block (2)")
+    from streamlit.dataframe_util import convert_arrow_bytes_to_pandas_df
+
+    data = convert_arrow_bytes_to_pandas_df(chart.proto.datasets[0].data.data if chart.proto.datasets
+                                            else chart.proto.data.data)
+    labels = list(dict.fromkeys(str(v) for v in data.iloc[:, 0]))
+    assert labels == ["cube (1)", "block (2)"], data.head()
 
 
 def test_model_page_bad_checkpoint_message(fake):
@@ -516,7 +526,12 @@ def test_uploaded_bad_checkpoint_gives_message_and_page_lives(monkeypatch, tmp_p
     assert not at.exception
     errors = _texts(at.sidebar.error)
     assert len(errors) == 1 and errors[0].startswith("mine.safetensors") and "Traceback" not in errors[0], errors
+    assert "deep6dpose_uploads" not in errors[0] and "/" not in errors[0], errors  # no internal temporary path
     assert at.file_uploader(key="images") is not None
+    at.switch_page("pages/model.py").run()  # the upload is kept, and named as the user named it there too
+    assert not at.exception and at.selectbox(key="ckpt_choice").value == "Upload a checkpoint ..."
+    errors = _texts(at.error)  # the sidebar's and the Model page's own
+    assert errors and all(e.startswith("mine.safetensors") and "deep6dpose_uploads" not in e for e in errors), errors
 
 
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / ui.DEFAULT_CHECKPOINT
@@ -756,3 +771,139 @@ def test_ground_truth_of_another_object_set_is_named_by_names_and_diameters(lmo_
     at.text_input(key="gt_path").input(str(lmo_data)).run()
     (warning,) = _texts(at.warning)
     assert "obj_id 1: 'ape', 102.1 mm in the ground truth; 'cube', 138.6 mm in the checkpoint" in warning
+
+
+@pytest.mark.skipif(not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")), reason="assets/samples not built yet")
+def test_ground_truth_page_scores_as_evaluate_does(monkeypatch, tmp_path):
+    """The page's ADD(-S) of a bundled sample equals ``evaluate_dataset``'s on the same image and poses (the same
+    model points, all of them), for poses off by 10 degrees."""
+    from deep6dpose.data.bop import BOPDataset
+    from deep6dpose.evaluate import evaluate_dataset
+
+    ds = BOPDataset(BUNDLED_SAMPLES)
+    c, s_ = np.cos(np.radians(10)), np.sin(np.radians(10))
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])
+
+    class Oracle(FakePredictor):
+        def __init__(self):
+            super().__init__([(o, ds.names[o]) for o in ds.obj_ids], dict(ds.models_info))
+
+        def __call__(self, image, K=None, score_threshold=None):
+            i = next(k for k in range(len(ds.images)) if np.array_equal(ds.rgb(k), image))
+            return [Detection(g.obj_id, ds.names[g.obj_id], 0.9, g.box, np.zeros(image.shape[:2], bool),
+                              g.R @ tilt, g.t) for g in ds.gt(i)]
+
+    oracle = Oracle()
+    report = evaluate_dataset(oracle, ds, max_images=1, progress=False)
+    expected = {r.gt_id: r.add_s for r in report.results[0].rows}
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: oracle)
+    (tmp_path / "oracle.safetensors").write_bytes(b"x")
+    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path))
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error and not at.warning, (_texts(at.error), _texts(at.warning))
+    df = at.dataframe[0].value.set_index("gt")
+    got = {int(g): float(v) for g, v in df["ADD(-S) (mm)"].items() if g in expected}
+    assert got.keys() == expected.keys()
+    assert all(got[g] == pytest.approx(expected[g], abs=0.051) for g in expected), (got, expected)
+
+
+def test_predict_table_pose_first_csv_ids_and_blank_cells(fake, monkeypatch):
+    at = _app()
+    at.number_input(key="upload_scene_id").set_value(7).run()
+    _upload(at, "000003.png", _rgb_png())
+    (table,) = at.dataframe
+    cols = list(table.value.columns)
+    assert cols[:6] == ["#", "object", "score", "t_x (mm)", "t_y (mm)", "t_z (mm)"]  # in view without scrolling
+    (csv_button,) = [b for b in at.get("download_button") if b.proto.label == "BOP results CSV"]
+    assert csv_button.proto.help == "scene_id 7, im_id 3"
+    # A bundled sample's CSV has its own scene (from its name), whatever the uploads' scene_id.
+    assert sup.scene_id_from_name("test/000002/000005.png") == 2 and sup.scene_id_from_name("photo.png") is None
+    # The ground-truth table's unmatched row has blank cells, not "None", and keeps its numbers.
+    at.switch_page("pages/ground_truth.py").run()
+    (table,) = at.dataframe
+    df = table.value.set_index("object")
+    assert np.isnan(df.loc["block", "re (deg)"]) and df.loc["cube", "re (deg)"] == pytest.approx(0.0, abs=1e-3)
+    from streamlit.dataframe_util import convert_arrow_bytes_to_pandas_df
+
+    shown = convert_arrow_bytes_to_pandas_df(table.proto.arrow_data.styler.display_values)  # the text in the cells
+    row = list(table.value["object"]).index("block")
+    cols = list(table.value.columns)
+    assert shown.iloc[row, cols.index("re (deg)")] == "" and shown.iloc[row, cols.index("score")] == ""
+    assert "None" not in shown.to_string() and "nan" not in shown.to_string()
+
+
+def test_table_data_blanks_and_pose_source_columns():
+    from dataclasses import dataclass
+
+    rows = [{"a": 1.5, "b": None, "c": "x"}, {"a": 2.0, "b": 3.25, "c": None}]
+    styled = ui.table_data(rows)
+    text = styled.to_string()
+    assert "None" not in text and "nan" not in text.lower() and "3.25" in text and "1.5" in text
+    assert list(styled.data["a"]) == [1.5, 2.0] and np.isnan(styled.data["b"][0])  # the values stay numbers
+    assert not hasattr(ui.table_data([{"a": 1}]), "data")  # nothing blank: a plain DataFrame
+
+    R, t, z = np.eye(3), np.array([0.0, 0.0, 500.0]), np.zeros(4)
+    dets = [Detection(1, "a", 0.9, z, None, R, t, pose_source="pnp", inliers=42),
+            Detection(2, "b", 0.8, z, None, R, t, pose_source="regress", inliers=3)]
+    rows = sup.detection_rows(dets)
+    assert [(r["pose"], r["inliers"]) for r in rows] == [("pnp", 42), ("regress", None)]  # inliers: PnP's only
+
+    @dataclass
+    class Bare:  # a detection of a library without pose_source / inliers: no such columns
+        obj_id: int
+        name: str
+        score: float
+        R: np.ndarray
+        t: np.ndarray
+
+    assert "pose" not in sup.detection_rows([Bare(1, "a", 0.9, R, t)])[0]
+
+
+def test_object_sets_compared_by_ids_names_and_diameters(tmp_path):
+    from deep6dpose.data import bop
+
+    names = {1: "ape", 5: "can"}
+    assert sup.object_set_problems(names, LMO_INFO, {1: {**CUBE, "diameter": 102.2}, 5: LMO_INFO[5]},
+                                   {1: "Ape", 5: "obj_000005"}) == []  # 0.1 % apart, case, a placeholder name
+    problems = sup.object_set_problems(names, LMO_INFO, {1: {**CUBE, "diameter": 121.8}, 7: CUBE},
+                                       {1: "mug"}, where="X")
+    assert problems == ["obj_id 1: 'mug', 121.8 mm in X; 'ape', 102.1 mm in the checkpoint",
+                        "obj_id 5 (can): not in X"]
+    # Same ids and names, another size: not the same objects.
+    assert sup.object_set_problems(names, LMO_INFO, {1: LMO_INFO[1], 5: {**CUBE, "diameter": 150.0}}, names)
+    # resolve_object_models: the user's folder only when its objects are the checkpoint's.
+    good = tmp_path / "shared" / "lmo" / "models"
+    _write_models(good, LMO_INFO, 80.0)
+    found = sup.resolve_object_models("lmo", names, LMO_INFO, shared_data=tmp_path / "shared")
+    assert (found.folder, found.how) == (good, "found") and "found automatically" in found.note
+    wrong = tmp_path / "other" / "models"
+    _write_models(wrong, {1: {**CUBE, "name": "mug", "diameter": 121.8}, 5: LMO_INFO[5]}, 80.0)
+    refused = sup.resolve_object_models("lmo", names, LMO_INFO, wrong, shared_data=tmp_path / "shared")
+    assert refused.folder is None and refused.how == "boxes" and "'mug'" in refused.problems[0]
+    none = sup.resolve_object_models("lmo", names, LMO_INFO, shared_data=tmp_path / "nothing")
+    assert none.folder is None and "3D boxes" in none.note and "\n" not in none.note
+    assert sup.resolve_object_models("x", names, LMO_INFO, tmp_path / "missing").folder is None
+    bop.save_models_info(tmp_path / "shared" / "lmo" / "models" / "models_info.json", {1: LMO_INFO[1]})
+    assert sup.resolve_object_models("lmo", names, LMO_INFO, shared_data=tmp_path / "shared").folder is None
+
+
+def test_ground_truth_figure_labels_do_not_cover_one_another():
+    from deep6dpose.structures import GTInstance
+
+    img = np.zeros((H, W, 3), np.uint8)
+    # Three GT boxes whose labels would sit on one another (bottom-left corners 6 px apart).
+    gts = [GTInstance(o, np.eye(3), T1, np.array([40.0 + 4 * o, 60.0, 120.0, 100.0 + 6 * o]), gt_id=o)
+           for o in (1, 2, 3)]
+    labels = [(f"GT object {o}", (int(g.box[0]), int(g.box[3]))) for o, g in zip((1, 2, 3), gts)]
+    anchors = sup.place_labels(img.shape, labels)
+    rects = [sup._tag_rect(img.shape, t, a) for (t, _), a in zip(labels, anchors)]
+    for i in range(3):
+        for j in range(i):
+            a, b = rects[i], rects[j]
+            assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (rects, anchors)
+    assert all(0 <= r[0] and r[2] <= W and 0 <= r[1] and r[3] <= H for r in rects)
+    out = sup.gt_vs_pred_image(img, [], gts, K, {o: CUBE for o in (1, 2, 3)}, {}, {1: "a", 2: "b", 3: "c"})
+    tag = np.all(out == (0, 140, 0), axis=2)
+    assert tag.sum() > 3 * 200  # three tags drawn, each of its own area

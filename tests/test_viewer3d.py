@@ -80,9 +80,31 @@ def test_server_shows_meshes_boxes_and_gt(viewer):
     assert list(pred.values()) == ["mesh", "box3d", "frame"]  # mesh, else models_info box, else only the frame
     assert list(gt.values()) == ["mesh"]
     assert all(n.startswith("/camera/pred/") for n in pred) and all(n.startswith("/camera/gt/") for n in gt)
-    # A second image replaces the first scene.
+    assert viewer._show_gt.visible is True  # the "Ground truth" toggle, with ground truth to toggle
+    # A second image replaces the first scene; without ground truth there is no "Ground truth" toggle.
     viewer.show(img, K, dets[:1], meshes={1: TETRA})
     assert len(viewer.objects["pred"]) == 1 and not viewer.objects["gt"]
+    assert viewer._show_gt.visible is False
+
+
+def test_ground_truth_drawn_with_its_own_object_set(viewer, tmp_path):
+    """The ground truth's objects may be another set sharing the checkpoint's ids: each is drawn with its own."""
+    from deep6dpose.data.bop import save_ply
+
+    img = np.zeros((240, 320, 3), np.uint8)
+    det = Detection(1, "ape", 0.9, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 500.0]))
+    gt = GTInstance(1, np.eye(3), np.array([0, 0, 510.0]), np.zeros(4), gt_id=0)
+    viewer.show(img, K, [det], gts=[gt], meshes={1: TETRA}, models_info={1: CUBE}, gt_meshes={}, gt_models_info={})
+    assert list(viewer.objects["pred"].values()) == ["mesh"] and list(viewer.objects["gt"].values()) == ["frame"]
+    viewer.show(img, K, [det], gts=[gt], meshes={}, models_info={1: CUBE}, gt_meshes={1: TETRA})
+    assert list(viewer.objects["pred"].values()) == ["box3d"] and list(viewer.objects["gt"].values()) == ["mesh"]
+    # Folders: the detections' meshes from one, the ground truth's from the other.
+    mine, theirs = tmp_path / "mine", tmp_path / "theirs"
+    mine.mkdir()
+    theirs.mkdir()
+    save_ply(theirs / "obj_000001.ply", TETRA.vertices, TETRA.faces)
+    viewer.show(img, K, [det], gts=[gt], meshes=mine, models_info={1: CUBE}, gt_meshes=theirs)
+    assert list(viewer.objects["pred"].values()) == ["box3d"] and list(viewer.objects["gt"].values()) == ["mesh"]
 
 
 def test_object_poses_are_set_in_metres_under_the_camera(viewer):

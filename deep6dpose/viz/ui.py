@@ -663,7 +663,7 @@ def object_mismatch(predictor: Any, case: GTCase) -> list[str]:
 def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection] | None:
     """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table."""
     from ..metrics import evaluate_image
-    from .overlay import draw_detections, draw_gt_vs_pred
+    from .overlay import draw_detections
 
     problems = object_mismatch(predictor, case)
     if problems:
@@ -682,10 +682,8 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection
     except Deep6DPoseError as e:
         show_error(e, case.title)
         return None
-    # Each set's boxes from its own models_info: the ground truth's from its dataset, the prediction's from the
-    # checkpoint (two sets may share ids).
-    both = draw_gt_vs_pred(case.image, [], case.gts, case.K, case.models_info, names=case.names)
-    both = draw_gt_vs_pred(both, dets, [], case.K, predictor.models_info)
+    both = sup.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
+                                case.names)
     c1, c2 = st.columns(2)
     c1.image(draw_detections(case.image, dets, case.K, predictor.models_info), caption="Prediction", width="stretch")
     c2.image(both, caption="Ground truth (green) vs. prediction (red)", width="stretch")
