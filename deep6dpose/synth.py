@@ -62,9 +62,10 @@ _PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", 
                "stereo_motorcycle", "cat")
 _PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
 _PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
-_PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts")
+_PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
+                  "occluders")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
-                               "jpeg_artefacts": 0.0}
+                               "jpeg_artefacts": 0.0, "occluders": 0.0}
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
 _N_DISTRACTOR_MESHES = 16
 
@@ -96,6 +97,9 @@ class SynthOptions:
             2500-10000 K (uniform in mired) against 6500 K.
         hsv: probability of a hue shift (up to +-12 degrees) and a saturation gain (0.7-1.3).
         motion_blur: probability of a linear motion blur (3-9 px long, any direction).
+        occluders: probability, per target instance, of an occluder patch cut from a photo (the
+            ``backgrounds`` folders, else the bundled photos) pasted over it; ``mask_visib``, ``px_count_visib``,
+            ``visib_fract`` and ``bbox_visib`` account for it. Recorded per image in ``scene_synth.json``.
         jpeg_artefacts: probability of a JPEG round trip at quality 25-80 inside the generator (before the
             CLI writes the image at ``jpg_quality``).
         max_faces: meshes with more triangles are decimated to this many for rendering (their silhouettes move
@@ -121,6 +125,7 @@ class SynthOptions:
     hsv: float = 0.0
     motion_blur: float = 0.0
     jpeg_artefacts: float = 0.0
+    occluders: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 4000
     images_per_scene: int = 1000
@@ -217,7 +222,8 @@ class Sample:
         meta: the per-image random choices (JSON-able): ``background`` (type; for photos the source, ``folder``
             index into :attr:`SynthOptions.backgrounds` and ``file`` relative to it, ``size_wh``, ``crop_xyxy`` in
             the photo's pixels, ``flip_h``, ``flip_v``, colour ``gain`` / ``bias``) and ``camera`` (the
-            post-processing drawn; None for an effect not applied). The CLI writes it to ``scene_synth.json``.
+            post-processing drawn; None for an effect not applied), and with ``occluders`` the pasted patches
+            (``occluders``: target gt_id, shape, box, texture source). The CLI writes it to ``scene_synth.json``.
     """
 
     index: int
@@ -727,11 +733,16 @@ class SceneGenerator:
         objects = targets + distractors
         out = r.render(objects, K, background=bg, light=light)
         full = r.render_masks_full([tg[:3] for tg in targets], K) if targets else np.zeros((0, H, W), bool)
+        occluded = None
+        if o.occluders > 0:  # off: no random draws, so images made without the option stay byte-identical
+            occluded, meta["occluders"] = self._occlude(out.rgb, out.instance, len(targets), rng)
 
         instances = []
         for i, (obj_id, R, t, _) in enumerate(targets):
             # the visible part lies inside the full silhouette (two rasterisations can differ at edge pixels)
             visib = (out.instance == i) & full[i]
+            if occluded is not None:
+                visib &= ~occluded
             m_u8 = full[i].view(np.uint8)
             v_u8 = visib.view(np.uint8)
             n_valid = int(cv2.countNonZero(m_u8))
@@ -752,6 +763,99 @@ class SceneGenerator:
 
         rgb, meta["camera"] = self._post_process(out.rgb, rng)
         return Sample(index=int(index), rgb=rgb, K=K, instances=instances, meta=meta)
+
+    def _photo_patch(self, rng: np.random.Generator, w: int, h: int) -> tuple[np.ndarray, dict]:
+        """A (h, w, 3) uint8 random crop of a photo (the ``--backgrounds`` folders, else the bundled photos),
+        with the crop recorded in the photo's own pixels."""
+        import cv2
+
+        if self._folder is not None:
+            starts, counts = self._folder.starts, self._folder.counts
+            fi = int(rng.integers(len(starts))) if len(starts) > 1 else 0
+            k, image = self._folder.get(starts[fi] + int(rng.integers(counts[fi])))
+            f = self._folder.files[k]
+            src: dict[str, Any] = {"source": "folder", "folder": f.root, "file": f.rel}
+            pw, ph = f.width, f.height
+        elif self._photos:
+            k = int(rng.integers(len(self._photos)))
+            image = self._photos[k]
+            src = {"source": "skimage", "file": self._photo_names[k]}
+            ph, pw = image.shape[:2]
+        else:
+            image = _procedural_background(rng, h, w)
+            return image, {"source": "procedural"}
+        cw = min(pw, ph * w / h) * rng.uniform(0.15, 1.0)
+        ch = cw * h / w
+        x0, y0 = rng.uniform(0, pw - cw), rng.uniform(0, ph - ch)
+        sx, sy = image.shape[1] / pw, image.shape[0] / ph
+        a, b = int(x0 * sx), int(y0 * sy)
+        c, d = max(a + 1, int(round((x0 + cw) * sx))), max(b + 1, int(round((y0 + ch) * sy)))
+        patch = cv2.resize(image[b:d, a:c], (w, h), interpolation=cv2.INTER_LINEAR)
+        src["crop_xyxy"] = [round(float(x0), 2), round(float(y0), 2), round(float(x0 + cw), 2), round(float(y0 + ch), 2)]
+        return patch, src
+
+    def _occlude(self, rgb: np.ndarray, instance: np.ndarray, n_targets: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, list[dict]]:
+        """Paste photo-textured occluder patches over target objects, in place.
+
+        Each target instance whose visible part has at least 64 pixels gets, with probability
+        ``options.occluders``, one patch: an ellipse, a convex polygon or a blob (union of ellipses) of 30-80 % of
+        the visible part's box in each direction, centred in that box, filled with a random photo crop under a
+        random brightness gradient. Patches also cover whatever else lies under them.
+
+        Args:
+            rgb: (H, W, 3) uint8 rendered image, modified in place. instance: (H, W) int32 visible target index.
+        Returns:
+            (H, W) bool union of the patches (pixels no target is visible in), and one record per patch:
+            ``target`` (gt_id), ``shape``, ``bbox_xywh`` (inside the frame), ``texture`` (source, file, crop).
+        """
+        import cv2
+
+        H, W = instance.shape
+        occluded = np.zeros((H, W), bool)
+        records = []
+        for i in range(n_targets):
+            if rng.random() >= self.options.occluders:
+                continue
+            vis = (instance == i).view(np.uint8)
+            if cv2.countNonZero(vis) < 64:
+                continue
+            x, y, bw, bh = cv2.boundingRect(vis)
+            pw = max(8, int(round(bw * rng.uniform(0.3, 0.8))))
+            ph = max(8, int(round(bh * rng.uniform(0.3, 0.8))))
+            cx, cy = x + rng.uniform(0, 1) * bw, y + rng.uniform(0, 1) * bh
+            x0, y0 = int(round(cx - pw / 2)), int(round(cy - ph / 2))
+            shape = ("ellipse", "polygon", "blob")[int(rng.integers(3))]
+            local = np.zeros((ph, pw), np.uint8)
+            if shape == "ellipse":
+                cv2.ellipse(local, (pw // 2, ph // 2), (max(1, pw // 2), max(1, ph // 2)), 0, 0, 360, 1, -1)
+            elif shape == "polygon":
+                pts = np.stack([rng.uniform(0, pw - 1, 9), rng.uniform(0, ph - 1, 9)], 1).astype(np.float32)
+                cv2.fillConvexPoly(local, cv2.convexHull(pts).round().astype(np.int32), 1)
+            else:
+                for _ in range(3):
+                    c = (int(rng.uniform(0.25, 0.75) * pw), int(rng.uniform(0.25, 0.75) * ph))
+                    ax = (max(1, int(rng.uniform(0.15, 0.3) * pw)), max(1, int(rng.uniform(0.15, 0.3) * ph)))
+                    cv2.ellipse(local, c, ax, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+            patch, src = self._photo_patch(rng, pw, ph)
+            a = rng.uniform(0, 2 * np.pi)
+            yy, xx = np.mgrid[0:ph, 0:pw].astype(np.float32)
+            ramp = (xx * math.cos(a) / pw + yy * math.sin(a) / ph)
+            ramp = (ramp - ramp.min()) / max(float(ramp.max() - ramp.min()), 1e-6)
+            lo, hi = sorted(rng.uniform(0.45, 1.25, 2))
+            shade = (lo + (hi - lo) * ramp)[..., None]
+            patch = np.clip(patch.astype(np.float32) * shade, 0, 255).astype(np.uint8)
+            # clip the patch to the frame
+            fx0, fy0, fx1, fy1 = max(x0, 0), max(y0, 0), min(x0 + pw, W), min(y0 + ph, H)
+            if fx1 <= fx0 or fy1 <= fy0:
+                continue
+            m = local[fy0 - y0:fy1 - y0, fx0 - x0:fx1 - x0].astype(bool)
+            region = rgb[fy0:fy1, fx0:fx1]
+            region[m] = patch[fy0 - y0:fy1 - y0, fx0 - x0:fx1 - x0][m]
+            occluded[fy0:fy1, fx0:fx1] |= m
+            records.append({"target": i, "shape": shape, "bbox_xywh": [fx0, fy0, fx1 - fx0, fy1 - fy0],
+                            "pixels": int(m.sum()), "texture": src})
+        return occluded, records
 
     def _post_process(self, rgb: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
         """The camera: colour jitter (per-channel gain / bias / gamma, colour temperature, via one lookup table),
@@ -1077,6 +1181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion-blur", type=float, default=d.motion_blur, help="probability of a linear motion blur")
     p.add_argument("--jpeg-artefacts", type=float, default=d.jpeg_artefacts,
                    help="probability of a JPEG round trip at quality 25-80")
+    p.add_argument("--occluders", type=float, default=d.occluders, metavar="P",
+                   help="probability, per target instance, of a photo-textured occluder patch over it")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -1101,7 +1207,7 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         max_faces=a.max_faces, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
-                        jpeg_artefacts=a.jpeg_artefacts)
+                        jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

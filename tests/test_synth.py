@@ -358,3 +358,51 @@ def test_white_balance_gains():
     warm, cold = _white_balance_gains(3000.0), _white_balance_gains(10000.0)
     assert warm[0] > warm[1] > warm[2] and cold[2] > cold[1] > cold[0]
     assert warm.mean() == pytest.approx(1.0) and cold.mean() == pytest.approx(1.0)
+
+
+def test_occluders_keep_the_visibility_ground_truth_exact(models, photo_dir, tmp_path):
+    opts = SynthOptions(**{**OPTS.__dict__, "occluders": 1.0, "backgrounds": (str(photo_dir),)})
+    with pytest.warns(UserWarning):
+        gen = SceneGenerator(models, opts, seed=4)
+    seen = []
+    occlude = gen._occlude
+
+    def spy(rgb, instance, n, rng):
+        before = rgb.copy()
+        occ, rec = occlude(rgb, instance, n, rng)
+        seen.append((instance.copy(), occ, rec, before, rgb.copy()))
+        return occ, rec
+
+    gen._occlude = spy
+    n_hit = 0
+    for i in range(6):
+        s = gen.generate(i)
+        instance, occ, rec, before, after = seen[-1]
+        assert s.meta["occluders"] == rec and occ.any()
+        assert (before[occ] != after[occ]).any(axis=-1).mean() > 0.5  # the patch pixels were painted
+        assert not (before[~occ] != after[~occ]).any()  # and nothing else
+        for gt_id, inst in enumerate(s.instances):
+            # exactly the rendered visible part minus the patches
+            assert np.array_equal(inst.mask_visib, (instance == gt_id) & inst.mask & ~occ)
+            n_hit += bool(((instance == gt_id) & occ).any())
+    gen.close()
+    assert n_hit >= 6
+
+    # written dataset: mask_visib, px counts, visib_fract and bbox_visib recompute from the written masks
+    with pytest.warns(UserWarning):
+        generate_dataset(models, tmp_path / "occ", 6, seed=4, options=opts, workers=1, progress=False)
+    n_occluded = 0
+    for scene_dir in sorted((tmp_path / "occ" / "train_synth").iterdir()):
+        infos = bop.load_scene_gt_info(scene_dir / "scene_gt_info.json")
+        synth = bop.load_json(scene_dir / "scene_synth.json")
+        for im_id, entries in infos.items():
+            targets = {r["target"] for r in synth[str(im_id)]["occluders"]}
+            for gt_id, info in enumerate(entries):
+                full = bop.load_mask(bop.mask_path(scene_dir, im_id, gt_id, visib=False))
+                visib = bop.load_mask(bop.mask_path(scene_dir, im_id, gt_id, visib=True))
+                assert info["px_count_valid"] == int(full.sum()) and info["px_count_visib"] == int(visib.sum())
+                assert info["visib_fract"] == pytest.approx(visib.sum() / info["px_count_all"], abs=1e-12)
+                assert list(bop.mask_to_bbox_xywh(visib)) == list(info["bbox_visib"])
+                assert not (visib & ~full).any()
+                n_occluded += gt_id in targets and info["visib_fract"] < 0.95
+    assert n_occluded >= 3
