@@ -39,7 +39,7 @@ from deep6dpose import app_support as sup
 from deep6dpose.checkpoint import load_checkpoint
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
-from deep6dpose.geometry import box3d_corners, check_intrinsics, project_points
+from deep6dpose.geometry import FOCAL_MAX_PX, FOCAL_MIN_PX, box3d_corners, check_intrinsics, project_points
 from deep6dpose.images import read_image
 from deep6dpose.structures import Detection
 
@@ -711,6 +711,7 @@ def test_check_intrinsics_raises_input_error_or_returns_valid_K(K, size):
         return
     assert out.shape == (3, 3) and out.dtype == np.float64 and np.all(np.isfinite(out))
     assert out[0, 0] > 0 and out[1, 1] > 0 and np.allclose(out[2], [0, 0, 1]) and out[1, 0] == 0
+    assert FOCAL_MIN_PX <= out[0, 0] <= FOCAL_MAX_PX and FOCAL_MIN_PX <= out[1, 1] <= FOCAL_MAX_PX
     if size is not None:
         h, w = size
         assert -w <= out[0, 2] <= 2 * w and -h <= out[1, 2] <= 2 * h

@@ -356,3 +356,28 @@ def test_malformed_safetensors_headers_give_one_clear_error(tmp_path, header, ma
 def test_overlong_checkpoint_path_is_refused(tmp_path):
     with pytest.raises(CheckpointError, match="too long"):
         load_checkpoint(tmp_path / ("c" * 300 + ".safetensors"))
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10 ** 30, 10 ** 30) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=5) | st.sampled_from(["so3", "6d", "vgg16", "mobilenet_v2", "box", "offset"]),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=3), inner, max_size=3),
+    max_leaves=12)
+_FIELDS = sorted(typing.get_type_hints(ModelConfig))
+
+
+@settings(max_examples=300, deadline=None)
+@given(changes=st.dictionaries(st.sampled_from(_FIELDS), _json_values, min_size=1, max_size=3),
+       num_classes=st.integers(-2, 1200))
+def test_validate_config_raises_input_error_or_returns_a_bounded_config(changes, num_classes):
+    try:
+        cfg = C.validate_config({**fast_config().to_dict(), **changes}, num_classes)
+    except InputError:
+        return
+    assert isinstance(cfg, ModelConfig) and 1 <= num_classes <= C.MAX_CLASSES
+    assert C.estimate_head_memory(cfg, num_classes)["total"] <= C.head_memory_budget_bytes()
+    assert 1 <= cfg.box_detections_per_img <= 1000 and 32 <= cfg.max_size <= 4096
+    assert max(cfg.roi_size, cfg.mask_roi_size, cfg.pose_roi_size) <= 64
