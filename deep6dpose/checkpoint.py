@@ -316,8 +316,8 @@ def estimate_head_memory(cfg: ModelConfig, num_classes: int) -> dict[str, int]:
     acts = {
         "rpn": anchors * 13,  # anchor boxes, deltas, decoded proposals (4 each) and objectness
         "box": P * C * r * r + 2 * P * H + P * 5 * n,
-        "mask": D * (C * m * m + mpair * m * m + ml * (m * u) ** 2 + (n if cfg.mask_class_specific else 1) * (m * u) ** 2
-                     + S * S),
+        "mask": D * (C * m * m + mpair * m * m + ml * (m * u) ** 2
+                     + (n if cfg.mask_class_specific else 1) * (m * u) ** 2 + S * S),
         "pose": D * (C * p * p + ppair * p * p + pl * pool * pool + fc_acts),
         "coords": 0,
     }
@@ -381,7 +381,8 @@ def validate_config(cfg: ModelConfig | Mapping[str, Any], num_classes: int = 1) 
     return out
 
 
-def _validate_metadata(path: Path | str, meta: Any) -> tuple[ModelConfig, list[tuple[int, str]], tuple[int, int], np.ndarray]:
+def _validate_metadata(path: Path | str,
+                       meta: Any) -> tuple[ModelConfig, list[tuple[int, str]], tuple[int, int], np.ndarray]:
     """Check the checkpoint's JSON document field by field; returns (config, classes, image_size, K)."""
     if not isinstance(meta, dict):
         raise CheckpointError(f"{path}: metadata must be a JSON object, got {type(meta).__name__}")
