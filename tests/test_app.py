@@ -825,24 +825,11 @@ def test_predict_table_pose_first_csv_ids_and_blank_cells(fake, monkeypatch):
     (table,) = at.dataframe
     df = table.value.set_index("object")
     assert np.isnan(df.loc["block", "re (deg)"]) and df.loc["cube", "re (deg)"] == pytest.approx(0.0, abs=1e-3)
-    from streamlit.dataframe_util import convert_arrow_bytes_to_pandas_df
-
-    shown = convert_arrow_bytes_to_pandas_df(table.proto.arrow_data.styler.display_values)  # the text in the cells
-    row = list(table.value["object"]).index("block")
-    cols = list(table.value.columns)
-    assert shown.iloc[row, cols.index("re (deg)")] == "" and shown.iloc[row, cols.index("score")] == ""
-    assert "None" not in shown.to_string() and "nan" not in shown.to_string()
+    assert table.proto.HasField("placeholder") and table.proto.placeholder == ""  # a missing value: blank, not "None"
 
 
-def test_table_data_blanks_and_pose_source_columns():
+def test_detection_rows_pose_source_columns():
     from dataclasses import dataclass
-
-    rows = [{"a": 1.5, "b": None, "c": "x"}, {"a": 2.0, "b": 3.25, "c": None}]
-    styled = ui.table_data(rows)
-    text = styled.to_string()
-    assert "None" not in text and "nan" not in text.lower() and "3.25" in text and "1.5" in text
-    assert list(styled.data["a"]) == [1.5, 2.0] and np.isnan(styled.data["b"][0])  # the values stay numbers
-    assert not hasattr(ui.table_data([{"a": 1}]), "data")  # nothing blank: a plain DataFrame
 
     R, t, z = np.eye(3), np.array([0.0, 0.0, 500.0]), np.zeros(4)
     dets = [Detection(1, "a", 0.9, z, None, R, t, pose_source="pnp", inliers=42),

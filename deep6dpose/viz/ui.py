@@ -315,47 +315,36 @@ def sidebar_upload_scene_id() -> int:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _cell(v: Any) -> str:
-    """How a non-blank cell of a column with blanks is written (the values are already rounded)."""
-    return f"{v:g}" if isinstance(v, float) else str(v)
-
-
 def table_data(rows: Sequence[dict[str, Any]]) -> Any:
-    """Rows as a DataFrame for ``st.dataframe``, unknown values (None / NaN) shown as blank cells, not ``None``.
-
-    The DataFrame keeps its values (numbers stay numbers); columns with a blank are given a pandas ``Styler``
-    format, whose display text Streamlit shows.
-    """
+    """Rows as a DataFrame for ``st.dataframe`` (numbers stay numbers; unknown values are None / NaN, which
+    :func:`show_table` shows as blank cells)."""
     import pandas as pd
 
-    df = pd.DataFrame(list(rows))
-    blanks = [c for c in df.columns if df[c].isna().any()]
-    if not blanks:
-        return df
-    return df.style.format(_cell, subset=blanks, na_rep="")
+    return pd.DataFrame(list(rows))
 
 
 def show_table(rows: Sequence[dict[str, Any]], key: str, column_config: dict[str, Any] | None = None,
                container: Any = None, **kwargs: Any) -> None:
-    """``st.dataframe`` of ``rows`` with blank cells for unknown values, without the index."""
-    (container or st).dataframe(table_data(rows), hide_index=True, key=key, column_config=column_config, **kwargs)
+    """``st.dataframe`` of ``rows`` without the index, unknown values as blank cells (not ``None``)."""
+    (container or st).dataframe(table_data(rows), hide_index=True, key=key, column_config=column_config,
+                                placeholder="", **kwargs)
 
 
 # The detection table: narrow columns so that the pose (t in mm, rotation) shows without scrolling sideways.
 DETECTION_COLUMNS: dict[str, Any] = {
-    "#": st.column_config.NumberColumn("#", width=40),
-    "object": st.column_config.TextColumn("object", width="small"),
-    "score": st.column_config.NumberColumn("score", width=60, format="%.3f"),
-    "t_x (mm)": st.column_config.NumberColumn("t_x (mm)", width=80, format="%.1f"),
-    "t_y (mm)": st.column_config.NumberColumn("t_y (mm)", width=80, format="%.1f"),
-    "t_z (mm)": st.column_config.NumberColumn("t_z (mm)", width=80, format="%.1f"),
-    "rotation angle (deg)": st.column_config.NumberColumn("angle (deg)", width=85, format="%.1f",
+    "#": st.column_config.NumberColumn("#", width=36),
+    "object": st.column_config.TextColumn("object", width=105),
+    "score": st.column_config.NumberColumn("score", width=58, format="%.3f"),
+    "t_x (mm)": st.column_config.NumberColumn("t_x (mm)", width=74, format="%.1f"),
+    "t_y (mm)": st.column_config.NumberColumn("t_y (mm)", width=74, format="%.1f"),
+    "t_z (mm)": st.column_config.NumberColumn("t_z (mm)", width=74, format="%.1f"),
+    "rotation angle (deg)": st.column_config.NumberColumn("angle (deg)", width=82, format="%.1f",
                                                           help="rotation angle of the axis-angle rotation"),
-    "rotation axis": st.column_config.TextColumn("axis", width=145, help="rotation axis (unit vector, camera frame)"),
-    "distance (mm)": st.column_config.NumberColumn("distance (mm)", width=100, format="%.1f"),
-    "obj_id": st.column_config.NumberColumn("obj_id", width=55),
-    "pose": st.column_config.TextColumn("pose", width=65, help="regress: the pose branch; pnp: PnP on coordinates"),
-    "inliers": st.column_config.NumberColumn("inliers", width=60, help="PnP inliers"),
+    "rotation axis": st.column_config.TextColumn("axis", width=132, help="rotation axis (unit vector, camera frame)"),
+    "distance (mm)": st.column_config.NumberColumn("distance (mm)", width=96, format="%.1f"),
+    "obj_id": st.column_config.NumberColumn("obj_id", width=50),
+    "pose": st.column_config.TextColumn("pose", width=62, help="regress: the pose branch; pnp: PnP on coordinates"),
+    "inliers": st.column_config.NumberColumn("inliers", width=56, help="PnP inliers (PnP poses only)"),
 }
 
 
