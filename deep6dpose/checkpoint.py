@@ -156,6 +156,7 @@ CONFIG_LIMITS: dict[str, tuple[float, float]] = {
     "coords_upsample": (1, 8),
     "coords_weight": (0.0, 1000.0),
     "pnp_min_inliers": (3, 1_000_000),
+    "pnp_min_inlier_ratio": (0.0, 1.0),
     "pnp_reprojection_px": (0.01, 1000.0),
 }
 # Length of the variable-length tuple fields (for anchor_sizes: the number of feature maps; each map's sizes use

@@ -255,7 +255,8 @@ def test_every_declared_field_is_type_checked():
     def numeric(h):
         return h in (int, float) or any(numeric(a) for a in typing.get_args(h) if a is not Ellipsis)
     known = {f for f in hints if numeric(hints[f])}
-    assert known <= set(C.CONFIG_LIMITS), sorted(known - set(C.CONFIG_LIMITS))
+    missing = sorted(known - set(C.CONFIG_LIMITS))
+    assert not missing, f"add a range for {missing} to deep6dpose.checkpoint.CONFIG_LIMITS (a generic one applies now)"
 
 
 def test_a_field_without_a_range_gets_the_generic_one(monkeypatch):
