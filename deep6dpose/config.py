@@ -120,6 +120,7 @@ class ModelConfig:
     # the network has a coordinate head, else "regress").
     pose_source: PoseSource = "regress"
     pnp_min_inliers: int = 12
+    pnp_min_inlier_ratio: float = 0.1  # and at least this fraction of the mask's cells must be inliers
     pnp_reprojection_px: float = 3.0  # RANSAC inlier threshold, pixels of the network's input image
 
     @property
@@ -167,9 +168,9 @@ POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_speci
 POSE_TRAINING_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
 # The fields of the coordinate head and of solving the pose from it (read by ``deep6dpose.coords_stage``).
 COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_weight",
-                 "pose_source", "pnp_min_inliers", "pnp_reprojection_px")
+                 "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")
 # Of those, the ones only inference reads: any trained coordinate head works with any value of them.
-POSE_SOLVER_FIELDS = ("pose_source", "pnp_min_inliers", "pnp_reprojection_px")
+POSE_SOLVER_FIELDS = ("pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

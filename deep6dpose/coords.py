@@ -72,12 +72,18 @@ def instance_coordinates(depth: np.ndarray, instance: np.ndarray, K: np.ndarray,
         infos: ``models_info`` entry per instance (its symmetries; None: none).
     """
     out = []
+    K = np.asarray(K, dtype=np.float64)
     for k, ((R, t), m, info) in enumerate(zip(poses, masks_visib, infos)):
         Rc, tc = canonical_pose(R, t, info)
         valid = (instance == k) & (depth > 0)
         if m is not None:
             valid &= np.asarray(m, bool)
-        out.append((model_coordinates(depth, K, Rc, tc), valid))
+        coords = np.zeros((*depth.shape, 3), np.float32)  # 0 where invalid
+        v, u = np.nonzero(valid)
+        z = depth[v, u].astype(np.float64)
+        x_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+        coords[v, u] = (x_cam - tc) @ Rc  # the pixels of model_coordinates(depth, K, Rc, tc) that are valid
+        out.append((coords, valid))
     return out
 
 

@@ -192,10 +192,12 @@ class _RenderedMasks:
         return [inst == k for k in range(len(gts))]
 
 
-def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None) -> Any:
+def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None,
+                    pose_source: str | None = None) -> Any:
     from .inference import Predictor
 
-    return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms)
+    return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms,
+                                     pose_source=pose_source)
 
 
 def _nms_option(value: str) -> float | bool:
@@ -244,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--best-per-object", action="store_true", help="keep only the best detection per object and image (single-instance LINEMOD)")
     p.add_argument("--class-agnostic-nms", type=_nms_option, default=None, metavar="IOU|off",
                    help="NMS across classes at this box IoU, or off (default: the checkpoint's setting)")
+    p.add_argument("--pose-source", default=None, choices=("regress", "pnp", "auto"),
+                   help="which pose the detections report (default: the checkpoint's config.pose_source): the pose "
+                        "head's regression, or PnP on the coordinate head's output")
     p.add_argument("--score-sweep", action="store_true",
                    help="add detection F1 and pose recalls at each score threshold from the run's upwards (exact: "
                         "run with a low --score-threshold, e.g. 0.05, to sweep the whole range)")
@@ -264,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = _load_dataset(args.data, args.split, args.models)
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
-        predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms)
+        predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source)
         report = evaluate_dataset(
             predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,

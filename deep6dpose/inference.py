@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from . import geometry
+from . import threads as _threads
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
 from .errors import InputError
 from .images import read_image
@@ -93,6 +94,8 @@ class Predictor:
         self.score_threshold = float(ckpt.config.box_score_thresh)
         self.last_timing: dict[str, float] = {}
         self._lock = threading.Lock()
+        # the library's thread policy (deep6dpose.threads): threads per call from the cores others leave free
+        self.thread_policy = _threads.ensure_configured()
         # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default
         # (optimize=False; the fast path sets it to the caller's threshold on every call instead)
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
@@ -161,7 +164,7 @@ class Predictor:
             K_net.append(torch.as_tensor(geometry.scale_intrinsics(K, sx, sy), dtype=torch.float32))
             tensors.append(torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0).to(self.device))
         t1 = time.perf_counter()
-        with self._lock, torch.inference_mode():
+        with self._lock, torch.inference_mode(), self.thread_policy.call():
             if self.optimize:
                 # torchvision keeps scores > score_thresh; the float32 just below thr keeps scores >= thr,
                 # exactly the detections _to_detections returns
@@ -197,7 +200,7 @@ class Predictor:
             if use_pnp:
                 # the pose is physical (mm): solved in the network's pixels with its K, it holds for the caller's
                 res = solve_pose(coords[j], coords_mask[j], boxes_net[j], K_net, cfg.pnp_min_inliers,
-                                 cfg.pnp_reprojection_px)
+                                 cfg.pnp_reprojection_px, min_inlier_ratio=cfg.pnp_min_inlier_ratio)
                 inliers = res.inliers
                 if res.ok:
                     R, t, source = res.R, res.t, "pnp"

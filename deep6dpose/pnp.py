@@ -62,12 +62,15 @@ def correspondences(coords: np.ndarray, mask_prob: np.ndarray, box: np.ndarray, 
 
 
 def solve_pose(coords: np.ndarray, mask_prob: np.ndarray, box: np.ndarray, K: np.ndarray, min_inliers: int = 12,
-               reprojection_px: float = 3.0, mask_thresh: float = 0.5, iterations: int = 150) -> PnPResult:
+               reprojection_px: float = 3.0, mask_thresh: float = 0.5, iterations: int = 150,
+               min_inlier_ratio: float = 0.0) -> PnPResult:
     """The pose of one detection from its predicted coordinates.
 
     Args:
         coords, mask_prob, box: see :func:`correspondences`; K: (3, 3) intrinsics of the image the box is in.
-        min_inliers: fewer RANSAC inliers (or fewer points) than this is a failure (``ok`` False).
+        min_inliers: fewer RANSAC inliers (or fewer points) than this is a failure (``ok`` False);
+        min_inlier_ratio: so is a smaller fraction of inliers among the points (a head that has not learnt the
+            object fits a few points by chance, not most of them).
         reprojection_px: the RANSAC inlier threshold in pixels; iterations: RANSAC hypotheses.
     Returns:
         :class:`PnPResult`; poses behind the camera or non-finite are failures.
@@ -96,7 +99,7 @@ def solve_pose(coords: np.ndarray, mask_prob: np.ndarray, box: np.ndarray, K: np
                                                  flags=cv2.SOLVEPNP_EPNP)
     except cv2.error:
         return PnPResult(False, None, None, 0, n)
-    if not ok or inl is None or len(inl) < max(6, min_inliers):
+    if not ok or inl is None or len(inl) < max(6, min_inliers, min_inlier_ratio * n):
         return PnPResult(False, None, None, 0 if inl is None else len(inl), n)
     idx = inl[:, 0]
     try:

@@ -34,7 +34,7 @@ from .cli import run_cli
 from .config import ModelConfig, get_config, with_overrides
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
-from .errors import Deep6DPoseError
+from .errors import Deep6DPoseError, InputError
 from .fileio import atomic_output, atomic_write_text
 from .model import build_model, count_parameters, weighted_loss
 
@@ -157,7 +157,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="override a config field, e.g. --set rotation='\"so3\"' --set pose_fc='[512,256]'")
     p.add_argument("--out", required=True, help="output folder (train_state.pt, model.safetensors, history)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.pt")
-    p.add_argument("--init", default=None, help="start from the weights of a model checkpoint (fine-tuning)")
+    p.add_argument("--init", default=None, help="start from a model checkpoint (fine-tuning): its network config "
+                                                 "(plus --set; --config is then not read) and weights")
+    p.add_argument("--freeze", action="append", default=[], metavar="PREFIX",
+                   help="keep the parameters whose names start with PREFIX fixed (repeatable), e.g. --freeze "
+                        "backbone. --freeze roi_heads.pose_ --freeze roi_heads.coords_ fine-tunes the detector while "
+                        "the pose and coordinate branches, and the features they read, stay as they are")
     p.add_argument("--iterations", type=int, default=350_000, help="total iterations (paper: 350k)")
     p.add_argument("--batch-size", type=int, default=1, help="images per process and iteration (paper: 1)")
     p.add_argument("--optimizer", choices=["sgd", "adamw"], default="sgd", help="paper: SGD momentum 0.9")
@@ -224,6 +229,25 @@ def symmetry_rotations(classes: list[tuple[int, str]], models_info: dict[int, di
     return rots
 
 
+def freeze_parameters(model: torch.nn.Module, prefixes: list[str]) -> int:
+    """Set ``requires_grad`` False on the parameters whose names start with one of ``prefixes``.
+
+    Returns the number of parameter tensors frozen. Raises InputError for a prefix that matches no parameter (a
+    typo would otherwise silently train everything).
+    """
+    names = [n for n, _ in model.named_parameters()]
+    for pre in prefixes:
+        if not any(n.startswith(pre) for n in names):
+            raise InputError(f"--freeze {pre!r} matches no parameter of the network (names start with e.g. "
+                             f"{', '.join(sorted({n.split('.')[0] + '.' for n in names}))})")
+    count = 0
+    for n, p in model.named_parameters():
+        if any(n.startswith(pre) for pre in prefixes):
+            p.requires_grad_(False)
+            count += 1
+    return count
+
+
 def make_checkpoint(model: torch.nn.Module, cfg: ModelConfig, classes, models_info, datasets, summary) -> Checkpoint:
     ds0 = datasets[0]
     if ds0.camera is not None:
@@ -263,18 +287,23 @@ def train(args: argparse.Namespace) -> Path:
     random.seed(args.seed + rank)
     datasets = [BOPDataset(d, split=args.split) for d in args.data]
     classes, models_info = classes_and_models(datasets)
-    cfg = build_config(args)
+    init_ckpt = load_checkpoint(args.init) if args.init else None
+    # a fine-tune keeps the network of its --init checkpoint (e.g. its coordinate head); --set still applies
+    cfg = with_overrides(init_ckpt.config, args.set) if init_ckpt is not None else build_config(args)
     model = build_model(cfg, num_classes=len(classes))
     model.roi_heads.set_symmetries(
         {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(classes, models_info).items()},
         len(classes) + 1,
     )
     init_record: dict[str, Any] | None = None  # what the --init checkpoint had been trained with, kept in ours
-    if args.init:
-        init = load_checkpoint(args.init)
+    if init_ckpt is not None:
+        init = init_ckpt
         model.load_state_dict(init.state_dict)
         init_record = {"from": str(args.init), **{k: v for k, v in init.summary.items() if k != "loss_history"}}
     model.to(device)
+    frozen = freeze_parameters(model, args.freeze)
+    if main_proc and args.freeze:
+        print(f"--freeze: {frozen} parameter tensors kept fixed", flush=True)
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "sgd":
         opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)

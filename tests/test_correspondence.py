@@ -152,3 +152,128 @@ def test_pnp_with_too_few_points_fails() -> None:
     mask[0, :5] = 1.0  # 5 cells
     res = solve_pose(coords, mask, np.array([0.0, 0.0, 28.0, 28.0]), K)
     assert not res.ok and res.R is None and res.points == 5
+
+
+# ----------------------------------------------------------------------------------------------- network + Predictor
+SAMPLE = ROOT / "assets" / "samples" / "test" / "000000" / "rgb" / "000000.jpg"
+BUNDLED = ROOT / "assets" / "checkpoints" / "objects.safetensors"
+
+
+def _coords_checkpoint(min_inliers: int | None = None):
+    """The bundled objects checkpoint with a coordinate head added as coords_stage starts it (untrained)."""
+    from deep6dpose.checkpoint import Checkpoint, load_checkpoint
+    from deep6dpose.coords_stage import COORDS_PREFIXES, coords_network
+
+    base = load_checkpoint(BUNDLED)
+    cfg = base.config.replace(coords_head=True, coords_layers=tuple(base.config.mask_layers),
+                              coords_upsample=base.config.mask_upsample, pose_source="pnp")
+    if min_inliers is not None:
+        cfg = cfg.replace(pnp_min_inliers=min_inliers)
+    model = coords_network(base, cfg)
+    state = dict(base.state_dict)
+    state.update({k: v for k, v in model.state_dict().items() if k.startswith(COORDS_PREFIXES)})
+    return Checkpoint(state_dict=state, config=cfg, classes=base.classes, models_info=base.models_info, K=base.K,
+                      image_size=base.image_size, summary=base.summary)
+
+
+def test_coords_head_output_shapes() -> None:
+    from deep6dpose.model import build_model
+
+    cfg = _coords_checkpoint().config.replace(backbone_weights=None)
+    model = build_model(cfg, num_classes=8).eval()
+    heads = model.roi_heads
+    feats = torch.rand(5, 128, 14, 14)
+    labels = torch.tensor([1, 2, 3, 8, 1])
+    out = heads.coords_predictor(heads.coords_head(feats), labels)
+    assert out.shape == (5, 3, 28, 28)
+    mm = heads.coords_predictor.to_model_frame(out, labels)
+    assert mm.shape == (5, 28, 28, 3)
+    assert torch.allclose(heads.coords_predictor.normalise(mm, labels), out, atol=1e-5)
+
+
+def test_checkpoint_round_trip_with_the_coords_head(tmp_path: Path) -> None:
+    from deep6dpose.checkpoint import load_checkpoint, save_checkpoint
+    from deep6dpose.inference import Predictor
+
+    ckpt = _coords_checkpoint()
+    save_checkpoint(tmp_path / "c.safetensors", ckpt)
+    back = load_checkpoint(tmp_path / "c.safetensors")
+    assert back.config.coords_head and back.config.pose_source == "pnp"
+    assert any(k.startswith("roi_heads.coords_predictor.") for k in back.state_dict)
+    # the extents (buffers) travel with the weights
+    size = back.state_dict["roi_heads.coords_predictor.size"].float()
+    assert float(size[1:].min()) > 1.0
+    p = Predictor(back)
+    dets = p(SAMPLE)
+    assert dets and all(d.coords is not None and d.coords.shape == (28, 28, 3) for d in dets)
+    assert all(d.coords_mask is not None and d.coords_mask.shape == (28, 28) for d in dets)
+
+
+def test_old_checkpoint_without_the_head_loads_and_regresses() -> None:
+    from deep6dpose.inference import Predictor
+
+    p = Predictor.from_checkpoint(BUNDLED)
+    assert not p.config.coords_head and p.pose_source == "regress"
+    dets = p(SAMPLE)
+    assert dets and all(d.pose_source == "regress" and d.coords is None and d.inliers == 0 for d in dets)
+    with pytest.raises(ValueError, match="coordinate head"):
+        Predictor.from_checkpoint(BUNDLED, pose_source="pnp")
+
+
+def test_too_few_inliers_fall_back_to_the_regressed_pose() -> None:
+    from deep6dpose.inference import Predictor
+
+    regress = Predictor.from_checkpoint(BUNDLED)(SAMPLE)
+    # an untrained head predicts every object's centre everywhere: no pose has enough inliers
+    for ckpt in (_coords_checkpoint(), _coords_checkpoint(min_inliers=100000)):
+        dets = Predictor(ckpt)(SAMPLE)
+        assert len(dets) == len(regress)
+        for d, r in zip(dets, regress):
+            assert d.pose_source == "regress"
+            assert np.allclose(d.R, r.R, atol=1e-4) and np.allclose(d.t, r.t, atol=1e-2)
+
+
+def test_pnp_poses_when_the_head_is_right(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the coordinate output replaced by exact coordinates of a known pose, the Predictor reports that pose."""
+    from deep6dpose.inference import Predictor
+
+    p = Predictor(_coords_checkpoint())
+    R_true = axis_rotation(np.array([1.0, 0.2, 0.0]), 0.7)
+    t_true = np.array([20.0, -10.0, 700.0])
+    original = p.model.predict
+
+    def predict(images, Ks):
+        outs = original(images, Ks)
+        for o, K in zip(outs, Ks):
+            Kn = K.numpy().astype(np.float64)
+            for j, box in enumerate(o["boxes"].numpy()):
+                S = o["coords"].shape[1]
+                x, y = cell_centres(box[None].astype(np.float64), S)
+                u, v = np.meshgrid(np.floor(x[0]), np.floor(y[0]))
+                z = 700.0 + 0.3 * (u - Kn[0, 2])
+                cam = np.stack([(u - Kn[0, 2]) / Kn[0, 0] * z, (v - Kn[1, 2]) / Kn[1, 1] * z, z], -1)
+                o["coords"][j] = torch.from_numpy(((cam - t_true) @ R_true).astype(np.float32))
+                o["coords_mask"][j] = 1.0
+        return outs
+
+    monkeypatch.setattr(p.model, "predict", predict)
+    dets = p(SAMPLE)
+    assert dets
+    for d in dets:
+        assert d.pose_source == "pnp" and d.inliers >= 700
+        assert np.linalg.norm(d.t - t_true) < 1.0 and _rot_err_deg(d.R, R_true) < 0.1
+
+
+def test_an_odd_first_image_does_not_change_later_detections() -> None:
+    """RoI pooler scales are fixed when the model is built, not inferred from the first image."""
+    from deep6dpose.inference import Predictor
+
+    fresh = Predictor.from_checkpoint(BUNDLED)(SAMPLE)
+    p = Predictor.from_checkpoint(BUNDLED)
+    for size in ((33, 640), (40, 640), (640, 33)):
+        p(np.zeros((*size, 3), np.uint8) + 127)
+    again = p(SAMPLE)
+    assert len(fresh) >= 3 and len(again) == len(fresh)
+    for a, b in zip(fresh, again):
+        assert a.obj_id == b.obj_id and np.allclose(a.box, b.box, atol=1e-3)
+        assert np.allclose(a.t, b.t, atol=1e-3)

@@ -162,7 +162,7 @@ def oracle_cli(tiny_bop, tmp_path, monkeypatch):
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read: the predictor loader is replaced")
     seen: list = []
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None: seen.append(nms) or Oracle(ds))
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None: seen.append(nms) or Oracle(ds))
     return ds, ckpt, seen
 
 
