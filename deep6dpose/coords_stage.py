@@ -29,6 +29,7 @@ Every other weight of ``IN`` is unchanged, so detections, masks and the regresse
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import math
 import signal
@@ -318,7 +319,7 @@ def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], 
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     n = len(train["labels"])
     steps_per_epoch = n // args.batch_size
-    if steps_per_epoch == 0:
+    if steps_per_epoch == 0 and args.epochs > 0:
         raise Deep6DPoseError(f"{n} cached training samples are fewer than one batch of {args.batch_size}")
     total = steps_per_epoch * args.epochs
     st: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "step": 0, "history": [], "seconds": 0.0}
@@ -410,6 +411,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cache", default=None, help="cache folder (default OUT/cache)")
     p.add_argument("--pose-source", default="pnp", choices=("regress", "pnp", "auto"),
                    help="the pose_source written into the output checkpoint")
+    p.add_argument("--coords-from", default=None, metavar="FILE",
+                   help="start the coordinate head from the one of this checkpoint (same classes and head shape), "
+                        "e.g. to put a trained head on a detector fine-tuned with a frozen backbone (--epochs 0)")
     p.add_argument("--no-mask-init", action="store_true", help="start a new head from random weights, not the mask "
                                                                 "head's")
     p.add_argument("--epochs", type=int, default=4)
@@ -420,6 +424,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--jitter", type=int, default=2, help="perturbed boxes per ground-truth instance")
     p.add_argument("--sigma-centre", type=float, default=0.05)
     p.add_argument("--sigma-scale", type=float, default=0.07)
+    p.add_argument("--max-images", type=int, default=None, help="use only the first N images of the data")
     p.add_argument("--shard-images", type=int, default=250)
     p.add_argument("--val-shards", type=int, default=1, help="last shards held out for validation")
     p.add_argument("--min-visib-fract", type=float, default=0.1)
@@ -445,6 +450,16 @@ def run(args: argparse.Namespace) -> Path:
     if not base.config.coords_head:
         cfg = cfg.replace(coords_layers=tuple(base.config.mask_layers), coords_upsample=base.config.mask_upsample)
     cfg = cfg.replace(pose_source=args.pose_source)
+    if args.coords_from:
+        donor = load_checkpoint(args.coords_from)
+        if not donor.config.coords_head or donor.classes != base.classes:
+            raise InputError(f"--coords-from {args.coords_from}: needs a checkpoint with a coordinate head and the "
+                             f"same classes as --checkpoint")
+        keep = {f: getattr(donor.config, f) for f in ("coords_layers", "coords_upsample", "coords_class_specific")}
+        cfg = cfg.replace(**keep)
+        base = dataclasses.replace(base, state_dict={
+            **{k: v for k, v in base.state_dict.items() if not k.startswith(COORDS_PREFIXES)},
+            **{k: v for k, v in donor.state_dict.items() if k.startswith(COORDS_PREFIXES)}})
     model = coords_network(base, cfg, from_mask_head=not args.no_mask_init, seed=args.seed)
     datasets = [BOPDataset(d, split=args.split) for d in args.data]
     ids = [o for o, _ in base.classes]
@@ -463,6 +478,10 @@ def run(args: argparse.Namespace) -> Path:
             p_.requires_grad_(True)
     dataset = PoseDetectionDataset(datasets, ids, min_visib_fract=args.min_visib_fract, min_px_visib=16,
                                    augment=None if args.no_augment else PhotometricAugment(), seed=args.seed)
+    if args.max_images is not None:
+        if args.max_images < 1:
+            raise InputError(f"--max-images must be >= 1, got {args.max_images}")
+        dataset._index = dataset._index[: args.max_images]  # the first images: shard keys stay those of a full run
     bar = None
     if not args.no_progress:
         from tqdm import tqdm

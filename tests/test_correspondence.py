@@ -277,3 +277,26 @@ def test_an_odd_first_image_does_not_change_later_detections() -> None:
     for a, b in zip(fresh, again):
         assert a.obj_id == b.obj_id and np.allclose(a.box, b.box, atol=1e-3)
         assert np.allclose(a.t, b.t, atol=1e-3)
+
+
+def test_draw_coords_colours_the_mask_by_model_coordinates() -> None:
+    from deep6dpose.structures import Detection
+    from deep6dpose.viz.overlay import coords_colours, draw_coords
+
+    info = {"min_x": -10.0, "min_y": -20.0, "min_z": -5.0, "size_x": 20.0, "size_y": 40.0, "size_z": 10.0}
+    g = np.linspace(-10, 10, 28)
+    coords = np.stack([np.tile(g, (28, 1)), np.zeros((28, 28)), np.full((28, 28), 5.0)], -1)
+    mask = np.zeros((100, 120), bool)
+    mask[20:76, 30:86] = True
+    det = Detection(obj_id=3, name="x", score=0.9, box=np.array([30.0, 20.0, 86.0, 76.0]), mask=mask,
+                    R=np.eye(3), t=np.array([0, 0, 500.0]), coords=coords, coords_mask=np.ones((28, 28)))
+    img = np.full((100, 120, 3), 40, np.uint8)
+    out = draw_coords(img, [det], {3: info}, alpha=1.0)
+    assert np.array_equal(out[~mask], img[~mask])  # nothing outside the mask
+    left, right = out[48, 31], out[48, 84]
+    assert left[0] < 20 and right[0] > 235  # x from min to max: red from 0 to 255
+    assert abs(int(left[1]) - 127) <= 1 and left[2] == 255  # y at the centre, z at its max
+    assert np.array_equal(coords_colours(np.array([-10.0, 20.0, -5.0]), info), [0, 255, 0])
+    # a detection without a map is left out
+    det.coords = None
+    assert np.array_equal(draw_coords(img, [det], {3: info}), img)

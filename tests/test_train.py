@@ -126,3 +126,23 @@ def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_pat
     assert proc.wait(timeout=120) == 0
     st = _state(out)
     assert 2 <= st["iteration"] < 400
+
+
+def test_freeze_parameters_keeps_the_named_parameters_fixed() -> None:
+    from deep6dpose.config import get_config
+    from deep6dpose.errors import InputError
+    from deep6dpose.model import build_model
+    from deep6dpose.train import freeze_parameters
+
+    model = build_model(get_config("fast").replace(backbone_weights=None), num_classes=2)
+    trainable_before = {n for n, p in model.named_parameters() if p.requires_grad}
+    n = freeze_parameters(model, ["backbone.", "roi_heads.pose_"])
+    assert n > 0
+    for name, p in model.named_parameters():
+        if name.startswith(("backbone.", "roi_heads.pose_")):
+            assert not p.requires_grad, name
+        else:
+            assert p.requires_grad == (name in trainable_before), name
+    assert any(p.requires_grad for name, p in model.named_parameters() if name.startswith("roi_heads.box_"))
+    with pytest.raises(InputError, match="matches no parameter"):
+        freeze_parameters(model, ["backbone_typo."])

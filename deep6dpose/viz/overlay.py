@@ -223,3 +223,50 @@ def draw_gt_vs_pred(image: np.ndarray, detections: Sequence[Detection], gts: Seq
             if np.all(np.isfinite(b)):
                 draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), (200, 0, 0))
     return out
+
+
+def coords_colours(coords: np.ndarray, info: Mapping[str, float] | None) -> np.ndarray:
+    """Model coordinates (..., 3) mm as NOCS-style colours (..., 3) uint8: x, y, z across the model's bounding box
+    (``models_info``'s ``min_*`` and ``size_*``) mapped to red, green, blue. Without ``info`` the coordinates'
+    own range is used."""
+    c = np.asarray(coords, dtype=np.float64)
+    if info is not None and all(f"min_{a}" in info and f"size_{a}" in info for a in "xyz"):
+        lo = np.array([float(info[f"min_{a}"]) for a in "xyz"])
+        size = np.array([max(float(info[f"size_{a}"]), 1e-6) for a in "xyz"])
+    else:
+        flat = c.reshape(-1, 3)
+        lo, size = flat.min(0), np.maximum(np.ptp(flat, axis=0), 1e-6)
+    return np.clip((c - lo) / size * 255.0, 0, 255).astype(np.uint8)
+
+
+def draw_coords(image: Any, detections: Sequence[Detection], models_info: Mapping[Any, Mapping[str, float]] | None = None,
+                alpha: float = 0.85) -> np.ndarray:
+    """The predicted object-coordinate maps of the detections as a colour overlay (the picture of NOCS-style methods).
+
+    Each detection's S x S map (``Detection.coords``, from a network with a coordinate head) is coloured by
+    :func:`coords_colours`, stretched over its box and drawn where the detection's mask is; detections without a
+    map are left out. Returns a new (H, W, 3) uint8 image.
+    """
+    out = as_rgb_uint8(image).copy()
+    H, W = out.shape[:2]
+    for d in sorted(detections, key=lambda d: d.score):  # the best on top
+        if d.coords is None:
+            continue
+        x1, y1, x2, y2 = (int(round(v)) for v in d.box)
+        x1, y1, x2, y2 = max(x1, 0), max(y1, 0), min(x2, W), min(y2, H)
+        if x2 <= x1 or y2 <= y1:
+            continue
+        colours = coords_colours(d.coords, model_info(models_info, d.obj_id))
+        # the map's cells span the whole (unclipped) box: resize to it, then cut the part inside the image
+        bx1, by1, bx2, by2 = d.box
+        bw, bh = max(int(round(bx2 - bx1)), 1), max(int(round(by2 - by1)), 1)
+        full = cv2.resize(colours, (bw, bh), interpolation=cv2.INTER_NEAREST)
+        ox, oy = int(round(bx1)), int(round(by1))
+        patch = full[y1 - oy:y2 - oy, x1 - ox:x2 - ox]
+        h, w = patch.shape[:2]
+        if h == 0 or w == 0:
+            continue
+        region = out[y1:y1 + h, x1:x1 + w]
+        m = np.asarray(d.mask, bool)[y1:y1 + h, x1:x1 + w]
+        region[m] = (alpha * patch[m] + (1 - alpha) * region[m]).astype(np.uint8)
+    return out
