@@ -149,10 +149,9 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
     """
     from .data.bop import load_camera, load_scene_camera
 
-    try:
-        content = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BOPFormatError(f"{name}: not valid JSON ({e})") from None
+    from .fileio import parse_json
+
+    content = parse_json(data, name, BOPFormatError)
     if isinstance(content, dict) and "fx" in content:
         cam = _via_file(data, name, load_camera)
         K, note = cam["K"], f"{name}: camera.json ({cam['width']}x{cam['height']})"

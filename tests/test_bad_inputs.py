@@ -90,9 +90,8 @@ RAW_K = {
     "K_absurd_focal.json": "focal lengths must be between", "camera_huge_width.json": None,
     "camera_deeply_nested.json": None,
 }
-# The app's camera-file upload parses the JSON itself before the BOP loaders see it (app_support.parse_camera_file),
-# and does not yet catch RecursionError there.
-APP_CAMERA_XFAIL = {"camera_deeply_nested.json"}
+# Camera files the app's upload (app_support.parse_camera_file) does not yet refuse with the expected message.
+APP_CAMERA_XFAIL: set[str] = set()
 FAR_PP = "K_far_principal_point.json"
 BAD_GT = {
     "unparsable.json": "not valid JSON",
