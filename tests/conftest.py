@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,116 @@ def _free_disk_line() -> tuple[str, bool]:
 
 def pytest_report_header(config: pytest.Config) -> str:
     return _free_disk_line()[0]
+
+
+# Markers (registered in pyproject.toml): `pytest -m "not slow"` is the quick subset for development; CI runs
+# everything. Whole modules are marked where every test pays for a browser, subprocess servers, signals sent to
+# real CLI processes or concurrent app sessions. Single tests are marked by measurement: the functions whose calls
+# (all parametrisations together) took 5 s or more under `pytest --durations=0`, run a few files at a time on the
+# 2-core development machine while it was also training (load average 5-12), plus the DDP and CLI-subprocess
+# tests of test_train. Re-measure and edit these lists when tests are added or become slow.
+BROWSER_MODULES = {"test_browser"}  # drives Debian's chromium through playwright
+SLOW_MODULES = BROWSER_MODULES | {
+    "test_concurrency",  # eight app sessions on one predictor
+    "test_interrupts",  # CLI subprocesses killed by signals, then resumed
+    "test_network",  # streamlit and viser servers
+}
+SLOW_TESTS: dict[str, set[str]] = {
+    "test_app": {
+        "test_bundled_checkpoint_on_bundled_sample_end_to_end",
+        "test_ground_truth_page_bundled_sample_metrics",
+        "test_model_page_and_predict_with_real_checkpoint",
+        "test_predict_bad_files_give_clear_errors",
+        "test_predict_converts_grayscale_rgba_16bit_with_a_note",
+        "test_predict_page_shows_overlay_table_downloads",
+    },
+    "test_bad_inputs": {
+        "test_bop_parsers_raise_only_bop_format_error",
+        "test_cli_processes_exit_2_with_one_line",
+        "test_committed_corpus_equals_generator_output",
+        "test_evaluate_cli_refuses_bad_dataset_files",
+        "test_ground_truth_page_bad_camera_file",
+        "test_ground_truth_page_bad_gt_file_message_then_good_one",
+        "test_malicious_pickles_are_live_but_never_run",
+        "test_predict_page_bad_camera_file_message_then_good_one",
+        "test_predict_page_bad_image_message_then_good_image",
+        "test_predict_page_converts_unusual_images",
+        "test_uploaded_bad_checkpoint_message",
+    },
+    "test_benchmarks": {
+        "test_bench_app_one_upload",
+        "test_bench_inference_busy_mode_reports_both_policies_and_cleans_up",
+        "test_bench_inference_checkpoint_row_and_profile",
+        "test_bench_inference_one_iteration",
+        "test_bench_train_one_step",
+    },
+    "test_calibrate": {
+        "test_calibrate_runs_the_real_network_end_to_end",
+        "test_calibrated_checkpoint_changes_only_the_threshold",
+    },
+    "test_checkpoint": {
+        "test_round_trip_gives_identical_outputs",
+    },
+    "test_evaluate": {
+        "test_cli_errors_exit_nonzero_with_one_line",
+        "test_rendered_gt_masks_agree_with_bbox_visib_on_lmo",
+    },
+    "test_figures": {
+        "test_compare_draws_one_colour_per_report_and_names_a_bad_item",
+    },
+    "test_inference": {
+        "test_batch_and_threads_agree_with_single_calls",
+    },
+    "test_model": {
+        "test_paper_preset_has_the_paper_structure",
+        "test_training_steps_reduce_the_loss_and_overfit_the_pose",
+    },
+    "test_pose_stage": {
+        "test_a_cache_larger_than_the_free_memory_is_noted_and_still_trains",
+        "test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name",
+        "test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_detector",
+        "test_a_stopped_run_resumes_to_the_same_weights",
+        "test_cached_features_are_what_the_pose_head_receives_at_inference",
+        "test_features_are_memory_mapped_and_gathered_in_index_order",
+        "test_only_the_pose_branch_is_trained_and_written_with_a_summary",
+        "test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them",
+        "test_shards_without_their_features_file_are_rebuilt",
+    },
+    "test_render": {
+        "test_torchvision_can_be_imported_after_a_renderer_exists",
+    },
+    "test_synth": {
+        "test_blur_and_noise_options_take_effect",
+        "test_cli_workers_resume_and_layout",
+        "test_same_seed_same_sample",
+    },
+    "test_train": {
+        "test_a_few_steps_write_a_usable_checkpoint_and_history",
+        "test_a_signal_to_the_process_group_saves_before_stopping",
+        "test_ddp_on_gloo_with_two_processes",
+        "test_resume_after_sigkill_reaches_the_same_state",
+    },
+}
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by these marks
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Apply the ``slow`` and ``browser`` marks of the lists above; warn about list entries no test matches."""
+    found: dict[str, set[str]] = {}
+    for item in items:
+        module = Path(str(item.path)).stem
+        name = getattr(item, "originalname", None) or item.name.split("[")[0]
+        found.setdefault(module, set()).add(name)
+        if module in BROWSER_MODULES:
+            item.add_marker(pytest.mark.browser)
+        if module in SLOW_MODULES or name in SLOW_TESTS.get(module, ()):
+            item.add_marker(pytest.mark.slow)
+    for module, names in SLOW_TESTS.items():
+        if module in found and (stale := names - found[module]):
+            # only when the module was collected in full: a -k or node-id selection leaves tests out on purpose
+            if not config.getoption("keyword") and not any("::" in a for a in config.args):
+                warnings.warn(pytest.PytestWarning(f"tests/conftest.py SLOW_TESTS names tests that {module} no longer "
+                                                   f"has: {', '.join(sorted(stale))}"))
 
 
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
