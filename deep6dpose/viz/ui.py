@@ -348,6 +348,26 @@ DETECTION_COLUMNS: dict[str, Any] = {
 }
 
 
+# The ground-truth metrics table: what decides a pose first (match, errors, the three criteria), then the rest.
+METRICS_ORDER = ["gt", "object", "matched", "re (deg)", "te (mm)", "dz (mm)", "ADD(-S) (mm)", "threshold (mm)",
+                 "ADD(-S) pass", "5cm5deg pass", "2D-pose pass", "score", "box IoU", "mask IoU", "2D-pose IoU",
+                 "metric", "visib_fract", "obj_id", "pose", "inliers"]
+METRICS_COLUMNS: dict[str, Any] = {
+    "gt": st.column_config.NumberColumn("gt", width=36),
+    "object": st.column_config.TextColumn("object", width=105),
+    "matched": st.column_config.CheckboxColumn("matched", width=66),
+    "re (deg)": st.column_config.NumberColumn("re (deg)", width=66, help="rotation error"),
+    "te (mm)": st.column_config.NumberColumn("te (mm)", width=66, help="translation error"),
+    "dz (mm)": st.column_config.NumberColumn("dz (mm)", width=66, help="the depth part of te, |t_z error|"),
+    "ADD(-S) (mm)": st.column_config.NumberColumn("ADD(-S) (mm)", width=95),
+    "threshold (mm)": st.column_config.NumberColumn("threshold (mm)", width=100,
+                                                    help="ADD(-S) threshold: 10 % of the diameter"),
+    "ADD(-S) pass": st.column_config.CheckboxColumn("ADD(-S) pass", width=92),
+    "5cm5deg pass": st.column_config.CheckboxColumn("5cm5deg pass", width=95),
+    "2D-pose pass": st.column_config.CheckboxColumn("2D-pose pass", width=95),
+}
+
+
 # ------------------------------------------------------------------------------------------------------------
 # 3D viewer
 # ------------------------------------------------------------------------------------------------------------
@@ -680,7 +700,10 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection
     n_add = sum(r.add_pass for r in res.rows)
     st.markdown(f"**{case.title}**: {len(dets)} detections in {dt * 1000:.0f} ms; {n_match} / {len(res.rows)} "
                 f"ground-truth instances matched, {n_add} pass ADD(-S), {len(res.false_positives)} false positives.")
-    show_table(sup.metrics_rows(res, case.names, dets), key="gt_metrics")
+    rows = sup.metrics_rows(res, case.names, dets)
+    present = set(rows[0]) if rows else set()
+    show_table(rows, key="gt_metrics", column_config=METRICS_COLUMNS,
+               column_order=[c for c in METRICS_ORDER if c in present] + sorted(present - set(METRICS_ORDER)))
     return dets
 
 
