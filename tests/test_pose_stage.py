@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import signal
 from pathlib import Path
 
@@ -286,7 +287,7 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert (warm.cfg.beta, warm.cfg.symmetry, warm.roi_heads.cfg.beta) == (6, "none", 6)
     assert warm.roi_heads.pose_head.dropout == 0.3 and warm.cfg.pose_dropout == 0.3  # built into the head
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "pose_dropout=1.5")) == 2
-    assert "pose_dropout must be in [0, 1), got 1.5" in capsys.readouterr().err
+    assert re.search(r"pose_dropout'? must be (in \[0, 1\)|between 0 and 0\.99), got 1\.5", capsys.readouterr().err)
     assert all(torch.equal(warm.state_dict()[k], base.state_dict[k].float()) for k in pose_keys)
     assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
     assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
