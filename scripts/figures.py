@@ -4,12 +4,18 @@
     python scripts/figures.py predictions --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --out docs/predictions_objects.png
 
+    python scripts/figures.py coords --checkpoint assets/checkpoints/objects.safetensors \
+        --data $DATA/objects_test --split test --out docs/coords_objects.png
+    python scripts/figures.py scenes --data $DATA/lmo_s2r --out docs/synth_s2r_examples.png
+
     python scripts/figures.py simreal --data $LMO --split test --out /tmp/sim_vs_real_lmo.png
 
     python scripts/figures.py compare --report "ours=eval/a/report.json" --report "paper=eval/b/report.json" \
         --title "objects, held-out renders" --out docs/pose_heads.png
 
-``synth``: six generated scenes with their GT 3D boxes (green). ``predictions``: the first six images of a BOP
+``synth``: six generated scenes with their GT 3D boxes (green). ``coords``: the first images of a BOP split, each
+beside the network's predicted object-coordinate maps (NOCS colours; a checkpoint with a coordinate head).
+``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
@@ -31,7 +37,7 @@ import numpy as np
 from deep6dpose.data.bop import BOPDataset, load_models_info
 from deep6dpose.fileio import atomic_write_bytes
 from deep6dpose.structures import GTInstance
-from deep6dpose.viz.overlay import draw_gt_vs_pred
+from deep6dpose.viz.overlay import draw_coords, draw_gt_vs_pred, draw_mask, instance_color
 
 
 def grid(tiles: list[np.ndarray], cols: int = 3, width: int = 480) -> np.ndarray:
@@ -70,6 +76,35 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
         gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
         tiles.append(draw_gt_vs_pred(rgb, dets, gts, K, predictor.models_info, names=predictor.names))
     save_png(out, grid(tiles))
+
+
+def coords_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
+    from deep6dpose.inference import Predictor
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    ds = BOPDataset(data, split=split)
+    tiles = []
+    for i in range(min(n, len(ds.images))):
+        rgb, K = ds.rgb(i), ds.K(i)
+        dets = predictor(rgb, K=K)
+        gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
+        tiles.append(draw_gt_vs_pred(rgb, dets, gts, K, predictor.models_info, names=predictor.names))
+        tiles.append(draw_coords((rgb * 0.35).astype(np.uint8), dets, predictor.models_info))
+    save_png(out, grid(tiles, cols=2))
+
+
+def scenes_figure(data: str, split: str | None, out: str, n: int = 6) -> None:
+    ds = BOPDataset(data, split=split)
+    tiles = []
+    for i in range(min(n, len(ds.images))):
+        rgb = ds.rgb(i)
+        masked = rgb.copy()
+        for k, g in enumerate(ds.gt(i, load_masks=False)):
+            m = ds.mask_visib(i, g.gt_id)
+            if m is not None:
+                draw_mask(masked, m, instance_color(k))
+        tiles += [rgb, masked]
+    save_png(out, grid(tiles, cols=4))
 
 
 def sim_vs_real_figure(data: str, split: str | None, out: str, image: int | None) -> None:
@@ -161,6 +196,16 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--split", default=None)
     c.add_argument("--out", required=True)
     c.add_argument("--image", type=int, default=None, help="image index (default: the most objects well visible)")
+    q2 = sub.add_parser("coords")
+    q2.add_argument("--checkpoint", required=True)
+    q2.add_argument("--data", required=True)
+    q2.add_argument("--split", default=None)
+    q2.add_argument("--out", required=True)
+    q2.add_argument("--n", type=int, default=3)
+    sc = sub.add_parser("scenes")
+    sc.add_argument("--data", required=True)
+    sc.add_argument("--split", default=None)
+    sc.add_argument("--out", required=True)
     m = sub.add_parser("compare")
     m.add_argument("--report", action="append", required=True, metavar="LABEL=PATH", help="an evaluate report.json")
     m.add_argument("--title", default="")
@@ -170,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         synth_figure(a.models, a.out, a.seed)
     elif a.what == "compare":
         compare_figure(a.report, a.title, a.out)
+    elif a.what == "coords":
+        coords_figure(a.checkpoint, a.data, a.split, a.out, a.n)
+    elif a.what == "scenes":
+        scenes_figure(a.data, a.split, a.out)
     elif a.what == "simreal":
         sim_vs_real_figure(a.data, a.split, a.out, a.image)
     else:
