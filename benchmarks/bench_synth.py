@@ -5,6 +5,12 @@ the conditions (CPU count, load average before and after, renderer string) next 
 
     .venv/bin/python benchmarks/bench_synth.py --models assets/objects --num-images 300 --workers 2 \
         --out-json out/bench_synth.json --out-md out/bench_synth.md
+
+``--ratio-only N`` measures just the in-process generator with the default options against the options of
+before the silhouette-bounded decimation (``max_faces=4000, decimation_iou=0``), the two generators taking
+turns image by image so that both see the same machine load, and prints the ratio of their medians::
+
+    OMP_NUM_THREADS=1 nice -n 15 .venv/bin/python benchmarks/bench_synth.py --models assets/objects --ratio-only 40
 """
 
 from __future__ import annotations
@@ -41,6 +47,38 @@ def bench_generator(models: str, n: int) -> dict:
             "renderer": renderer}
 
 
+def bench_ratio(models: str, n: int) -> dict:
+    """Median ``generate()`` time of the default options against the fixed 4000-triangle decimation, interleaved.
+
+    Setup (context, model upload, decimation) is timed apart: it happens once per process.
+    """
+    import numpy as np
+
+    from deep6dpose.synth import SceneGenerator, SynthOptions
+
+    variants = {"default": SynthOptions(), "max_faces=4000, decimation_iou=0": SynthOptions(max_faces=4000, decimation_iou=0.0)}
+    gens, setup_s = {}, {}
+    for name, opts in variants.items():
+        gens[name] = SceneGenerator(models, opts, seed=0)
+        t = time.perf_counter()
+        gens[name].generate(0)
+        setup_s[name] = time.perf_counter() - t
+    ts: dict[str, list[float]] = {name: [] for name in gens}
+    for i in range(1, n + 1):
+        for name, g in gens.items():
+            t = time.perf_counter()
+            g.generate(i)
+            ts[name].append(time.perf_counter() - t)
+    out = {name: {"median_ms": 1e3 * float(np.median(v)), "setup_s": setup_s[name],
+                  "triangles": sum(gens[name].render_faces.values())} for name, v in ts.items()}
+    for g in gens.values():
+        g.close()
+    names = list(variants)
+    out["speed_ratio_default_vs_old"] = out[names[1]]["median_ms"] / out[names[0]]["median_ms"]
+    out["images"] = n
+    return out
+
+
 def bench_cli(models: str, n: int, workers: int) -> dict:
     """The CLI end to end (spawned workers, JPEG + PNG masks + JSON); rate measured after the first 10% images."""
     from deep6dpose.synth import generate_dataset
@@ -70,7 +108,15 @@ def main() -> int:
     p.add_argument("--generator-images", type=int, default=30, help="images for the in-process measurement")
     p.add_argument("--out-json", default="out/bench_synth.json")
     p.add_argument("--out-md", default="out/bench_synth.md")
+    p.add_argument("--ratio-only", type=int, default=0, metavar="N",
+                   help="only the interleaved default-vs-old-decimation generator ratio over N images")
     a = p.parse_args()
+    if a.ratio_only:
+        load_before = os.getloadavg()
+        rec = bench_ratio(a.models, a.ratio_only)
+        rec["conditions"] = {"cpus": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
+        print(json.dumps(rec, indent=2))
+        return 0
 
     load_before = os.getloadavg()
     gen = bench_generator(a.models, a.generator_images)

@@ -57,6 +57,9 @@ _MAX_DRAW_BUFFERS = 8  # OpenGL guarantees at least 8 colour attachments; 4 mask
 _DEFAULT_GREY = 180  # vertex colour of meshes that have none
 
 
+_CURRENT = threading.local()  # the Renderer whose context is current in this thread
+
+
 class RendererThreadError(RuntimeError):
     """A :class:`Renderer` was used from a thread other than the one that created its OpenGL context."""
 
@@ -294,6 +297,7 @@ class Renderer:
                 "libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
             ) from e
         self._thread = threading.get_ident()
+        _CURRENT.renderer = self  # a new standalone context is current in its thread
         ctx = self.ctx
         self._prog_shade = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_SHADE_FRAGMENT_SHADER)
         self._prog_mask = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_MASK_FRAGMENT_SHADER)
@@ -321,6 +325,11 @@ class Renderer:
                 "this Renderer's OpenGL context belongs to another thread (moderngl would render black frames "
                 "silently); create one Renderer per thread or process"
             )
+        # Several renderers may share a thread: make this one's context current before any GL call (moderngl
+        # does not switch by itself, and calls into another renderer's objects would crash or draw nothing).
+        if getattr(_CURRENT, "renderer", None) is not self and getattr(self, "ctx", None) is not None:
+            self.ctx.__enter__()
+            _CURRENT.renderer = self
 
     def release(self) -> None:
         """Free the GPU objects and the context. The renderer cannot be used afterwards."""
@@ -328,6 +337,8 @@ class Renderer:
         if getattr(self, "ctx", None) is not None:
             self.ctx.release()
             self.ctx = None
+            if getattr(_CURRENT, "renderer", None) is self:
+                _CURRENT.renderer = None
 
     def __enter__(self) -> "Renderer":
         return self
@@ -392,6 +403,12 @@ class Renderer:
         idx = np.arange(8)
         corners = lo + np.stack([(idx >> 0) & 1, (idx >> 1) & 1, (idx >> 2) & 1], axis=1) * (hi - lo)
         self._meshes[key] = _GpuMesh(vbo, ibo, vao_shade, vao_mask, corners)
+
+    def remove_mesh(self, key: Hashable) -> None:
+        """Free the mesh uploaded under ``key`` (no error when there is none)."""
+        self._check_thread()
+        if key in self._meshes:
+            self._release_mesh(self._meshes.pop(key))
 
     @staticmethod
     def _release_mesh(m: _GpuMesh) -> None:

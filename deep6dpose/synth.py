@@ -65,7 +65,9 @@ _PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 _PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
                   "occluders")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
-                               "jpeg_artefacts": 0.0, "occluders": 0.0}
+                               "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0}
+_DECIMATION_LEVELS = (1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000)
+_DECIMATION_VIEWS = 16
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
 _N_DISTRACTOR_MESHES = 16
 
@@ -102,8 +104,12 @@ class SynthOptions:
             ``visib_fract`` and ``bbox_visib`` account for it. Recorded per image in ``scene_synth.json``.
         jpeg_artefacts: probability of a JPEG round trip at quality 25-80 inside the generator (before the
             CLI writes the image at ``jpg_quality``).
-        max_faces: meshes with more triangles are decimated to this many for rendering (their silhouettes move
-            by well under a millimetre on LM-O; rendering cost on a CPU rasteriser grows with triangle count).
+        max_faces: the most triangles a mesh keeps for rendering (rendering cost on a CPU rasteriser grows with
+            triangle count); meshes with more are decimated.
+        decimation_iou: with it (> 0), each mesh is decimated to the fewest triangles of 1000, 2000, 4000, ...
+            (at most ``max_faces``) whose silhouettes, from 16 fixed views filling most of the frame, overlap the
+            full mesh's by at least this IoU; the masks and images then keep the shape of the model that poses
+            and ADD use. 0: decimate every larger mesh to ``max_faces`` triangles regardless of the error.
         images_per_scene: images per BOP scene folder (CLI).
     """
 
@@ -127,7 +133,8 @@ class SynthOptions:
     jpeg_artefacts: float = 0.0
     occluders: float = 0.0
     jpg_quality: int = 90
-    max_faces: int = 4000
+    max_faces: int = 64000
+    decimation_iou: float = 0.99
     images_per_scene: int = 1000
 
     def __post_init__(self) -> None:
@@ -152,6 +159,8 @@ class SynthOptions:
             raise InputError(f"SynthOptions.max_instances_per_object must be >= 1, got {self.max_instances_per_object}")
         if not 1 <= self.jpg_quality <= 100:
             raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
+        if not 0.0 <= self.decimation_iou < 1.0:
+            raise InputError(f"SynthOptions.decimation_iou must be in [0, 1), got {self.decimation_iou}")
         if self.images_per_scene < 1:
             raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
         for name in _PROBABILITIES:
@@ -567,6 +576,7 @@ class SceneGenerator:
         self.obj_ids = sorted(found)
         self._renderer: Renderer | None = None
         self._radius: dict[Any, float] = {}
+        self.render_faces: dict[int, int] = {}  # obj_id -> triangles rendered (after decimation), set up on first use
         # listed (headers read) here, so that a bad folder fails before anything is rendered or written
         self._background_files = scan_backgrounds(self.options.backgrounds) if self.options.backgrounds else []
 
@@ -582,6 +592,41 @@ class SceneGenerator:
             self._renderer.release()
             self._renderer = None
 
+    def _fit_decimation(self, r: Renderer, mesh: Any) -> Any:
+        """``mesh`` decimated as :attr:`SynthOptions.decimation_iou` and ``max_faces`` say (see there)."""
+        o = self.options
+        n = len(mesh.faces)
+        levels = [f for f in _DECIMATION_LEVELS if f < min(n, o.max_faces)]
+        chosen = None
+        if o.decimation_iou > 0 and levels:
+            v = np.asarray(mesh.vertices, np.float64)
+            centre = (v.max(0) + v.min(0)) / 2
+            radius = float(np.linalg.norm(v - centre, axis=1).max())
+            K = o.K_matrix
+            z = max(K[0, 0], K[1, 1]) * radius / (0.45 * min(o.width, o.height))  # the sphere fills 90 % of the frame
+            rng = np.random.default_rng(_DISTRACTOR_SEED)
+            poses = []
+            for _ in range(_DECIMATION_VIEWS):
+                R = _random_rotation(rng)
+                t = np.linalg.inv(K) @ np.array([K[0, 2], K[1, 2], 1.0]) * z - R @ centre
+                poses.append((R, t))
+            r.add_mesh(("_fit", "full"), mesh)
+            full = r.render_masks_full([(("_fit", "full"), R, t) for R, t in poses], K)
+            for f in levels:
+                cand = decimate(mesh, f)
+                r.add_mesh(("_fit", "cand"), cand)
+                sil = r.render_masks_full([(("_fit", "cand"), R, t) for R, t in poses], K)
+                iou = min(float((a & b).sum()) / max(float((a | b).sum()), 1.0) for a, b in zip(full, sil))
+                if iou >= o.decimation_iou:
+                    chosen = cand
+                    break
+            r.remove_mesh(("_fit", "full"))
+            r.remove_mesh(("_fit", "cand"))
+        if chosen is None:
+            chosen = decimate(mesh, o.max_faces)
+        self._last_faces = len(chosen.faces)
+        return chosen
+
     def _setup(self) -> Renderer:
         from .data.bop import load_ply
 
@@ -591,14 +636,15 @@ class SceneGenerator:
             mesh = load_ply(path)
             v = np.asarray(mesh.vertices, np.float64)
             self._radius[obj_id] = float(np.linalg.norm(v - (v.max(0) + v.min(0)) / 2, axis=1).max())
-            r.add_mesh(obj_id, decimate(mesh, o.max_faces))
+            r.add_mesh(obj_id, self._fit_decimation(r, mesh))
+            self.render_faces[obj_id] = self._last_faces
         self._distractors = _distractor_bank(_N_DISTRACTOR_MESHES)
         for i, m in enumerate(self._distractors):
             r.add_mesh(("distractor", i), m)
             self._radius[("distractor", i)] = float(np.linalg.norm(m.vertices, axis=1).max())
         self._model_distractors = []
         for i, path in enumerate(sorted(Path(o.distractor_models).glob("obj_*.ply")) if o.distractor_models else []):
-            mesh = decimate(load_ply(path), o.max_faces)
+            mesh = self._fit_decimation(r, load_ply(path))
             v = np.asarray(mesh.vertices, np.float64)
             centred = _Mesh((v - (v.max(0) + v.min(0)) / 2).astype(np.float32), np.asarray(mesh.faces, np.int32),
                             getattr(mesh, "colors", None))
@@ -1186,7 +1232,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
-    p.add_argument("--max-faces", type=int, default=d.max_faces, help="decimate larger meshes for rendering")
+    p.add_argument("--max-faces", type=int, default=d.max_faces, help="most triangles a mesh keeps for rendering")
+    p.add_argument("--decimation-iou", type=float, default=d.decimation_iou,
+                   help="decimate meshes only as far as their silhouettes keep this IoU with the full mesh's "
+                        "(0: decimate to --max-faces)")
     p.add_argument("--models-symlink", action="store_true",
                    help="make OUT/models a relative link to --models instead of a copy")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -1204,7 +1253,7 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         max_instances_per_object=a.max_instances_per_object, distance=tuple(a.distance),
                         elevation=tuple(a.elevation), distractors=tuple(a.distractors),
                         distractor_models=a.distractor_models, jpg_quality=a.jpg_quality,
-                        max_faces=a.max_faces, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
+                        max_faces=a.max_faces, decimation_iou=a.decimation_iou, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
                         jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders)

@@ -181,3 +181,18 @@ def test_torchvision_can_be_imported_after_a_renderer_exists():
                           cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0 and "imported" in proc.stdout, proc.stderr[-2000:]
 
+
+
+def test_two_renderers_in_one_thread_take_turns():
+    """Each call makes its own renderer's context current, so interleaved renderers draw their own meshes."""
+    a, b = Renderer(W, H), Renderer(W, H)
+    a.add_mesh("box", box_mesh(60, 40, 30))
+    b.add_mesh("box", box_mesh(20, 20, 20))
+    R, t = rot(0.3, 0.2, 0.1), np.array([0.0, 0.0, 400.0])
+    for _ in range(2):
+        ma = a.render_masks_full([("box", R, t)], K)[0]
+        mb = b.render_masks_full([("box", R, t)], K)[0]
+        ra = a.render([("box", R, t)], K).instance >= 0
+        assert np.array_equal(ma, ra) and mb.sum() < 0.5 * ma.sum() and (mb & ~ma).sum() == 0
+    a.release()
+    b.release()

@@ -406,3 +406,37 @@ def test_occluders_keep_the_visibility_ground_truth_exact(models, photo_dir, tmp
                 assert not (visib & ~full).any()
                 n_occluded += gt_id in targets and info["visib_fract"] < 0.95
     assert n_occluded >= 3
+
+
+REPO = Path(__file__).resolve().parents[1]
+LMO_MODELS = REPO.parent / "shared" / "data" / "lmo" / "models"
+
+
+@pytest.mark.parametrize("models_dir", [REPO / "assets" / "objects", LMO_MODELS], ids=["bundled", "lmo"])
+def test_written_masks_match_the_full_model_silhouette(models_dir):
+    """The masks the generator writes are the silhouettes of the undecimated model at the GT pose (IoU >= 0.97 for
+    every silhouette over 1000 px, for every object), not of a visibly different decimated mesh."""
+    if not models_dir.is_dir():
+        pytest.skip(f"{models_dir} not present")
+    opts = SynthOptions(objects_per_image=(4, 6), distractors=(0, 1))
+    gen = SceneGenerator(models_dir, opts, seed=0)
+    gen.generate(0)
+    ref = gen._renderer  # one OpenGL context per thread: the full meshes join the generator's own renderer
+    for obj_id, path in gen.model_paths.items():
+        ref.add_mesh(("full", obj_id), bop.load_ply(path))
+    worst: dict[int, float] = {}
+    for i in range(40):
+        s = gen.generate(i)
+        if not s.instances:
+            continue
+        full = ref.render_masks_full([(("full", x.obj_id), x.R, x.t) for x in s.instances], s.K)
+        for x, m in zip(s.instances, full):
+            if m.sum() > 1000:
+                iou = (m & x.mask).sum() / (m | x.mask).sum()
+                worst[x.obj_id] = min(worst.get(x.obj_id, 1.0), float(iou))
+        if set(worst) == set(gen.obj_ids) and i >= 10:
+            break
+    faces = dict(gen.render_faces)
+    gen.close()
+    assert set(worst) == set(gen.obj_ids), (sorted(worst), gen.obj_ids)
+    assert min(worst.values()) >= 0.97, (worst, faces)
