@@ -654,7 +654,10 @@ def _points_for(case: GTCase, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
     ``models_eval``, else its models); the 3D-box corners (a coarse stand-in, said so) where there is no model."""
     from ..geometry import box3d_corners
 
-    pts, missing = sup.evaluation_points(case.points_source, obj_ids) if case.points_source is not None else ({}, list(obj_ids))
+    pts: dict[int, np.ndarray] = {}
+    missing = list(obj_ids)
+    if case.points_source is not None:
+        pts, missing = sup.evaluation_points(case.points_source, obj_ids)
     for o in missing:
         pts[o] = box3d_corners(case.models_info[o])
     if missing:

@@ -306,7 +306,8 @@ def _scene_signature(img: np.ndarray, K: np.ndarray, detections: Sequence[Detect
     h.update(repr(sorted((k, id(v)) for k, v in meshes.items())).encode())
     h.update(repr(sorted((k, id(v)) for k, v in (gt_meshes or {}).items())).encode())
     for info in (models_info, gt_models_info):
-        h.update(repr(sorted((str(k), sorted((kk, repr(vv)) for kk, vv in v.items())) for k, v in (info or {}).items())).encode())
+        entries = sorted((str(k), sorted((kk, repr(vv)) for kk, vv in v.items())) for k, v in (info or {}).items())
+        h.update(repr(entries).encode())
     h.update(repr((names, title)).encode())
     return h.hexdigest()
 
