@@ -114,6 +114,8 @@ class ModelConfig:
     coords_layers: tuple[int, ...] = (128, 128, 128, 128)
     coords_upsample: int = 2
     coords_class_specific: bool = True
+    # FC layers on the whole RoI give every cell the object's global view (see model.py); coords_stage turns it on
+    coords_context: bool = False
     coords_weight: float = 1.0  # weight of the coordinate loss (L1 on visible cells, normalised coordinates)
     # Which pose a detection reports: "regress" (the pose head, the paper), "pnp" (PnP on the predicted
     # coordinates, the regressed pose when PnP finds fewer than ``pnp_min_inliers`` inliers), "auto" ("pnp" when
@@ -167,7 +169,8 @@ POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_speci
 # of t_z).
 POSE_TRAINING_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
 # The fields of the coordinate head and of solving the pose from it (read by ``deep6dpose.coords_stage``).
-COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_weight",
+COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_context",
+                 "coords_weight",
                  "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")
 # Of those, the ones only inference reads: any trained coordinate head works with any value of them.
 POSE_SOLVER_FIELDS = ("pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")

@@ -80,15 +80,18 @@ def coords_network(base: Checkpoint, cfg: ModelConfig, from_mask_head: bool = Tr
         raise Deep6DPoseError(f"checkpoint weights do not fit its config: {len(foreign)} tensors (first: {foreign[0]})")
     heads = model.roi_heads
     assert heads.coords_head is not None and heads.coords_predictor is not None
-    if any(k.startswith(COORDS_PREFIXES) for k in result.missing_keys):
-        if from_mask_head:
+    missing = set(result.missing_keys)
+    if from_mask_head:  # a part of the head that base lacks starts as the mask head's counterpart
+        if any(k.startswith("roi_heads.coords_head.") for k in missing):
             mask_state = heads.mask_head.state_dict()
             own = heads.coords_head.state_dict()
             if all(k in mask_state and mask_state[k].shape == v.shape for k, v in own.items()):
                 heads.coords_head.load_state_dict(mask_state)
-            dec = heads.mask_predictor.deconv
-            if dec.weight.shape == heads.coords_predictor.deconv.weight.shape:
-                heads.coords_predictor.deconv.load_state_dict(dec.state_dict())
+        dec = heads.mask_predictor.deconv
+        if "roi_heads.coords_predictor.deconv.weight" in missing and \
+                dec.weight.shape == heads.coords_predictor.deconv.weight.shape:
+            heads.coords_predictor.deconv.load_state_dict(dec.state_dict())
+    if "roi_heads.coords_predictor.size" in missing:
         heads.coords_predictor.set_extents(model_extents(base))
     return model.float().eval()
 
@@ -448,7 +451,8 @@ def run(args: argparse.Namespace) -> Path:
     base = load_checkpoint(args.checkpoint)
     cfg = base.config.replace(coords_head=True)
     if not base.config.coords_head:
-        cfg = cfg.replace(coords_layers=tuple(base.config.mask_layers), coords_upsample=base.config.mask_upsample)
+        cfg = cfg.replace(coords_layers=tuple(base.config.mask_layers), coords_upsample=base.config.mask_upsample,
+                          coords_context=True)
     cfg = cfg.replace(pose_source=args.pose_source)
     if args.coords_from:
         donor = load_checkpoint(args.coords_from)
@@ -456,6 +460,7 @@ def run(args: argparse.Namespace) -> Path:
             raise InputError(f"--coords-from {args.coords_from}: needs a checkpoint with a coordinate head and the "
                              f"same classes as --checkpoint")
         keep = {f: getattr(donor.config, f) for f in ("coords_layers", "coords_upsample", "coords_class_specific")}
+        # a donor without global context gives the rest of its head; the context layers start at zero (no change)
         cfg = cfg.replace(**keep)
         base = dataclasses.replace(base, state_dict={
             **{k: v for k, v in base.state_dict.items() if not k.startswith(COORDS_PREFIXES)},

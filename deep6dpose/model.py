@@ -228,10 +228,20 @@ class CoordsPredictor(nn.Module):
     training. Row 0 (background) is never used.
     """
 
-    def __init__(self, in_channels: int, dim: int, num_classes: int, upsample: int, class_specific: bool) -> None:
+    def __init__(self, in_channels: int, dim: int, num_classes: int, upsample: int, class_specific: bool,
+                 context: bool = False) -> None:
         super().__init__()
         self.num_classes = num_classes
         self.groups = num_classes if class_specific else 1
+        # Global context: a convolutional head sees a window of the RoI per cell (4 3x3 convs: 9 of 14 cells), but
+        # which point of the model a cell shows depends on the whole object's orientation. Two FC layers on the 7x7
+        # pooled features (the pose head's view of the RoI) give every cell that view, added as a per-channel bias;
+        # the last layer starts at zero, so a head trained without it is unchanged at the start.
+        self.context = (nn.Sequential(nn.Flatten(), nn.Linear(in_channels * 49, 256), nn.ReLU(inplace=True),
+                                      nn.Linear(256, in_channels)) if context else None)
+        if self.context is not None:
+            nn.init.zeros_(self.context[-1].weight)
+            nn.init.zeros_(self.context[-1].bias)
         self.deconv = nn.ConvTranspose2d(in_channels, dim, upsample, stride=upsample)
         self.coords = nn.Conv2d(dim, 3 * self.groups, 1)
         nn.init.kaiming_normal_(self.deconv.weight, mode="fan_out", nonlinearity="relu")
@@ -251,6 +261,8 @@ class CoordsPredictor(nn.Module):
 
     def forward(self, x: Tensor, labels: Tensor) -> Tensor:
         """x: (N, C, S, S) head features; labels: (N,) -> (N, 3, S * upsample, S * upsample) normalised coords."""
+        if self.context is not None:
+            x = Fn.relu(x + self.context(Fn.adaptive_avg_pool2d(x, 7))[:, :, None, None])
         out = self.coords(Fn.relu(self.deconv(x)))
         n, _, h, w = out.shape
         out = out.view(n, self.groups, 3, h, w)
@@ -585,7 +597,8 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
     if cfg.coords_head:
         model.roi_heads.coords_head = MaskRCNNHeads(c, cfg.coords_layers, 1)
         model.roi_heads.coords_predictor = CoordsPredictor(cfg.coords_layers[-1], cfg.coords_layers[-1], n,
-                                                           cfg.coords_upsample, cfg.coords_class_specific)
+                                                           cfg.coords_upsample, cfg.coords_class_specific,
+                                                           cfg.coords_context)
     for pool in (model.roi_heads.box_roi_pool, model.roi_heads.mask_roi_pool, model.roi_heads.pose_roi_pool):
         fix_pooler_scales(pool, strides)
     model.roi_heads.set_symmetries({}, n)

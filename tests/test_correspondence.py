@@ -191,6 +191,21 @@ def test_coords_head_output_shapes() -> None:
     assert torch.allclose(heads.coords_predictor.normalise(mm, labels), out, atol=1e-5)
 
 
+def test_the_global_context_starts_as_no_change() -> None:
+    from deep6dpose.model import CoordsPredictor
+
+    torch.manual_seed(0)
+    plain = CoordsPredictor(128, 128, 9, 2, True, context=False)
+    ctx = CoordsPredictor(128, 128, 9, 2, True, context=True)
+    missing = ctx.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("context.") for k in missing)
+    x, labels = torch.rand(3, 128, 14, 14), torch.tensor([1, 4, 8])
+    assert torch.allclose(plain(x, labels), ctx(x, labels), atol=1e-6)
+    # and it trains: the gradient reaches its last layer
+    ctx(x, labels).sum().backward()
+    assert ctx.context[-1].weight.grad is not None and ctx.context[-1].weight.grad.abs().sum() > 0
+
+
 def test_checkpoint_round_trip_with_the_coords_head(tmp_path: Path) -> None:
     from deep6dpose.checkpoint import load_checkpoint, save_checkpoint
     from deep6dpose.inference import Predictor
