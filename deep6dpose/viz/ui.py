@@ -231,6 +231,12 @@ class OverlayOptions:
     show_boxes: bool = True
     show_box3d: bool = True
     show_axes: bool = True
+    show_coords: bool = True  # a second image: the predicted object-coordinate maps (a coordinate head only)
+
+    def layers(self) -> dict[str, bool]:
+        """The keyword arguments of :func:`deep6dpose.viz.overlay.draw_detections`."""
+        return {"show_masks": self.show_masks, "show_boxes": self.show_boxes, "show_box3d": self.show_box3d,
+                "show_axes": self.show_axes}
 
 
 def sidebar_overlay_options() -> OverlayOptions:
@@ -241,6 +247,10 @@ def sidebar_overlay_options() -> OverlayOptions:
             show_boxes=st.checkbox("2D boxes", **persistent("ov_boxes", True)),
             show_box3d=st.checkbox("3D boxes", **persistent("ov_box3d", True)),
             show_axes=st.checkbox("Object axes (x y z = R G B)", **persistent("ov_axes", True)),
+            show_coords=st.checkbox("Coordinate maps (checkpoints with a coordinate head)",
+                                    **persistent("ov_coords", True),
+                                    help="each detection's predicted model coordinates x, y, z as red, green, "
+                                         "blue: the 2D-3D correspondences its PnP pose is solved from"),
         )
 
 
@@ -487,7 +497,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 K, k_note = choice.resolve(predictor, image.shape[:2], im_id=sup.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
                 dets, dt = run_predictor(predictor, image, K, threshold, key)
-                overlay = draw_detections(image, dets, K, predictor.models_info, **options.__dict__)
+                overlay = draw_detections(image, dets, K, predictor.models_info, **options.layers())
             except Deep6DPoseError as e:
                 run.error = str(e)
                 show_error(e, name)
@@ -500,6 +510,12 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 h, w = image.shape[:2]
                 c1, c2 = st.columns([3, 2])
                 c1.image(overlay, caption=f"{name}: {w}x{h} px", width="stretch")
+                if options.show_coords and any(d.coords is not None for d in dets):
+                    from .overlay import draw_coords
+
+                    c1.image(draw_coords((image * 0.35).astype(np.uint8), dets, predictor.models_info),
+                             caption="Predicted object coordinates (x, y, z of the model = R, G, B)",
+                             width="stretch")
                 c2.markdown(f"**{len(dets)} detection{'s' if len(dets) != 1 else ''}** in {dt * 1000:.0f} ms "
                             f"(score >= {threshold:.2f})  \nK: {k_note} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
                             f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})")
