@@ -493,7 +493,9 @@ class PoseRoIHeads(RoIHeads):
             pose = self.pose_predictor(feats, lab_all)
             for r, p in zip(result, pose.split([len(b) for b in boxes])):
                 r["pose"] = p
-            if self.coords_predictor is not None and self.coords_head is not None:
+            # the coordinate maps cost a head pass per box: only when the pose is solved from them
+            if self.coords_predictor is not None and self.coords_head is not None and \
+                    self.cfg.resolved_pose_source == "pnp":
                 self._predict_coords(features, boxes, image_shapes, result, lab_all)
         return result, losses
 
@@ -535,8 +537,9 @@ class Deep6DPose(MaskRCNN):
         Returns:
             per image a dict: ``boxes`` (N, 4) x1, y1, x2, y2 px, ``labels`` (N,), ``scores`` (N,),
             ``masks`` (N, 1, H, W) probabilities, ``R`` (N, 3, 3), ``t`` (N, 3) mm (the regressed pose); with a
-            coordinate head also ``coords`` (N, S, S, 3) model coordinates (mm) and ``coords_mask`` (N, S, S) mask
-            probabilities on an S x S grid of cells over each box (see :mod:`deep6dpose.pnp`).
+            coordinate head and ``cfg.pose_source`` resolving to ``"pnp"`` also ``coords`` (N, S, S, 3) model
+            coordinates (mm) and ``coords_mask`` (N, S, S) mask probabilities on an S x S grid of cells over
+            each box (see :mod:`deep6dpose.pnp`).
         """
         out = self.forward(images)
         for r, K in zip(out, Ks):

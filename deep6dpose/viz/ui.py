@@ -85,12 +85,12 @@ def persistent(key: str, default: Any, valid: Any = None, on_change: Any = None)
 
 
 @st.cache_resource(show_spinner="Loading the checkpoint ...", max_entries=4)
-def load_predictor(path: str, mtime_ns: int) -> Any:
-    """One :class:`deep6dpose.inference.Predictor` per checkpoint file version, shared by all sessions (it is
-    thread-safe and read-only)."""
+def load_predictor(path: str, mtime_ns: int, pose_source: str | None = None) -> Any:
+    """One :class:`deep6dpose.inference.Predictor` per checkpoint file version and pose source, shared by all
+    sessions (it is thread-safe and read-only). ``pose_source`` None: the checkpoint's own."""
     from ..inference import Predictor
 
-    return Predictor.from_checkpoint(path)
+    return Predictor.from_checkpoint(path, pose_source=pose_source)
 
 
 def show_error(e: BaseException, what: str = "") -> None:
@@ -143,6 +143,16 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     ss["_ckpt_active"] = (str(path), label)
     try:
         predictor = load_predictor(str(path), path.stat().st_mtime_ns)
+        if predictor.config.coords_head:
+            sources = {"regress": "regressed (the pose head)", "pnp": "PnP on the predicted coordinates"}
+            own = predictor.pose_source
+            pick = st.sidebar.radio(
+                "Pose from", list(sources), format_func=lambda k: sources[k] + (" (default)" if k == own else ""),
+                **persistent("pose_source", own, lambda v: v in sources),
+                help="this checkpoint has an object-coordinate head: its poses can come from the regression or "
+                     "from PnP-RANSAC on the coordinate maps (which the Predict page then shows)")
+            if pick != own:
+                predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
     except Deep6DPoseError as e:
         st.sidebar.error(_named(str(e), path, label))
         return None, path
