@@ -228,7 +228,7 @@ def profile_table(call: Callable[[int], int], n_inputs: int, iterations: int, pa
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--images", default=None, help="BOP dataset root of the test images (default: "
-                   "/work/runs/data/objects_test, else assets/samples)")
+                   "$DEEP6DPOSE_BENCH_DATA, else assets/samples)")
     p.add_argument("--split", default=None, help="split folder of --images (default: the only one)")
     p.add_argument("--num-images", type=int, default=10, help="distinct images, cycled (default 10)")
     p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="image size (default 480 640)")

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common
 
-DEFAULT_DATA = [Path("/work/runs/data/objects_test"), common.ROOT / "assets" / "samples"]
+DEFAULT_DATA = common.DEFAULT_IMAGES
 
 
 def load_batches(data: str | None, split: str | None, n_batches: int, batch_size: int, crop: tuple[int, int] | None,
@@ -94,7 +94,7 @@ def bench_preset(preset: str, batches: list, classes: list, models_info: dict, w
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default=None, help="BOP dataset root (default: /work/runs/data/objects_test, else assets/samples)")
+    p.add_argument("--data", default=None, help="BOP dataset root (default: $DEEP6DPOSE_BENCH_DATA, else assets/samples)")
     p.add_argument("--split", default=None)
     p.add_argument("--presets", nargs="+", default=["fast", "paper"])
     p.add_argument("--batch-size", type=int, default=2)

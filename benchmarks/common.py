@@ -25,7 +25,9 @@ sys.path.insert(0, str(ROOT))
 
 from deep6dpose.fileio import atomic_write_text
 
-DEFAULT_IMAGES = [Path("/work/runs/data/objects_test"), ROOT / "assets" / "samples"]
+# $DEEP6DPOSE_BENCH_DATA (a generated held-out set, e.g. $DATA/objects_test) when set, else the bundled samples
+DEFAULT_IMAGES = ([Path(os.environ["DEEP6DPOSE_BENCH_DATA"])] if os.environ.get("DEEP6DPOSE_BENCH_DATA") else []) + [
+    ROOT / "assets" / "samples"]
 
 
 # ----------------------------------------------------------------------------------------------- conditions

@@ -3,7 +3,7 @@
 * Streamlit: ``.streamlit/config.toml`` sets ``server.address = "127.0.0.1"``; a real ``streamlit run app.py``
   answers on 127.0.0.1 and not on the machine's other addresses. Opt in with
   ``streamlit run app.py --server.address 0.0.0.0`` (or ``STREAMLIT_SERVER_ADDRESS=0.0.0.0``).
-* viser (the per-session 3D viewer): binds ``$DEEP6DPOSE_VIEWER_HOST``, default 127.0.0.1; opt in with
+* viser (the 3D viewer of each session): binds ``$DEEP6DPOSE_VIEWER_HOST``, default 127.0.0.1; opt in with
   ``DEEP6DPOSE_VIEWER_HOST=0.0.0.0`` (and ``DEEP6DPOSE_VIEWER_URL_HOST=<name>`` for the links the page shows).
 """
 
