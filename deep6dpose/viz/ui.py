@@ -143,7 +143,7 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     ss["_ckpt_active"] = (str(path), label)
     try:
         predictor = load_predictor(str(path), path.stat().st_mtime_ns)
-        if predictor.config.coords_head:
+        if getattr(getattr(predictor, "config", None), "coords_head", False):
             sources = {"regress": "regressed (the pose head)", "pnp": "PnP on the predicted coordinates"}
             own = predictor.pose_source
             pick = st.sidebar.radio(
