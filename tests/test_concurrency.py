@@ -8,7 +8,7 @@ sessions' tables differ from one another (no cross-talk), and every session has 
 port and URL, each answering). The per-session latency under this load is printed (p50 / p95); the test asserts
 correctness, not speed. Reproduce the figures with::
 
-    .venv/bin/pytest tests/test_concurrency.py -q -s   
+    .venv/bin/pytest tests/test_concurrency.py -q -s    (with nothing else running on the machine)
 """
 
 from __future__ import annotations
