@@ -55,6 +55,8 @@ def test_documented_command_parses(argv: list[str]) -> None:
         from deep6dpose.train import parse_args
     elif tool == "deep6dpose-pose-stage":
         from deep6dpose.pose_stage import parse_args
+    elif tool == "deep6dpose-coords-stage":
+        from deep6dpose.coords_stage import parse_args
     elif tool == "deep6dpose-synth":
         from deep6dpose.synth import build_parser
         parse_args = build_parser().parse_args
