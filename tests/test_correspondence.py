@@ -159,12 +159,23 @@ SAMPLE = ROOT / "assets" / "samples" / "test" / "000000" / "rgb" / "000000.jpg"
 BUNDLED = ROOT / "assets" / "checkpoints" / "objects.safetensors"
 
 
-def _coords_checkpoint(min_inliers: int | None = None):
-    """The bundled objects checkpoint with a coordinate head added as coords_stage starts it (untrained)."""
-    from deep6dpose.checkpoint import Checkpoint, load_checkpoint
-    from deep6dpose.coords_stage import COORDS_PREFIXES, coords_network
+def _old_checkpoint():
+    """The bundled objects checkpoint as it was before it had a coordinate head (its other weights and config)."""
+    from deep6dpose.checkpoint import load_checkpoint
+    from deep6dpose.coords_stage import COORDS_PREFIXES
 
     base = load_checkpoint(BUNDLED)
+    return dataclasses.replace(
+        base, state_dict={k: v for k, v in base.state_dict.items() if not k.startswith(COORDS_PREFIXES)},
+        config=base.config.replace(coords_head=False, coords_context=False, pose_source="regress"))
+
+
+def _coords_checkpoint(min_inliers: int | None = None):
+    """The bundled objects checkpoint with a new coordinate head added as coords_stage starts it (untrained)."""
+    from deep6dpose.checkpoint import Checkpoint
+    from deep6dpose.coords_stage import COORDS_PREFIXES, coords_network
+
+    base = _old_checkpoint()
     cfg = base.config.replace(coords_head=True, coords_layers=tuple(base.config.mask_layers),
                               coords_upsample=base.config.mask_upsample, pose_source="pnp")
     if min_inliers is not None:
@@ -224,21 +235,37 @@ def test_checkpoint_round_trip_with_the_coords_head(tmp_path: Path) -> None:
     assert all(d.coords_mask is not None and d.coords_mask.shape == (28, 28) for d in dets)
 
 
-def test_old_checkpoint_without_the_head_loads_and_regresses() -> None:
+def test_old_checkpoint_without_the_head_loads_and_regresses(tmp_path: Path) -> None:
+    from deep6dpose.checkpoint import save_checkpoint
     from deep6dpose.inference import Predictor
 
-    p = Predictor.from_checkpoint(BUNDLED)
+    old = _old_checkpoint()
+    cfg = old.config.to_dict()
+    for f in ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_context",
+              "coords_weight", "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px"):
+        cfg.pop(f)  # a file written before these fields existed
+    from deep6dpose.config import ModelConfig
+
+    old = dataclasses.replace(old, config=ModelConfig.from_dict(cfg))
+    save_checkpoint(tmp_path / "old.safetensors", old)
+    p = Predictor.from_checkpoint(tmp_path / "old.safetensors")
     assert not p.config.coords_head and p.pose_source == "regress"
     dets = p(SAMPLE)
     assert dets and all(d.pose_source == "regress" and d.coords is None and d.inliers == 0 for d in dets)
     with pytest.raises(ValueError, match="coordinate head"):
-        Predictor.from_checkpoint(BUNDLED, pose_source="pnp")
+        Predictor.from_checkpoint(tmp_path / "old.safetensors", pose_source="pnp")
+    # the bundled checkpoint has a head, regresses by default (chosen on validation renders) and can use PnP
+    bundled = Predictor.from_checkpoint(BUNDLED)
+    assert bundled.config.coords_head and bundled.pose_source == "regress"
+    pnp = Predictor.from_checkpoint(BUNDLED, pose_source="pnp")(SAMPLE)
+    assert pnp and all(d.coords is not None for d in pnp)
+    assert any(d.pose_source == "pnp" and d.inliers > 0 for d in pnp)
 
 
 def test_too_few_inliers_fall_back_to_the_regressed_pose() -> None:
     from deep6dpose.inference import Predictor
 
-    regress = Predictor.from_checkpoint(BUNDLED)(SAMPLE)
+    regress = Predictor(_old_checkpoint())(SAMPLE)
     # an untrained head predicts every object's centre everywhere: no pose has enough inliers
     for ckpt in (_coords_checkpoint(), _coords_checkpoint(min_inliers=100000)):
         dets = Predictor(ckpt)(SAMPLE)
