@@ -23,7 +23,7 @@ threads, OpenMP's default wait policy); ``new`` is the library's default; ``SPEC
 variables (``new+DEEP6DPOSE_OMP_WAIT_POLICY=default``). ``--rounds R`` alternates the policies R times and pools
 their calls, so drift of the machine hits all of them alike:
 
-    .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds 2 \
+    .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds=2 \
         --checkpoint assets/checkpoints/objects.safetensors \
         --out-json out/bench_inference_busy.json --out-md out/bench_inference_busy.md
 """

@@ -64,10 +64,11 @@ def synth_figure(models: str, out: str, seed: int) -> None:
     save_png(out, grid(tiles))
 
 
-def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
+def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, n: int, coords: bool = False) -> None:
+    """``coords``: each image is followed by its predicted coordinate maps (PnP pose source, so they are computed)."""
     from deep6dpose.inference import Predictor
 
-    predictor = Predictor.from_checkpoint(checkpoint)
+    predictor = Predictor.from_checkpoint(checkpoint, pose_source="pnp" if coords else None)
     ds = BOPDataset(data, split=split)
     tiles = []
     for i in range(min(n, len(ds.images))):
@@ -75,22 +76,9 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
         dets = predictor(rgb, K=K)
         gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
         tiles.append(draw_gt_vs_pred(rgb, dets, gts, K, predictor.models_info, names=predictor.names))
-    save_png(out, grid(tiles))
-
-
-def coords_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
-    from deep6dpose.inference import Predictor
-
-    predictor = Predictor.from_checkpoint(checkpoint)
-    ds = BOPDataset(data, split=split)
-    tiles = []
-    for i in range(min(n, len(ds.images))):
-        rgb, K = ds.rgb(i), ds.K(i)
-        dets = predictor(rgb, K=K)
-        gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
-        tiles.append(draw_gt_vs_pred(rgb, dets, gts, K, predictor.models_info, names=predictor.names))
-        tiles.append(draw_coords((rgb * 0.35).astype(np.uint8), dets, predictor.models_info))
-    save_png(out, grid(tiles, cols=2))
+        if coords:
+            tiles.append(draw_coords((rgb * 0.35).astype(np.uint8), dets, predictor.models_info))
+    save_png(out, grid(tiles, cols=2) if coords else grid(tiles))
 
 
 def scenes_figure(data: str, split: str | None, out: str, n: int = 6) -> None:
@@ -216,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     elif a.what == "compare":
         compare_figure(a.report, a.title, a.out)
     elif a.what == "coords":
-        coords_figure(a.checkpoint, a.data, a.split, a.out, a.n)
+        predictions_figure(a.checkpoint, a.data, a.split, a.out, a.n, coords=True)
     elif a.what == "scenes":
         scenes_figure(a.data, a.split, a.out)
     elif a.what == "simreal":
