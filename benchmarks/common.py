@@ -226,7 +226,8 @@ def torch_sync() -> Callable[[], None] | None:
 # ----------------------------------------------------------------------------------------------- load
 BUSY_MARKER = "deep6dpose-bench-busy-loop"
 """Last argument of every busy-loop process, so they can be told apart from anything else."""
-BUSY_LOOP = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
+BUSY_LOOP = ("import sys, time\nend = time.monotonic() + float(sys.argv[1])\nprint('ready', flush=True)\n"
+             "while time.monotonic() < end:\n    pass\n")
 
 
 @contextlib.contextmanager
@@ -234,14 +235,19 @@ def busy_processes(n: int, seconds: float) -> Iterator[list[subprocess.Popen]]:
     """Run ``n`` plain Python busy loops (one core each) while the block runs; kill and reap them after it.
 
     Each loop also ends by itself after ``seconds`` (a bound in case this process is killed before cleaning up).
-    The processes' command lines end with :data:`BUSY_MARKER`.
+    The processes' command lines end with :data:`BUSY_MARKER`. The block starts only once every loop has said
+    it runs, so the first measured call already meets the load.
     """
     procs: list[subprocess.Popen] = []
     try:
         for _ in range(n):
             procs.append(subprocess.Popen([sys.executable, "-S", "-c", BUSY_LOOP, f"{seconds:.1f}", BUSY_MARKER],
-                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                          stderr=subprocess.DEVNULL, text=True))
+        for p in procs:
+            if p.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"busy loop {p.pid} ended before it started (exit code {p.poll()})")
+            p.stdout.close()
         yield procs
     finally:
         for p in procs:

@@ -318,7 +318,8 @@ def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
 def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
     """One table row per detection, the pose first: object, score, t (mm), rotation (axis-angle, degrees),
     distance (mm), obj_id; and, when detections carry them, how the pose was obtained (``pose``: regress / pnp)
-    and the PnP ``inliers``. Unknown values are None (the app shows them blank)."""
+    and the PnP ``inliers``; where any pose was refined on its mask, ``refined`` (yes / no) and the fit's
+    ``silhouette px`` cost. Unknown values are None (the app shows them blank)."""
     extra = [f for f in ("pose_source", "inliers") if any(hasattr(d, f) for d in detections)]
     rows = []
     for i, d in enumerate(detections):
@@ -336,6 +337,10 @@ def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
         if "inliers" in extra:
             n = getattr(d, "inliers", None)
             row["inliers"] = None if n is None or (getattr(d, "pose_source", None) not in (None, "pnp")) else int(n)
+        if any(getattr(x, "silhouette_cost", None) is not None for x in detections):
+            cost = getattr(d, "silhouette_cost", None)
+            row["refined"] = None if cost is None else ("yes" if getattr(d, "refined", False) else "no")
+            row["silhouette px"] = None if cost is None else round(float(cost), 2)
         rows.append(row)
     return rows
 
@@ -353,6 +358,9 @@ def detections_json(detections: Sequence[Detection], K: np.ndarray, image_name: 
             "cam_R_m2c": np.asarray(d.R, np.float64).reshape(9).tolist(),
             "cam_t_m2c": np.asarray(d.t, np.float64).reshape(3).tolist(),
             "mask_area_px": int(np.asarray(d.mask).sum()) if d.mask is not None else None,
+            "pose_source": getattr(d, "pose_source", None),
+            "refined": bool(getattr(d, "refined", False)),
+            "silhouette_cost_px": getattr(d, "silhouette_cost", None),
         } for d in detections],
     }
     return json.dumps(content, indent=2)

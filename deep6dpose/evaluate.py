@@ -249,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-source", default=None, choices=("regress", "pnp", "auto"),
                    help="which pose the detections report (default: the checkpoint's config.pose_source): the pose "
                         "head's regression, or PnP on the coordinate head's output")
+    p.add_argument("--refine", action="store_true",
+                   help="refine each pose against its predicted mask (deep6dpose.refine) with the dataset's models")
     p.add_argument("--score-sweep", action="store_true",
                    help="add detection F1 and pose recalls at each score threshold from the run's upwards (exact: "
                         "run with a low --score-threshold, e.g. 0.05, to sweep the whole range)")
@@ -270,6 +272,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
         predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source)
+        if args.refine:
+            predictor.set_object_points(dataset_model_points(dataset, [o for o, _ in predictor.classes]))
+            predictor.refine = True
         report = evaluate_dataset(
             predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,

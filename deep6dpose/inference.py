@@ -20,7 +20,7 @@ import math
 import os
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -33,6 +33,7 @@ from .errors import InputError
 from .images import read_image
 from .model import fuse_frozen_batchnorm
 from .pnp import solve_pose
+from .refine import refine_poses, surface_points
 from .structures import Detection
 
 __all__ = ["Predictor", "Detection"]
@@ -53,17 +54,23 @@ class Predictor:
         default_K: (3, 3) intrinsics the checkpoint was trained with; image_size: their (height, width).
         config: the :class:`~deep6dpose.config.ModelConfig`; summary: the training summary.
         score_threshold: detections below it are dropped (default: the config's ``box_score_thresh``).
-        last_timing: seconds spent in the last call (``total``, ``network``).
+        last_timing: seconds spent in the last call (``total``, ``network``, ``refine``).
         optimize: whether the fast path of the module docstring is on (False: the network as trained, with its
             heads run down to a score of 0.05; kept for measuring the fast path against it).
+        refine: whether each pose is refined against its mask (:mod:`deep6dpose.refine`; needs the objects'
+            points, :meth:`set_object_points`); refine_options: keyword arguments of
+            :func:`deep6dpose.refine.refine_pose` (iterations, step sizes, ...).
+        object_points: obj_id -> (N, 3) model surface points (mm) the refinement fits.
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True,
-                 class_agnostic_nms: float | bool | None = None, pose_source: str | None = None) -> None:
+                 class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
+                 refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None) -> None:
         """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
         classes off; an IoU in (0, 1] turns it on with that threshold.
         pose_source: None keeps the checkpoint's ``config.pose_source``; ``"regress"``, ``"pnp"`` or ``"auto"``
-        override it (``"pnp"`` needs a checkpoint with a coordinate head)."""
+        override it (``"pnp"`` needs a checkpoint with a coordinate head).
+        refine, object_points: see the class attributes; objects without points are not refined."""
         self.device = _pick_device(device)
         if pose_source is not None:
             if pose_source not in ("regress", "pnp", "auto"):
@@ -99,13 +106,40 @@ class Predictor:
         # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default
         # (optimize=False; the fast path sets it to the caller's threshold on every call instead)
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
+        self.refine = bool(refine)
+        self.refine_options: dict[str, Any] = {}
+        self.object_points: dict[int, np.ndarray] = {}
+        if object_points:
+            self.set_object_points(object_points)
+
+    def set_object_points(self, points: Mapping[int, np.ndarray], n: int = 300) -> None:
+        """Give the refinement the objects' models: obj_id -> (V, 3) vertices (mm), at most ``n`` kept of each.
+
+        Raises:
+            InputError: an obj_id the checkpoint does not know, or vertices that are not a (V, 3) array.
+        """
+        self.object_points.update(self._prepared_points(points, n))
+
+    def _prepared_points(self, points: Mapping[int, np.ndarray], n: int = 300) -> dict[int, np.ndarray]:
+        known = {int(o) for o, _ in self.classes}
+        out = {}
+        for oid, v in points.items():
+            if int(oid) not in known:
+                raise InputError(f"object points for obj_id {oid}: the checkpoint has no such object "
+                                 f"(it knows {sorted(known)})")
+            try:
+                out[int(oid)] = surface_points(v, n)
+            except ValueError as e:
+                raise InputError(f"object points for obj_id {oid}: {e}") from None
+        return out
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True,
-                        class_agnostic_nms: float | bool | None = None, pose_source: str | None = None) -> "Predictor":
+                        class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
+                        refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None) -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
         return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms,
-                   pose_source=pose_source)
+                   pose_source=pose_source, refine=refine, object_points=object_points)
 
     @property
     def pose_source(self) -> str:
@@ -123,22 +157,26 @@ class Predictor:
         h, w = image_hw
         return geometry.scale_intrinsics(self.default_K, w / w0, h / h0)
 
-    def __call__(self, image: Any, K: Any = None, score_threshold: float | None = None) -> list[Detection]:
+    def __call__(self, image: Any, K: Any = None, score_threshold: float | None = None, refine: bool | None = None,
+                 object_points: Mapping[int, np.ndarray] | None = None) -> list[Detection]:
         """Detect objects and their 6D poses in one image.
 
         Args:
             image: (H, W, 3) uint8 RGB array, a PIL image, or a path / bytes of an image file; any size.
             K: (3, 3) intrinsics of ``image`` in its own pixels; None uses the checkpoint's K scaled to the size.
             score_threshold: minimum score (default ``self.score_threshold``).
+            refine: refine the poses on the masks (default ``self.refine``); object_points: obj_id -> model
+                vertices (mm) for this call's refinement (default ``self.object_points``).
         Returns:
             detections sorted by descending score.
         Raises:
             InputError: not an image, wrong dtype / shape, or K not a valid intrinsic matrix.
         """
-        return self.predict_batch([image], None if K is None else [K], score_threshold)[0]
+        return self.predict_batch([image], None if K is None else [K], score_threshold, refine, object_points)[0]
 
     def predict_batch(
-        self, images: Sequence[Any], Ks: Sequence[Any] | None = None, score_threshold: float | None = None
+        self, images: Sequence[Any], Ks: Sequence[Any] | None = None, score_threshold: float | None = None,
+        refine: bool | None = None, object_points: Mapping[int, np.ndarray] | None = None,
     ) -> list[list[Detection]]:
         """:meth:`__call__` over several images in one network pass. ``Ks``: one K (or None) per image."""
         t0 = time.perf_counter()
@@ -147,12 +185,15 @@ class Predictor:
             raise InputError(f"score_threshold must be in [0, 1], got {thr}")
         if Ks is not None and len(Ks) != len(images):
             raise InputError(f"got {len(images)} images but {len(Ks)} intrinsic matrices")
+        refine = self.refine if refine is None else bool(refine)
+        points = self.object_points if object_points is None else self._prepared_points(object_points)
         rgbs = [read_image(im) for im in images]
-        tensors, K_net, scales = [], [], []
+        tensors, K_net, scales, K_in = [], [], [], []
         for i, rgb in enumerate(rgbs):
             h, w = rgb.shape[:2]
             K = self.intrinsics_for((h, w)) if Ks is None or Ks[i] is None else Ks[i]
             K = geometry.check_intrinsics(K, (h, w))
+            K_in.append(K)
             s = min(1.0, self.config.max_size / max(h, w))
             if s < 1.0:
                 nw, nh = max(1, round(w * s)), max(1, round(h * s))
@@ -171,12 +212,45 @@ class Predictor:
                 self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
             outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
         t2 = time.perf_counter()
-        results = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
-        self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1}
-        return results
+        converted = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        t3 = time.perf_counter()
+        if refine:
+            with self._lock:  # the thread policy's per-call threads are process-wide
+                for (dets, alts), K in zip(converted, K_in):
+                    self._refine(dets, alts, K, points)
+        self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1,
+                            "refine": time.perf_counter() - t3}
+        return [dets for dets, _ in converted]
+
+    def _refine(self, dets: list[Detection], starts: list[list[tuple[np.ndarray, np.ndarray]]], K: np.ndarray,
+                points: Mapping[int, np.ndarray] | None = None) -> None:
+        """Refine each detection's pose on its mask in place, from its pose and its alternatives."""
+        if not dets:
+            return
+        covered = np.zeros(dets[0].mask.shape, dtype=bool)
+        for d in dets:
+            covered |= d.mask
+        points = self.object_points if points is None else points
+        todo = [j for j, d in enumerate(dets) if d.obj_id in points and d.mask.any()]
+        if not todo:
+            return
+        with self.thread_policy.call():
+            results = refine_poses([([(dets[j].R, dets[j].t), *starts[j]], dets[j].mask,
+                                     points[dets[j].obj_id], covered) for j in todo], K,
+                                   **self.refine_options)
+        for j, res in zip(todo, results):
+            d = dets[j]
+            if res.ok:
+                d.silhouette_cost = res.cost_after
+            if res.ok and res.accepted:
+                d.R, d.t, d.refined = res.R, res.t, True
+                if res.start > 0:  # the alternative won: the regressed pose where PnP had been chosen
+                    d.pose_source = "regress"
+
 
     def _to_detections(self, out: dict[str, torch.Tensor], scale: tuple[float, float, int, int], thr: float,
-                       K_net: np.ndarray) -> list[Detection]:
+                       K_net: np.ndarray) -> tuple[list[Detection], list[list[tuple[np.ndarray, np.ndarray]]]]:
+        """The detections of one image, and for each the other poses it had (the regressed one where PnP won)."""
         sx, sy, h, w = scale
         keep = out["scores"] >= thr
         boxes_net = out["boxes"][keep].cpu().numpy().astype(np.float64)
@@ -188,7 +262,7 @@ class Predictor:
         coords_mask = out["coords_mask"][keep].cpu().numpy().astype(np.float64) if "coords_mask" in out else None
         use_pnp = coords is not None and coords_mask is not None and self.pose_source == "pnp"
         cfg = self.config
-        dets = []
+        dets, alternatives = [], []
         for j, (lab, score) in enumerate(zip(out["labels"][keep].tolist(), out["scores"][keep].tolist())):
             m = masks[j]
             if m.shape != (h, w):
@@ -196,14 +270,16 @@ class Predictor:
             obj_id, name = self.classes[lab - 1]
             R = out["R"][keep][j].cpu().numpy().astype(np.float64)
             t = out["t"][keep][j].cpu().numpy().astype(np.float64)
-            source, inliers = "regress", 0
+            source, inliers, alts = "regress", 0, []
             if use_pnp:
                 # the pose is physical (mm): solved in the network's pixels with its K, it holds for the caller's
                 res = solve_pose(coords[j], coords_mask[j], boxes_net[j], K_net, cfg.pnp_min_inliers,
                                  cfg.pnp_reprojection_px, min_inlier_ratio=cfg.pnp_min_inlier_ratio)
                 inliers = res.inliers
                 if res.ok:
+                    alts = [(R, t)]
                     R, t, source = res.R, res.t, "pnp"
+            alternatives.append(alts)
             dets.append(
                 Detection(
                     obj_id=obj_id,
@@ -219,4 +295,4 @@ class Predictor:
                     coords_mask=None if coords_mask is None else coords_mask[j],
                 )
             )
-        return dets
+        return dets, alternatives

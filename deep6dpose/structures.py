@@ -29,6 +29,9 @@ class Detection:
             the pose is the regressed one and ``pose_source`` says so).
         coords: (S, S, 3) float predicted model coordinates (mm) on the S x S grid of cells over ``box``, or None
             without a coordinate head; coords_mask: (S, S) mask probabilities on the same cells, or None.
+        refined: whether the pose was refined against the mask (:mod:`deep6dpose.refine`; False also where the fit
+            was not good enough to be accepted); silhouette_cost: the refined fit's silhouette cost in pixels (mean
+            spill plus mean shortfall of reach), None when refinement did not run.
     """
 
     obj_id: int
@@ -42,6 +45,8 @@ class Detection:
     inliers: int = 0
     coords: np.ndarray | None = None
     coords_mask: np.ndarray | None = None
+    refined: bool = False
+    silhouette_cost: float | None = None
 
 
 @dataclass

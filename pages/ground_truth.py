@@ -12,11 +12,12 @@ if predictor is None:
     st.stop()
 threshold = ui.sidebar_threshold(predictor)
 objects = ui.sidebar_object_models(predictor)
+refine_points = ui.sidebar_refine(predictor, objects)
 case = ui.gt_source_picker(predictor, objects)
 if case is None:
     st.stop()
 viewer_on = ui.viewer_enabled()
-result = ui.gt_compare(predictor, case, threshold)
+result = ui.gt_compare(predictor, case, threshold, refine_points)
 if viewer_on and result is not None:
     st.divider()
     ui.viewer_panel(case.image, case.K, result, case.gts, predictor.models_info, case.names, case.title,

@@ -19,6 +19,7 @@ if predictor is None:
 files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
 threshold = ui.sidebar_threshold(predictor)
 objects = ui.sidebar_object_models(predictor)
+refine_points = ui.sidebar_refine(predictor, objects)
 options = ui.sidebar_overlay_options()
 choice = ui.sidebar_intrinsics(predictor, sup.image_size_of(files[0][1]) if files else None)
 scene_id = ui.sidebar_upload_scene_id()
@@ -27,7 +28,7 @@ if not files:
     st.caption(f"Images of any size up to {MAX_PIXELS / 1e6:.0f} megapixels work: the checkpoint's camera is scaled "
                "to each image unless you set K.")
     st.stop()
-results = ui.predict_files(predictor, files, choice, threshold, options, scene_id)
+results = ui.predict_files(predictor, files, choice, threshold, options, scene_id, refine_points)
 ok = [r for r in results if r.error is None]
 if viewer_on and ok:
     st.divider()

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -233,6 +233,30 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
     return found
 
 
+@st.cache_resource(show_spinner="Reading the object models ...", max_entries=8)
+def _model_vertices(folder: str, obj_ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+    """Model vertices (mm) of a models folder, read once per folder for every session."""
+    return sup.evaluation_points(folder, obj_ids)[0]
+
+
+def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> dict[int, np.ndarray] | None:
+    """The sidebar switch of the silhouette refinement (:mod:`deep6dpose.refine`), kept across pages.
+
+    Returns:
+        the object models' vertices the refinement fits when it is on, else None. It needs the meshes, so it is
+        off (and says why) when the checkpoint's object models were not found.
+    """
+    available = objects.folder is not None
+    on = st.sidebar.checkbox(
+        "Refine poses on the masks", **persistent("refine", False), disabled=not available,
+        help="a few gradient steps that fit each object's projected model to its predicted mask (depth and tilt "
+             "above all); a fit that stays poor keeps the network's pose. It needs the object models"
+             + ("" if available else ": none were found for this checkpoint (see Object models)"))
+    if not (on and available):
+        return None
+    return _model_vertices(str(objects.folder), tuple(sorted(predictor.names)))
+
+
 @dataclass
 class OverlayOptions:
     """Which layers :func:`deep6dpose.viz.overlay.draw_detections` draws (its keyword arguments)."""
@@ -365,6 +389,10 @@ DETECTION_COLUMNS: dict[str, Any] = {
     "obj_id": st.column_config.NumberColumn("obj_id", width=50),
     "pose": st.column_config.TextColumn("pose", width=62, help="regress: the pose branch; pnp: PnP on coordinates"),
     "inliers": st.column_config.NumberColumn("inliers", width=56, help="PnP inliers (PnP poses only)"),
+    "refined": st.column_config.TextColumn("refined", width=58,
+                                           help="yes: the pose was refined on the mask; no: its fit stayed poor"),
+    "silhouette px": st.column_config.NumberColumn("silhouette px", width=80, format="%.2f",
+                                                   help="the refined fit's silhouette cost (pixels; accepted <= 0.5)"),
 }
 
 
@@ -470,12 +498,18 @@ class ImageRun:
     error: str | None = None
 
 
-def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any) -> tuple[list[Detection], float]:
-    """Predict with a per-session cache, so changing an overlay toggle does not run the network again."""
+def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
+                  refine_points: Mapping[int, np.ndarray] | None = None) -> tuple[list[Detection], float]:
+    """Predict with a per-session cache, so changing an overlay toggle does not run the network again.
+    ``refine_points``: the object models' vertices when the poses are refined on the masks (:func:`sidebar_refine`)."""
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
+    key = (key, refine_points is not None)
     if key in cache:
         return cache[key]
-    dets, dt = timed(predictor, image, K=K, score_threshold=threshold)
+    if refine_points is None:
+        dets, dt = timed(predictor, image, K=K, score_threshold=threshold)
+    else:
+        dets, dt = timed(predictor, image, K=K, score_threshold=threshold, refine=True, object_points=refine_points)
     if len(cache) >= 32:
         cache.pop(next(iter(cache)))
     cache[key] = (dets, dt)
@@ -483,8 +517,10 @@ def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: f
 
 
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
-                  options: OverlayOptions, upload_scene_id: int = 0) -> list[ImageRun]:
+                  options: OverlayOptions, upload_scene_id: int = 0,
+                  refine_points: Mapping[int, np.ndarray] | None = None) -> list[ImageRun]:
     """Decode, predict and show each (name, bytes) file: overlay, detections table, downloads, timing.
+    ``refine_points``: see :func:`run_predictor`.
 
     ``upload_scene_id``: the BOP ``scene_id`` the CSV gives an uploaded image (a bundled sample's name holds its
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
@@ -506,7 +542,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     st.warning(note)
                 K, k_note = choice.resolve(predictor, image.shape[:2], im_id=sup.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
-                dets, dt = run_predictor(predictor, image, K, threshold, key)
+                dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
                 overlay = draw_detections(image, dets, K, predictor.models_info, **options.layers())
             except Deep6DPoseError as e:
                 run.error = str(e)
@@ -698,8 +734,10 @@ def object_mismatch(predictor: Any, case: GTCase) -> list[str]:
                                    where="the ground truth")
 
 
-def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection] | None:
-    """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table."""
+def gt_compare(predictor: Any, case: GTCase, threshold: float,
+               refine_points: Mapping[int, np.ndarray] | None = None) -> list[Detection] | None:
+    """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table.
+    ``refine_points``: see :func:`run_predictor`."""
     from ..metrics import evaluate_image
     from .overlay import draw_detections
 
@@ -713,7 +751,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float) -> list[Detection
         return None
     key = (hashlib.sha256(case.image.tobytes()).hexdigest(), case.K.tobytes(), float(threshold), id(predictor))
     try:
-        dets, dt = run_predictor(predictor, case.image, case.K, threshold, key)
+        dets, dt = run_predictor(predictor, case.image, case.K, threshold, key, refine_points)
         points = _points_for(case, sorted({g.obj_id for g in case.gts}))
         res = evaluate_image(dets, case.gts, case.K, case.models_info, points, scene_id=case.scene_id,
                              im_id=case.im_id)
