@@ -112,15 +112,20 @@ class Predictor:
         if object_points:
             self.set_object_points(object_points)
 
-    def set_object_points(self, points: Mapping[int, np.ndarray], n: int = 300) -> None:
+    def set_object_points(self, points: Mapping[int, np.ndarray], n: int = 1000) -> None:
         """Give the refinement the objects' models: obj_id -> (V, 3) vertices (mm), at most ``n`` kept of each.
 
         Raises:
             InputError: an obj_id the checkpoint does not know, or vertices that are not a (V, 3) array.
         """
-        self.object_points.update(self._prepared_points(points, n))
+        self.object_points.update(self.prepare_object_points(points, n))
 
-    def _prepared_points(self, points: Mapping[int, np.ndarray], n: int = 300) -> dict[int, np.ndarray]:
+    def prepare_object_points(self, points: Mapping[int, np.ndarray], n: int = 1000) -> dict[int, np.ndarray]:
+        """The ``object_points`` a call's refinement fits: at most ``n`` vertices of each model (a fixed subset).
+
+        Raises:
+            InputError: see :meth:`set_object_points`.
+        """
         known = {int(o) for o, _ in self.classes}
         out = {}
         for oid, v in points.items():
@@ -186,7 +191,7 @@ class Predictor:
         if Ks is not None and len(Ks) != len(images):
             raise InputError(f"got {len(images)} images but {len(Ks)} intrinsic matrices")
         refine = self.refine if refine is None else bool(refine)
-        points = self.object_points if object_points is None else self._prepared_points(object_points)
+        points = self.object_points if object_points is None else self.prepare_object_points(object_points)
         rgbs = [read_image(im) for im in images]
         tensors, K_net, scales, K_in = [], [], [], []
         for i, rgb in enumerate(rgbs):

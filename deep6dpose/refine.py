@@ -58,7 +58,7 @@ class RefineResult:
     accepted: bool = False
 
 
-def surface_points(vertices: np.ndarray, n: int = 300, seed: int = 0) -> np.ndarray:
+def surface_points(vertices: np.ndarray, n: int = 1000, seed: int = 0) -> np.ndarray:
     """At most ``n`` of a model's vertices, chosen at random with a fixed seed: (n, 3) float64 mm.
 
     Args:

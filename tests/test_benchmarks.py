@@ -28,7 +28,7 @@ def _run(script: str, tmp_path: Path, *args: str, timeout: float = 300) -> tuple
     return json.loads(out_json.read_text()), out_md.read_text(), proc
 
 
-@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app"])
+@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine"])
 def test_scripts_have_help(script):
     proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True, check=False,
                           timeout=120, cwd=ROOT)
@@ -71,6 +71,18 @@ def test_bench_inference_checkpoint_row_and_profile(tmp_path):
     assert row["weights"] == "trained" and "stages_ms" not in row and "speedup_vs_stock" not in row
     assert rec["profile"]["row"] == row["name"] and rec["profile"]["top_ops"]
     assert "Self CPU" in prof.read_text()
+
+
+def test_bench_refine_rows_for_each_pose_source_with_and_without(tmp_path):
+    rec, md, _ = _run("bench_refine", tmp_path, "--images", str(SAMPLES), "--size", "240", "320", "--num-images", "1",
+                      "--warmup", "0", "--iterations", "1", "--threads", "1")
+    rows = {(r["pose_source"], r["refine"]): r for r in rec["rows"]}
+    assert set(rows) == {("regress", False), ("regress", True), ("pnp", False), ("pnp", True)}
+    for (_src, refine), r in rows.items():
+        assert r["n"] == 1 and r["median_ms"] > 0 and r["detections_per_image"] > 0
+        assert (r["refine_median_ms"] > 0) == refine
+        assert refine or r["refined_per_image"] == 0
+    assert md.count("\n| regress |") == 2 and "of which refinement" in md
 
 
 def test_bench_train_one_step(tmp_path):

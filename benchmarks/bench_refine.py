@@ -1,0 +1,91 @@
+"""What the silhouette refinement (``deep6dpose.refine``) costs per image, beside the plain prediction.
+
+Plain script, not a test: writes a JSON record and a Markdown table. For each pose source of the checkpoint
+(``regress``, and ``pnp`` when it has a coordinate head) it times the Predictor on the same images with the
+refinement off and on (the objects' models from ``--models``), and reports the median and p90 time per image,
+the refinement's own share (``Predictor.last_timing["refine"]``), the detections per image and how many refined
+poses were accepted.
+
+    .venv/bin/python benchmarks/bench_refine.py --checkpoint assets/checkpoints/objects.safetensors \
+        --models assets/objects --images $DATA/objects_test --num-images 20 \
+        --out-json out/bench_refine.json --out-md out/bench_refine.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=str(common.ROOT / "assets" / "checkpoints" / "objects.safetensors"))
+    p.add_argument("--models", default=str(common.ROOT / "assets" / "objects"),
+                   help="BOP models folder of the checkpoint's objects (default: assets/objects)")
+    p.add_argument("--images", default=None, help="BOP dataset root of the test images (default: as bench_inference)")
+    p.add_argument("--split", default=None)
+    p.add_argument("--num-images", type=int, default=20)
+    p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--iterations", type=int, default=20, help="timed calls per row (images cycled)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the library's policy)")
+    p.add_argument("--out-json", default="out/bench_refine.json")
+    p.add_argument("--out-md", default="out/bench_refine.md")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    from deep6dpose import app_support as sup
+    from deep6dpose.inference import Predictor
+
+    rgbs, Ks, source = common.load_images(a.images, a.num_images, tuple(a.size), a.split)
+    predictor = Predictor.from_checkpoint(a.checkpoint, device="cpu")
+    vertices, missing = sup.evaluation_points(a.models, [o for o, _ in predictor.classes])
+    if missing:
+        raise SystemExit(f"--models {a.models}: no model files for obj_ids {missing}")
+    points = predictor.prepare_object_points(vertices)
+    sources = ["regress"] + (["pnp"] if predictor.config.coords_head else [])
+    rows = []
+    with common.threads(a.threads):
+        for src in sources:
+            p = Predictor.from_checkpoint(a.checkpoint, device="cpu", pose_source=src)
+            for refine in (False, True):
+                refine_s, dets, accepted = [], [], []
+
+                def call(i: int) -> None:
+                    out = p(rgbs[i], K=Ks[i], refine=refine, object_points=points)
+                    refine_s.append(p.last_timing.get("refine", 0.0))
+                    dets.append(len(out))
+                    accepted.append(sum(d.refined for d in out))
+
+                ts = common.time_calls(call, list(range(len(rgbs))), a.warmup, a.iterations)
+                n = a.iterations
+                row = {"pose_source": src, "refine": refine, **common.summarize(ts),
+                       "refine_median_ms": float(np.median(refine_s[-n:]) * 1e3) if refine else 0.0,
+                       "detections_per_image": float(np.mean(dets[-n:])),
+                       "refined_per_image": float(np.mean(accepted[-n:]))}
+                rows.append(row)
+    cond = common.conditions()
+    record = {"command": common.command_line(), "conditions": cond, "images": source, "rows": rows}
+    md = [f"Silhouette refinement cost: {source}; checkpoint {Path(a.checkpoint).name}.", "",
+          common.conditions_line(cond), "",
+          "| pose from | refinement | median ms / image | p90 ms | of which refinement (median ms) | detections / image "
+          "| refined poses accepted / image |",
+          "|---|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        md.append(f"| {r['pose_source']} | {'on' if r['refine'] else 'off'} | {r['median_ms']:.0f} | {r['p90_ms']:.0f} "
+                  f"| {r['refine_median_ms']:.0f} | {r['detections_per_image']:.1f} | {r['refined_per_image']:.1f} |")
+    common.write_outputs(record, md, a.out_json, a.out_md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
