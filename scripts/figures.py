@@ -7,6 +7,8 @@
     python scripts/figures.py coords --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --out docs/coords_objects.png
     python scripts/figures.py scenes --data $DATA/lmo_s2r --out docs/synth_s2r_examples.png
+    python scripts/figures.py refine --checkpoint assets/checkpoints/objects.safetensors \
+        --data $DATA/objects_test --split test --out docs/refine_objects.png
 
     python scripts/figures.py simreal --data $LMO --split test --out /tmp/sim_vs_real_lmo.png
 
@@ -15,7 +17,8 @@
 
 ``synth``: six generated scenes with their GT 3D boxes (green). ``coords``: the first images of a BOP split, each
 beside the network's predicted object-coordinate maps (NOCS colours; a checkpoint with a coordinate head).
-``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
+``refine``: the first images of a BOP split, the network's poses (red, left) and the same poses refined on their
+masks (red, right) against the ground truth (green). ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
@@ -79,6 +82,24 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
         if coords:
             tiles.append(draw_coords((rgb * 0.35).astype(np.uint8), dets, predictor.models_info))
     save_png(out, grid(tiles, cols=2) if coords else grid(tiles))
+
+
+def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
+    from deep6dpose.evaluate import dataset_model_points
+    from deep6dpose.inference import Predictor
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    ds = BOPDataset(data, split=split)
+    points = predictor.prepare_object_points(dataset_model_points(ds, [o for o, _ in predictor.classes]))
+    tiles = []
+    for i in range(min(n, len(ds.images))):
+        rgb, K = ds.rgb(i), ds.K(i)
+        dets = predictor(rgb, K=K)
+        refined = predictor(rgb, K=K, refine=True, object_points=points)
+        gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
+        for d in (dets, refined):
+            tiles.append(draw_gt_vs_pred(rgb, d, gts, K, predictor.models_info, names=predictor.names))
+    save_png(out, grid(tiles, cols=2))
 
 
 def scenes_figure(data: str, split: str | None, out: str, n: int = 6) -> None:
@@ -190,6 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     q2.add_argument("--split", default=None)
     q2.add_argument("--out", required=True)
     q2.add_argument("--n", type=int, default=3)
+    rf = sub.add_parser("refine")
+    rf.add_argument("--checkpoint", required=True)
+    rf.add_argument("--data", required=True)
+    rf.add_argument("--split", default=None)
+    rf.add_argument("--out", required=True)
+    rf.add_argument("--n", type=int, default=3)
     sc = sub.add_parser("scenes")
     sc.add_argument("--data", required=True)
     sc.add_argument("--split", default=None)
@@ -205,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         compare_figure(a.report, a.title, a.out)
     elif a.what == "coords":
         predictions_figure(a.checkpoint, a.data, a.split, a.out, a.n, coords=True)
+    elif a.what == "refine":
+        refine_figure(a.checkpoint, a.data, a.split, a.out, a.n)
     elif a.what == "scenes":
         scenes_figure(a.data, a.split, a.out)
     elif a.what == "simreal":

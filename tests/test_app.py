@@ -562,6 +562,37 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
             "ADD(-S) pass", "2D-pose pass", "5cm5deg pass"} <= set(df.columns)
 
 
+@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
+                    reason="bundled checkpoint or samples not built yet")
+def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monkeypatch):
+    """The sidebar switch (the bundled objects' meshes are found) adds the refinement's columns to the detections
+    table and moves some poses; it stays on across pages and off again gives the network's poses."""
+    import torch
+
+    torch.set_num_threads(1)
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
+    at = _app()
+    first = at.multiselect(key="sample_images").options[0]
+    at.multiselect(key="sample_images").select(first).run()
+    plain = at.dataframe[0].value
+    assert "refined" not in plain.columns and not at.checkbox(key="refine").disabled
+    at.checkbox(key="refine").check().run()
+    assert not at.exception and not at.error, _texts(at.error)
+    refined = at.dataframe[0].value
+    assert {"refined", "silhouette px"} <= set(refined.columns) and len(refined) == len(plain)
+    assert set(refined["refined"]) <= {"yes", "no"} and (refined["refined"] == "yes").any()
+    moved = (refined["t_z (mm)"] - plain["t_z (mm)"]).abs() > 0.05
+    assert (moved == (refined["refined"] == "yes")).all()
+    at.checkbox(key="refine").uncheck().run()
+    again = at.dataframe[0].value
+    assert "refined" not in again.columns and (again["t_z (mm)"] == plain["t_z (mm)"]).all()
+    at.checkbox(key="refine").check().run()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert at.checkbox(key="refine").value is True
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Settings that persist across pages; each checkpoint's own threshold and objects
 # ---------------------------------------------------------------------------------------------------------------
