@@ -216,6 +216,23 @@ def _nms_option(value: str) -> float | bool:
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
 
 
+def _refine_option(value: str) -> tuple[str, float]:
+    """``--refine-option NAME=VALUE``: a numeric keyword argument of :func:`deep6dpose.refine.refine_poses`."""
+    import inspect
+
+    from .refine import refine_poses
+
+    names = [n for n, prm in inspect.signature(refine_poses).parameters.items() if prm.default is not prm.empty]
+    name, sep, raw = value.partition("=")
+    if not sep or name.strip() not in names:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {value!r}")
+    try:
+        number = float(raw)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name.strip()}: expected a number, got {raw!r}") from None
+    return name.strip(), int(number) if name.strip() in ("iterations", "crop_px", "directions") else number
+
+
 def sweep_thresholds(run_threshold: float) -> tuple[float, ...]:
     """The run's own score threshold and the :data:`SWEEP_THRESHOLDS` above it (a sweep is exact only upwards)."""
     return (float(run_threshold), *(t for t in SWEEP_THRESHOLDS if t > run_threshold + 1e-9))
@@ -251,6 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "head's regression, or PnP on the coordinate head's output")
     p.add_argument("--refine", action="store_true",
                    help="refine each pose against its predicted mask (deep6dpose.refine) with the dataset's models")
+    p.add_argument("--refine-option", action="append", default=[], type=_refine_option, metavar="NAME=VALUE",
+                   help="an option of deep6dpose.refine.refine_poses for --refine (repeatable), e.g. accept_cost=1.0")
+    p.add_argument("--refine-points", type=int, default=1000, metavar="N",
+                   help="model vertices the refinement fits per object (default 1000)")
     p.add_argument("--score-sweep", action="store_true",
                    help="add detection F1 and pose recalls at each score threshold from the run's upwards (exact: "
                         "run with a low --score-threshold, e.g. 0.05, to sweep the whole range)")
@@ -273,8 +294,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"--data {args.data}: the split has no images")
         predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source)
         if args.refine:
-            predictor.set_object_points(dataset_model_points(dataset, [o for o, _ in predictor.classes]))
+            if args.refine_points < 3:
+                raise InputError(f"--refine-points must be at least 3, got {args.refine_points}")
+            predictor.set_object_points(dataset_model_points(dataset, [o for o, _ in predictor.classes]),
+                                        n=args.refine_points)
             predictor.refine = True
+            predictor.refine_options = dict(args.refine_option)
         report = evaluate_dataset(
             predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,

@@ -177,3 +177,10 @@ def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
     plain = (out_plain / "results.csv").read_text().splitlines()
     ref = (out_ref / "results.csv").read_text().splitlines()
     assert len(plain) == len(ref) > 1 and plain != ref  # the same detections, some poses moved
+    # a threshold no fit can meet keeps every network pose: the same poses as without --refine
+    out_none = tmp_path / "none"
+    assert evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-option", "accept_cost=0"]) == 0
+    strip = [line.rsplit(",", 1)[0] for line in plain]  # all but the time column
+    assert [line.rsplit(",", 1)[0] for line in (out_none / "results.csv").read_text().splitlines()] == strip
+    with pytest.raises(SystemExit):
+        evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-option", "no_such=1"])
