@@ -2,23 +2,29 @@
 
 The network's pose (regressed, or solved by PnP) is only the start. The mask head's silhouette carries what the
 pose is worst at, the depth (the object's size in the image) and the out-of-plane tilt (its outline), so
-:func:`refine_pose` moves the pose until the model's projected surface points and the mask agree, by a symmetric
-chamfer in pixels:
+:func:`refine_pose` moves the pose until the model's projected points and the mask agree. The cost, in pixels:
 
 - *spill*: every projected model point should fall inside the region the object may cover, its own mask plus the
   masks of the other detections in the image (an object hidden behind a detected one may extend under it); the
   cost of a point is its distance to that region, read from a distance transform (bilinear, so differentiable);
-- *coverage*: every pixel of the mask should have a projected point near it; the cost of a mask pixel is its
-  distance to the nearest projected point.
+  the mean over the points;
+- *reach*: in each of ``directions`` directions the points should reach as far as the mask does (its support
+  function: the largest projection of a mask pixel on the direction; for the points a smooth maximum); the cost is
+  the mean shortfall. Unlike a chamfer from every mask pixel to its nearest point, it does not depend on how
+  densely the points cover the object, so it does not pull a sparse model nearer.
 
 The optimisation is Adam on a rotation increment (axis-angle, camera frame), the image position of the object's
 origin and its log depth, in a crop of the mask (at most ``crop_px`` on its long side) so that the cost does not
-depend on the image size. It needs the model's points (any surface sampling; :func:`surface_points` takes them
-from a mesh's vertices) and never renders, so it runs on any thread. Several starting poses may be given (e.g. the
-regressed one and PnP's): each is refined and the one with the lowest cost is returned.
+depend on the image size; all detections of an image and all their starts are one batch. It needs the model's
+points (:func:`surface_points` takes a fixed subset of a mesh's vertices) and never renders, so it runs on any
+thread. Several starting poses may be given (e.g. the regressed one and PnP's): each is refined and the one with
+the lowest cost is returned.
 
-What it cannot see: parts of the object hidden by something that is not detected read as not there, so a strongly
-occluded object may be pulled smaller or farther; ``max_depth_change`` bounds how far the depth may move.
+A fit is trusted only when its cost ends at or below ``accept_cost`` (0.5 px, chosen on validation renders with
+1000 points per model; fewer points raise the cost floor, so the threshold belongs to that density); otherwise the
+start is kept. That is what keeps occluded objects safe: parts hidden by something that is not detected read as
+not there, so such an object cannot fit its mask, and an unchecked fit would pull it smaller or farther.
+``max_depth_change`` bounds how far the depth may move in any case.
 """
 
 from __future__ import annotations

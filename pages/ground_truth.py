@@ -17,7 +17,12 @@ case = ui.gt_source_picker(predictor, objects)
 if case is None:
     st.stop()
 viewer_on = ui.viewer_enabled()
-result = ui.gt_compare(predictor, case, threshold, refine_points)
+with st.sidebar:
+    outlines = ui.model_outlines_checkbox()
+meshes = ui.overlay_meshes(outlines, objects.folder, sorted(predictor.names))
+gt_meshes = ui.overlay_meshes(outlines and meshes is not None, case.models_dir or objects.folder,
+                              sorted({g.obj_id for g in case.gts}))
+result = ui.gt_compare(predictor, case, threshold, refine_points, meshes, gt_meshes)
 if viewer_on and result is not None:
     st.divider()
     ui.viewer_panel(case.image, case.K, result, case.gts, predictor.models_info, case.names, case.title,

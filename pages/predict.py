@@ -28,7 +28,8 @@ if not files:
     st.caption(f"Images of any size up to {MAX_PIXELS / 1e6:.0f} megapixels work: the checkpoint's camera is scaled "
                "to each image unless you set K.")
     st.stop()
-results = ui.predict_files(predictor, files, choice, threshold, options, scene_id, refine_points)
+meshes = ui.overlay_meshes(options.show_models, objects.folder, sorted(predictor.names))
+results = ui.predict_files(predictor, files, choice, threshold, options, scene_id, refine_points, meshes)
 ok = [r for r in results if r.error is None]
 if viewer_on and ok:
     st.divider()

@@ -18,7 +18,7 @@
 ``synth``: six generated scenes with their GT 3D boxes (green). ``coords``: the first images of a BOP split, each
 beside the network's predicted object-coordinate maps (NOCS colours; a checkpoint with a coordinate head).
 ``refine``: the first images of a BOP split, the network's poses (red, left) and the same poses refined on their
-masks (red, right) against the ground truth (green). ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
+masks (red, right) against the ground truth (green): 3D boxes and the models' outlines. ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
@@ -87,10 +87,14 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
 def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
     from deep6dpose.evaluate import dataset_model_points
     from deep6dpose.inference import Predictor
+    from deep6dpose.viz.mesh_overlay import draw_model_outlines
+    from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR
 
     predictor = Predictor.from_checkpoint(checkpoint)
     ds = BOPDataset(data, split=split)
-    points = predictor.prepare_object_points(dataset_model_points(ds, [o for o, _ in predictor.classes]))
+    ids = [o for o, _ in predictor.classes]
+    points = predictor.prepare_object_points(dataset_model_points(ds, ids))
+    meshes = {o: ds.model(o) for o in ids}
     tiles = []
     for i in range(min(n, len(ds.images))):
         rgb, K = ds.rgb(i), ds.K(i)
@@ -98,7 +102,10 @@ def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: in
         refined = predictor(rgb, K=K, refine=True, object_points=points)
         gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
         for d in (dets, refined):
-            tiles.append(draw_gt_vs_pred(rgb, d, gts, K, predictor.models_info, names=predictor.names))
+            tile = draw_gt_vs_pred(rgb, d, gts, K, predictor.models_info, names=predictor.names)
+            tile = draw_model_outlines(tile, [(g.obj_id, g.R, g.t) for g in gts], K, meshes, [GT_COLOR] * len(gts))
+            tiles.append(draw_model_outlines(tile, [(x.obj_id, x.R, x.t) for x in d], K, meshes,
+                                             [PRED_COLOR] * len(d)))
     save_png(out, grid(tiles, cols=2))
 
 

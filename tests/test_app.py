@@ -593,6 +593,36 @@ def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monke
     assert at.checkbox(key="refine").value is True
 
 
+@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
+                    reason="bundled checkpoint or samples not built yet")
+def test_model_outlines_layer_draws_the_meshes_on_both_pages(monkeypatch):
+    """The 'Model outlines' switch changes the Predict overlay (the bundled meshes rendered at the poses) and, kept
+    across pages, the Ground-truth page's comparison image; off again gives the plain overlay."""
+    pytest.importorskip("moderngl")
+    import torch
+
+    torch.set_num_threads(1)
+    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
+    at = _app()
+    first = at.multiselect(key="sample_images").options[0]
+    at.multiselect(key="sample_images").select(first).run()
+
+    def overlay_url() -> str:  # the media file's URL names its content's hash
+        return _images(at)[0].value[0]
+
+    plain = overlay_url()
+    at.checkbox(key="ov_models").check().run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert overlay_url() != plain
+    at.checkbox(key="ov_models").uncheck().run()
+    assert overlay_url() == plain
+    at.checkbox(key="ov_models").check().run()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert at.checkbox(key="ov_models").value is True and len(_images(at)) == 2
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Settings that persist across pages; each checkpoint's own threshold and objects
 # ---------------------------------------------------------------------------------------------------------------

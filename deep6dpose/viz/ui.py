@@ -266,6 +266,7 @@ class OverlayOptions:
     show_box3d: bool = True
     show_axes: bool = True
     show_coords: bool = True  # a second image: the predicted object-coordinate maps (a coordinate head only)
+    show_models: bool = False  # the meshes rendered at their poses, outlined (needs the object models)
 
     def layers(self) -> dict[str, bool]:
         """The keyword arguments of :func:`deep6dpose.viz.overlay.draw_detections`."""
@@ -285,7 +286,42 @@ def sidebar_overlay_options() -> OverlayOptions:
                                     **persistent("ov_coords", True),
                                     help="each detection's predicted model coordinates x, y, z as red, green, "
                                          "blue: the 2D-3D correspondences its PnP pose is solved from"),
+            show_models=model_outlines_checkbox(),
         )
+
+
+def model_outlines_checkbox() -> bool:
+    """The switch of the model-outline layer (kept across pages)."""
+    return st.checkbox("Model outlines (meshes rendered at the poses)", **persistent("ov_models", False),
+                       help="each object's mesh rendered at its pose with the OpenGL renderer, its silhouette "
+                            "outlined in the detection's colour (on the Ground-truth page: ground truth green, "
+                            "prediction red); needs the object models, about 0.4 s per image")
+
+
+def overlay_meshes(on: bool, folder: Path | None, obj_ids: Sequence[int]) -> dict[int, Any] | None:
+    """The meshes the model-outline layer draws, or None when that layer is off or cannot be drawn (no models
+    folder, no OpenGL: said in the sidebar)."""
+    if not on:
+        return None
+    from .mesh_overlay import renderer_available
+    from .viewer3d import load_meshes
+
+    if folder is None:
+        st.sidebar.caption("Model outlines need the object models (see Object models).")
+        return None
+    if not renderer_available():
+        st.sidebar.caption("Model outlines need OpenGL (moderngl with Mesa EGL), which is not available here.")
+        return None
+    return load_meshes(folder, obj_ids) or None
+
+
+def _with_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np.ndarray,
+                   meshes: Mapping[int, Any] | None, colors: Sequence[tuple[int, int, int]]) -> np.ndarray:
+    if not meshes:
+        return image
+    from .mesh_overlay import draw_model_outlines
+
+    return draw_model_outlines(image, poses, K, meshes, colors)
 
 
 @dataclass
@@ -518,16 +554,17 @@ def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: f
 
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
                   options: OverlayOptions, upload_scene_id: int = 0,
-                  refine_points: Mapping[int, np.ndarray] | None = None) -> list[ImageRun]:
+                  refine_points: Mapping[int, np.ndarray] | None = None,
+                  meshes: Mapping[int, Any] | None = None) -> list[ImageRun]:
     """Decode, predict and show each (name, bytes) file: overlay, detections table, downloads, timing.
-    ``refine_points``: see :func:`run_predictor`.
+    ``refine_points``: see :func:`run_predictor`; ``meshes``: the model-outline layer's (:func:`overlay_meshes`).
 
     ``upload_scene_id``: the BOP ``scene_id`` the CSV gives an uploaded image (a bundled sample's name holds its
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
     import logging
 
-    from .overlay import draw_detections
+    from .overlay import draw_detections, instance_color
 
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
@@ -544,6 +581,8 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
                 dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
                 overlay = draw_detections(image, dets, K, predictor.models_info, **options.layers())
+                overlay = _with_outlines(overlay, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
+                                         [instance_color(i) for i in range(len(dets))])
             except Deep6DPoseError as e:
                 run.error = str(e)
                 show_error(e, name)
@@ -735,9 +774,12 @@ def object_mismatch(predictor: Any, case: GTCase) -> list[str]:
 
 
 def gt_compare(predictor: Any, case: GTCase, threshold: float,
-               refine_points: Mapping[int, np.ndarray] | None = None) -> list[Detection] | None:
+               refine_points: Mapping[int, np.ndarray] | None = None,
+               meshes: Mapping[int, Any] | None = None, gt_meshes: Mapping[int, Any] | None = None,
+               ) -> list[Detection] | None:
     """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table.
-    ``refine_points``: see :func:`run_predictor`."""
+    ``refine_points``: see :func:`run_predictor`; ``meshes``, ``gt_meshes``: the model-outline layer's meshes of
+    the checkpoint's and of the ground truth's objects (:func:`overlay_meshes`), or None."""
     from ..metrics import evaluate_image
     from .overlay import draw_detections
 
@@ -760,6 +802,12 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
         return None
     both = sup.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
                                 case.names)
+    if meshes or gt_meshes:
+        from .overlay import GT_COLOR, PRED_COLOR
+
+        both = _with_outlines(both, [(g.obj_id, g.R, g.t) for g in case.gts], case.K, gt_meshes,
+                              [GT_COLOR] * len(case.gts))
+        both = _with_outlines(both, [(d.obj_id, d.R, d.t) for d in dets], case.K, meshes, [PRED_COLOR] * len(dets))
     c1, c2 = st.columns(2)
     c1.image(draw_detections(case.image, dets, case.K, predictor.models_info), caption="Prediction", width="stretch")
     c2.image(both, caption="Ground truth (green) vs. prediction (red)", width="stretch")
