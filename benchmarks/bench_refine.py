@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                        "detections_per_image": float(np.mean(dets[-n:])),
                        "refined_per_image": float(np.mean(accepted[-n:]))}
                 rows.append(row)
-    cond = common.conditions()
+        cond = common.conditions()  # inside the block: the thread count the rows ran with
     record = {"command": common.command_line(), "conditions": cond, "images": source, "rows": rows}
     md = [f"Silhouette refinement cost: {source}; checkpoint {Path(a.checkpoint).name}.", "",
           common.conditions_line(cond), "",
