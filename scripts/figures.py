@@ -8,7 +8,7 @@
         --data $DATA/objects_test --split test --out docs/coords_objects.png
     python scripts/figures.py scenes --data $DATA/lmo_s2r --out docs/synth_s2r_examples.png
     python scripts/figures.py refine --checkpoint assets/checkpoints/objects.safetensors \
-        --data $DATA/objects_test --split test --out docs/refine_objects.png
+        --data $DATA/objects_test --split test --n 8 --out docs/refine_objects.png
 
     python scripts/figures.py simreal --data $LMO --split test --out /tmp/sim_vs_real_lmo.png
 
@@ -17,8 +17,8 @@
 
 ``synth``: six generated scenes with their GT 3D boxes (green). ``coords``: the first images of a BOP split, each
 beside the network's predicted object-coordinate maps (NOCS colours; a checkpoint with a coordinate head).
-``refine``: the first images of a BOP split, the network's poses (red, left) and the same poses refined on their
-masks (red, right) against the ground truth (green): 3D boxes and the models' outlines. ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
+``refine``: the first detections of a BOP split that the refinement changed, each as two crops: the network's pose
+(red), then the refined one (red), against the ground truth (green), as 3D boxes and the models' outlines. ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
@@ -85,28 +85,47 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
 
 
 def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
+    """Crops of the first ``n`` refined detections (in image order): the network's pose, then the refined one."""
     from deep6dpose.evaluate import dataset_model_points
     from deep6dpose.inference import Predictor
+    from deep6dpose.metrics import box_iou
     from deep6dpose.viz.mesh_overlay import draw_model_outlines
-    from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR
+    from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR, draw_box3d
 
     predictor = Predictor.from_checkpoint(checkpoint)
     ds = BOPDataset(data, split=split)
     ids = [o for o, _ in predictor.classes]
     points = predictor.prepare_object_points(dataset_model_points(ds, ids))
     meshes = {o: ds.model(o) for o in ids}
-    tiles = []
-    for i in range(min(n, len(ds.images))):
+    tiles: list[np.ndarray] = []
+    for i in range(len(ds.images)):
+        if len(tiles) >= 2 * n:
+            break
         rgb, K = ds.rgb(i), ds.K(i)
         dets = predictor(rgb, K=K)
         refined = predictor(rgb, K=K, refine=True, object_points=points)
         gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
-        for d in (dets, refined):
-            tile = draw_gt_vs_pred(rgb, d, gts, K, predictor.models_info, names=predictor.names)
-            tile = draw_model_outlines(tile, [(g.obj_id, g.R, g.t) for g in gts], K, meshes, [GT_COLOR] * len(gts))
-            tiles.append(draw_model_outlines(tile, [(x.obj_id, x.R, x.t) for x in d], K, meshes,
-                                             [PRED_COLOR] * len(d)))
-    save_png(out, grid(tiles, cols=2))
+        for d, r in zip(dets, refined):
+            match = [g for g in gts if g.obj_id == d.obj_id and box_iou(g.box, d.box) > 0.5]
+            if not r.refined or not match or len(tiles) >= 2 * n:
+                continue
+            g = match[0]
+            x1, y1 = np.minimum(g.box[:2], d.box[:2])
+            x2, y2 = np.maximum(g.box[2:], d.box[2:])
+            pad = 0.3 * max(x2 - x1, y2 - y1)
+            x1, y1 = int(max(0, x1 - pad)), int(max(0, y1 - pad))
+            x2, y2 = int(min(rgb.shape[1], x2 + pad)), int(min(rgb.shape[0], y2 + pad))
+            for pose in (d, r):
+                tile = draw_model_outlines(rgb, [(g.obj_id, g.R, g.t)], K, meshes, [GT_COLOR], thickness=1)
+                tile = draw_model_outlines(tile, [(pose.obj_id, pose.R, pose.t)], K, meshes, [PRED_COLOR],
+                                           thickness=1)
+                info = predictor.models_info.get(pose.obj_id)
+                if info is not None:
+                    draw_box3d(tile, info, g.R, g.t, K, GT_COLOR, 1)
+                    draw_box3d(tile, info, pose.R, pose.t, K, PRED_COLOR, 1)
+                crop = tile[y1:y2, x1:x2]
+                tiles.append(cv2.resize(crop, (240, 240), interpolation=cv2.INTER_CUBIC))
+    save_png(out, grid(tiles, cols=4, width=240))
 
 
 def scenes_figure(data: str, split: str | None, out: str, n: int = 6) -> None:
@@ -223,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     rf.add_argument("--data", required=True)
     rf.add_argument("--split", default=None)
     rf.add_argument("--out", required=True)
-    rf.add_argument("--n", type=int, default=3)
+    rf.add_argument("--n", type=int, default=6, help="detections shown")
     sc = sub.add_parser("scenes")
     sc.add_argument("--data", required=True)
     sc.add_argument("--split", default=None)

@@ -39,7 +39,7 @@ def test_compare_draws_one_colour_per_report_and_names_a_bad_item(tmp_path):
     assert bad.returncode != 0 and "expected LABEL=PATH/report.json" in bad.stderr
 
 
-def test_refine_figure_shows_the_network_poses_beside_the_refined_ones(tmp_path):
+def test_refine_figure_shows_a_network_pose_beside_its_refined_one(tmp_path):
     out = tmp_path / "refine.png"
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "figures.py"), "refine", "--checkpoint",
                            str(ROOT / "assets" / "checkpoints" / "objects.safetensors"), "--data",
@@ -47,6 +47,6 @@ def test_refine_figure_shows_the_network_poses_beside_the_refined_ones(tmp_path)
                           capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode == 0, proc.stderr
     img = cv2.imread(str(out))
-    assert img is not None and img.shape[1] == 2 * 480  # two tiles: the network's poses, the refined ones
-    left, right = img[:, :480].astype(int), img[:, 480:].astype(int)
-    assert np.abs(left - right).sum(axis=2).astype(bool).mean() > 0.001  # some boxes moved
+    assert img is not None and img.shape[:2] == (240, 2 * 240)  # one detection: its network pose, then refined
+    left, right = img[:, :240].astype(int), img[:, 240:].astype(int)
+    assert np.abs(left - right).sum(axis=2).astype(bool).mean() > 0.001  # its box and outline moved
