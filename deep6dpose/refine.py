@@ -161,6 +161,7 @@ class _Batch:
         self.points = torch.as_tensor(pts, dtype=_DTYPE)
         self.logw = torch.as_tensor(logw, dtype=_DTYPE)
         self.weight = (self.logw == 0).to(_DTYPE)
+        self.pad = torch.where(self.logw == 0, 0.0, -1e6).to(_DTYPE)
         self.reach = torch.as_tensor(np.stack([t.reach for t in targets]), dtype=_DTYPE)  # (B, D)
         self.dirs = torch.as_tensor(dirs, dtype=_DTYPE)
         self.K = torch.as_tensor(np.stack([t.K for t in targets]), dtype=_DTYPE)
@@ -183,7 +184,11 @@ class _Batch:
         spill = (spill * self.weight).sum(1) / self.weight.sum(1)
         # how far the points reach in each direction (a smooth maximum), against how far the mask does
         tau = self.softness
-        reach = tau * torch.logsumexp((uv @ self.dirs.T) / tau + self.logw[..., None], dim=1)  # (B, D)
+        along = uv @ self.dirs.T + self.pad[..., None]  # (B, N, D); padded points far behind
+        if tau > 0:
+            reach = tau * torch.logsumexp(along / tau, dim=1)  # (B, D)
+        else:
+            reach = along.amax(dim=1)
         return self.spill_weight * spill + torch.relu(self.reach - reach).mean(1)
 
 
