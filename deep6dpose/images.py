@@ -19,6 +19,7 @@ from .errors import InputError
 
 MAX_PIXELS = 50_000_000  # ~8660 x 5770; larger images are refused before they are decoded
 MIN_SIDE = 32  # smaller images cannot hold an object the network can see
+MAX_ASPECT = 20.0  # long side / short side; a 20000x32 strip is no camera image
 
 
 def _describe(source: Any, name: str | None) -> str:
@@ -49,7 +50,8 @@ def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, nam
         name: what to call the image in error messages (e.g. the uploaded file's name).
     Raises:
         InputError: empty, not an image, corrupt or truncated, more than ``MAX_PIXELS`` pixels, smaller than
-            ``MIN_SIDE`` on a side, or an array of the wrong dtype or shape.
+            ``MIN_SIDE`` on a side, longer than ``MAX_ASPECT`` times its short side, or an array of the wrong dtype
+            or shape.
     """
     what = _describe(source, name)
     if isinstance(source, np.ndarray):
@@ -96,4 +98,7 @@ def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, nam
     h, w = rgb.shape[:2]
     if min(h, w) < MIN_SIDE:
         raise InputError(f"{what}: {w}x{h} pixels is too small (at least {MIN_SIDE} pixels on each side)")
+    if max(h, w) > MAX_ASPECT * min(h, w):
+        raise InputError(f"{what}: {w}x{h} pixels is too elongated for a camera image (long side at most "
+                         f"{MAX_ASPECT:g}x the short one)")
     return rgb

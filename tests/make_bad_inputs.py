@@ -61,6 +61,7 @@ MANIFEST: dict[str, tuple[str, str]] = {
     "images/truncated.png": ("a 96x64 PNG cut after half its bytes", "refused: corrupt or truncated"),
     "images/truncated.jpg": ("a 96x64 JPEG cut after half its bytes", "refused: corrupt or truncated"),
     "images/tiny_1x1.png": ("a valid 1x1 PNG", "refused: too small"),
+    "images/strip_20000x32.png": ("a valid 20000x32 PNG", "refused: too elongated for a camera image"),
     "images/bomb_30000x30000.png": ("PNG header declaring 30000x30000 (900 MPix), a few hundred bytes",
                                     "refused before decoding: decompression bomb / too large"),
     "images/gray.png": ("8-bit grayscale PNG", "converted to RGB (channels repeated)"),
@@ -92,6 +93,8 @@ MANIFEST: dict[str, tuple[str, str]] = {
     "gt/t_in_metres.json": ("scene_gt.json with cam_t_m2c in metres", "refused: looks like metres"),
     "gt/deeply_nested.json": (f"scene_gt.json whose im_id 0 is {DEEP_LEVELS} nested arrays",
                               "refused: JSON nested too deeply"),
+    "gt/too_many_instances.json": ("scene_gt.json with 1001 instances in one image",
+                                   "refused: more than MAX_GT_INSTANCES (1000)"),
     "checkpoints/random_bytes.safetensors": ("4 KiB of random bytes", "refused: not a safetensors file"),
     "checkpoints/truncated.safetensors": ("a deep6dpose checkpoint cut inside its weights", "refused: truncated"),
     "checkpoints/wrong_classes.safetensors": ("metadata lists 2 classes, head weights are for 5",
@@ -173,6 +176,7 @@ def images() -> dict[str, bytes]:
         "images/truncated.png": png[: len(png) // 2],
         "images/truncated.jpg": jpg[: len(jpg) // 2],
         "images/tiny_1x1.png": _encode(Image.fromarray(np.array([[[10, 20, 30]]], np.uint8)), "PNG"),
+        "images/strip_20000x32.png": _encode(Image.fromarray(np.full((32, 20000, 3), 90, np.uint8)), "PNG"),
         "images/bomb_30000x30000.png": _bomb_png(30000, 30000),
         "images/gray.png": _encode(Image.fromarray(_photo(64, 96, 5)[:, :, 0]), "PNG"),
         "images/rgba.png": _encode(Image.fromarray(rgba, "RGBA"), "PNG"),
@@ -244,6 +248,8 @@ def ground_truth() -> dict[str, bytes]:
         "gt/t_in_metres.json": _json({"0": [_gt(eye, [0.01, -0.02, 0.65], 1), _gt(eye, [-0.08, 0.04, 0.72], 2)],
                                       "1": [_gt(eye, [0.0, 0.0, 0.8], 3)]}),
         "gt/deeply_nested.json": deep_json(prefix='{"0": ', suffix="}").encode(),
+        "gt/too_many_instances.json": json.dumps({"0": [_gt([1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 700])] * 1001},
+                                                 separators=(",", ":")).encode(),
     }
 
 

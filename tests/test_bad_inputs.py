@@ -61,6 +61,7 @@ REFUSED_IMAGES = {
     "truncated.png": (InputError, "corrupt or truncated"),
     "truncated.jpg": (InputError, "corrupt or truncated"),
     "tiny_1x1.png": (InputError, "1x1 pixels is too small"),
+    "strip_20000x32.png": (InputError, "20000x32 pixels is too elongated for a camera image"),
     "bomb_30000x30000.png": (InputError, "decompression bomb"),
 }
 CONVERTED_IMAGES = {  # name -> the note the app shows
@@ -101,6 +102,7 @@ BAD_GT = {
     "unknown_obj_id.json": "obj_id 99 is not in models_info",
     "t_in_metres.json": "cam_t_m2c looks like metres",
     "deeply_nested.json": "JSON nested too deeply",
+    "too_many_instances.json": "im_id 0: 1001 instances, more than any real image holds",
 }
 BAD_CHECKPOINTS = {
     "random_bytes.safetensors": "not a safetensors file",

@@ -549,6 +549,11 @@ def save_scene_camera(path: PathLike, scene_camera: Mapping[int, Mapping]) -> No
     save_json(path, out)
 
 
+MAX_GT_INSTANCES = 1000
+"""Ground-truth instances one image of ``scene_gt.json`` may have (BOP's busiest scenes have a few dozen; 20,000
+drove the 3D viewer past 8 GB)."""
+
+
 def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = None) -> dict[int, list[dict]]:
     """Load ``scene_gt.json`` and validate every pose.
 
@@ -561,8 +566,9 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
         (the list index is the ``gt_id`` used by mask file names).
     Raises:
         BOPFormatError: unparsable JSON, missing keys, wrong sizes, non-finite numbers, a ``cam_R_m2c`` that is
-            not a rotation (``|R R^T - I| > 1e-2`` or ``det R < 0``), an unknown ``obj_id``, or translations that
-            look like metres (every ``|t_z| < 10`` while the objects are larger than 10 mm).
+            not a rotation (``|R R^T - I| > 1e-2`` or ``det R < 0``), an unknown ``obj_id``, translations that
+            look like metres (every ``|t_z| < 10`` while the objects are larger than 10 mm), or more than
+            :data:`MAX_GT_INSTANCES` instances in one image.
     """
     path = Path(path)
     data = load_json(path)
@@ -573,6 +579,9 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
         im_id = _int_key(path, key, "im_id")
         if not isinstance(entries, list):
             raise BOPFormatError(f"{path}: im_id {im_id}: expected a list of instances, got {type(entries).__name__}")
+        if len(entries) > MAX_GT_INSTANCES:
+            raise BOPFormatError(f"{path}: im_id {im_id}: {len(entries)} instances, more than any real image holds "
+                                 f"(at most {MAX_GT_INSTANCES}, deep6dpose.data.bop.MAX_GT_INSTANCES)")
         insts = []
         for gt_id, e in enumerate(entries):
             where = f"im_id {im_id}, gt {gt_id}"
