@@ -562,11 +562,8 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
             "ADD(-S) pass", "2D-pose pass", "5cm5deg pass"} <= set(df.columns)
 
 
-@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
-                    reason="bundled checkpoint or samples not built yet")
-def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monkeypatch):
-    """The sidebar switch (the bundled objects' meshes are found) adds the refinement's columns to the detections
-    table and moves some poses; it stays on across pages and off again gives the network's poses."""
+def _bundled_app_on_first_sample(monkeypatch):
+    """The app on the bundled default checkpoint (one thread, no viewer) with the first bundled sample picked."""
     import torch
 
     torch.set_num_threads(1)
@@ -575,6 +572,15 @@ def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monke
     at = _app()
     first = at.multiselect(key="sample_images").options[0]
     at.multiselect(key="sample_images").select(first).run()
+    return at
+
+
+@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
+                    reason="bundled checkpoint or samples not built yet")
+def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monkeypatch):
+    """The sidebar switch (the bundled objects' meshes are found) adds the refinement's columns to the detections
+    table and moves some poses; it stays on across pages and off again gives the network's poses."""
+    at = _bundled_app_on_first_sample(monkeypatch)
     plain = at.dataframe[0].value
     assert "refined" not in plain.columns and not at.checkbox(key="refine").disabled
     at.checkbox(key="refine").check().run()
@@ -599,14 +605,7 @@ def test_model_outlines_layer_draws_the_meshes_on_both_pages(monkeypatch):
     """The 'Model outlines' switch changes the Predict overlay (the bundled meshes rendered at the poses) and, kept
     across pages, the Ground-truth page's comparison image; off again gives the plain overlay."""
     pytest.importorskip("moderngl")
-    import torch
-
-    torch.set_num_threads(1)
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
-    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
-    at = _app()
-    first = at.multiselect(key="sample_images").options[0]
-    at.multiselect(key="sample_images").select(first).run()
+    at = _bundled_app_on_first_sample(monkeypatch)
 
     def overlay_url() -> str:  # the media file's URL names its content's hash
         return _images(at)[0].value[0]
