@@ -23,7 +23,6 @@ import numpy as np
 
 from .errors import BOPFormatError, Deep6DPoseError, InputError
 from .geometry import (
-    box3d_corners,
     check_intrinsics,
     scale_intrinsics,
     so3_log,
@@ -178,32 +177,27 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def projected_box(info: Mapping[str, float] | None, R: np.ndarray, t: np.ndarray, K: np.ndarray,
-                  image_size: tuple[int, int]) -> np.ndarray:
-    """Box (4,) x1, y1, x2, y2 of the projected 3D box of a model, clipped to the image; zeros when unknown."""
-    if info is None or float(np.asarray(t).reshape(3)[2]) <= 0:
-        return np.zeros(4)
-    from .metrics import projected_box as model_box
-
-    box = model_box(np.asarray(R, np.float64), np.asarray(t, np.float64), K, box3d_corners(info))
-    h, w = image_size
-    return np.clip(box, 0, [w - 1, h - 1, w - 1, h - 1]).astype(np.float64)
-
-
 def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mapping], K: np.ndarray,
-                        image_size: tuple[int, int], im_id: int | None = None) -> tuple[list[GTInstance], int]:
-    """Ground truth of one image from an uploaded ``scene_gt.json``.
+                        image_size: tuple[int, int], im_id: int | None = None, info_data: bytes | None = None,
+                        info_name: str = "scene_gt_info.json") -> tuple[list[GTInstance], int]:
+    """Ground truth of one image from an uploaded ``scene_gt.json`` (and optionally its ``scene_gt_info.json``).
+
+    The instances are built as a dataset folder's are (:func:`deep6dpose.data.bop.gt_instances`), so an image
+    scores the same whichever way it arrives: with ``scene_gt_info.json`` the boxes are its ``bbox_visib`` and the
+    visible fractions its ``visib_fract``; without it, the boxes of the projected 3D bounding boxes.
 
     Args:
         data: file bytes. name: its name. models_info: {obj_id: info} of the objects the model knows; an
             ``obj_id`` outside it is an error. K: (3, 3) of the image. image_size: (h, w).
-        im_id: which image; default the only or first entry.
+        im_id: which image; default the only or first entry. info_data, info_name: the uploaded
+            ``scene_gt_info.json``, or None.
     Returns:
-        (GT instances with boxes from the projected 3D boxes and no masks, the im_id used).
+        (GT instances without masks, the im_id used).
     Raises:
-        BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id.
+        BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id (in either file), or a
+            ``scene_gt_info.json`` whose entries do not match the instances.
     """
-    from .data.bop import load_scene_gt
+    from .data.bop import gt_instances, load_scene_gt, load_scene_gt_info
 
     known = {int(k): v for k, v in models_info.items()}
     gt = _via_file(data, name, lambda p: load_scene_gt(p, known))
@@ -213,11 +207,16 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
         im_id = min(gt)
     if im_id not in gt:
         raise BOPFormatError(f"{name}: no ground truth for im_id {im_id} (file has {sorted(gt)[:10]} ...)")
-    out = [GTInstance(obj_id=e["obj_id"], R=e["cam_R_m2c"], t=e["cam_t_m2c"],
-                      box=projected_box(known.get(e["obj_id"]), e["cam_R_m2c"], e["cam_t_m2c"], K, image_size),
-                      gt_id=i, extra={"im_id": im_id})
-           for i, e in enumerate(gt[im_id])]
-    return out, im_id
+    infos = None
+    if info_data is not None:
+        all_infos = _via_file(info_data, info_name, load_scene_gt_info)
+        if im_id not in all_infos:
+            raise BOPFormatError(f"{info_name}: no entry for im_id {im_id} (file has {sorted(all_infos)[:10]} ...)")
+        infos = all_infos[im_id]
+    try:
+        return gt_instances(gt[im_id], infos, np.asarray(K, np.float64), known, im_id=im_id), im_id
+    except BOPFormatError as e:
+        raise BOPFormatError(f"{info_name}: {e}") from None
 
 
 # ----------------------------------------------------------------------------------------------------------------

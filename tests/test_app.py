@@ -867,6 +867,20 @@ def test_ground_truth_page_scores_as_evaluate_does(monkeypatch, tmp_path):
     got = {int(g): float(v) for g, v in df["ADD(-S) (mm)"].items() if g in expected}
     assert got.keys() == expected.keys()
     assert all(got[g] == pytest.approx(expected[g], abs=0.051) for g in expected), (got, expected)
+    # the same image uploaded with its BOP files (scene_gt_info.json included) scores the same
+    at.radio(key="gt_source").set_value("Upload image + BOP files").run()
+    scene = BUNDLED_SAMPLES / "test" / "000000"
+    name = sorted((scene / "rgb").iterdir())[0].name
+    for key, path, mime in (("gt_image", scene / "rgb" / name, "image/jpeg"),
+                            ("gt_scene_gt", scene / "scene_gt.json", "application/json"),
+                            ("gt_scene_camera", scene / "scene_camera.json", "application/json"),
+                            ("gt_scene_gt_info", scene / "scene_gt_info.json", "application/json")):
+        _upload(at, path.name, path.read_bytes(), mime, key=key)
+    assert not at.exception and not at.error, _texts(at.error)
+    up = at.dataframe[0].value.set_index("gt")
+    same = [c for c in ("matched", "box IoU", "re (deg)", "te (mm)", "ADD(-S) (mm)", "ADD(-S) pass", "2D-pose pass")
+            if c in df.columns]
+    assert len(same) >= 6 and up.index.equals(df.index) and up[same].equals(df[same])
 
 
 def test_predict_table_pose_first_csv_ids_and_blank_cells(fake, monkeypatch):
@@ -954,3 +968,67 @@ def test_ground_truth_figure_labels_do_not_cover_one_another():
     out = sup.gt_vs_pred_image(img, [], gts, K, {o: CUBE for o in (1, 2, 3)}, {}, {1: "a", 2: "b", 3: "c"})
     tag = np.all(out == (0, 140, 0), axis=2)
     assert tag.sum() > 3 * 200  # three tags drawn, each of its own area
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# One scoring for every GT route: uploads score as their dataset folder does
+# ---------------------------------------------------------------------------------------------------------------
+
+def _routes_agree(root: Path, i: int, with_info: bool = True) -> list:
+    """The image's ground truth from its dataset folder and from its uploaded files: the same instances (boxes,
+    visible fractions, poses); returns the folder's."""
+    from deep6dpose.data.bop import BOPDataset
+
+    ds = BOPDataset(root)
+    scene_id, im_id = ds.images[i]
+    scene = next(p for p in (root / "test", root) if (p / f"{scene_id:06d}").is_dir()) / f"{scene_id:06d}"
+    K = np.asarray(ds.K(i))
+    folder = ds.gt(i, load_masks=False)
+    info = (scene / "scene_gt_info.json").read_bytes() if with_info else None
+    up, got_id = sup.parse_scene_gt_file((scene / "scene_gt.json").read_bytes(), "scene_gt.json", ds.models_info, K,
+                                         ds.rgb(i).shape[:2], im_id=im_id, info_data=info)
+    assert got_id == im_id and len(up) == len(folder)
+    for a, b in zip(folder, up):
+        assert (a.obj_id, a.gt_id) == (b.obj_id, b.gt_id)
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+        assert np.allclose(a.box, b.box) and a.visib_fract == b.visib_fract
+    return folder
+
+
+def test_uploaded_gt_files_give_the_folders_instances_on_a_bundled_sample():
+    folder = _routes_agree(BUNDLED_SAMPLES, 0)
+    assert any(g.visib_fract < 1.0 for g in folder)  # the sample has occluded instances: the file mattered
+
+
+def test_uploaded_gt_files_give_the_folders_instances_on_an_lmo_photo(lmo_dir):
+    folder = _routes_agree(lmo_dir, 0)
+    assert len(folder) >= 5 and any(g.visib_fract < 0.9 for g in folder)
+
+
+def test_without_gt_info_the_upload_boxes_are_the_folder_routes_projected_boxes(tmp_path):
+    import shutil
+
+    root = tmp_path / "no_info"
+    shutil.copytree(BUNDLED_SAMPLES, root)
+    for p in root.glob("*/*/scene_gt_info.json"):
+        p.unlink()
+    folder = _routes_agree(root, 0, with_info=False)
+    assert all(g.visib_fract == 1.0 for g in folder)
+
+
+def test_gt_info_of_another_image_or_length_is_refused_by_name():
+    from deep6dpose.errors import BOPFormatError
+
+    scene = BUNDLED_SAMPLES / "test" / "000000"
+    gt, cam = (scene / "scene_gt.json").read_bytes(), np.array(json.loads((scene / "scene_camera.json").read_text())
+                                                               ["0"]["cam_K"]).reshape(3, 3)
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    from deep6dpose.data.bop import load_models_info
+
+    infos = load_models_info(BUNDLED_SAMPLES / "models" / "models_info.json")
+    with pytest.raises(BOPFormatError, match=r"mine_info.json: no entry for im_id 0"):
+        sup.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
+                                info_data=json.dumps({"7": info["0"]}).encode(), info_name="mine_info.json")
+    with pytest.raises(BOPFormatError, match=r"mine_info.json: im_id 0: scene_gt_info has 1 entries for"):
+        sup.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
+                                info_data=json.dumps({"0": info["0"][:1]}).encode(), info_name="mine_info.json")

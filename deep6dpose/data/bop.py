@@ -711,6 +711,61 @@ def gt_info_from_masks(mask: np.ndarray | None, mask_visib: np.ndarray) -> dict:
             "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0}
 
 
+def projected_model_box(info: Mapping[str, Any] | None, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Box (4,) x1, y1, x2, y2 px of a model's projected 3D bounding box (``models_info`` extents; not clipped to
+    the image); zeros without the extents or when a corner is behind the camera."""
+    if info is None or not all(k in info for k in ("min_x", "size_x")):
+        return np.zeros(4)
+    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64)
+    hi = lo + np.array([info["size_x"], info["size_y"], info["size_z"]], np.float64)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cam = corners @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
+    if np.any(cam[:, 2] <= 0):
+        return np.zeros(4)
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return np.concatenate([uv.min(0), uv.max(0)])
+
+
+def gt_instances(entries: Sequence[Mapping[str, Any]], infos: Sequence[Mapping[str, Any]] | None, K: np.ndarray,
+                 models_info: Mapping[int, Mapping[str, Any]], scene_id: int = 0, im_id: int = 0,
+                 masks_visib: Sequence[np.ndarray | None] | None = None) -> list[GTInstance]:
+    """The :class:`GTInstance` s of one image, however its BOP files arrived (a dataset folder or uploads).
+
+    Args:
+        entries: the image's :func:`load_scene_gt` entries; infos: its :func:`load_scene_gt_info` entries (same
+            order) or None; K: (3, 3) of the image; models_info: for the boxes without ``infos``.
+        scene_id, im_id: kept in ``extra``; masks_visib: per entry, the visible mask or None.
+    Returns:
+        one instance per entry: ``box`` is ``bbox_visib`` as x1, y1, x2, y2 (zeros when not visible) and
+        ``visib_fract`` the file's; without ``infos`` the box of the projected 3D bounding box
+        (:func:`projected_model_box`) and ``visib_fract`` 1.
+    Raises:
+        BOPFormatError: ``infos`` has another number of entries than ``entries``.
+    """
+    if infos is not None and len(infos) != len(entries):
+        raise BOPFormatError(f"im_id {im_id}: scene_gt_info has {len(infos)} entries for {len(entries)} instances "
+                             "of scene_gt")
+    out = []
+    for gt_id, e in enumerate(entries):
+        extra: dict[str, Any] = {"scene_id": scene_id, "im_id": im_id}
+        visib_fract = 1.0
+        if infos is not None:
+            info = infos[gt_id]
+            bv = info["bbox_visib"]
+            box = bbox_xywh_to_xyxy(bv) if bv[2] > 0 and bv[3] > 0 else np.zeros(4)
+            visib_fract = info["visib_fract"]
+            extra["bbox_obj"] = bbox_xywh_to_xyxy(info["bbox_obj"])
+            if "px_count_visib" in info:
+                extra["px_count_visib"] = info["px_count_visib"]
+        else:
+            box = projected_model_box(models_info.get(e["obj_id"]), e["cam_R_m2c"], e["cam_t_m2c"], K)
+        mask = None if masks_visib is None else masks_visib[gt_id]
+        out.append(GTInstance(obj_id=e["obj_id"], R=np.array(e["cam_R_m2c"], np.float64),
+                              t=np.array(e["cam_t_m2c"], np.float64), box=box, mask_visib=mask,
+                              visib_fract=float(visib_fract), gt_id=gt_id, extra=extra))
+    return out
+
+
 def mask_to_bbox_xywh(mask: np.ndarray) -> np.ndarray:
     """BOP box of a mask: (4,) int64 ``x, y, w, h`` with ``w = x_max - x_min + 1``; ``[-1, -1, -1, -1]`` if empty."""
     ys, xs = np.nonzero(np.asarray(mask))
@@ -1058,40 +1113,11 @@ class BOPDataset:
         """
         scene, im_id = self._scene(i)
         infos = scene.gt_info[im_id] if scene.gt_info is not None else None
-        K = scene.camera[im_id]["cam_K"]
-        out = []
-        for gt_id, e in enumerate(scene.gt[im_id]):
-            extra: dict[str, Any] = {"scene_id": scene.scene_id, "im_id": im_id}
-            visib_fract = 1.0
-            if infos is not None:
-                info = infos[gt_id]
-                bv = info["bbox_visib"]
-                box = bbox_xywh_to_xyxy(bv) if bv[2] > 0 and bv[3] > 0 else np.zeros(4)
-                visib_fract = info["visib_fract"]
-                extra["bbox_obj"] = bbox_xywh_to_xyxy(info["bbox_obj"])
-                if "px_count_visib" in info:
-                    extra["px_count_visib"] = info["px_count_visib"]
-            else:
-                box = self._projected_box(e["obj_id"], e["cam_R_m2c"], e["cam_t_m2c"], K)
-            mask = None
-            if load_masks and scene.has_mask_visib:
-                mask = load_mask(mask_path(scene.dir, im_id, gt_id, visib=True))
-            out.append(GTInstance(obj_id=e["obj_id"], R=e["cam_R_m2c"].copy(), t=e["cam_t_m2c"].copy(), box=box,
-                                  mask_visib=mask, visib_fract=float(visib_fract), gt_id=gt_id, extra=extra))
-        return out
-
-    def _projected_box(self, obj_id: int, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-        info = self.models_info.get(obj_id)
-        if info is None or not all(k in info for k in ("min_x", "size_x")):
-            return np.zeros(4)
-        lo = np.array([info["min_x"], info["min_y"], info["min_z"]])
-        hi = lo + np.array([info["size_x"], info["size_y"], info["size_z"]])
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        cam = corners @ R.T + t
-        if np.any(cam[:, 2] <= 0):
-            return np.zeros(4)
-        uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        return np.concatenate([uv.min(0), uv.max(0)])
+        masks = None
+        if load_masks and scene.has_mask_visib:
+            masks = [load_mask(mask_path(scene.dir, im_id, gt_id, visib=True)) for gt_id in range(len(scene.gt[im_id]))]
+        return gt_instances(scene.gt[im_id], infos, scene.camera[im_id]["cam_K"], self.models_info,
+                            scene_id=scene.scene_id, im_id=im_id, masks_visib=masks)
 
     def model_path(self, obj_id: int) -> Path:
         """``models/obj_{obj_id:06d}.ply``."""

@@ -728,14 +728,18 @@ def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None
 
 
 def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
-    c1, c2, c3 = st.columns(3)
+    c1, c2, c3, c4 = st.columns(4)
     up_img = c1.file_uploader("Image", type=["png", "jpg", "jpeg"], key="gt_image")
     up_gt = c2.file_uploader("scene_gt.json", type=["json"], key="gt_scene_gt")
     up_cam = c3.file_uploader("scene_camera.json or camera.json", type=["json"], key="gt_scene_camera")
+    up_info = c4.file_uploader("scene_gt_info.json (optional)", type=["json"], key="gt_scene_gt_info",
+                               help="the visible boxes and fractions; without it the boxes are the projected 3D "
+                                    "boxes and every instance counts as fully visible, as for a dataset folder "
+                                    "without the file")
     if up_img is None or up_gt is None or up_cam is None:
-        st.caption("Upload the image and its scene's scene_gt.json and scene_camera.json (BOP format). The image's "
-                   "im_id is read from its file name (000003.png -> 3) or set below. Its objects are taken to be "
-                   "the checkpoint's.")
+        st.caption("Upload the image and its scene's scene_gt.json and scene_camera.json (BOP format), and "
+                   "scene_gt_info.json to score it as its dataset folder would be. The image's im_id is read from "
+                   "its file name (000003.png -> 3) or set below. Its objects are taken to be the checkpoint's.")
         return None
     image, notes = sup.decode_image(up_img.getvalue(), up_img.name)
     for note in notes:
@@ -744,7 +748,8 @@ def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
     im_id = int(st.number_input("im_id", min_value=0, value=im_id or 0, step=1, key="gt_im_id"))
     K, _ = sup.parse_camera_file(up_cam.getvalue(), up_cam.name, im_id=im_id, image_size=image.shape[:2])
     gts, im_id = sup.parse_scene_gt_file(up_gt.getvalue(), up_gt.name, predictor.models_info, K, image.shape[:2],
-                                         im_id=im_id)
+                                         im_id=im_id, info_data=None if up_info is None else up_info.getvalue(),
+                                         info_name="scene_gt_info.json" if up_info is None else up_info.name)
     return GTCase(title=f"{up_img.name} (im_id {im_id})", image=image, K=K, gts=gts,
                   models_info=dict(predictor.models_info), names=predictor.names, models_dir=objects.folder,
                   points_source=objects.folder, scene_id=0, im_id=im_id)
