@@ -68,6 +68,16 @@ def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
     return tmp, "random_fast.safetensors (random weights)"
 
 
+def direct_calls(checkpoint: Path, images: list[np.ndarray], warmup: int) -> dict[str, Any]:
+    """The same images through ``Predictor.from_checkpoint(checkpoint)`` directly (the app's predictor, its own
+    threshold), timed as the page times its call: milliseconds of each call after ``warmup`` untimed ones."""
+    from deep6dpose.inference import Predictor
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    ts = common.time_calls(predictor, images[warmup:], warmup=min(warmup, len(images)), iterations=len(images) - warmup)
+    return common.summarize(ts)
+
+
 def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float) -> dict[str, Any]:
     """Upload each image in turn to a running AppTest of ``app.py``; seconds per upload-to-overlay rerun."""
     if not APP.is_file():
@@ -144,11 +154,13 @@ def main(argv: list[str] | None = None) -> int:
     ckpt_dir, ck_name = _checkpoint_folder(a.checkpoint)
     try:
         res = run_app(rgbs, ckpt_dir, a.warmup, a.timeout)
+        direct = direct_calls(next(ckpt_dir.glob("*.safetensors")), rgbs, a.warmup)
     except AppMissing as e:
         print(f"bench_app: {e}", file=sys.stderr)
         return 2
     finally:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
+    res["direct_call"] = direct
     u = res["upload_to_overlay"]
     rec = {"command": common.command_line(), "conditions": cond, "checkpoint": ck_name, "images": source,
            "image_size": f"{size[1]}x{size[0]}", "method": "streamlit.testing.v1.AppTest, Predict page", **res}
@@ -158,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
           f"| first page load (imports + checkpoint load) | {res['first_page_load_s']:.2f} s |",
           f"| upload to overlay, median / p90 ({u['n']} uploads) | {u['median_ms']:.0f} / {u['p90_ms']:.0f} ms |",
           f"| of which the predictor call (as the page reports it), median | {res['predictor_ms_median']:.0f} ms |",
+          f"| the same predictor called directly on the same images, median / p90 | {direct['median_ms']:.0f} / "
+          f"{direct['p90_ms']:.0f} ms |",
+          f"| in-app call / direct call (medians) | {res['predictor_ms_median'] / direct['median_ms']:.2f}x |",
           f"| detections shown per image | {', '.join(map(str, res['detections']))} |"]
     common.write_outputs(rec, md, a.out_json, a.out_md)
     return 0

@@ -101,7 +101,8 @@ def test_bench_app_one_upload(tmp_path):
     assert rec["uploads_timed"] == 1 and rec["upload_to_overlay"]["median_ms"] > 0
     assert rec["first_page_load_s"] > 0 and len(rec["detections"]) == 1 and rec["detections"][0] >= 0
     assert rec["predictor_ms_median"] >= 0
-    assert "upload to overlay" in md
+    assert rec["direct_call"]["n"] == 1 and rec["direct_call"]["median_ms"] > 0
+    assert "upload to overlay" in md and "in-app call / direct call" in md
 
 
 def test_bench_app_fails_clearly_without_the_app(tmp_path, monkeypatch):
