@@ -133,7 +133,7 @@ class _Target:
         self.K = crop.K(K)
 
 
-# single precision: pixels and millimetres need no more, and it halves the time of the fit
+# single precision: pixels and millimetres need no more
 _DTYPE = torch.float32
 
 
@@ -148,20 +148,19 @@ class _Batch:
         nm = max(len(p) for p in points)
         dt = np.zeros((B, 1, hm, wm))
         pts = np.zeros((B, nm, 3))
-        logw = np.full((B, nm), -np.inf)
+        valid = np.zeros((B, nm), bool)  # models with fewer points are padded
         for b, (t, p) in enumerate(zip(targets, points)):
             h, w = t.dt.shape
             # replicate the border, so a padded crop reads as its own edge
             dt[b, 0] = np.pad(t.dt, ((0, hm - h), (0, wm - w)), mode="edge")
             pts[b, : len(p)] = p
-            logw[b, : len(p)] = 0.0
+            valid[b, : len(p)] = True
         self.dt = torch.as_tensor(dt, dtype=_DTYPE)
         self.grid_size = torch.tensor([wm, hm], dtype=_DTYPE)
         self.size = torch.tensor([[t.crop.width, t.crop.height] for t in targets], dtype=_DTYPE)  # (B, 2)
         self.points = torch.as_tensor(pts, dtype=_DTYPE)
-        self.logw = torch.as_tensor(logw, dtype=_DTYPE)
-        self.weight = (self.logw == 0).to(_DTYPE)
-        self.pad = torch.where(self.logw == 0, 0.0, -1e6).to(_DTYPE)
+        self.weight = torch.as_tensor(valid, dtype=_DTYPE)
+        self.pad = torch.as_tensor(np.where(valid, 0.0, -1e6), dtype=_DTYPE)  # padded points reach nowhere
         self.reach = torch.as_tensor(np.stack([t.reach for t in targets]), dtype=_DTYPE)  # (B, D)
         self.dirs = torch.as_tensor(dirs, dtype=_DTYPE)
         self.K = torch.as_tensor(np.stack([t.K for t in targets]), dtype=_DTYPE)

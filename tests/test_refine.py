@@ -87,7 +87,7 @@ def test_several_detections_in_one_call_equal_one_at_a_time():
     R1, t1 = axis_rotation(np.array([1.0, 0.0, 0.0]), 0.6), np.array([-120.0, 0.0, 800.0])
     R2, t2 = axis_rotation(np.array([0.0, 1.0, 0.0]), 0.4), np.array([120.0, 30.0, 650.0])
     m1, m2 = _rendered_mask(5, R1, t1), _rendered_mask(6, R2, t2)
-    p1, p2 = surface_points(_vertices(5)), surface_points(_vertices(6))
+    p1, p2 = surface_points(_vertices(5)), surface_points(_vertices(6), 600)  # unequal: the batch pads
     together = refine_poses([([(R1, t1 * 1.05)], m1, p1, None), ([(R2, t2 * 0.95)], m2, p2, None)], K)
     alone = [refine_pose([(R1, t1 * 1.05)], K, m1, p1), refine_pose([(R2, t2 * 0.95)], K, m2, p2)]
     for a, b in zip(together, alone):
