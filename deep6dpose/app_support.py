@@ -368,14 +368,69 @@ def detections_json(detections: Sequence[Detection], K: np.ndarray, image_name: 
 def bop_results_csv(detections: Sequence[Detection], scene_id: int = 0, im_id: int = 0,
                     time_s: float | None = None) -> str:
     """Detections in the BOP results CSV format (``scene_id,im_id,obj_id,score,R,t,time``), as text."""
+    return bop_results_csv_many([(detections, scene_id, im_id, time_s)])
+
+
+def bop_results_csv_many(images: Sequence[tuple[Sequence[Detection], int, int, float | None]]) -> str:
+    """:func:`bop_results_csv` of several images in one file: ``(detections, scene_id, im_id, time_s)`` each."""
     from .metrics import write_bop_csv
 
-    rows = [{"scene_id": scene_id, "im_id": im_id, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
-             "time": -1.0 if time_s is None else time_s} for d in detections]
+    rows = [{"scene_id": sid, "im_id": iid, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
+             "time": -1.0 if t is None else t} for dets, sid, iid, t in images for d in dets]
     with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
         p = Path(tmp) / "results.csv"
         write_bop_csv(p, rows)
         return p.read_text()
+
+
+@dataclass
+class BatchImage:
+    """One predicted image as the batch download holds it.
+
+    Attributes:
+        name: the uploaded file's name; overlay: (H, W, 3) uint8 RGB picture; detections; K: (3, 3) used;
+        time_s: the predictor's time; scene_id, im_id: the BOP ids its CSV rows get.
+    """
+
+    name: str
+    overlay: np.ndarray
+    detections: Sequence[Detection]
+    K: np.ndarray
+    time_s: float | None
+    scene_id: int
+    im_id: int
+
+
+def results_zip(results: Sequence[BatchImage]) -> bytes:
+    """Everything of a batch in one zip: per image ``<stem>_overlay.png`` and ``<stem>_detections.json``, one
+    ``bop_results.csv`` of all images, and ``MANIFEST.txt`` listing each file with what it is (tab-separated).
+
+    File stems are the images' names without their extension, made unique (``name_2``) where two uploads share
+    one.
+    """
+    import zipfile
+
+    files: dict[str, tuple[bytes, str]] = {}
+    used: set[str] = set()
+    for r in results:
+        stem, k = Path(r.name).stem or "image", 1
+        while (stem if k == 1 else f"{stem}_{k}") in used:
+            k += 1
+        stem = stem if k == 1 else f"{stem}_{k}"
+        used.add(stem)
+        h, w = r.overlay.shape[:2]
+        files[f"{stem}_overlay.png"] = (encode_png(r.overlay), f"overlay of {r.name}")
+        files[f"{stem}_detections.json"] = (detections_json(r.detections, r.K, r.name, (h, w), r.time_s).encode(),
+                                            f"detections of {r.name} (BOP field names)")
+    csv = bop_results_csv_many([(r.detections, r.scene_id, r.im_id, r.time_s) for r in results])
+    files["bop_results.csv"] = (csv.encode(), "all images' poses in the BOP results format")
+    manifest = "".join(f"{n}\t{what}\n" for n, (_, what) in files.items())
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for n, (data, _) in files.items():
+            z.writestr(n, data)
+        z.writestr("MANIFEST.txt", manifest)
+    return buf.getvalue()
 
 
 def _fmt(v: Any, nd: int = 1) -> Any:

@@ -76,7 +76,7 @@ def dataset_model_points(dataset: Any, obj_ids: Sequence[int]) -> dict[int, np.n
     raise InputError("evaluate_dataset: no model_points given and the dataset has no models (pass models=)")
 
 
-def _best_per_object(dets: list[Detection]) -> list[Detection]:
+def keep_best_per_object(dets: list[Detection]) -> list[Detection]:
     """Keep the highest-scoring detection of each obj_id (the paper's single-instance LINEMOD protocol)."""
     best: dict[int, Detection] = {}
     for d in dets:
@@ -148,7 +148,7 @@ def evaluate_dataset(
         dets = list(predictor(image, K=K, score_threshold=score_threshold))
         elapsed = time.perf_counter() - t0
         if best_per_object:
-            dets = _best_per_object(dets)
+            dets = keep_best_per_object(dets)
         missing = sorted({g.obj_id for g in gts} - set(points))
         if missing:
             points.update(dataset_model_points(dataset, missing))

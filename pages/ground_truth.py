@@ -13,6 +13,7 @@ if predictor is None:
 threshold = ui.sidebar_threshold(predictor)
 objects = ui.sidebar_object_models(predictor)
 refine_points = ui.sidebar_refine(predictor, objects)
+ui.sidebar_one_per_object()
 case = ui.gt_source_picker(predictor, objects)
 if case is None:
     st.stop()

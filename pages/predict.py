@@ -20,6 +20,7 @@ files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_b
 threshold = ui.sidebar_threshold(predictor)
 objects = ui.sidebar_object_models(predictor)
 refine_points = ui.sidebar_refine(predictor, objects)
+ui.sidebar_one_per_object()
 options = ui.sidebar_overlay_options()
 choice = ui.sidebar_intrinsics(predictor, sup.image_size_of(files[0][1]) if files else None)
 scene_id = ui.sidebar_upload_scene_id()

@@ -165,6 +165,52 @@ def test_predict_batch_with_progress_and_any_size(fake):
     assert bar.proto.value == 100
     # K of the 900x600 image is the checkpoint's scaled by 900/320.
     assert any("fx 843.8" in t for t in _texts(at.markdown))
+    # 3 downloads per image, and one zip of the whole batch
+    labels = [b.proto.label for b in at.get("download_button")]
+    assert len(labels) == 7 and sum("(zip)" in x for x in labels) == 1 and "All 2 images" in labels[-1]
+
+
+def test_one_detection_per_object_switch_keeps_each_objects_best(fake, monkeypatch):
+    one = FakePredictor.__call__
+
+    def three(self, image, K=None, score_threshold=None):  # object 1 twice (0.93 and 0.6), object 2 once
+        (d,) = one(self, image, K, score_threshold)
+        return [d, Detection(1, "cube", 0.6, d.box + 5, d.mask, d.R, d.t * 1.2),
+                Detection(2, "block", 0.8, d.box + 9, d.mask, d.R, d.t * 1.3)]
+
+    monkeypatch.setattr(FakePredictor, "__call__", three)
+    at = _upload(_app(), "a.png", _rgb_png())
+    assert len(at.dataframe[0].value) == 3
+    at.checkbox(key="one_per_object").check().run()
+    df = at.dataframe[0].value
+    assert not at.exception and list(df["object"]) == ["cube", "block"] and list(df["score"]) == [0.93, 0.8]
+    assert fake.calls == 1  # the same cached prediction, filtered
+    at.switch_page("pages/ground_truth.py").run()
+    assert at.checkbox(key="one_per_object").value is True
+
+
+def test_results_zip_holds_what_it_lists():
+    import io
+    import zipfile
+
+    from PIL import Image
+
+    d1 = Detection(1, "cube", 0.9, np.array([1.0, 2, 30, 40]), np.zeros((H, W), bool), np.eye(3), T1)
+    d2 = Detection(2, "ball", 0.7, np.array([5.0, 6, 50, 60]), np.zeros((H, W), bool), np.eye(3), T1 * 1.1)
+    over = np.zeros((H, W, 3), np.uint8)
+    over[3, 4] = (10, 20, 30)
+    items = [sup.BatchImage("000003.png", over, [d1, d2], K, 0.25, 2, 3),
+             sup.BatchImage("photo.jpg", over, [], K, None, 0, 1),
+             sup.BatchImage("000003.png", over, [d1], K, 0.5, 5, 3)]  # same name from another scene
+    z = zipfile.ZipFile(io.BytesIO(sup.results_zip(items)))
+    listed = [line.split("\t")[0] for line in z.read("MANIFEST.txt").decode().splitlines()]
+    assert sorted(z.namelist()) == sorted([*listed, "MANIFEST.txt"])
+    assert {"000003_overlay.png", "000003_2_overlay.png", "photo_detections.json", "bop_results.csv"} <= set(listed)
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(z.read("000003_overlay.png")))), over)
+    assert [x["obj_id"] for x in json.loads(z.read("000003_detections.json"))["detections"]] == [1, 2]
+    rows = z.read("bop_results.csv").decode().splitlines()
+    assert rows[0].startswith("scene_id,im_id,obj_id") and len(rows) == 4
+    assert [r.split(",")[:3] for r in rows[1:]] == [["2", "3", "1"], ["2", "3", "2"], ["5", "3", "1"]]
 
 
 @pytest.mark.parametrize("name,data,expected", [

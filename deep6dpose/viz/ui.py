@@ -534,12 +534,30 @@ class ImageRun:
     error: str | None = None
 
 
+def sidebar_one_per_object() -> bool:
+    """The sidebar switch of the single-instance protocol (LM-O / LINEMOD: at most one detection per object and
+    image, the highest-scoring), kept across pages."""
+    return st.sidebar.checkbox("One detection per object", **persistent("one_per_object", False),
+                               help="keep only each object's highest-scoring detection, the LM-O / LINEMOD "
+                                    "protocol (deep6dpose-evaluate --best-per-object)")
+
+
 def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
                   refine_points: Mapping[int, np.ndarray] | None = None) -> tuple[list[Detection], float]:
     """Predict with a per-session cache, so changing an overlay toggle does not run the network again.
-    ``refine_points``: the object models' vertices when the poses are refined on the masks (:func:`sidebar_refine`)."""
+    ``refine_points``: the object models' vertices when the poses are refined on the masks (:func:`sidebar_refine`).
+    With the "One detection per object" switch on, only each object's best detection is returned."""
+    from ..evaluate import keep_best_per_object
+
+    dets, dt = _predict_cached(predictor, image, K, threshold, (key, refine_points is not None), refine_points)
+    if st.session_state.get("one_per_object"):
+        dets = keep_best_per_object(list(dets))
+    return dets, dt
+
+
+def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
+                    refine_points: Mapping[int, np.ndarray] | None) -> tuple[list[Detection], float]:
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
-    key = (key, refine_points is not None)
     if key in cache:
         return cache[key]
     if refine_points is None:
@@ -568,6 +586,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
+    batch: list[sup.BatchImage] = []
     for i, (name, data) in enumerate(files):
         run = ImageRun(name)
         runs.append(run)
@@ -616,6 +635,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 c2.download_button("Detections JSON", sup.detections_json(dets, K, name, (h, w), dt),
                                    f"{stem}_detections.json", "application/json", key=f"dl_json_{i}",
                                    on_click="ignore")
+                batch.append(sup.BatchImage(name, overlay, dets, K, dt, scene_id, im_id))
                 c2.download_button("BOP results CSV", sup.bop_results_csv(dets, scene_id, im_id, dt),
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
                                    help=f"scene_id {scene_id}, im_id {im_id}")
@@ -623,6 +643,10 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     show_table(sup.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS)
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
+    if len(batch) > 1:
+        st.download_button(f"All {len(batch)} images: overlays, detections and one BOP CSV (zip)",
+                           sup.results_zip(batch), "deep6dpose_results.zip", "application/zip", key="dl_zip",
+                           on_click="ignore", help="MANIFEST.txt in the zip lists every file")
     return runs
 
 
