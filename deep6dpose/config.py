@@ -174,6 +174,9 @@ COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_clas
                  "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")
 # Of those, the ones only inference reads: any trained coordinate head works with any value of them.
 POSE_SOLVER_FIELDS = ("pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")
+# The fields a trained network can run with other values of at test time (no weight depends on them).
+TEST_TIME_FIELDS = ("rpn_pre_nms_top_n_test", "rpn_post_nms_top_n_test", "rpn_nms_thresh", "box_score_thresh",
+                    "box_nms_thresh", "box_detections_per_img", "class_agnostic_nms", "max_size", *POSE_SOLVER_FIELDS)
 
 
 def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:

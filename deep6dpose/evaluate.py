@@ -193,11 +193,25 @@ class _RenderedMasks:
 
 
 def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None,
-                    pose_source: str | None = None) -> Any:
+                    pose_source: str | None = None, overrides: Sequence[str] = ()) -> Any:
+    """The checkpoint's Predictor; ``overrides``: ``KEY=JSON`` values of its test-time config fields
+    (:data:`deep6dpose.config.TEST_TIME_FIELDS`), checked as a checkpoint's config is."""
+    import dataclasses
+
+    from .checkpoint import load_checkpoint, validate_config
+    from .config import TEST_TIME_FIELDS, with_overrides
+    from .errors import CheckpointError
     from .inference import Predictor
 
-    return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms,
-                                     pose_source=pose_source)
+    ckpt = load_checkpoint(path)
+    if overrides:
+        cfg = with_overrides(ckpt.config, list(overrides), allowed=TEST_TIME_FIELDS)
+        try:
+            validate_config(cfg)
+        except CheckpointError as e:  # it names the field; here the value is the user's --set
+            raise InputError(f"--set: {e}") from None
+        ckpt = dataclasses.replace(ckpt, config=cfg)
+    return Predictor(ckpt, device=device, class_agnostic_nms=class_agnostic_nms, pose_source=pose_source)
 
 
 def _nms_option(value: str) -> float | bool:
@@ -266,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-source", default=None, choices=("regress", "pnp", "auto"),
                    help="which pose the detections report (default: the checkpoint's config.pose_source): the pose "
                         "head's regression, or PnP on the coordinate head's output")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="a test-time config field for this run, e.g. --set rpn_post_nms_top_n_test=100 (repeatable; "
+                        "fields: deep6dpose.config.TEST_TIME_FIELDS)")
     p.add_argument("--refine", action="store_true",
                    help="refine each pose against its predicted mask (deep6dpose.refine) with the dataset's models")
     p.add_argument("--refine-option", action="append", default=[], type=_refine_option, metavar="NAME=VALUE",
@@ -292,7 +309,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = _load_dataset(args.data, args.split, args.models)
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
-        predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source)
+        predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source, args.set)
         if args.refine:
             if args.refine_points < 3:
                 raise InputError(f"--refine-points must be at least 3, got {args.refine_points}")

@@ -51,7 +51,7 @@ class KnownErrors:
 
 def run_eval(tiny_bop, tmp_path, monkeypatch):
     ds = bop.BOPDataset(tiny_bop, split="test")
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None: KnownErrors(ds))
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None, overrides=(): KnownErrors(ds))
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read")
     out = tmp_path / "eval"

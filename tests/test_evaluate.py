@@ -162,7 +162,7 @@ def oracle_cli(tiny_bop, tmp_path, monkeypatch):
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read: the predictor loader is replaced")
     seen: list = []
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None: seen.append(nms) or Oracle(ds))
+    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None, overrides=(): seen.append(nms) or Oracle(ds))
     return ds, ckpt, seen
 
 
@@ -270,3 +270,23 @@ def test_rendered_gt_masks_agree_with_bbox_visib_on_lmo():
             assert float(box_iou(box, g.box)) > 0.85
             checked += 1
     assert checked >= 2
+
+
+def test_set_changes_test_time_fields_only_and_checks_their_values(tmp_path, capsys):
+    """``--set`` runs the checkpoint with other test-time values (fewer proposals give no more detections), and
+    refuses fields the weights depend on and values outside a checkpoint's limits, by name."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    common = ["--checkpoint", str(root / "assets" / "checkpoints" / "objects.safetensors"), "--data",
+              str(root / "assets" / "samples"), "--split", "test", "--max-images", "2", "--no-progress"]
+    assert E.main([*common, "--out", str(tmp_path / "a")]) == 0
+    assert E.main([*common, "--out", str(tmp_path / "b"), "--set", "rpn_post_nms_top_n_test=1",
+                   "--set", "box_detections_per_img=1"]) == 0
+    n_all = len((tmp_path / "a" / "results.csv").read_text().splitlines())
+    n_one = len((tmp_path / "b" / "results.csv").read_text().splitlines())
+    assert n_all > 3 and n_one <= 3  # the header and at most one detection per image
+    assert E.main([*common, "--out", str(tmp_path / "c"), "--set", "pose_fc=[8]"]) == 2  # the weights depend on it
+    assert "'pose_fc=[8]': expected KEY=JSON with KEY one of rpn_pre_nms_top_n_test" in capsys.readouterr().err
+    assert E.main([*common, "--out", str(tmp_path / "c"), "--set", "box_detections_per_img=1000000"]) == 2
+    assert "box_detections_per_img' must be between 1 and 1000" in capsys.readouterr().err
