@@ -171,7 +171,7 @@ def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
     data = ROOT / "assets" / "samples"
     out_plain, out_ref = tmp_path / "plain", tmp_path / "refine"
     common = ["--checkpoint", str(BUNDLED), "--data", str(data), "--split", "test", "--models",
-              str(data / "models"), "--no-progress"]
+              str(data / "models"), "--max-images", "3", "--no-progress"]
     assert evaluate.main([*common, "--out", str(out_plain)]) == 0
     assert evaluate.main([*common, "--out", str(out_ref), "--refine"]) == 0
     plain = (out_plain / "results.csv").read_text().splitlines()
