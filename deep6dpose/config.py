@@ -179,18 +179,11 @@ TEST_TIME_FIELDS = ("rpn_pre_nms_top_n_test", "rpn_post_nms_top_n_test", "rpn_nm
                     "box_nms_thresh", "box_detections_per_img", "class_agnostic_nms", "max_size", *POSE_SOLVER_FIELDS)
 
 
-def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:
-    """``cfg`` with ``KEY=JSON`` overrides applied, as the ``--set`` options of the CLIs give them.
+def parse_overrides(items: list[str], allowed: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """``KEY=JSON`` items (the ``--set`` options of the CLIs) as ``{field: value}``; see :func:`with_overrides`.
 
-    A value that is not valid JSON is taken as a string (``--set rotation=so3``). Fields typed as a ``Literal``
-    must take one of its values.
-
-    Args:
-        items: ``["rotation=\"so3\"", "pose_fc=[512,256]", ...]``; allowed: the field names that may be set
-            (None: any field).
     Raises:
-        InputError: an item without ``=``, a field that does not exist or is not allowed, or a value outside a
-            ``Literal``'s options; the message names the item and what was expected.
+        InputError: as :func:`with_overrides`.
     """
     hints = typing.get_type_hints(ModelConfig)
     names = allowed if allowed is not None else tuple(hints)
@@ -207,6 +200,23 @@ def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] 
         if typing.get_origin(hints[key]) is Literal and value not in options:
             raise InputError(f"--set {item!r}: {key} must be one of {', '.join(map(repr, options))}")
         changes[key] = value
+    return changes
+
+
+def with_overrides(cfg: ModelConfig, items: list[str], allowed: tuple[str, ...] | None = None) -> ModelConfig:
+    """``cfg`` with ``KEY=JSON`` overrides applied, as the ``--set`` options of the CLIs give them.
+
+    A value that is not valid JSON is taken as a string (``--set rotation=so3``). Fields typed as a ``Literal``
+    must take one of its values.
+
+    Args:
+        items: ``["rotation=\"so3\"", "pose_fc=[512,256]", ...]``; allowed: the field names that may be set
+            (None: any field).
+    Raises:
+        InputError: an item without ``=``, a field that does not exist or is not allowed, or a value outside a
+            ``Literal``'s options; the message names the item and what was expected.
+    """
+    changes = parse_overrides(items, allowed)
     if not changes:
         return cfg
     return ModelConfig.from_dict({**cfg.to_dict(), **changes})

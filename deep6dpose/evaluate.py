@@ -195,23 +195,13 @@ class _RenderedMasks:
 def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None,
                     pose_source: str | None = None, overrides: Sequence[str] = ()) -> Any:
     """The checkpoint's Predictor; ``overrides``: ``KEY=JSON`` values of its test-time config fields
-    (:data:`deep6dpose.config.TEST_TIME_FIELDS`), checked as a checkpoint's config is."""
-    import dataclasses
-
-    from .checkpoint import load_checkpoint, validate_config
-    from .config import TEST_TIME_FIELDS, with_overrides
-    from .errors import CheckpointError
+    (:data:`deep6dpose.config.TEST_TIME_FIELDS`, ``--set``)."""
+    from .config import TEST_TIME_FIELDS, parse_overrides
     from .inference import Predictor
 
-    ckpt = load_checkpoint(path)
-    if overrides:
-        cfg = with_overrides(ckpt.config, list(overrides), allowed=TEST_TIME_FIELDS)
-        try:
-            validate_config(cfg)
-        except CheckpointError as e:  # it names the field; here the value is the user's --set
-            raise InputError(f"--set: {e}") from None
-        ckpt = dataclasses.replace(ckpt, config=cfg)
-    return Predictor(ckpt, device=device, class_agnostic_nms=class_agnostic_nms, pose_source=pose_source)
+    changes = parse_overrides(list(overrides), allowed=TEST_TIME_FIELDS)
+    return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms,
+                                     pose_source=pose_source, config_overrides=changes)
 
 
 def _nms_option(value: str) -> float | bool:

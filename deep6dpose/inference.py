@@ -45,6 +45,26 @@ def _pick_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def _test_time_config(cfg: Any, overrides: Mapping[str, Any]) -> Any:
+    """``cfg`` with other values of its test-time fields, checked as a checkpoint's config is.
+
+    Raises:
+        InputError: a field outside :data:`deep6dpose.config.TEST_TIME_FIELDS`, or a value out of its range.
+    """
+    from .checkpoint import validate_config
+    from .config import TEST_TIME_FIELDS
+    from .errors import CheckpointError
+
+    bad = sorted(set(overrides) - set(TEST_TIME_FIELDS))
+    if bad:
+        raise InputError(f"config_overrides: {', '.join(bad)} cannot change at test time (the weights depend on "
+                         f"it); test-time fields: {', '.join(TEST_TIME_FIELDS)}")
+    try:
+        return validate_config(cfg.replace(**overrides))
+    except CheckpointError as e:
+        raise InputError(f"config_overrides: {e}") from None
+
+
 class Predictor:
     """A loaded Deep-6DPose network ready for images.
 
@@ -65,13 +85,18 @@ class Predictor:
 
     def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True,
                  class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
-                 refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None) -> None:
+                 refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None,
+                 config_overrides: Mapping[str, Any] | None = None) -> None:
         """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
         classes off; an IoU in (0, 1] turns it on with that threshold.
         pose_source: None keeps the checkpoint's ``config.pose_source``; ``"regress"``, ``"pnp"`` or ``"auto"``
         override it (``"pnp"`` needs a checkpoint with a coordinate head).
-        refine, object_points: see the class attributes; objects without points are not refined."""
+        refine, object_points: see the class attributes; objects without points are not refined.
+        config_overrides: other values of the checkpoint's test-time config fields
+        (:data:`deep6dpose.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``."""
         self.device = _pick_device(device)
+        if config_overrides:
+            ckpt = dataclasses.replace(ckpt, config=_test_time_config(ckpt.config, config_overrides))
         if pose_source is not None:
             if pose_source not in ("regress", "pnp", "auto"):
                 raise InputError(f"pose_source must be 'regress', 'pnp' or 'auto', got {pose_source!r}")
@@ -141,10 +166,12 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True,
                         class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
-                        refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None) -> "Predictor":
+                        refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None,
+                        config_overrides: Mapping[str, Any] | None = None) -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
         return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms,
-                   pose_source=pose_source, refine=refine, object_points=object_points)
+                   pose_source=pose_source, refine=refine, object_points=object_points,
+                   config_overrides=config_overrides)
 
     @property
     def pose_source(self) -> str:

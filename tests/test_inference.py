@@ -117,3 +117,15 @@ def test_batch_and_threads_agree_with_single_calls(predictor):
         t.join()
     for i, dets in results.items():
         np.testing.assert_allclose(dets[0].box, single[i % 3][0].box, atol=1e-3)
+
+
+def test_config_overrides_change_test_time_fields_and_refuse_the_rest():
+    p = Predictor(make_ckpt(), device="cpu", config_overrides={"rpn_post_nms_top_n_test": 7,
+                                                               "box_detections_per_img": 2})
+    assert p.model.rpn._post_nms_top_n["testing"] == 7 and p.model.roi_heads.detections_per_img == 2
+    assert p.config.rpn_post_nms_top_n_test == 7
+    assert len(p(np.full((96, 128, 3), 128, np.uint8), score_threshold=0.0)) <= 2
+    with pytest.raises(InputError, match="pose_fc cannot change at test time"):
+        Predictor(make_ckpt(), device="cpu", config_overrides={"pose_fc": (8,)})
+    with pytest.raises(InputError, match="'box_detections_per_img' must be between 1 and 1000"):
+        Predictor(make_ckpt(), device="cpu", config_overrides={"box_detections_per_img": 10 ** 6})
