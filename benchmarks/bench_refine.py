@@ -44,19 +44,22 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     from deep6dpose import app_support as sup
+    from deep6dpose.checkpoint import load_checkpoint
     from deep6dpose.inference import Predictor
 
     rgbs, Ks, source = common.load_images(a.images, a.num_images, tuple(a.size), a.split)
-    predictor = Predictor.from_checkpoint(a.checkpoint, device="cpu")
-    vertices, missing = sup.evaluation_points(a.models, [o for o, _ in predictor.classes])
+    ckpt = load_checkpoint(a.checkpoint)  # read once; one Predictor per pose source is built from it
+    vertices, missing = sup.evaluation_points(a.models, [o for o, _ in ckpt.classes])
     if missing:
         raise SystemExit(f"--models {a.models}: no model files for obj_ids {missing}")
-    points = predictor.prepare_object_points(vertices)
-    sources = ["regress"] + (["pnp"] if predictor.config.coords_head else [])
+    points = None
+    sources = ["regress"] + (["pnp"] if ckpt.config.coords_head else [])
     rows = []
     with common.threads(a.threads):
         for src in sources:
-            p = Predictor.from_checkpoint(a.checkpoint, device="cpu", pose_source=src)
+            p = Predictor(ckpt, device="cpu", pose_source=src)
+            # subsampled once, outside the timed calls (each call only checks and copies them)
+            points = points or p.prepare_object_points(vertices)
             for refine in (False, True):
                 refine_s, dets, accepted = [], [], []
 

@@ -300,15 +300,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
         predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source, args.set)
+        points = None
         if args.refine:
             if args.refine_points < 3:
                 raise InputError(f"--refine-points must be at least 3, got {args.refine_points}")
-            predictor.set_object_points(dataset_model_points(dataset, [o for o, _ in predictor.classes]),
-                                        n=args.refine_points)
+            # the models are read once: the refinement fits them and the metrics score with them
+            points = dataset_model_points(dataset, [o for o, _ in predictor.classes])
+            predictor.set_object_points(points, n=args.refine_points)
             predictor.refine = True
             predictor.refine_options = dict(args.refine_option)
         report = evaluate_dataset(
-            predictor, dataset, score_threshold=args.score_threshold, min_visib_fract=args.min_visib_fract,
+            predictor, dataset, model_points=points, score_threshold=args.score_threshold,
+            min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,
             gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
         )

@@ -200,19 +200,11 @@ def _directions(n: int) -> np.ndarray:
 
 
 def silhouette_cost(R: np.ndarray, t: np.ndarray, K: np.ndarray, mask: np.ndarray, points: np.ndarray,
-                    allowed: np.ndarray | None = None, crop_px: int = 128, margin: float = 0.5,
-                    directions: int = 16, softness: float = 0.5, spill_weight: float = 1.0) -> float:
-    """The cost :func:`refine_pose` minimises, for one pose, in pixels of the full image (inf when undefined)."""
-    mask = np.asarray(mask, bool)
-    crop = _crop_for(mask, crop_px, margin)
-    if crop is None or np.asarray(t)[2] <= 0:
-        return float("inf")
-    dirs = _directions(directions)
-    target = _Target(mask, mask if allowed is None else np.asarray(allowed, bool), crop, np.asarray(K, np.float64),
-                     dirs)
-    batch = _Batch([target], [np.asarray(points, np.float64)], [(R, t)], dirs, softness, spill_weight)
-    with torch.no_grad():
-        return float(batch.cost(batch.R0, batch.t0)[0]) / crop.s
+                    allowed: np.ndarray | None = None, **options: Any) -> float:
+    """The cost :func:`refine_pose` minimises, for one pose, in pixels of the full image (inf when undefined).
+    ``options``: those of :func:`refine_poses` that shape the cost (crop_px, margin, directions, softness,
+    spill_weight)."""
+    return refine_pose([(R, t)], K, mask, points, allowed, **{**options, "iterations": 0}).cost_before
 
 
 def refine_poses(
