@@ -634,7 +634,8 @@ def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monke
     refined = at.dataframe[0].value
     assert {"refined", "silhouette px"} <= set(refined.columns) and len(refined) == len(plain)
     assert set(refined["refined"]) <= {"yes", "no"} and (refined["refined"] == "yes").any()
-    moved = (refined["t_z (mm)"] - plain["t_z (mm)"]).abs() > 0.05
+    # two network calls agree up to float rounding, which can flip the table's last digit (0.1 mm)
+    moved = (refined["t_z (mm)"] - plain["t_z (mm)"]).abs() > 0.15
     assert (moved == (refined["refined"] == "yes")).all()
     at.checkbox(key="refine").uncheck().run()
     again = at.dataframe[0].value

@@ -134,14 +134,15 @@ def test_predictor_refines_on_request_and_leaves_its_default_alone(predictor):
     assert not predictor.refine and not predictor.object_points  # a per-call option changes nothing for others
     again = predictor(SAMPLE)
     assert len(plain) == len(refined) == len(again) > 0
+    # separate calls agree up to float rounding only: the thread policy may run each with another thread count
     for p, r, a in zip(plain, refined, again):
-        assert np.array_equal(p.t, a.t) and not p.refined and p.silhouette_cost is None
+        assert np.allclose(p.t, a.t, rtol=0, atol=0.01) and not p.refined and p.silhouette_cost is None
         assert r.silhouette_cost is not None and r.silhouette_cost >= 0
         if r.refined:
-            assert r.silhouette_cost <= 0.5 and not np.allclose(r.t, p.t)
+            assert r.silhouette_cost <= 0.5 and not np.allclose(r.t, p.t, rtol=0, atol=0.01)
         else:
-            assert np.allclose(r.t, p.t) and np.allclose(r.R, p.R)
-        assert np.array_equal(r.box, p.box) and np.array_equal(r.mask, p.mask)
+            assert np.allclose(r.t, p.t, rtol=0, atol=0.01) and np.allclose(r.R, p.R, atol=1e-5)
+        assert np.allclose(r.box, p.box, rtol=0, atol=0.01) and (r.mask != p.mask).mean() < 1e-3
     assert any(r.refined for r in refined)
     assert predictor.last_timing["refine"] >= 0
 
@@ -153,7 +154,7 @@ def test_objects_without_points_keep_their_pose(predictor):
     dets = predictor(SAMPLE, refine=True, object_points=some)
     for p, d in zip(plain, dets):
         if d.obj_id == oid:
-            assert not d.refined and d.silhouette_cost is None and np.array_equal(d.t, p.t)
+            assert not d.refined and d.silhouette_cost is None and np.allclose(d.t, p.t, rtol=0, atol=0.01)
 
 
 def test_object_points_for_an_unknown_object_or_of_a_bad_shape_are_refused_by_obj_id(predictor):
