@@ -39,6 +39,26 @@ SHARED_DATA_DIR = REPO_ROOT.parent / "shared" / "data"  # real datasets next to 
 
 T = TypeVar("T")
 
+# Bytes allowed per uploaded file, by kind (Streamlit's server.maxUploadSize, 200 MB, bounds them all). A kind's
+# limit is checked before the file is parsed: a 199 MB scene_gt.json took 88 s and 4 GB to refuse by content.
+MAX_UPLOAD_BYTES: dict[str, int] = {
+    "image": 100 * 2**20,  # a 50-megapixel PNG photo is 60-100 MB
+    "json": 16 * 2**20,  # a BOP scene_gt.json of 1000 images x 8 objects is about 1.5 MB
+    "checkpoint": 200 * 2**20,  # the bundled ones are ~30 MB
+}
+
+
+def check_upload_size(data: bytes, name: str, kind: str) -> None:
+    """Refuse an upload larger than ``MAX_UPLOAD_BYTES[kind]``, naming the file, its size and the limit.
+
+    Raises:
+        InputError: too large. KeyError: an unknown ``kind`` (a programming error).
+    """
+    limit = MAX_UPLOAD_BYTES[kind]
+    if len(data) > limit:
+        raise InputError(f"{name}: {len(data) / 2**20:.1f} MB is more than the {limit / 2**20:.0f} MB allowed for "
+                         f"an uploaded {kind} file (app_support.MAX_UPLOAD_BYTES['{kind}'])")
+
 
 # ----------------------------------------------------------------------------------------------------------------
 # Images
@@ -58,6 +78,8 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     from PIL import Image
 
     from .images import read_image
+
+    check_upload_size(data, name, "image")
 
     rgb = read_image(bytes(data), name=name)
     notes: list[str] = []
@@ -122,6 +144,7 @@ def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[
 
 def _via_file(data: bytes, name: str, loader: Callable[[Path], T]) -> T:
     """Run a path-based BOP loader on uploaded bytes; messages name the upload instead of the temporary file."""
+    check_upload_size(data, name, "json")
     with tempfile.TemporaryDirectory(prefix="deep6dpose_upload_") as d:
         p = Path(d) / (Path(name).name or "upload.json")
         p.write_bytes(data)
@@ -150,6 +173,7 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
 
     from .fileio import parse_json
 
+    check_upload_size(data, name, "json")
     content = parse_json(data, name, BOPFormatError)
     if isinstance(content, dict) and "fx" in content:
         cam = _via_file(data, name, load_camera)
@@ -551,9 +575,14 @@ def bundled_checkpoints(folder: Path | None = None) -> list[Path]:
     return sorted(folder.glob("*.safetensors")) if folder.is_dir() else []
 
 
-def store_upload(data: bytes, name: str, folder: str | os.PathLike | None = None) -> Path:
+def store_upload(data: bytes, name: str, folder: str | os.PathLike | None = None, kind: str = "checkpoint") -> Path:
     """Write an uploaded file to a content-addressed temporary path (same bytes -> same path, so model caches
-    keyed by path hit again), atomically. Returns the path."""
+    keyed by path hit again), atomically. Returns the path.
+
+    Raises:
+        InputError: larger than ``MAX_UPLOAD_BYTES[kind]``.
+    """
+    check_upload_size(data, name, kind)
     digest = hashlib.sha256(data).hexdigest()[:16]
     d = Path(folder or Path(tempfile.gettempdir()) / "deep6dpose_uploads")
     d.mkdir(parents=True, exist_ok=True)

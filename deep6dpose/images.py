@@ -86,19 +86,23 @@ def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, nam
                 if isinstance(e, UnidentifiedImageError):
                     raise InputError(f"{what}: not an image file Pillow can read (PNG, JPEG, BMP, TIFF, WebP ...)") from None
                 raise InputError(f"{what}: refused as a possible decompression bomb ({e})") from None
-        w, h = img.size
-        if w * h > MAX_PIXELS:
-            raise InputError(f"{what}: {w}x{h} pixels is too large (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+        _check_size(what, *img.size)  # from the header, before anything is decoded
         try:
             img.load()
             img = ImageOps.exif_transpose(img)
             rgb = _to_rgb8(img)
         except (OSError, SyntaxError, ValueError) as e:
             raise InputError(f"{what}: corrupt or truncated image ({e})") from None
-    h, w = rgb.shape[:2]
+    _check_size(what, rgb.shape[1], rgb.shape[0])
+    return rgb
+
+
+def _check_size(what: str, w: int, h: int) -> None:
+    """Refuse ``w`` x ``h`` images outside ``MIN_SIDE``, ``MAX_ASPECT`` and ``MAX_PIXELS``, naming ``what``."""
+    if w * h > MAX_PIXELS:
+        raise InputError(f"{what}: {w}x{h} pixels is too large (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
     if min(h, w) < MIN_SIDE:
         raise InputError(f"{what}: {w}x{h} pixels is too small (at least {MIN_SIDE} pixels on each side)")
     if max(h, w) > MAX_ASPECT * min(h, w):
         raise InputError(f"{what}: {w}x{h} pixels is too elongated for a camera image (long side at most "
                          f"{MAX_ASPECT:g}x the short one)")
-    return rgb

@@ -62,6 +62,8 @@ MANIFEST: dict[str, tuple[str, str]] = {
     "images/truncated.jpg": ("a 96x64 JPEG cut after half its bytes", "refused: corrupt or truncated"),
     "images/tiny_1x1.png": ("a valid 1x1 PNG", "refused: too small"),
     "images/strip_20000x32.png": ("a valid 20000x32 PNG", "refused: too elongated for a camera image"),
+    "images/strip_1500000x32.png": ("a valid 1,500,000x32 PNG (48 MP, under the pixel limit)",
+                                    "refused from its header, before decoding: too elongated"),
     "images/bomb_30000x30000.png": ("PNG header declaring 30000x30000 (900 MPix), a few hundred bytes",
                                     "refused before decoding: decompression bomb / too large"),
     "images/gray.png": ("8-bit grayscale PNG", "converted to RGB (channels repeated)"),
@@ -155,6 +157,16 @@ def _bomb_png(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", rows) + _png_chunk(b"IEND", b"")
 
 
+def _flat_png(width: int, height: int) -> bytes:
+    """A complete PNG of ``width`` x ``height`` black pixels, 1-bit grayscale so that it stays a few kB (Pillow's
+    own PNG writer fails on a 1,500,000-pixel-wide image with "broken data stream")."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    comp = zlib.compressobj(9)
+    row = b"\x00" * (1 + (width + 7) // 8)
+    idat = b"".join(comp.compress(row) for _ in range(height)) + comp.flush()
+    return b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
+
+
 def _exif_rotated_jpeg() -> bytes:
     a = np.full((EXIF_STORED_H, EXIF_STORED_W, 3), 128, np.uint8)
     a[:EXIF_MARKER, :EXIF_MARKER] = (255, 0, 0)
@@ -177,6 +189,7 @@ def images() -> dict[str, bytes]:
         "images/truncated.jpg": jpg[: len(jpg) // 2],
         "images/tiny_1x1.png": _encode(Image.fromarray(np.array([[[10, 20, 30]]], np.uint8)), "PNG"),
         "images/strip_20000x32.png": _encode(Image.fromarray(np.full((32, 20000, 3), 90, np.uint8)), "PNG"),
+        "images/strip_1500000x32.png": _flat_png(1_500_000, 32),
         "images/bomb_30000x30000.png": _bomb_png(30000, 30000),
         "images/gray.png": _encode(Image.fromarray(_photo(64, 96, 5)[:, :, 0]), "PNG"),
         "images/rgba.png": _encode(Image.fromarray(rgba, "RGBA"), "PNG"),

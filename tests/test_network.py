@@ -101,7 +101,8 @@ def test_viewer_binds_loopback_by_default(monkeypatch):
     assert viewer3d.default_host() == "127.0.0.1"
     server = viewer3d.ViewerServer()
     try:
-        assert server.host == "127.0.0.1" and server.url == f"http://127.0.0.1:{server.port}"
+        assert server.host == "127.0.0.1" and server.base_url == f"http://127.0.0.1:{server.port}"
+        assert server.url.startswith(server.base_url + "/?websocket=ws%3A%2F%2F127.0.0.1%3A")
         assert _reachable("127.0.0.1", server.port)
         other = _other_address()
         if other is not None:
@@ -118,7 +119,8 @@ def test_viewer_opt_in_to_all_interfaces(monkeypatch):
     server = viewer3d.ViewerServer()
     try:
         assert server.host == "0.0.0.0"
-        assert server.url == f"http://pose-box.example:{server.port}"  # the link the page shows
+        assert server.base_url == f"http://pose-box.example:{server.port}"
+        assert server.websocket_url.startswith(f"ws://pose-box.example:{server.port}/")  # the link the page shows
         assert _reachable("127.0.0.1", server.port)
         other = _other_address()
         if other is None:

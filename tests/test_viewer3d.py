@@ -68,7 +68,7 @@ def viewer():
 
 
 def test_server_shows_meshes_boxes_and_gt(viewer):
-    assert viewer.port > 0 and viewer.url == f"http://127.0.0.1:{viewer.port}"
+    assert viewer.port > 0 and viewer.base_url == f"http://127.0.0.1:{viewer.port}"
     assert _get(viewer.url) == 200  # the bundled client is served offline
     img = np.zeros((240, 320, 3), np.uint8)
     dets = [Detection(1, "tetra", 0.9, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 500.0])),
@@ -252,3 +252,105 @@ def test_same_scene_is_not_resent(viewer):
     d2 = Detection(1, "a", 1.0, np.zeros(4), np.zeros((240, 320), bool), np.eye(3), np.array([0, 0, 501.0]))
     viewer.show(img, K, [d2], meshes={1: TETRA})
     assert viewer._groups["pred"] is not first
+
+
+def _ws_session(url: str, send: list[bytes] | None = None, listen_s: float = 3.0) -> tuple[bytes, bool]:
+    """Connect to a viewer's websocket as the viser client does (its version subprotocol), send ``send``,
+    collect what arrives for ``listen_s``; returns (all bytes received, whether the server closed the socket)."""
+    import asyncio
+
+    import viser
+    import websockets
+
+    async def run() -> tuple[bytes, bool]:
+        got = bytearray()
+        closed = False
+        async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                      open_timeout=10) as ws:
+            for m in send or []:
+                try:
+                    await ws.send(m)
+                except websockets.exceptions.ConnectionClosed:
+                    closed = True
+            end = asyncio.get_running_loop().time() + listen_s
+            while (left := end - asyncio.get_running_loop().time()) > 0:
+                try:
+                    msg = await asyncio.wait_for(ws.recv(), timeout=left)
+                except asyncio.TimeoutError:
+                    break
+                except websockets.exceptions.ConnectionClosed:
+                    closed = True
+                    break
+                got += msg if isinstance(msg, bytes) else msg.encode()
+        return bytes(got), closed
+
+    return asyncio.run(run())
+
+
+def _toggle_message(handle, value: bool) -> bytes:
+    import msgspec
+
+    return msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": value}})
+
+
+def test_foreign_websocket_clients_get_no_scene_and_cannot_steer(viewer):
+    """A local process that finds a session's viewer port, without the secret in the session's URL, is closed
+    before it receives the uploaded image or sends a GUI change; the owner's URL gets the scene."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (240, 320, 3), np.uint8)
+    viewer.show(img, K, [Detection(1, "tetra", 0.9, np.zeros(4), np.zeros((240, 320), bool), np.eye(3),
+                                   np.array([0, 0, 500.0]))], meshes={1: TETRA}, title="secret scene")
+    toggle_off = _toggle_message(viewer._show_pred, False)
+    base_ws = "ws" + viewer.base_url[len("http"):]
+    for foreign in (base_ws, base_ws + "/", base_ws + "/wrong-secret", base_ws + "/?websocket=" + viewer._secret):
+        got, closed = _ws_session(foreign, send=[toggle_off], listen_s=2.0)
+        assert got == b"" and closed, foreign
+    assert viewer.refused == 4
+    time.sleep(0.5)
+    assert viewer._show_pred.value is True  # the foreign GUI change was never read
+    assert viewer._groups["pred"].visible is True
+
+    # The owner (the URL the page embeds) gets the scene, image included, and its GUI changes do apply.
+    assert viewer.url.startswith(viewer.base_url + "/?websocket=")
+    got, _ = _ws_session(viewer.websocket_url, send=[toggle_off], listen_s=3.0)
+    assert b"secret scene" in got and len(got) > 5_000
+    assert b"\xff\xd8\xff" in got  # the frustum's image (JPEG) is part of the scene sent
+    deadline = time.time() + 5
+    while viewer._show_pred.value is not False and time.time() < deadline:
+        time.sleep(0.1)
+    assert viewer._show_pred.value is False  # the same message from the owner does change the toggle
+    assert viewer.refused == 4
+
+
+def test_registry_show_replaces_a_server_stopped_under_the_session(monkeypatch):
+    """The reaper (or a shutdown) may stop a session's server between ``get`` and ``show``; the page then gets
+    a fresh server showing the scene instead of ``the viewer server was stopped``."""
+    reg = ViewerRegistry(is_active=lambda sid: True, interval_s=3600)
+    img = np.zeros((240, 320, 3), np.uint8)
+    try:
+        first = reg.get("s1")
+        first.stop()  # stopped before the show
+        with pytest.raises(viewer3d.ViewerStopped):
+            first.show(img, K, [])
+        shown = reg.show("s1", None, img, K, [], title="after a stop")
+        assert shown is not first and not shown.stopped and shown.port > 0
+        assert "after a stop" in shown._gui_info.content
+
+        # Stopped while showing: the first attempt meets the stop, the second a fresh server.
+        real_show = ViewerServer.show
+        calls = []
+
+        def stop_then_show(self, *a, **k):
+            calls.append(self)
+            if len(calls) == 1:
+                self.stop()
+            return real_show(self, *a, **k)
+
+        monkeypatch.setattr(ViewerServer, "show", stop_then_show)
+        again = reg.show("s1", None, img, K, [], title="raced")
+        assert calls[0] is shown and again is calls[1] and again is not shown and not again.stopped
+        assert reg.sessions() == ["s1"]
+    finally:
+        reg.stop_all()

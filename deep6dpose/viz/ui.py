@@ -129,7 +129,12 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                                       on_change=_ckpt_upload_changed)
         earlier = ss.get("_ckpt_uploaded")
         if up is not None:
-            path, label = sup.store_upload(up.getvalue(), up.name), up.name
+            try:
+                path, label = sup.store_upload(up.getvalue(), up.name), up.name
+            except InputError as e:
+                st.sidebar.error(str(e))
+                ss["_ckpt_active"] = None
+                return None, None
             ss["_ckpt_uploaded"] = (str(path), label)
         elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
             path, label = Path(earlier[0]), earlier[1]
@@ -469,18 +474,16 @@ def viewer_enabled() -> bool:
                              help="An interactive viser scene of one image (own port, private to this session)")
 
 
-def session_viewer() -> Any:
-    """This session's :class:`~deep6dpose.viz.viewer3d.ViewerServer` (started on first use)."""
+def _viewer_session() -> tuple[str, _SessionToken]:
+    """This session's id and the token whose collection stops its viewer."""
     from streamlit.runtime.scriptrunner import get_script_run_ctx
-
-    from .viewer3d import registry
 
     ctx = get_script_run_ctx()
     sid = ctx.session_id if ctx is not None else "no-session"
     token = st.session_state.get("_viewer_token")
     if token is None:
         token = st.session_state["_viewer_token"] = _SessionToken()
-    return registry().get(sid, owner=token)
+    return sid, token
 
 
 def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detection],
@@ -494,11 +497,17 @@ def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detectio
             detections. gt_models_dir / gt_models_info: the ground truth's (its dataset's), default the
             checkpoint's. names: obj_id -> name for the ground-truth labels.
     """
+    from .viewer3d import ViewerStopped, registry
+
     try:
-        viewer = session_viewer()
-        viewer.show(image, K, detections, gts=gts, meshes=models_dir, models_info=models_info, names=names,
-                    title=title, gt_meshes=gt_models_dir if gt_models_dir is not None else models_dir,
-                    gt_models_info=gt_models_info if gt_models_info is not None else models_info)
+        sid, token = _viewer_session()
+        viewer = registry().show(
+            sid, token, image, K, detections, gts=gts, meshes=models_dir, models_info=models_info, names=names,
+            title=title, gt_meshes=gt_models_dir if gt_models_dir is not None else models_dir,
+            gt_models_info=gt_models_info if gt_models_info is not None else models_info)
+    except ViewerStopped as e:  # the server shut down under this session three times: say so, keep serving
+        st.warning(f"3D viewer unavailable: {e}")
+        return
     except Deep6DPoseError as e:
         show_error(e, "3D viewer")
         return

@@ -6,16 +6,22 @@ The scene's world frame is the camera frame (OpenCV: x right, y down, z forward)
 conversion happens here only. Where no mesh is available for an object, its 3D box from ``models_info`` is shown.
 
 Isolation: every Streamlit session gets its own :class:`ViewerServer` (own port) from a :class:`ViewerRegistry`,
-so one user's images and poses are never sent to another's browser. The registry stops a session's server when
-the session ends: a reaper thread asks the Streamlit runtime which sessions are still active, and a weakref
-finalizer on the session's state object catches sessions that are garbage-collected in between.
+so one user's images and poses are never sent to another's browser. Each server also has a secret: its URL
+(:attr:`ViewerServer.url`) tells the viser client to open its websocket on ``/<secret>``, and a client that
+connects on any other path is closed before the first scene message is sent and before any of its own messages is
+read, so another local process that finds the port sees nothing and steers nothing (the threat model is in
+``docs/reliability.md``). The registry stops a session's server when the session ends: a reaper thread asks the
+Streamlit runtime which sessions are still active, and a weakref finalizer on the session's state object catches
+sessions that are garbage-collected in between.
 """
 
 from __future__ import annotations
 
+import hmac
 import logging
 import math
 import os
+import secrets
 import threading
 import weakref
 from collections.abc import Callable, Mapping, Sequence
@@ -37,6 +43,10 @@ DEFAULT_HOST = "127.0.0.1"
 _MM = 1e-3  # BOP millimetres -> viser metres
 _MAX_IMAGE_SIDE = 960  # the frustum's image is downscaled to this longest side to keep the websocket light
 _GT_OPACITY = 0.35
+
+
+class ViewerStopped(RuntimeError):
+    """The server was stopped (its session ended, or the registry was shut down) before or while showing."""
 
 
 def default_host() -> str:
@@ -119,10 +129,13 @@ class ViewerServer:
         import viser
 
         self.host = host or default_host()
+        self._secret = secrets.token_urlsafe(24)
         self._server = viser.ViserServer(host=self.host, port=int(port), label=label, verbose=False)
         self.port: int = int(self._server.get_port())
         self._lock = threading.Lock()
         self._stopped = False
+        self.refused = 0  # websocket clients closed because they did not present the secret
+        self._guard_connections()
         self._groups: dict[str, Any] = {}
         self._signature: str | None = None  # of the scene shown, so a Streamlit rerun does not resend it
         # What the scene shows: {"pred" | "gt": {node name: "mesh" | "box3d" | "frame"}}, for callers and tests.
@@ -138,15 +151,66 @@ class ViewerServer:
         self._show_gt.on_update(lambda _: self._apply_visibility())
         self._show_image.on_update(lambda _: self._apply_visibility())
 
+    def _guard_connections(self) -> None:
+        """Admit only websocket clients that open ``/<secret>``.
+
+        The check runs in viser's own connection handler, which awaits it before it starts sending the scene to
+        the client or reading the client's messages; a refused client is closed (code 1008). It reaches into
+        viser's websocket server (the pinned viser version; ``tests/test_viewer3d.py`` checks that foreign
+        clients get nothing), and refuses to serve at all when that server is not there to guard.
+        """
+        ws = getattr(self._server, "_websock_server", None)
+        live = getattr(ws, "_live_connections", None)
+        if ws is None or not isinstance(live, dict) or not hasattr(ws, "on_client_connect"):
+            self._server.stop()
+            raise RuntimeError(f"viser {getattr(__import__('viser'), '__version__', '?')}: its websocket server "
+                               "cannot be guarded by a per-session secret; install the pinned viser version")
+        expected = f"/{self._secret}".encode()
+
+        async def admit(conn: Any) -> None:
+            connection = live.get(getattr(conn, "client_id", None))
+            request = getattr(connection, "request", None)
+            path = str(getattr(request, "path", "") or "").partition("?")[0].encode()
+            if hmac.compare_digest(path, expected):
+                return
+            self.refused += 1
+            log.warning("viewer on port %s: closed a websocket client without this session's secret", self.port)
+            if connection is None:
+                return  # unreachable with the pinned viser; the test of foreign clients guards it
+            await connection.close(1008, "not this session's viewer")
+
+            async def closed_recv(*_: Any, **__: Any) -> Any:
+                # websockets still hands out messages that arrived before the close; viser's reader must not
+                # see them (a foreign GUI change), so it meets the closed connection at once.
+                raise connection.protocol.close_exc
+
+            connection.recv = closed_recv
+
+        ws.on_client_connect(admit)
+
     @property
-    def url(self) -> str:
-        """The address a browser opens (``$DEEP6DPOSE_VIEWER_URL_HOST`` overrides the host name in it)."""
+    def base_url(self) -> str:
+        """``http://host:port`` of the server (``$DEEP6DPOSE_VIEWER_URL_HOST`` overrides the host name): it serves
+        the viewer's page, which shows nothing without the secret of :attr:`url`."""
         host = os.environ.get(URL_HOST_ENV, "").strip() or self.host
         if host in ("0.0.0.0", "::", ""):
             host = "localhost"
         if ":" in host and not host.startswith("["):
             host = f"[{host}]"
         return f"http://{host}:{self.port}"
+
+    @property
+    def websocket_url(self) -> str:
+        """The websocket address with this session's secret, ``ws://host:port/<secret>``."""
+        return "ws" + self.base_url[len("http"):] + f"/{self._secret}"
+
+    @property
+    def url(self) -> str:
+        """The address a browser opens: the viewer's page told to connect on :attr:`websocket_url`. Whoever has
+        this URL sees the session's scene, so it is shown only to the session."""
+        from urllib.parse import quote
+
+        return f"{self.base_url}/?websocket={quote(self.websocket_url, safe='')}"
 
     @property
     def stopped(self) -> bool:
@@ -178,7 +242,7 @@ class ViewerServer:
             gt_meshes, gt_models_info: the same for the ground truth, whose objects are its dataset's (another set
                 than the checkpoint's may share its ids); default ``meshes`` and ``models_info``.
         Raises:
-            InputError: malformed image or K. RuntimeError: the server was stopped.
+            InputError: malformed image or K. ViewerStopped: the server was stopped.
         """
         img = as_rgb_uint8(image)
         h, w = img.shape[:2]
@@ -209,7 +273,7 @@ class ViewerServer:
 
         with self._lock:
             if self._stopped:
-                raise RuntimeError("the viewer server was stopped")
+                raise ViewerStopped("the viewer server was stopped")
             scene = self._server.scene
             scene.reset()
             self._groups = {}
@@ -383,6 +447,22 @@ class ViewerRegistry:
                     pass
         self._ensure_reaper()
         return srv
+
+    def show(self, session_id: str, owner: Any | None, *args: Any, **kwargs: Any) -> ViewerServer:
+        """Show a scene in the session's server (:meth:`ViewerServer.show`'s arguments) and return the server.
+
+        The reaper may stop a server between :meth:`get` and the show (a session that looked ended and came
+        back); then a fresh server is started and shown instead, so the page never meets a stopped viewer.
+        """
+        for attempt in range(3):
+            srv = self.get(session_id, owner=owner)
+            try:
+                srv.show(*args, **kwargs)
+                return srv
+            except ViewerStopped:
+                log.info("viewer of session %s stopped while showing (attempt %d); starting another",
+                         session_id, attempt + 1)
+        raise ViewerStopped(f"the viewer of session {session_id} kept being stopped")
 
     def sessions(self) -> list[str]:
         """Session ids with a running server."""
