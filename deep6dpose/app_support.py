@@ -499,6 +499,103 @@ def metrics_rows(result: Any, names: Mapping[int, str] | None = None,
     return rows
 
 
+def image_rows(report: Any) -> list[dict[str, Any]]:
+    """One row per image of a :class:`deep6dpose.metrics.DatasetReport`, the worst first.
+
+    "Worst" is the most detection errors (missed instances plus false positives), then the fewest ADD(-S)
+    passes among the image's instances, then the largest median translation error of the matched ones; ties keep
+    the report's order. Columns: ``scene_id``, ``im_id``, ``gt``, ``found``, ``missed``, ``false pos.``,
+    ``ADD(-S) pass`` (count), ``ADD(-S) %`` and ``median te (mm)`` (blank without a match), ``time (s)``.
+    """
+    rows = []
+    for k, r in enumerate(report.results):
+        matched = [g for g in r.rows if g.matched]
+        passes = sum(bool(g.add_pass) for g in r.rows)
+        te = float(np.median([g.te for g in matched])) if matched else None
+        rows.append((
+            -(len(r.rows) - len(matched) + len(r.false_positives)),
+            passes / len(r.rows) if r.rows else 1.0,
+            -(te if te is not None else 0.0),
+            k,
+            {"scene_id": int(r.scene_id), "im_id": int(r.im_id), "gt": len(r.rows), "found": len(matched),
+             "missed": len(r.rows) - len(matched), "false pos.": len(r.false_positives), "ADD(-S) pass": passes,
+             "ADD(-S) %": _fmt(100.0 * passes / len(r.rows)) if r.rows else None, "median te (mm)": _fmt(te),
+             "time (s)": _fmt(r.time, 2)},
+        ))
+    rows.sort(key=lambda t: t[:4])
+    return [t[4] for t in rows]
+
+
+def eta_text(done: int, total: int, elapsed_s: float) -> str:
+    """``"12 / 50 images, 8 s left"`` from the mean time per image so far (no estimate before the first)."""
+    text = f"{done} / {total} images"
+    if done <= 0 or done >= total:
+        return text
+    left = elapsed_s / done * (total - done)
+    return text + (f", {left:.0f} s left" if left < 120 else f", {left / 60:.1f} min left")
+
+
+def gallery_window(n: int, current: int, size: int = 8) -> list[int]:
+    """Indices of at most ``size`` consecutive images of ``n`` around ``current`` (clamped to the ends).
+
+    >>> gallery_window(20, 0, 5), gallery_window(20, 10, 5), gallery_window(20, 19, 5), gallery_window(3, 1, 5)
+    ([0, 1, 2, 3, 4], [8, 9, 10, 11, 12], [15, 16, 17, 18, 19], [0, 1, 2])
+    """
+    if n <= 0:
+        return []
+    size = max(1, min(size, n))
+    start = min(max(0, current - size // 2), n - size)
+    return list(range(start, start + size))
+
+
+def thumbnail(image: np.ndarray, max_side: int = 160) -> np.ndarray:
+    """(h, w, 3) uint8 scaled down (area interpolation) so its longer side is at most ``max_side``."""
+    import cv2
+
+    h, w = image.shape[:2]
+    s = max_side / max(h, w)
+    if s >= 1.0:
+        return image
+    return cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+
+
+class EvaluationStore:
+    """The last evaluations of this server process, keyed by what they were run on (checkpoint file version,
+    folder, split, image count, options, threshold), so a reloaded page shows its last result again. Bounded:
+    the oldest entries go first. Thread-safe."""
+
+    def __init__(self, max_entries: int = 16) -> None:
+        import threading
+        from collections import OrderedDict
+
+        self._items: OrderedDict[tuple, Any] = OrderedDict()
+        self._lock = threading.Lock()
+        self._max = int(max_entries)
+
+    @staticmethod
+    def key(checkpoint: str | os.PathLike | None, folder: str, split: str, max_images: int, best_per_object: bool,
+            threshold: float) -> tuple:
+        """The identity of one evaluation; the checkpoint's modification time is part of it."""
+        ck = Path(checkpoint) if checkpoint else None
+        stamp = ck.stat().st_mtime_ns if ck is not None and ck.is_file() else None
+        return (str(ck) if ck else None, stamp, str(folder).strip(), str(split).strip(), int(max_images),
+                bool(best_per_object), round(float(threshold), 4))
+
+    def put(self, key: tuple, value: Any) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._max:
+                self._items.popitem(last=False)
+
+    def get(self, key: tuple) -> Any | None:
+        with self._lock:
+            return self._items.get(key)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 def _data_names(data: Any) -> str:
     """Folder names of a summary's ``data`` entry (a path or a list of paths)."""
     items = data if isinstance(data, (list, tuple)) else [data] if data else []

@@ -1079,3 +1079,140 @@ def test_gt_info_of_another_image_or_length_is_refused_by_name():
     with pytest.raises(BOPFormatError, match=r"mine_info.json: im_id 0: scene_gt_info has 1 entries for"):
         sup.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
                                 info_data=json.dumps({"0": info["0"][:1]}).encode(), info_name="mine_info.json")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Dataset browser, worst images, evaluation kept, row selection
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_evaluate_worst_images_open_in_the_ground_truth_page_and_results_survive_a_reload(fake, sample_dataset):
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.button(key="eval_run").click().run()
+    assert not at.exception and not at.error, _texts(at.error)
+    (worst,) = [d for d in at.dataframe if "missed" in d.value.columns]
+    assert list(worst.value["im_id"]) == [0, 1] and list(worst.value["missed"]) == [1, 1]  # T2 is never found
+    assert list(worst.value["found"]) == [1, 1]
+    pick = at.selectbox(key="eval_worst_pick")
+    pick.set_value(1).run()
+    at.button(key="eval_open").click().run()
+    assert not at.exception, at.exception
+    # Now on the Ground-truth page, the evaluated folder's image 1 beside its ground truth.
+    assert at.radio(key="gt_source").value == "Local BOP folder"
+    assert at.text_input(key="gt_path").value == str(sample_dataset)
+    assert at.selectbox(key="local_im").value == 1
+    (summary,) = [t for t in _texts(at.markdown) if "ground-truth instances matched" in t]
+    assert summary.startswith("**test/000000/000001**"), summary
+
+    # A new session (a reloaded page) with the same inputs finds the last result without running again.
+    calls = fake.calls
+    again = _app()
+    again.switch_page("pages/evaluate.py").run()
+    assert fake.calls == calls
+    assert any("kept across page reloads" in t for t in _texts(again.caption))
+    assert "average" in "\n".join(_texts(again.markdown))
+    # Other inputs: no stale result.
+    again.number_input(key="eval_max").set_value(1).run()
+    assert not any("kept across page reloads" in t for t in _texts(again.caption))
+    assert "average" not in "\n".join(_texts(again.markdown))
+
+
+def test_evaluate_cancel_says_how_far_it_got(fake, sample_dataset):
+    """Any click during a run ends Streamlit's script at its next call; the next run says where it stopped.
+    (AppTest runs a script to its end, so the interrupted run is simulated by its progress record.)"""
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.session_state["_eval_running"] = (1, 2)
+    at.run()
+    (w,) = [t for t in _texts(at.warning) if "cancelled" in t]
+    assert w.startswith("Evaluation cancelled after 1 of 2 images")
+    at.run()
+    assert not [t for t in _texts(at.warning) if "cancelled" in t]  # said once
+
+
+def test_eta_text_and_image_rows_worst_first():
+    from deep6dpose.metrics import DatasetReport, FPRow, GTRow, ImageResult
+
+    assert sup.eta_text(0, 10, 0.0) == "0 / 10 images"
+    assert sup.eta_text(2, 10, 4.0) == "2 / 10 images, 16 s left"
+    assert sup.eta_text(1, 100, 10.0) == "1 / 100 images, 16.5 min left"
+    assert sup.eta_text(10, 10, 9.0) == "10 / 10 images"
+
+    def row(im, matched, ok, te=10.0):
+        return GTRow(0, im, 1, 0, 1.0, 10.0, "add", det_index=0 if matched else None, te=te if matched else None,
+                     add_pass=ok)
+
+    report = DatasetReport(names={1: "a"})
+    report.add_image(ImageResult(0, 0, [row(0, True, True)], [], {}))  # perfect
+    report.add_image(ImageResult(0, 1, [row(1, True, False, te=90.0)], [], {}))  # found, pose off
+    report.add_image(ImageResult(0, 2, [row(2, False, False)], [FPRow(0, 2, 1, 0, 0.9, 0.1)], {}))  # 2 errors
+    report.add_image(ImageResult(0, 3, [row(3, True, False, te=20.0)], [], {}))  # found, smaller te than 1
+    rows = sup.image_rows(report)
+    assert [r["im_id"] for r in rows] == [2, 1, 3, 0]
+    assert rows[0] | {} == {**rows[0], "missed": 1, "false pos.": 1, "found": 0, "median te (mm)": None}
+    assert rows[-1]["ADD(-S) %"] == 100.0
+
+
+def test_dataset_browser_previous_next_and_thumbnails(fake, sample_dataset):
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    assert at.selectbox(key="sample_im").value == 0
+    assert at.button(key="sample_prev").disabled and not at.button(key="sample_next").disabled
+    thumbs = [b for b in at.button if b.key and b.key.startswith("sample_thumb_")]
+    assert [b.key for b in thumbs] == ["sample_thumb_0", "sample_thumb_1"] and thumbs[0].disabled
+    at.button(key="sample_next").click().run()
+    assert not at.exception and at.selectbox(key="sample_im").value == 1
+    assert at.button(key="sample_next").disabled
+    at.button(key="sample_thumb_0").click().run()
+    assert at.selectbox(key="sample_im").value == 0
+    # The choice is kept across pages.
+    at.button(key="sample_next").click().run()
+    at.switch_page("pages/evaluate.py").run()
+    at.switch_page("pages/ground_truth.py").run()
+    assert at.selectbox(key="sample_im").value == 1
+
+
+def test_gallery_window_and_thumbnail():
+    assert sup.gallery_window(0, 0) == [] and sup.gallery_window(1, 0) == [0]
+    assert sup.gallery_window(100, 50, 8) == list(range(46, 54))
+    img = np.zeros((480, 640, 3), np.uint8)
+    assert sup.thumbnail(img).shape == (120, 160, 3) and sup.thumbnail(img[:100, :100]).shape == (100, 100, 3)
+
+
+def test_highlighted_detection_stands_out_and_the_others_fade():
+    from deep6dpose.viz.overlay import draw_detections, instance_color
+
+    img = np.full((H, W, 3), 100, np.uint8)
+    masks = [np.zeros((H, W), bool) for _ in range(2)]
+    masks[0][20:60, 20:60] = True
+    masks[1][120:160, 200:240] = True
+    dets = [Detection(1, "cube", 0.9, np.array([20, 20, 60, 60.0]), masks[0], np.eye(3), T1.copy()),
+            Detection(2, "block", 0.8, np.array([200, 120, 240, 160.0]), masks[1], np.eye(3), T2.copy())]
+    plain = draw_detections(img, dets, K, None)
+    hi = draw_detections(img, dets, K, None, highlight=1)
+    inner1 = (slice(130, 150), slice(210, 230))  # inside detection 1's mask, away from its lines
+    inner0 = (slice(30, 50), slice(30, 50))
+    assert np.array_equal(hi[inner1], plain[inner1])  # the highlighted one as always
+    faded = (0.3 * plain[inner0].astype(float) + 0.7 * 100).round()
+    assert np.abs(hi[inner0].astype(float) - faded).max() <= 1  # the other at 30 % over the image
+    assert not np.array_equal(plain[inner0][0, 0], img[0, 0])
+    assert np.array_equal(draw_detections(img, dets, K, None, highlight=5), plain)  # out of range: all alike
+    assert instance_color(1) != instance_color(0)
+
+
+def test_selecting_a_detection_row_highlights_it_in_the_overlay(fake):
+    at = _app()
+    _upload(at, "scene.png", _rgb_png())
+    (img,) = _images(at)
+    before = img.proto.imgs[0].url if hasattr(img.proto, "imgs") else None
+    # What the browser sends when the row is clicked (AppTest has no click for dataframe rows).
+    at.session_state["table_0"] = {"selection": {"rows": [0], "columns": [], "cells": []}}
+    at.run()
+    assert not at.exception, at.exception
+    (img,) = _images(at)
+    assert "detection #0 highlighted" in img.proto.imgs[0].caption
+    at.session_state["table_0"] = {"selection": {"rows": [], "columns": [], "cells": []}}
+    at.run()
+    (img,) = _images(at)
+    assert "highlighted" not in img.proto.imgs[0].caption and before is not None

@@ -155,7 +155,7 @@ def axis_length_mm(info: Mapping[str, float] | None, t: np.ndarray) -> float:
 def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.ndarray,
                     models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool = True,
                     show_boxes: bool = True, show_box3d: bool = True, show_axes: bool = True,
-                    show_labels: bool = True) -> np.ndarray:
+                    show_labels: bool = True, highlight: int | None = None) -> np.ndarray:
     """Overlay detections on an image: one colour per instance, masks, 2D boxes, labels, 3D boxes, axes.
 
     Args:
@@ -163,6 +163,8 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
         K: (3, 3) intrinsics in pixels of ``image``. models_info: obj_id -> BOP ``models_info`` entry (mm);
             objects without an entry get no 3D box.
         show_*: switch each layer on or off. Labels read ``"<name> <score>"``.
+        highlight: index of one detection to stand out: the others are drawn faded (30 % over the image), it
+            on top at full strength, in its usual colour. None: all alike.
     Returns:
         (H, W, 3) uint8 RGB, a new array.
     Raises:
@@ -170,10 +172,24 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
     """
     out = as_rgb_uint8(image)
     K = check_intrinsics(K, out.shape[:2])
+    layers = dict(show_masks=show_masks, show_boxes=show_boxes, show_box3d=show_box3d, show_axes=show_axes,
+                  show_labels=show_labels)
+    items = list(enumerate(detections))
+    if highlight is None or not 0 <= int(highlight) < len(items):
+        return _draw_items(out, items, K, models_info, **layers)
+    others = _draw_items(out.copy(), [it for it in items if it[0] != highlight], K, models_info, **layers)
+    faded = (0.3 * others.astype(np.float32) + 0.7 * out.astype(np.float32)).round().astype(np.uint8)
+    return _draw_items(faded, [items[int(highlight)]], K, models_info, **layers)
+
+
+def _draw_items(out: np.ndarray, items: Sequence[tuple[int, Detection]], K: np.ndarray,
+                models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool, show_boxes: bool,
+                show_box3d: bool, show_axes: bool, show_labels: bool) -> np.ndarray:
+    """Draw (colour index, detection) pairs on ``out`` in place; returns it."""
     if show_masks:  # masks first, so lines stay crisp on top of them
-        for i, d in enumerate(detections):
+        for i, d in items:
             draw_mask(out, d.mask, instance_color(i))
-    for i, d in enumerate(detections):
+    for i, d in items:
         color = instance_color(i)
         info = model_info(models_info, d.obj_id)
         if show_box3d and info is not None:
@@ -183,7 +199,7 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
         if show_boxes:
             draw_box2d(out, d.box, color)
     if show_labels:  # labels last, so no line crosses them
-        for i, d in enumerate(detections):
+        for i, d in items:
             b = np.asarray(d.box, np.float64).reshape(4)
             if np.all(np.isfinite(b)):
                 draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), instance_color(i))

@@ -415,6 +415,16 @@ def show_table(rows: Sequence[dict[str, Any]], key: str, column_config: dict[str
                                 placeholder="", **kwargs)
 
 
+def selected_row(key: str, n: int) -> int | None:
+    """The row selected in the table drawn under ``key`` (by the previous run), when it is one of ``n``."""
+    state = st.session_state.get(key)
+    try:
+        rows = list(state["selection"]["rows"])
+    except (KeyError, TypeError):
+        return None
+    return int(rows[0]) if rows and 0 <= int(rows[0]) < n else None
+
+
 # The detection table: narrow columns so that the pose (t in mm, rotation) shows without scrolling sideways.
 DETECTION_COLUMNS: dict[str, Any] = {
     "#": st.column_config.NumberColumn("#", width=36),
@@ -608,7 +618,9 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 K, k_note = choice.resolve(predictor, image.shape[:2], im_id=sup.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
                 dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
-                overlay = draw_detections(image, dets, K, predictor.models_info, **options.layers())
+                picked = selected_row(f"table_{i}", len(dets))
+                overlay = draw_detections(image, dets, K, predictor.models_info, highlight=picked,
+                                          **options.layers())
                 overlay = _with_outlines(overlay, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
                                          [instance_color(i) for i in range(len(dets))])
             except Deep6DPoseError as e:
@@ -622,7 +634,8 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 run.image, run.K, run.detections, run.time_s = image, K, dets, dt
                 h, w = image.shape[:2]
                 c1, c2 = st.columns([3, 2])
-                c1.image(overlay, caption=f"{name}: {w}x{h} px", width="stretch")
+                c1.image(overlay, width="stretch", caption=f"{name}: {w}x{h} px" + (
+                    "" if picked is None else f"; detection #{picked} highlighted (select its row again to clear)"))
                 if options.show_coords and any(d.coords is not None for d in dets):
                     from .overlay import draw_coords
 
@@ -649,7 +662,8 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
                                    help=f"scene_id {scene_id}, im_id {im_id}")
                 if dets:  # the whole width, so the pose columns show without scrolling sideways
-                    show_table(sup.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS)
+                    show_table(sup.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS,
+                               on_select="rerun", selection_mode="single-row")
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
     if len(batch) > 1:
@@ -721,15 +735,43 @@ def _names(predictor: Any, ds: Any) -> dict[int, str]:
     return names
 
 
-def _browse(ds: Any, predictor: Any, key: str) -> GTCase | None:
+@st.cache_data(max_entries=512, show_spinner=False)
+def _thumbnail(folder: str, stamp: float, i: int, _ds: Any) -> np.ndarray:
+    """Image ``i`` of the dataset at ``folder`` (modification time ``stamp``), scaled to 160 px."""
+    return sup.thumbnail(_ds.rgb(i))
+
+
+def _go_to(key: str, scene_id: int, im_id: int) -> None:
+    set_kept(f"{key}_scene", int(scene_id))
+    set_kept(f"{key}_im", int(im_id))
+
+
+def _browse(ds: Any, predictor: Any, key: str, gallery: int = 8) -> GTCase | None:
+    """Scene and image pickers, previous / next, and a strip of thumbnails around the current image."""
     if not ds.images:
         st.warning(f"{ds.split_dir}: no images with ground truth")
         return None
-    c1, c2 = st.columns(2)
-    scene_id = c1.selectbox("Scene", ds.scene_ids, key=f"{key}_scene")
+    c1, c2, c3, c4 = st.columns([2, 2, 1, 1], vertical_alignment="bottom")
+    scene_id = c1.selectbox("Scene", ds.scene_ids, **persistent(f"{key}_scene", ds.scene_ids[0],
+                                                                lambda v: v in ds.scene_ids))
     im_ids = [im for s, im in ds.images if s == scene_id]
-    im_id = c2.selectbox("Image", im_ids, key=f"{key}_im")
+    im_id = c2.selectbox("Image", im_ids, **persistent(f"{key}_im", im_ids[0], lambda v: v in im_ids))
     i = ds.images.index((scene_id, im_id))
+    n = len(ds.images)
+    c3.button("Previous", key=f"{key}_prev", disabled=i == 0, on_click=_go_to, args=(key, *ds.images[max(0, i - 1)]),
+              width="stretch")
+    c4.button("Next", key=f"{key}_next", disabled=i >= n - 1, on_click=_go_to,
+              args=(key, *ds.images[min(n - 1, i + 1)]), width="stretch")
+    if gallery and n > 1:
+        window = sup.gallery_window(n, i, gallery)
+        cols = st.columns(len(window))
+        stamp = ds.split_dir.stat().st_mtime
+        for col, j in zip(cols, window):
+            s_j, im_j = ds.images[j]
+            col.image(_thumbnail(str(ds.split_dir), stamp, j, ds), width="stretch",
+                      caption=f"{'> ' if j == i else ''}{s_j:06d}/{im_j:06d}")
+            col.button("Open", key=f"{key}_thumb_{j}", disabled=j == i, on_click=_go_to, args=(key, s_j, im_j),
+                       width="stretch")
     return GTCase(title=f"{ds.split_dir.name}/{scene_id:06d}/{im_id:06d}", image=ds.rgb(i), K=ds.K(i), gts=ds.gt(i),
                   models_info={**predictor.models_info, **ds.models_info}, names=_names(predictor, ds),
                   models_dir=ds.models_dir, points_source=ds, scene_id=scene_id, im_id=im_id)
@@ -865,13 +907,19 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
 # ------------------------------------------------------------------------------------------------------------
 
 
+@st.cache_resource
+def evaluation_store() -> sup.EvaluationStore:
+    """The process's last evaluations (a reloaded page finds its last result again)."""
+    return sup.EvaluationStore()
+
+
 def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | None,
                    objects: sup.ObjectModels | None = None) -> None:
-    """Dataset folder + options, a Run button with a progress bar, then the paper-style table, chart, downloads.
+    """Dataset folder + options, a Run button with a progress bar, an ETA and a Cancel button, then the
+    paper-style table, chart, the worst images (each opens in the Ground-truth page) and downloads. The last
+    result of the same inputs is shown again after a rerun or a reload of the page.
 
     ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
-    import pandas as pd
-
     from ..evaluate import evaluate_dataset
 
     objects = objects or sup.ObjectModels(None, "boxes", "")
@@ -882,7 +930,17 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     max_images = int(c3.number_input("Max images", min_value=1, step=1, **persistent("eval_max", 20)))
     best = st.checkbox("Keep only the best detection per object (single-instance datasets such as LINEMOD)",
                        **persistent("eval_best", False))
-    if st.button("Run evaluation", type="primary", key="eval_run"):
+    store = evaluation_store()
+    key = store.key(checkpoint_path, path, split, max_images, best, threshold)
+    ss = st.session_state
+    b1, b2 = st.columns([1, 5])
+    run = b1.button("Run evaluation", type="primary", key="eval_run")
+    if not run and ss.get("_eval_running") is not None:
+        # Any click during a run (the Cancel button, or another widget) stops Streamlit's script at its next
+        # call; the run is then over, with the images it had done.
+        done, n = ss.pop("_eval_running")
+        st.warning(f"Evaluation cancelled after {done} of {n} images; the last complete result is shown below.")
+    if run:
         try:
             ds = open_dataset(path.strip(), predictor, objects, split.strip() or None)
             problems = sup.object_set_problems(predictor.names, predictor.models_info, ds.models_info,
@@ -891,18 +949,41 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                 st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
                            + "; ".join(problems))
             n = min(max_images, len(ds.images))
-            bar = st.progress(0.0, text=f"0 / {n} images")
-            wrapped = sup.ProgressDataset(ds, lambda i, total: bar.progress(i / total, text=f"{i} / {total} images"),
-                                          total=n)
+            b2.button("Cancel", key="eval_cancel", help="Stops the evaluation after the image in progress")
+            bar = st.progress(0.0, text=sup.eta_text(0, n, 0.0))
+            t0 = time.perf_counter()
+
+            def tick(i: int, total: int) -> None:
+                ss["_eval_running"] = (i, total)
+                bar.progress(i / total, text=sup.eta_text(i, total, time.perf_counter() - t0))
+
+            ss["_eval_running"] = (0, n)
+            wrapped = sup.ProgressDataset(ds, tick, total=n)
             report, dt = timed(evaluate_dataset, predictor, wrapped, score_threshold=threshold, max_images=n,
                                best_per_object=best, progress=False)
+            ss.pop("_eval_running", None)
             bar.progress(1.0, text=f"{n} / {n} images in {dt:.1f} s")
-            st.session_state["eval_report"] = (report, str(path), n, dt)
+            result = (report, str(path), n, dt, str(split).strip() or None)
+            ss["eval_report"] = result
+            store.put(key, result)
         except Deep6DPoseError as e:
+            ss.pop("_eval_running", None)
             show_error(e)
-    if "eval_report" not in st.session_state:
+    result = ss.get("eval_report")
+    stored = store.get(key)
+    if stored is not None and (result is None or result is not stored):
+        if result is None:
+            st.caption("The last evaluation of these inputs in this app, kept across page reloads:")
+        result = stored if result is None else result
+    if result is None:
         return
-    report, rpath, n, dt = st.session_state["eval_report"]
+    _evaluation_result(*result)
+
+
+def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | None) -> None:
+    """The report of one evaluation: tables, chart, worst images, downloads."""
+    import pandas as pd
+
     st.subheader(f"{Path(rpath).name}: {n} images, {dt:.1f} s")
     st.markdown(report.to_markdown())
     rows = report.object_rows()
@@ -911,6 +992,18 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                            "2D-pose %": [r["pose2d"] for r in rows]},
                           index=pd.Index([f"{r['name']} ({r['obj_id']})" for r in rows], name="object"))
         st.bar_chart(df, stack=False, sort=False)
+    worst = sup.image_rows(report)
+    if worst:
+        st.markdown("**Images, worst first** (missed + false positives, then ADD(-S) passes): pick one to see "
+                    "it beside its ground truth")
+        show_table(worst[:200], key="eval_worst")
+        labels = [f"{r['scene_id']:06d}/{r['im_id']:06d}: {r['missed']} missed, {r['false pos.']} false pos., "
+                  f"{r['ADD(-S) pass']}/{r['gt']} ADD(-S)" for r in worst]
+        c1, c2 = st.columns([3, 1])
+        pick = c1.selectbox("Image", range(len(worst)), format_func=lambda i: labels[i], key="eval_worst_pick")
+        if c2.button("Open in Ground truth", key="eval_open"):
+            r = worst[int(pick or 0)]
+            open_in_ground_truth(rpath, split, r["scene_id"], r["im_id"])
     c1, c2, c3 = st.columns(3)
     c1.download_button("Report (Markdown)", report.to_markdown(), "report.md", "text/markdown", on_click="ignore",
                        key="eval_dl_md")
@@ -918,6 +1011,16 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                        key="eval_dl_json")
     c3.download_button("BOP results CSV", sup.report_csv(report), "results.csv", "text/csv", on_click="ignore",
                        key="eval_dl_csv")
+
+
+def open_in_ground_truth(folder: str, split: str | None, scene_id: int, im_id: int) -> None:
+    """Switch to the Ground-truth page showing one image of a BOP folder (its "Local BOP folder" source)."""
+    set_kept("gt_source", "Local BOP folder")
+    set_kept("gt_path", str(folder))
+    set_kept("gt_split", split or "")
+    set_kept("local_scene", int(scene_id))
+    set_kept("local_im", int(im_id))
+    st.switch_page("pages/ground_truth.py")
 
 
 # ------------------------------------------------------------------------------------------------------------
