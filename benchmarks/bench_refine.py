@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    from deep6dpose import app_support as sup
+    from deep6dpose.app import support as sup
     from deep6dpose.checkpoint import load_checkpoint
     from deep6dpose.inference import Predictor
 

@@ -35,7 +35,7 @@ import torch
 
 from .config import ModelConfig
 from .errors import CheckpointError, InputError
-from .fileio import atomic_output, check_path_name, parse_json
+from .fileio import atomic_output, check_path_name, json_value, parse_json
 from .geometry import check_image_size, check_intrinsics
 
 FORMAT = "deep6dpose-checkpoint"
@@ -72,23 +72,11 @@ class Checkpoint:
             "format_version": FORMAT_VERSION,
             "config": self.config.to_dict(),
             "classes": [{"obj_id": int(o), "name": str(n)} for o, n in self.classes],
-            "models_info": {str(k): _jsonable(v) for k, v in self.models_info.items()},
+            "models_info": {str(k): json_value(v) for k, v in self.models_info.items()},
             "K": np.asarray(self.K, dtype=float).reshape(3, 3).tolist(),
             "image_size": [int(self.image_size[0]), int(self.image_size[1])],
-            "summary": _jsonable(self.summary),
+            "summary": json_value(self.summary),
         }
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    return x
 
 
 def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint, dtype: torch.dtype = torch.float16) -> None:

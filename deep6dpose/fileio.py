@@ -20,6 +20,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+import numpy as np
+
 from .errors import Deep6DPoseError, InputError
 
 PathLike = str | os.PathLike
@@ -27,6 +29,24 @@ PathLike = str | os.PathLike
 # POSIX limits of Linux / macOS file systems, in bytes: one path component, and a whole path.
 NAME_MAX = 255
 PATH_MAX = 4096
+
+
+def json_value(x: Any) -> Any:
+    """``x`` with every numpy array and scalar replaced by plain Python values, recursively (dict keys become
+    strings, tuples lists): the one converter of everything the project writes as JSON.
+
+    >>> json_value({1: np.arange(2), "s": (np.float32(0.5), np.bool_(True))})
+    {'1': [0, 1], 's': [0.5, True]}
+    """
+    if isinstance(x, dict):
+        return {str(k): json_value(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_value(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
 
 
 @contextlib.contextmanager

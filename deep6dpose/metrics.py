@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import BOPFormatError, InputError
-from .fileio import atomic_write_text
+from .fileio import atomic_write_text, json_value
 from .geometry import project_points
 from .structures import Detection, GTInstance
 
@@ -875,15 +875,7 @@ class DatasetReport:
 
     def to_json(self) -> str:
         """:meth:`to_dict` as an indented JSON string."""
-        return json.dumps(self.to_dict(), indent=2, default=_json_default)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+        return json.dumps(json_value(self.to_dict()), indent=2)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -3,7 +3,7 @@ an uploaded image with its BOP files, or a local BOP folder browsed scene by sce
 
 import streamlit as st
 
-from deep6dpose.viz import ui
+from deep6dpose.app import ui
 
 st.title("Prediction vs. ground truth")
 predictor, checkpoint_path = ui.sidebar_checkpoint()

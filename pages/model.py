@@ -2,7 +2,7 @@
 
 import streamlit as st
 
-from deep6dpose.viz import ui
+from deep6dpose.app import ui
 
 st.title("Model / About")
 _, checkpoint_path = ui.sidebar_checkpoint()

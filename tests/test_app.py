@@ -17,10 +17,10 @@ import pytest
 from PIL import Image
 
 from conftest import write_untrained_checkpoint
-from deep6dpose import app_support as sup
+from deep6dpose.app import support as sup
 from deep6dpose.geometry import box3d_corners, project_points
 from deep6dpose.structures import Detection
-from deep6dpose.viz import ui
+from deep6dpose.app import ui
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
 H, W = 240, 320
@@ -132,7 +132,11 @@ def _upload(at, name, data, mime="image/png", key="images"):
 
 
 def _images(at) -> list:
-    return at.get("image")
+    """The page's images, without the dataset browser's thumbnails (captioned ``scene/im``)."""
+    import re
+
+    return [i for i in at.get("image")
+            if not (i.proto.imgs and re.fullmatch(r"(> )?\d{6}/\d{6}", i.proto.imgs[0].caption or ""))]
 
 
 def test_predict_page_shows_overlay_table_downloads(fake):
@@ -282,7 +286,7 @@ def test_predict_bundled_sample_picker(fake):
 
 
 def test_predict_with_viewer_embeds_session_scene(fake, monkeypatch):
-    from deep6dpose.viz.viewer3d import registry
+    from deep6dpose.app.viewers import registry
 
     monkeypatch.setenv(ui.VIEWER_ENV, "1")
     at = _app()
@@ -458,7 +462,7 @@ def test_ground_truth_page_on_the_bundled_samples(monkeypatch, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The page logic without Streamlit (deep6dpose.app_support)
+# The page logic without Streamlit (deep6dpose.app.support)
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -806,7 +810,7 @@ def _under(paths, folder: Path) -> list[Path]:
 
 
 def test_lmo_viewer_uses_lmo_meshes_never_the_bundled_objects(lmo_data, ply_reads, monkeypatch):
-    from deep6dpose.viz.viewer3d import registry
+    from deep6dpose.app.viewers import registry
 
     monkeypatch.setenv(ui.VIEWER_ENV, "1")
     at = _app()

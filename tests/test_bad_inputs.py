@@ -35,7 +35,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from conftest import write_untrained_checkpoint
-from deep6dpose import app_support as sup
+from deep6dpose.app import support as sup
 from deep6dpose.checkpoint import load_checkpoint
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
@@ -92,7 +92,7 @@ RAW_K = {
     "K_absurd_focal.json": "focal lengths must be between", "camera_huge_width.json": None,
     "camera_deeply_nested.json": None,
 }
-# Camera files the app's upload (app_support.parse_camera_file) does not yet refuse with the expected message.
+# Camera files the app's upload (support.parse_camera_file) does not yet refuse with the expected message.
 APP_CAMERA_XFAIL: set[str] = set()
 FAR_PP = "K_far_principal_point.json"
 BAD_GT = {
@@ -428,7 +428,7 @@ def _png(h: int = H_K, w: int = W_K, seed: int = 0) -> bytes:
 @pytest.fixture
 def fake_app(monkeypatch, tmp_path):
     """The app wired to the fake predictor (one bundled 'checkpoint'), viewer off, cwd in a temporary folder."""
-    from deep6dpose.viz import ui
+    from deep6dpose.app import ui
 
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
@@ -487,7 +487,7 @@ def test_predict_page_converts_unusual_images(name, fake_app):
 
 
 def _app_camera_cases() -> list:
-    return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="app_support parses the upload's JSON itself"))
+    return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="the app parses the upload's JSON itself"))
             if n in APP_CAMERA_XFAIL else n for n in sorted(BAD_INTRINSICS) + [FAR_PP]]
 
 
@@ -582,7 +582,7 @@ def _as_upload(name: str) -> str:
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
 def test_uploaded_bad_checkpoint_message(name, monkeypatch, tmp_path):
-    from deep6dpose.viz import ui
+    from deep6dpose.app import ui
 
     monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))  # no bundled checkpoint
     monkeypatch.setenv(ui.VIEWER_ENV, "0")
@@ -600,7 +600,7 @@ def test_bad_checkpoints_then_a_good_one_predicts(monkeypatch, tmp_path, good_ch
     """One session: every bad checkpoint in turn (a message each), then a real one predicts a good image."""
     import torch
 
-    from deep6dpose.viz import ui
+    from deep6dpose.app import ui
 
     torch.set_num_threads(1)
     monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))
@@ -761,12 +761,12 @@ def test_no_torch_load_without_weights_only_true():
 
 
 def test_upload_byte_limits_refuse_before_parsing(monkeypatch):
-    """Each kind's limit (``app_support.MAX_UPLOAD_BYTES``) is checked before the file is read, and the message
+    """Each kind's limit (``deep6dpose.app.support.MAX_UPLOAD_BYTES``) is checked before the file is read, and the message
     names the file, its size and the setting: a 17 MB scene_gt.json is refused at once instead of parsed."""
     big_json = b" " * (17 * 2**20) + GOOD_GT  # valid JSON, 17 MB
     K = np.asarray(mbi.K_GOOD, np.float64).reshape(3, 3)
     with pytest.raises(InputError, match=r"^scene_gt\.json: 17\.0 MB is more than the 16 MB allowed for an uploaded "
-                                         r"json file \(app_support\.MAX_UPLOAD_BYTES\['json'\]\)"):
+                                         r"json file \(deep6dpose\.app\.support\.MAX_UPLOAD_BYTES\['json'\]\)"):
         sup.parse_scene_gt_file(big_json, "scene_gt.json", OBJECTS_INFO, K, (480, 640))
     with pytest.raises(InputError, match=r"^scene_gt_info\.json: 17\.0 MB is more than"):
         sup.parse_scene_gt_file(GOOD_GT, "scene_gt.json", OBJECTS_INFO, K, (480, 640), info_data=big_json)
@@ -802,7 +802,7 @@ def test_app_routes_show_the_byte_limit_message(fake_app, monkeypatch):
 
 
 def test_uploaded_checkpoint_over_the_limit(monkeypatch, tmp_path, good_checkpoint):
-    from deep6dpose.viz import ui
+    from deep6dpose.app import ui
 
     monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))
     monkeypatch.setenv(ui.VIEWER_ENV, "0")

@@ -157,6 +157,13 @@ def test_drop_image_overlay_and_viewer(app_url):
                 assert r.status == 200
             page.wait_for_timeout(4000)  # let the embedded scene draw
             page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
+            # The model-outline layer: each mesh rendered at its pose (drawn on the overlay, same page).
+            page.get_by_text("Model outlines", exact=False).first.click()
+            page.get_by_text("detection", exact=False).first.wait_for(timeout=180_000)
+            page.wait_for_timeout(6000)
+            assert not page.get_by_test_id("stException").count()
+            page.get_by_test_id("stImage").first.screenshot(path=str(shots / "predict_outlines.png"),
+                                                           timeout=180_000)
 
             nav = page.get_by_test_id("stSidebarNav")
             if any((ROOT / "assets" / "samples").glob("*/[0-9]*/scene_gt.json")):
@@ -164,8 +171,27 @@ def test_drop_image_overlay_and_viewer(app_url):
                 nav.get_by_text("Ground truth").click()
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 page.get_by_test_id("stDataFrame").first.wait_for(timeout=60_000)
+                # The dataset browser: "Next" moves to the following image of the bundled sample.
+                first = page.get_by_text("ground-truth instances matched", exact=False).first.inner_text()
+                page.get_by_role("button", name="Next").first.click()
+                page.wait_for_function("t => !document.body.innerText.includes(t)", arg=first.split(":")[0],
+                                       timeout=180_000)
+                page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 page.wait_for_timeout(10000)  # the embedded scene fades in; at 4 s it was caught half drawn
+                assert not page.get_by_test_id("stException").count()
                 page.screenshot(path=str(shots / "ground_truth.png"), full_page=True, timeout=180_000)
+
+                # Evaluate the bundled sample: the worst images, one of which opens on the Ground-truth page.
+                _drop_iframes(page)
+                nav.get_by_text("Evaluate").click()
+                page.get_by_role("button", name="Run evaluation").first.click()
+                page.get_by_text("Images, worst first", exact=False).first.wait_for(timeout=300_000)
+                page.wait_for_timeout(2000)
+                assert not page.get_by_test_id("stException").count()
+                page.screenshot(path=str(shots / "evaluate.png"), full_page=True, timeout=180_000)
+                page.get_by_role("button", name="Open in Ground truth").first.click()
+                page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
+                assert not page.get_by_test_id("stException").count()
             # The Model page has no embedded viewer: the browser stops drawing WebGL there (software rendering
             # here is slow), while this session, and so its viewer scene, stays alive.
             _drop_iframes(page)
@@ -199,4 +225,41 @@ def test_drop_image_overlay_and_viewer(app_url):
         finally:
             browser.close()
     assert (shots / "predict.png").stat().st_size > 10_000
+    assert (shots / "predict_outlines.png").stat().st_size > 10_000
     assert (shots / "viewer3d.png").stat().st_size > 10_000
+
+
+LMO = ROOT.parent / "shared" / "data" / "lmo"
+
+
+@pytest.mark.skipif(not (LMO / "test").is_dir(), reason="LM-O is not beside the repository (../shared/data/lmo)")
+def test_real_photo_with_the_lmo_checkpoint(app_url):
+    """A real LM-O photo through the sidebar's checkpoint switch: the lmo checkpoint, its calibrated threshold,
+    its own object models found beside the repository, and a prediction without an exception."""
+    import re
+
+    from playwright.sync_api import sync_playwright
+
+    if not (ROOT / "assets" / "checkpoints" / "lmo.safetensors").is_file():
+        pytest.skip("no bundled lmo checkpoint")
+    url, tmp, shots = app_url
+    photo = sorted((LMO / "test").glob("*/rgb/*.png"))[0]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1600})
+            page.goto(url, timeout=60_000)
+            sidebar = page.get_by_test_id("stSidebar")
+            sidebar.get_by_test_id("stSelectbox").first.click()
+            page.get_by_role("option", name="lmo.safetensors").click()
+            sidebar.get_by_text("lmo's calibrated threshold", exact=False).first.wait_for(timeout=120_000)
+            dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
+            dropzone.wait_for(state="attached", timeout=90_000)
+            dropzone.set_input_files(str(photo))
+            page.get_by_text(re.compile(r"\d+ detections? in \d+ ms")).first.wait_for(timeout=180_000)
+            assert not page.get_by_test_id("stException").count()
+            side = sidebar.inner_text()
+            assert "lmo" in side and "models" in side, side  # the LM-O models folder found and named
+            _drop_iframes(page)
+        finally:
+            browser.close()

@@ -24,7 +24,7 @@ import pytest
 from PIL import Image
 
 from conftest import write_untrained_checkpoint
-from deep6dpose import app_support as sup
+from deep6dpose.app import support as sup
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
 N_SESSIONS = 8
@@ -84,8 +84,8 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
     from streamlit.testing.v1 import AppTest
 
     from deep6dpose.inference import Predictor
-    from deep6dpose.viz import ui
-    from deep6dpose.viz.viewer3d import registry
+    from deep6dpose.app import ui
+    from deep6dpose.app.viewers import registry
 
     torch.set_num_threads(1)
     monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(checkpoint.parent))

@@ -33,3 +33,37 @@ def test_console_scripts_resolve_to_main_functions():
     for name, target in scripts.items():
         module, func = target.split(":")
         assert module.startswith("deep6dpose.") and callable(getattr(importlib.import_module(module), func)), name
+
+
+def test_the_core_imports_without_streamlit_and_only_the_app_package_imports_it():
+    """Every module of deep6dpose outside deep6dpose.app imports in a process where Streamlit cannot be
+    imported, and no source file outside deep6dpose/app names it in an import."""
+    import subprocess
+    import sys
+
+    modules = sorted(
+        ".".join(p.relative_to(ROOT).with_suffix("").parts)
+        for p in (ROOT / "deep6dpose").rglob("*.py")
+        if "app" not in p.relative_to(ROOT / "deep6dpose").parts[:1] and p.name != "__main__.py"
+    )
+    modules = [m[: -len(".__init__")] if m.endswith(".__init__") else m for m in modules]
+    assert "deep6dpose.viz.viewer3d" in modules and "deep6dpose.inference" in modules
+    code = (
+        "import importlib, sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'streamlit' or name.startswith('streamlit.'):\n"
+        "            raise ImportError('streamlit is blocked in this test')\n"
+        "sys.meta_path.insert(0, Block())\n"
+        f"for m in {modules!r}:\n"
+        "    importlib.import_module(m)\n"
+        "assert not any(k == 'streamlit' or k.startswith('streamlit.') for k in sys.modules)\n"
+        "print('ok', len(sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.startswith("ok"), out.stderr[-3000:]
+    pattern = re.compile(r"^\s*(import streamlit|from streamlit)", re.M)
+    offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "deep6dpose").rglob("*.py")
+                 if p.relative_to(ROOT / "deep6dpose").parts[0] != "app" and pattern.search(p.read_text())]
+    assert offenders == []
+    assert pattern.search((ROOT / "deep6dpose" / "app" / "ui.py").read_text())  # the check can see an import

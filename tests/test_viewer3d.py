@@ -12,12 +12,12 @@ import urllib.request
 import numpy as np
 import pytest
 
+from deep6dpose.app.viewers import ViewerRegistry
 from deep6dpose.data.bop import Mesh
 from deep6dpose.errors import InputError
 from deep6dpose.structures import Detection, GTInstance
 from deep6dpose.viz import viewer3d
 from deep6dpose.viz.viewer3d import (
-    ViewerRegistry,
     ViewerServer,
     rotation_to_wxyz,
     vertical_fov,

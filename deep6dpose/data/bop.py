@@ -29,7 +29,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..fileio import atomic_write_bytes, check_path_name, parse_json, user_path
+from ..fileio import atomic_write_bytes, check_path_name, json_value, parse_json, user_path
 from ..errors import BOPFormatError, InputError
 from ..geometry import MAX_IMAGE_SIDE, check_intrinsics
 from ..structures import GTInstance
@@ -66,27 +66,12 @@ def known_object_names(dataset: str) -> dict[int, str]:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _json_value(x: Any) -> Any:
-    """Convert numpy scalars/arrays to JSON-native values (floats keep full float64 precision)."""
-    if isinstance(x, np.ndarray):
-        return [_json_value(v) for v in x.tolist()]
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, (list, tuple)):
-        return [_json_value(v) for v in x]
-    if isinstance(x, dict):
-        return {str(k): _json_value(v) for k, v in x.items()}
-    return x
-
-
 def save_json(path: PathLike, content: Mapping | list) -> None:
     """Save a dict or list as JSON like bop_toolkit does: one top-level entry per line, atomically.
 
     Top-level keys are sorted numerically when they are integers (im_id, obj_id), so files diff cleanly.
     """
-    content = _json_value(content)
+    content = json_value(content)
     if isinstance(content, dict):
         keys = sorted(content, key=lambda k: (0, int(k)) if str(k).lstrip("-").isdigit() else (1, str(k)))
         lines = [f"  {json.dumps(str(k))}: {json.dumps(content[k], sort_keys=True)}" for k in keys]
@@ -505,7 +490,7 @@ def save_camera(path: PathLike, K: np.ndarray, width: int, height: int, depth_sc
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     content = {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": float(depth_scale), "fx": K[0, 0], "fy": K[1, 1],
                "height": int(height), "width": int(width)}
-    atomic_write_bytes(path, (json.dumps(_json_value(content), indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(json_value(content), indent=2, sort_keys=True) + "\n").encode())
 
 
 def load_scene_camera(path: PathLike) -> dict[int, dict]:

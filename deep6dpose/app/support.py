@@ -21,15 +21,15 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .errors import BOPFormatError, Deep6DPoseError, InputError
-from .geometry import (
+from ..errors import BOPFormatError, Deep6DPoseError, InputError
+from ..geometry import (
     check_intrinsics,
     scale_intrinsics,
     so3_log,
 )
-from .structures import Detection, GTInstance
+from ..structures import Detection, GTInstance
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 ASSETS = REPO_ROOT / "assets"
 CHECKPOINTS_DIR = ASSETS / "checkpoints"
 SAMPLES_DIR = ASSETS / "samples"
@@ -45,6 +45,7 @@ MAX_UPLOAD_BYTES: dict[str, int] = {
     "image": 100 * 2**20,  # a 50-megapixel PNG photo is 60-100 MB
     "json": 16 * 2**20,  # a BOP scene_gt.json of 1000 images x 8 objects is about 1.5 MB
     "checkpoint": 200 * 2**20,  # the bundled ones are ~30 MB
+    "video": 100 * 2**20,  # and at most deep6dpose.video.MAX_FRAMES frames
 }
 
 
@@ -57,7 +58,7 @@ def check_upload_size(data: bytes, name: str, kind: str) -> None:
     limit = MAX_UPLOAD_BYTES[kind]
     if len(data) > limit:
         raise InputError(f"{name}: {len(data) / 2**20:.1f} MB is more than the {limit / 2**20:.0f} MB allowed for "
-                         f"an uploaded {kind} file (app_support.MAX_UPLOAD_BYTES['{kind}'])")
+                         f"an uploaded {kind} file (deep6dpose.app.support.MAX_UPLOAD_BYTES['{kind}'])")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -77,7 +78,7 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     """
     from PIL import Image
 
-    from .images import read_image
+    from ..images import read_image
 
     check_upload_size(data, name, "image")
 
@@ -169,9 +170,9 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
     Raises:
         BOPFormatError / InputError: unparsable JSON, missing fields, invalid K.
     """
-    from .data.bop import load_camera, load_scene_camera
+    from ..data.bop import load_camera, load_scene_camera
 
-    from .fileio import parse_json
+    from ..fileio import parse_json
 
     check_upload_size(data, name, "json")
     content = parse_json(data, name, BOPFormatError)
@@ -221,7 +222,7 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
         BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id (in either file), or a
             ``scene_gt_info.json`` whose entries do not match the instances.
     """
-    from .data.bop import gt_instances, load_scene_gt, load_scene_gt_info
+    from ..data.bop import gt_instances, load_scene_gt, load_scene_gt_info
 
     known = {int(k): v for k, v in models_info.items()}
     gt = _via_file(data, name, lambda p: load_scene_gt(p, known))
@@ -304,7 +305,7 @@ def gt_vs_pred_image(image: np.ndarray, detections: Sequence[Detection], gts: Se
     Returns:
         (H, W, 3) uint8 RGB, a new array.
     """
-    from .viz.overlay import draw_gt_vs_pred, draw_label
+    from ..viz.overlay import draw_gt_vs_pred, draw_label
 
     out = draw_gt_vs_pred(image, [], gts, K, gt_models_info, show_labels=False)
     out = draw_gt_vs_pred(out, detections, [], K, models_info, show_labels=False)
@@ -397,7 +398,7 @@ def bop_results_csv(detections: Sequence[Detection], scene_id: int = 0, im_id: i
 
 def bop_results_csv_many(images: Sequence[tuple[Sequence[Detection], int, int, float | None]]) -> str:
     """:func:`bop_results_csv` of several images in one file: ``(detections, scene_id, im_id, time_s)`` each."""
-    from .metrics import write_bop_csv
+    from ..metrics import write_bop_csv
 
     rows = [{"scene_id": sid, "im_id": iid, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
              "time": -1.0 if t is None else t} for dets, sid, iid, t in images for d in dets]
@@ -405,6 +406,25 @@ def bop_results_csv_many(images: Sequence[tuple[Sequence[Detection], int, int, f
         p = Path(tmp) / "results.csv"
         write_bop_csv(p, rows)
         return p.read_text()
+
+
+def pose_tracks(frames: Sequence[Sequence[Detection]], names: Mapping[int, str] | None = None) -> list[dict[str, Any]]:
+    """Each object's pose over a video: per frame and object, the highest-scoring detection's ``t`` (mm) and
+    rotation angle (deg). Rows ``frame``, ``object``, ``score``, ``t_x (mm)``, ``t_y (mm)``, ``t_z (mm)``,
+    ``angle (deg)``, in frame order."""
+    rows = []
+    for k, dets in enumerate(frames):
+        best: dict[int, Detection] = {}
+        for d in dets:
+            if d.obj_id not in best or d.score > best[d.obj_id].score:
+                best[d.obj_id] = d
+        for oid in sorted(best):
+            d = best[oid]
+            t = np.asarray(d.t, np.float64).reshape(3)
+            rows.append({"frame": k, "object": (names or {}).get(oid, d.name), "score": _fmt(d.score, 3),
+                         "t_x (mm)": _fmt(t[0]), "t_y (mm)": _fmt(t[1]), "t_z (mm)": _fmt(t[2]),
+                         "angle (deg)": _fmt(axis_angle_deg(d.R)[1])})
+    return rows
 
 
 @dataclass
@@ -712,7 +732,7 @@ class _ModelsFolder:
         self.root = self.folder.parent
 
     def model(self, obj_id: int) -> Any:
-        from .data.bop import load_ply
+        from ..data.bop import load_ply
 
         return load_ply(self.folder / f"obj_{int(obj_id):06d}.ply")
 
@@ -728,7 +748,7 @@ def evaluation_points(source: Any, obj_ids: Iterable[int]) -> tuple[dict[int, np
     Returns:
         ({obj_id: (N, 3) float64 mm}, the obj_ids for which no model file was found).
     """
-    from .evaluate import dataset_model_points
+    from ..evaluate import dataset_model_points
 
     src = _ModelsFolder(Path(source)) if isinstance(source, (str, os.PathLike)) else source
     out: dict[int, np.ndarray] = {}
@@ -755,7 +775,7 @@ def folder_objects(folder: str | os.PathLike) -> tuple[dict[int, dict], dict[int
     Raises:
         BOPFormatError: no or a malformed ``models_info.json``.
     """
-    from .data.bop import known_object_names, load_models_info
+    from ..data.bop import known_object_names, load_models_info
 
     folder = Path(folder)
     info_path = folder / "models_info.json"
@@ -947,7 +967,7 @@ def scene_id_from_name(name: str) -> int | None:
 
 def report_csv(report: Any) -> str:
     """A :class:`deep6dpose.metrics.DatasetReport`'s estimates as BOP results CSV text."""
-    from .metrics import write_bop_csv
+    from ..metrics import write_bop_csv
 
     with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
         p = Path(tmp) / "results.csv"

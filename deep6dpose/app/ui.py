@@ -1,7 +1,7 @@
 """Streamlit widgets shared by the app's pages: checkpoint picker, intrinsics, overlay options, the 3D viewer.
 
 The pages (``pages/*.py``) stay a few lines each by calling these; the logic behind them (decoding, parsing,
-tables) lives in :mod:`deep6dpose.app_support` and is tested without Streamlit. Errors a user can cause are
+tables) lives in :mod:`deep6dpose.app.support` and is tested without Streamlit. Errors a user can cause are
 shown with ``st.error`` naming the file and the problem, never as a traceback.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from .. import app_support as sup
+from . import support as sup
 from ..errors import Deep6DPoseError, InputError
 from ..structures import Detection, GTInstance
 
@@ -308,8 +308,8 @@ def overlay_meshes(on: bool, folder: Path | None, obj_ids: Sequence[int]) -> dic
     folder, no OpenGL: said in the sidebar)."""
     if not on:
         return None
-    from .mesh_overlay import renderer_available
-    from .viewer3d import load_meshes
+    from ..viz.mesh_overlay import renderer_available
+    from ..viz.viewer3d import load_meshes
 
     if folder is None:
         st.sidebar.caption("Model outlines need the object models (see Object models).")
@@ -324,7 +324,7 @@ def _with_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.
                    meshes: Mapping[int, Any] | None, colors: Sequence[tuple[int, int, int]]) -> np.ndarray:
     if not meshes:
         return image
-    from .mesh_overlay import draw_model_outlines
+    from ..viz.mesh_overlay import draw_model_outlines
 
     return draw_model_outlines(image, poses, K, meshes, colors)
 
@@ -507,7 +507,8 @@ def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detectio
             detections. gt_models_dir / gt_models_info: the ground truth's (its dataset's), default the
             checkpoint's. names: obj_id -> name for the ground-truth labels.
     """
-    from .viewer3d import ViewerStopped, registry
+    from ..viz.viewer3d import ViewerStopped
+    from .viewers import registry
 
     try:
         sid, token = _viewer_session()
@@ -574,15 +575,20 @@ def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: f
     return dets, dt
 
 
+def predict_once(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float,
+                 refine_points: Mapping[int, np.ndarray] | None = None) -> tuple[list[Detection], float]:
+    """One call of the predictor (refined on the masks when ``refine_points`` are given) and its time, s."""
+    if refine_points is None:
+        return timed(predictor, image, K=K, score_threshold=threshold)
+    return timed(predictor, image, K=K, score_threshold=threshold, refine=True, object_points=refine_points)
+
+
 def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
                     refine_points: Mapping[int, np.ndarray] | None) -> tuple[list[Detection], float]:
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
     if key in cache:
         return cache[key]
-    if refine_points is None:
-        dets, dt = timed(predictor, image, K=K, score_threshold=threshold)
-    else:
-        dets, dt = timed(predictor, image, K=K, score_threshold=threshold, refine=True, object_points=refine_points)
+    dets, dt = predict_once(predictor, image, K, threshold, refine_points)
     if len(cache) >= 32:
         cache.pop(next(iter(cache)))
     cache[key] = (dets, dt)
@@ -601,7 +607,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     import hashlib
     import logging
 
-    from .overlay import draw_detections, instance_color
+    from ..viz.overlay import draw_detections, instance_color
 
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
@@ -637,7 +643,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 c1.image(overlay, width="stretch", caption=f"{name}: {w}x{h} px" + (
                     "" if picked is None else f"; detection #{picked} highlighted (select its row again to clear)"))
                 if options.show_coords and any(d.coords is not None for d in dets):
-                    from .overlay import draw_coords
+                    from ..viz.overlay import draw_coords
 
                     c1.image(draw_coords((image * 0.35).astype(np.uint8), dets, predictor.models_info),
                              caption="Predicted object coordinates (x, y, z of the model = R, G, B)",
@@ -673,6 +679,105 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     return runs
 
 
+@dataclass
+class VideoRun:
+    """A predicted video: its frames, the detections and times per frame, the K used, the per-frame BOP CSV and
+    the annotated WebM of the overlay layers last drawn (``webm``: {layers: bytes})."""
+
+    name: str
+    frames: list[np.ndarray]
+    fps: float
+    K: np.ndarray
+    detections: list[list[Detection]]
+    times: list[float]
+    webm: dict
+    csv: str
+
+
+def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoice, threshold: float,
+                  options: OverlayOptions, upload_scene_id: int = 0,
+                  refine_points: Mapping[int, np.ndarray] | None = None,
+                  meshes: Mapping[int, Any] | None = None) -> VideoRun | None:
+    """Run the model on every frame of a short video (with a progress bar), then show the annotated video,
+    each object's pose over time, and the downloads (the annotated WebM, one BOP CSV with ``im_id`` = frame).
+    The result is kept for the session (one video), so moving the frame slider or a toggle does not run the
+    network again. Returns it, or None after an error message."""
+    import hashlib
+
+    from ..video import read_video, write_webm
+    from ..viz.overlay import draw_detections, instance_color
+
+    from ..evaluate import keep_best_per_object
+
+    cache = st.session_state.setdefault("_video_cache", {})
+    one_per_object = bool(st.session_state.get("one_per_object"))
+    camera = None if choice.camera_file is None else hashlib.sha256(choice.camera_file[1]).hexdigest()
+    key = (hashlib.sha256(data).hexdigest(), float(threshold), id(predictor), refine_points is not None,
+           choice.mode, choice.values, camera, upload_scene_id, one_per_object)
+    run = cache.get(key)
+    try:
+        if run is None:
+            sup.check_upload_size(data, name, "video")
+            frames, fps = read_video(data, name)
+            K, _ = choice.resolve(predictor, frames[0].shape[:2])
+            bar = st.progress(0.0, text=f"0 / {len(frames)} frames")
+            t0 = time.perf_counter()
+            dets_all, times = [], []
+            for k, frame in enumerate(frames):
+                dets, dt = predict_once(predictor, frame, K, threshold, refine_points)
+                dets_all.append(keep_best_per_object(list(dets)) if one_per_object else list(dets))
+                times.append(dt)
+                text = sup.eta_text(k + 1, len(frames), time.perf_counter() - t0).replace("images", "frames")
+                bar.progress((k + 1) / len(frames), text=text)
+            csv = sup.bop_results_csv_many([(d, upload_scene_id, k, t) for k, (d, t) in enumerate(zip(dets_all,
+                                                                                                       times))])
+            run = VideoRun(name, frames, fps, K, dets_all, times, {}, csv)
+            cache.clear()  # one video per session: its frames take ~1 MB each
+            cache[key] = run
+        layers = (repr(options), meshes is not None)
+        if layers not in run.webm:  # the annotated video of these overlay layers (no network call)
+            annotated = []
+            for frame, dets in zip(run.frames, run.detections):
+                over = draw_detections(frame, dets, run.K, predictor.models_info, **options.layers())
+                annotated.append(_with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], run.K, meshes,
+                                                [instance_color(i) for i in range(len(dets))]))
+            run.webm.clear()
+            run.webm[layers] = write_webm(annotated, run.fps)
+        webm = run.webm[layers]
+    except Deep6DPoseError as e:
+        show_error(e, name)
+        return None
+    except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
+        import logging
+
+        logging.getLogger(__name__).exception("prediction failed on the video %s", name)
+        st.error(f"{name}: prediction failed ({type(e).__name__}: {e})")
+        return None
+    n = len(run.frames)
+    st.markdown(f"**{name}**: {n} frames"
+                + (f" at {run.fps:.1f} fps" if run.fps else "")
+                + f", {sum(len(d) for d in run.detections)} detections, {1000 * float(np.median(run.times)):.0f} ms "
+                  f"per frame (median)")
+    c1, c2 = st.columns([3, 2])
+    c1.video(webm, format="video/webm")
+    tracks = sup.pose_tracks(run.detections, predictor.names)
+    if tracks:
+        import pandas as pd
+
+        df = pd.DataFrame(tracks).pivot_table(index="frame", columns="object", values="t_z (mm)")
+        c2.markdown("**Depth t_z (mm) of each object over the frames**")
+        c2.line_chart(df)
+    stem = Path(name).stem
+    c2.download_button("Annotated video (WebM)", webm, f"{stem}_annotated.webm", "video/webm",
+                       key="dl_video", on_click="ignore")
+    c2.download_button("BOP results CSV (im_id = frame)", run.csv, f"{stem}_bop_results.csv", "text/csv",
+                       key="dl_video_csv", on_click="ignore")
+    if tracks:
+        with st.expander("Poses per frame"):
+            show_table(tracks, key="video_tracks")
+    return run
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Ground truth
 # ------------------------------------------------------------------------------------------------------------
@@ -685,7 +790,7 @@ class GTCase:
     Attributes:
         models_info, names: the ground truth's objects (its dataset's; the checkpoint's for uploaded files).
         models_dir: meshes of those objects, or None (3D boxes).
-        points_source: what the ADD(-S) model points are read from (:func:`deep6dpose.app_support.evaluation_points`:
+        points_source: what the ADD(-S) model points are read from (:func:`deep6dpose.app.support.evaluation_points`:
             a dataset or a models folder), or None (3D-box corners).
     """
 
@@ -861,7 +966,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     ``refine_points``: see :func:`run_predictor`; ``meshes``, ``gt_meshes``: the model-outline layer's meshes of
     the checkpoint's and of the ground truth's objects (:func:`overlay_meshes`), or None."""
     from ..metrics import evaluate_image
-    from .overlay import draw_detections
+    from ..viz.overlay import draw_detections
 
     problems = object_mismatch(predictor, case)
     if problems:
@@ -883,7 +988,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     both = sup.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
                                 case.names)
     if meshes or gt_meshes:
-        from .overlay import GT_COLOR, PRED_COLOR
+        from ..viz.overlay import GT_COLOR, PRED_COLOR
 
         both = _with_outlines(both, [(g.obj_id, g.R, g.t) for g in case.gts], case.K, gt_meshes,
                               [GT_COLOR] * len(case.gts))
