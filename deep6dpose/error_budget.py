@@ -34,7 +34,8 @@ from .data.bop import BOPDataset
 from .errors import InputError
 from .evaluate import dataset_model_points
 from .fileio import atomic_write_text
-from .metrics import add_or_adi, read_bop_csv
+from .data.bop_results import load_bop_results
+from .metrics import add_or_adi
 
 SWAPS = ("predicted", "gt_rotation", "gt_translation", "gt_depth", "gt_rotation_and_depth")
 
@@ -153,7 +154,7 @@ def budget_for_run(eval_dir: str | Path, dataset: BOPDataset, report: Mapping[st
         report: the folder's ``report.json`` when already read (:func:`read_report`), else it is read here.
     """
     report = read_report(eval_dir) if report is None else report
-    estimates = read_bop_csv(Path(eval_dir) / "results.csv")
+    estimates = load_bop_results(Path(eval_dir) / "results.csv")
     keys = {(int(r["scene_id"]), int(r["im_id"])) for r in report["gt_rows"] if r["det_index"] is not None}
     index = {tuple(map(int, k)): i for i, k in enumerate(dataset.images)}
     gt_poses: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}

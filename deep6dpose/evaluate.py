@@ -30,9 +30,10 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from .cli import check_model_and_data, run_cli
+from .data.bop_results import save_bop_results
 from .errors import InputError
 from .fileio import atomic_write_text
-from .metrics import DatasetReport, evaluate_image, write_bop_csv
+from .metrics import DatasetReport, evaluate_image
 from .structures import Detection, GTInstance
 
 
@@ -167,7 +168,7 @@ def write_report(report: DatasetReport, out_dir: str | Path) -> dict[str, Path]:
     paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "results.csv"}
     atomic_write_text(paths["markdown"], report.to_markdown())
     atomic_write_text(paths["json"], report.to_json())
-    write_bop_csv(paths["csv"], report.bop_rows())
+    save_bop_results(paths["csv"], report.bop_rows())
     return paths
 
 

@@ -185,6 +185,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--checkpoint-every-min", type=float, default=10.0)
     p.add_argument("--checkpoint-every-iters", type=int, default=0, help="also every N iterations (0: off)")
     p.add_argument("--time-limit-min", type=float, default=0.0, help="stop (and save) after this many minutes")
+    p.add_argument("--stop-at", type=int, default=0, metavar="N",
+                   help="stop (and save, resumable) at iteration N, keeping the lr schedule of --iterations (0: off)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -427,7 +429,7 @@ def train(args: argparse.Namespace) -> Path:
             due = time.time() - last_save > args.checkpoint_every_min * 60 or (
                 args.checkpoint_every_iters and it % args.checkpoint_every_iters == 0)
             out_of_time = args.time_limit_min and time.time() - t_start > args.time_limit_min * 60
-            if out_of_time:
+            if out_of_time or (args.stop_at and it >= args.stop_at):
                 stop["flag"] = True
             if due or it >= args.iterations or stop["flag"]:
                 save(final=it >= args.iterations)

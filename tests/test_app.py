@@ -502,7 +502,7 @@ def test_training_rounds_walk_the_init_chain_oldest_first():
 
 
 def test_detections_json_and_bop_csv_round_trip(tmp_path):
-    from deep6dpose.metrics import read_bop_csv
+    from deep6dpose.data.bop_results import load_bop_results
 
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     d = Detection(3, "mug", 0.8, np.array([1, 2, 3, 4.0]), np.ones((4, 4), bool), R, np.array([1.0, 2.0, 900.0]))
@@ -512,7 +512,7 @@ def test_detections_json_and_bop_csv_round_trip(tmp_path):
     assert e["mask_area_px"] == 16 and content["cam_K"] == K.reshape(9).tolist()
     p = tmp_path / "r.csv"
     p.write_text(sup.bop_results_csv([d], scene_id=2, im_id=7, time_s=0.25))
-    (r,) = read_bop_csv(p)
+    (r,) = load_bop_results(p)
     assert (r["scene_id"], r["im_id"], r["obj_id"]) == (2, 7, 3) and np.allclose(np.reshape(r["R"], (3, 3)), R)
 
 

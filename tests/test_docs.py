@@ -66,6 +66,9 @@ def test_documented_command_parses(argv: list[str]) -> None:
     elif tool == "deep6dpose-evaluate":
         from deep6dpose.evaluate import build_parser
         parse_args = build_parser().parse_args
+    elif tool == "deep6dpose-recipe":
+        from deep6dpose.recipes import _parser
+        parse_args = _parser().parse_args
     elif tool == "deep6dpose-error-budget":
         from deep6dpose.error_budget import main
         assert main(args) == 2  # parsed, then refused: the --eval folder does not exist

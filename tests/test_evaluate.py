@@ -20,7 +20,8 @@ import pytest
 from deep6dpose import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.geometry import so3_exp
-from deep6dpose.metrics import box_iou, read_bop_csv
+from deep6dpose.data.bop_results import load_bop_results
+from deep6dpose.metrics import box_iou
 from deep6dpose.structures import Detection
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -177,7 +178,7 @@ def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, oracle_cli, caps
     assert "| brick (1) |" in md and "| can (2) * |" in md and "| **average** |" in md
     d = json.loads((out / "report.json").read_text())
     assert d["average"]["add_s"] == 100.0 and d["num_images"] == 3
-    rows = read_bop_csv(out / "results.csv")
+    rows = load_bop_results(out / "results.csv")
     assert len(rows) == 6  # the oracle returns every visible instance (the ignored one too)
     assert {(r["scene_id"], r["im_id"]) for r in rows} == {(3, 0), (3, 1), (3, 2)}
     assert all(r["time"] >= 0 for r in rows)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from deep6dpose import metrics as M
+from deep6dpose.data import bop_results
 from deep6dpose.errors import BOPFormatError, InputError
 from deep6dpose.geometry import so3_exp
 from deep6dpose.structures import Detection, GTInstance
@@ -365,12 +366,12 @@ def test_bop_csv_round_trip(tmp_path):
     rows = _report().bop_rows()
     rows.append({"scene_id": 3, "im_id": 1, "obj_id": 9, "score": 1 / 3, "R": _rot([1, 2, 3], 77), "t": [1.5e-3, -2.0, 1234.5678901]})
     path = tmp_path / "results.csv"
-    M.write_bop_csv(path, rows)
+    bop_results.save_bop_results(path, rows)
     text = path.read_text()
     assert text.splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
     fields = text.splitlines()[1].split(",")
     assert len(fields[4].split()) == 9 and len(fields[5].split()) == 3 and float(fields[6]) == 0.25
-    back = M.read_bop_csv(path)
+    back = bop_results.load_bop_results(path)
     assert len(back) == 3
     for a, b in zip(rows, back):
         assert (a["scene_id"], a["im_id"], a["obj_id"]) == (b["scene_id"], b["im_id"], b["obj_id"])
@@ -385,9 +386,9 @@ def test_bop_csv_errors_name_file_and_line(tmp_path):
     p = tmp_path / "bad.csv"
     p.write_text("scene,im\n1,2\n")
     with pytest.raises(BOPFormatError, match="header"):
-        M.read_bop_csv(p)
+        bop_results.load_bop_results(p)
     p.write_text("scene_id,im_id,obj_id,score,R,t,time\n1,2,3,0.5,1 0 0 0 1 0 0 0,0 0 1,-1\n")
     with pytest.raises(BOPFormatError, match="line 2.*9 values"):
-        M.read_bop_csv(p)
+        bop_results.load_bop_results(p)
     with pytest.raises(BOPFormatError, match="cannot read"):
-        M.read_bop_csv(tmp_path / "missing.csv")
+        bop_results.load_bop_results(tmp_path / "missing.csv")

@@ -146,3 +146,20 @@ def test_freeze_parameters_keeps_the_named_parameters_fixed() -> None:
     assert any(p.requires_grad for name, p in model.named_parameters() if name.startswith("roi_heads.box_"))
     with pytest.raises(InputError, match="matches no parameter"):
         freeze_parameters(model, ["backbone_typo."])
+
+
+def test_stop_at_saves_a_resumable_state_on_the_full_schedule(data: Path, tmp_path: Path):
+    """``--stop-at N`` ends the run at iteration N with the lr of the whole ``--iterations`` schedule, and
+    ``--resume`` goes on to the end: the same history as an uninterrupted run."""
+    out = tmp_path / "stopped"
+    assert main(args(data, out, 6, "--stop-at", "3")) == 0
+    assert _state(out)["iteration"] == 3
+    rows = list(csv.DictReader(open(out / "history.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert main(args(data, out, 6, "--resume")) == 0
+    full = tmp_path / "full"
+    assert main(args(data, full, 6)) == 0
+    a = list(csv.DictReader(open(out / "history.csv")))
+    b = list(csv.DictReader(open(full / "history.csv")))
+    assert [int(r["iteration"]) for r in a] == list(range(1, 7))
+    assert [float(r["lr"]) for r in a] == [float(r["lr"]) for r in b]

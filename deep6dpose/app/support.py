@@ -398,14 +398,10 @@ def bop_results_csv(detections: Sequence[Detection], scene_id: int = 0, im_id: i
 
 def bop_results_csv_many(images: Sequence[tuple[Sequence[Detection], int, int, float | None]]) -> str:
     """:func:`bop_results_csv` of several images in one file: ``(detections, scene_id, im_id, time_s)`` each."""
-    from ..metrics import write_bop_csv
+    from ..data.bop_results import bop_results_text
 
-    rows = [{"scene_id": sid, "im_id": iid, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
-             "time": -1.0 if t is None else t} for dets, sid, iid, t in images for d in dets]
-    with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
-        p = Path(tmp) / "results.csv"
-        write_bop_csv(p, rows)
-        return p.read_text()
+    return bop_results_text({"scene_id": sid, "im_id": iid, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
+                             "time": -1.0 if t is None else t} for dets, sid, iid, t in images for d in dets)
 
 
 def pose_tracks(frames: Sequence[Sequence[Detection]], names: Mapping[int, str] | None = None) -> list[dict[str, Any]]:
@@ -967,9 +963,6 @@ def scene_id_from_name(name: str) -> int | None:
 
 def report_csv(report: Any) -> str:
     """A :class:`deep6dpose.metrics.DatasetReport`'s estimates as BOP results CSV text."""
-    from ..metrics import write_bop_csv
+    from ..data.bop_results import bop_results_text
 
-    with tempfile.TemporaryDirectory(prefix="deep6dpose_csv_") as tmp:
-        p = Path(tmp) / "results.csv"
-        write_bop_csv(p, report.bop_rows())
-        return p.read_text()
+    return bop_results_text(report.bop_rows())

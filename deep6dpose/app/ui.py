@@ -1170,6 +1170,12 @@ def model_panel(checkpoint_path: Path | None) -> None:
         if curves:
             st.markdown("**Training losses**")
             st.line_chart(pd.DataFrame(curves, index=pd.Index(it, name="iteration")))
+    recipe = summary.pop("recipe", None)
+    if isinstance(recipe, dict) and recipe.get("name"):
+        st.markdown(f"**Recipe**: made by `deep6dpose-recipe {recipe['name']}` (docs/training.md), "
+                    f"{len(recipe.get('commands') or [])} steps")
+        with st.expander("The recipe's commands", expanded=False):
+            st.code("\n".join(str(c) for c in recipe.get("commands") or []), language="bash")
     rounds = sup.training_rounds(summary)
     if rounds:
         hours = sum(r["hours"] or 0.0 for r in rounds)

@@ -1,0 +1,310 @@
+"""The recipes that made the bundled checkpoints, as code: ``deep6dpose-recipe objects|lmo`` runs (or, with
+``--dry-run``, prints) every step, from the synthetic data to the calibrated checkpoint.
+
+A recipe is a list of :class:`Step` s: one command of the project's CLIs each, with the placeholders ``$DATA``
+(generated data sets), ``$RUNS`` (training runs), ``$LMO`` (the LM-O dataset, of which only ``models/`` is read)
+and ``$PHOTOS`` (the photo backgrounds of ``scripts/backgrounds.sh``). A step whose output exists is skipped, and
+an interrupted training step is resumed (``--resume``), so the command can be re-run after any interruption. The
+last step writes the recipe's name and commands into the checkpoint's summary (``summary["recipe"]``), as the
+bundled checkpoints carry it. ``docs/training.md`` explains the steps; a test checks that its commands are these.
+
+Example:
+    >>> [s.name for s in RECIPES["objects"]][:3]
+    ['objects_train', 'objects_train2', 'objects_train3']
+    >>> print(command_line(RECIPES["objects"][-1]))  # doctest: +NORMALIZE_WHITESPACE
+    deep6dpose-recipe-mark --checkpoint $RUNS/objects_cs3/model.safetensors --recipe objects
+        --out $RUNS/objects.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from .errors import InputError
+
+# The console scripts a step may run, and their modules (run as ``python -m`` so the active interpreter is used).
+TOOLS = {
+    "deep6dpose-synth": "deep6dpose.synth",
+    "deep6dpose-train": "deep6dpose.train",
+    "deep6dpose-pose-stage": "deep6dpose.pose_stage",
+    "deep6dpose-coords-stage": "deep6dpose.coords_stage",
+    "deep6dpose-calibrate": "deep6dpose.calibrate",
+    "deep6dpose-recipe-mark": "deep6dpose.recipes",  # run in-process: mark_main
+}
+# Resumable tools: a step whose run folder holds this state file continues with --resume.
+RESUME_STATE = {"deep6dpose-train": "train_state.pt", "deep6dpose-pose-stage": "pose_stage_state.pt",
+                "deep6dpose-coords-stage": "coords_stage_state.pt"}
+PLACEHOLDERS = ("DATA", "RUNS", "LMO", "PHOTOS")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One command of a recipe.
+
+    Attributes:
+        name: what it makes (a data set or a run folder's name). tool: a key of :data:`TOOLS`.
+        args: its arguments, with ``$DATA`` / ``$RUNS`` / ``$LMO`` / ``$PHOTOS`` placeholders.
+        output: the file whose existence means the step is done; None: the tool resumes by itself (the generator
+            skips the images it has written), so the step always runs. note: one line for the dry run.
+    """
+
+    name: str
+    tool: str
+    args: tuple[str, ...]
+    output: str | None
+    note: str = ""
+
+
+def command_line(step: Step) -> str:
+    """The step as one shell line (placeholders kept)."""
+    return " ".join([step.tool, *(a if a.startswith("$") else shlex.quote(a) for a in step.args)])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The recipes
+# ----------------------------------------------------------------------------------------------------------------
+
+# The data sets of the bundled checkpoints were made before the generator bounded its mesh decimation by
+# silhouette IoU; these two flags rebuild them byte for byte.
+_OLD_MESHES = ("--max-faces", "4000", "--decimation-iou", "0")
+_SIMREAL = ("--backgrounds", "$PHOTOS/mate-backgrounds", "--backgrounds", "$PHOTOS/plasma-workspace-wallpapers",
+            "--backgrounds", "$PHOTOS/lomiri-wallpapers-16.04", "--backgrounds", "$PHOTOS/opencv-doc",
+            "--backgrounds", "$PHOTOS/openarena-081-textures", "--photo-background=0.8", "--color-temperature", "0.5",
+            "--hsv", "0.5", "--motion-blur", "0.2", "--jpeg-artefacts", "0.3", "--occluders", "0.3")
+_T = ("--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--weight-decay", "1e-4", "--workers",
+      "1", "--threads", "1", "--checkpoint-every-min", "10", "--no-progress")
+_P = ("--threads", "1", "--workers", "1", "--no-progress")
+
+
+def _synth(name: str, models: str, seed: int, n: int, split: str | None = None, extra: tuple[str, ...] = ()) -> Step:
+    args = ("--models", models, "--out", f"$DATA/{name}", "--num-images", str(n), "--seed", str(seed),
+            *(("--split", split) if split else ()), "--workers", "2", *extra, *_OLD_MESHES)
+    return Step(name, "deep6dpose-synth", args, None)
+
+
+def _e2e(run: str, data: Sequence[str], init: str | None, iterations: int, lr: str, seed: int | None = None,
+         extra: tuple[str, ...] = (), note: str = "") -> Step:
+    args = (*sum((("--data", f"$DATA/{d}") for d in data), ()), "--config", "fast", "--out", f"$RUNS/{run}", *_T,
+            *(("--init", init) if init else ()), "--iterations", str(iterations), "--lr", lr, *extra,
+            *(("--seed", str(seed)) if seed is not None else ()))
+    return Step(run, "deep6dpose-train", args, f"$RUNS/{run}/model.safetensors", note)
+
+
+def _pose(run: str, checkpoint: str, data: Sequence[str], epochs: int, extra: tuple[str, ...] = _P,
+          note: str = "") -> Step:
+    args = ("--checkpoint", checkpoint, *sum((("--data", f"$DATA/{d}") for d in data), ()), "--out", f"$RUNS/{run}",
+            "--epochs", str(epochs), *extra)
+    return Step(run, "deep6dpose-pose-stage", args, f"$RUNS/{run}/model.safetensors", note)
+
+
+def _recipe(name: str) -> list[Step]:
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-13)."""
+    lmo = name == "lmo"
+    models = "$LMO/models" if lmo else "assets/objects"
+    n = name
+    seeds = (2, 4, 9, 10) if lmo else (1, 3, 7, 8)
+    data = [_synth(f"{n}_train", models, seeds[0], 6000), _synth(f"{n}_train2", models, seeds[1], 6000),
+            _synth(f"{n}_train3", models, seeds[2], 6000), _synth(f"{n}_train4", models, seeds[3], 6000)]
+    if not lmo:
+        data.append(_synth("objects_train5", models, 11, 6000))
+    data.append(_synth(f"{n}_val", models, 1002 if lmo else 1001, 200, "val"))
+    R = "$RUNS"
+    last_data = f"{n}_train3" if lmo else "objects_train5"
+    steps = data + [
+        _e2e(f"{n}_e2e1", [f"{n}_train"], None, 200000, "3e-4",
+             extra=("--lr-steps", "0.8", "--warmup", "300", "--stop-at", "1369" if lmo else "1399"),
+             note="1. end to end from ImageNet weights (the lr is constant up to iteration 160,000)"),
+        _pose(f"{n}_ps1", f"{R}/{n}_e2e1/model.safetensors", [f"{n}_train"], 6, note="2. pose stage"),
+        _pose(f"{n}_ps2", f"{R}/{n}_ps1/model.safetensors", [f"{n}_train", f"{n}_train2"], 2,
+              extra=("--lr", "5e-4", "--threads", "2", "--workers", "1", "--no-progress"),
+              note="3. pose stage, warm-started, on twice the scenes"),
+        _e2e(f"{n}_e2e2", [f"{n}_train", f"{n}_train2"], f"{R}/{n}_ps2/model.safetensors", 1300, "2e-4", 5,
+             ("--schedule", "cosine", "--warmup", "50"), "4. end to end again on all 12,000 scenes"),
+        _pose(f"{n}_ps3", f"{R}/{n}_e2e2/model.safetensors", [f"{n}_train2"], 4, ("--lr", "5e-4", *_P),
+              "5. pose stage on the new features"),
+        _e2e(f"{n}_e2e3", [f"{n}_train", f"{n}_train2"], f"{R}/{n}_ps3/model.safetensors", 1100, "2e-4", 6,
+             ("--schedule", "cosine", "--warmup", "50"), "6. end to end once more"),
+        _pose(f"{n}_ps4", f"{R}/{n}_e2e3/model.safetensors", [f"{n}_train"], 4, ("--lr", "5e-4", *_P),
+              "7. pose stage on the other half"),
+        _pose(f"{n}_ps5", f"{R}/{n}_ps4/model.safetensors", [f"{n}_train3", f"{n}_train4"], 3,
+              ("--lr", "5e-4", *_P), "8. pose stage on 12,000 new scenes"),
+        _e2e(f"{n}_e2e4", [last_data], f"{R}/{n}_ps5/model.safetensors", 1000, "2e-4", 10 if lmo else 9,
+             ("--schedule", "cosine", "--warmup", "50"), "9. end to end on new scenes, then the pose stage on them"),
+        _pose(f"{n}_ps6", f"{R}/{n}_e2e4/model.safetensors", [last_data], 3, ("--lr", "5e-4", *_P)),
+        Step(f"{n}_ps6_cal", "deep6dpose-calibrate",
+             ("--checkpoint", f"{R}/{n}_ps6/model.safetensors", "--data", f"$DATA/{n}_val", "--out",
+              f"{R}/{n}_ps6/calibrated.safetensors"), f"{R}/{n}_ps6/calibrated.safetensors",
+             "10. the score threshold, on the validation renders"),
+    ]
+    if not lmo:
+        steps += [
+            Step("objects_cs", "deep6dpose-coords-stage",
+                 ("--checkpoint", f"{R}/objects_ps6/calibrated.safetensors", "--data", "$DATA/objects_train",
+                  "--max-images", "1500", "--out", f"{R}/objects_cs", "--epochs", "8", "--lr", "1.5e-3",
+                  "--threads", "2", "--no-progress"), f"{R}/objects_cs/model.safetensors",
+                 "11. the coordinate head, started from the mask head"),
+            Step("objects_cs3", "deep6dpose-coords-stage",
+                 ("--checkpoint", f"{R}/objects_ps6/calibrated.safetensors", "--coords-from",
+                  f"{R}/objects_cs/model.safetensors", "--data", "$DATA/objects_train", "--max-images", "1500",
+                  "--cache", f"{R}/objects_cs/cache", "--out", f"{R}/objects_cs3", "--epochs", "7", "--lr",
+                  "1.5e-3", "--warmup", "50", "--threads", "2", "--time-limit-min", "28", "--pose-source",
+                  "regress", "--no-progress"), f"{R}/objects_cs3/model.safetensors",
+                 "    warm-started with the global context; the pose source chosen on objects_val: regress"),
+        ]
+        final = f"{R}/objects_cs3/model.safetensors"
+    else:
+        steps += [
+            _synth("lmo_s2r", models, 12, 2500, None, _SIMREAL),
+            _synth("lmo_val_s2r", models, 1002, 200, "val", _SIMREAL),
+            Step("lmo_det", "deep6dpose-train",
+                 ("--data", "$DATA/lmo_s2r", "--init", f"{R}/lmo_ps6/calibrated.safetensors", "--out", f"{R}/lmo_det",
+                  "--iterations", "1200", "--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--lr",
+                  "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup", "50", "--workers", "1",
+                  "--threads", "1", "--time-limit-min", "45", "--freeze", "backbone.", "--freeze", "roi_heads.pose_",
+                  "--seed", "7", "--no-progress"), f"{R}/lmo_det/model.safetensors",
+                 "12. the detector heads fine-tuned on the sim-to-real renders (backbone, FPN, pose branch frozen)"),
+            Step("lmo_det_cal", "deep6dpose-calibrate",
+                 ("--checkpoint", f"{R}/lmo_det/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--out",
+                  f"{R}/lmo_det_cal.safetensors"), f"{R}/lmo_det_cal.safetensors"),
+            Step("lmo_cs", "deep6dpose-coords-stage",
+                 ("--checkpoint", f"{R}/lmo_det_cal.safetensors", "--data", "$DATA/lmo_s2r", "--max-images", "1500",
+                  "--out", f"{R}/lmo_cs", "--epochs", "8", "--lr", "1.5e-3", "--threads", "1", "--time-limit-min",
+                  "6", "--no-progress"), f"{R}/lmo_cs/model.safetensors",
+                 "13. the coordinate head on the fine-tuned detector's features (its backbone was frozen)"),
+            Step("lmo_cs3", "deep6dpose-coords-stage",
+                 ("--checkpoint", f"{R}/lmo_det_cal.safetensors", "--coords-from", f"{R}/lmo_cs/model.safetensors",
+                  "--data", "$DATA/lmo_s2r", "--max-images", "1500", "--cache", f"{R}/lmo_cs/cache", "--out",
+                  f"{R}/lmo_cs3", "--epochs", "7", "--lr", "1.5e-3", "--warmup", "50", "--threads", "1",
+                  "--time-limit-min", "28", "--pose-source", "regress", "--no-progress"),
+                 f"{R}/lmo_cs3/model.safetensors", "    with the global context; pose source regress"),
+        ]
+        final = f"{R}/lmo_cs3/model.safetensors"
+    steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
+                                                      f"{R}/{name}.safetensors"), f"{R}/{name}.safetensors",
+                      f"the checkpoint, its summary naming this recipe: assets/checkpoints/{name}.safetensors"))
+    return steps
+
+
+RECIPES: dict[str, list[Step]] = {name: _recipe(name) for name in ("objects", "lmo")}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Running
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def expand(text: str, env: dict[str, str]) -> str:
+    """Replace ``$DATA`` ... in ``text`` by ``env``'s folders.
+
+    Raises:
+        InputError: a placeholder the recipe needs was not given.
+    """
+    for key in PLACEHOLDERS:
+        if f"${key}" in text:
+            if not env.get(key):
+                raise InputError(f"this recipe needs --{key.lower()} (the folder ${key} stands for)")
+            text = text.replace(f"${key}", env[key])
+    return text
+
+
+def plan(name: str, env: dict[str, str]) -> list[tuple[Step, list[str], str]]:
+    """(step, argv, status) for each step of recipe ``name``: status ``done`` (its output exists), ``resume`` (a
+    training state is there) or ``run``.
+
+    Raises:
+        InputError: an unknown recipe, or a placeholder without a folder.
+    """
+    if name not in RECIPES:
+        raise InputError(f"unknown recipe {name!r} (known: {', '.join(RECIPES)})")
+    out = []
+    for step in RECIPES[name]:
+        argv = [expand(a, env) for a in step.args]
+        output = Path(expand(step.output, env)) if step.output else None
+        state = RESUME_STATE.get(step.tool)
+        run_dir = Path(argv[argv.index("--out") + 1]) if "--out" in argv else None
+        if output is not None and output.is_file():
+            status = "done"
+        elif state and run_dir is not None and (run_dir / state).is_file():
+            status, argv = "resume", [*argv, "--resume"]
+        else:
+            status = "run"
+        out.append((step, argv, status))
+    return out
+
+
+def mark(checkpoint: str | os.PathLike, recipe: str, out: str | os.PathLike) -> Path:
+    """Copy ``checkpoint`` to ``out`` with ``summary["recipe"]`` = the recipe's name and commands (weights
+    unchanged)."""
+    from .checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(checkpoint)
+    ck.summary = {**(ck.summary or {}), "recipe": {"name": recipe,
+                                                   "commands": [command_line(s) for s in RECIPES[recipe][:-1]]}}
+    save_checkpoint(out, ck)
+    return Path(out)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="deep6dpose-recipe", description=__doc__.split("\n\n")[0])
+    p.add_argument("recipe", choices=sorted(RECIPES), help="which bundled checkpoint to make")
+    p.add_argument("--data", help="folder for the generated data sets ($DATA)")
+    p.add_argument("--runs", help="folder for the training runs ($RUNS)")
+    p.add_argument("--lmo", help="the LM-O dataset root ($LMO; only models/ is read)")
+    p.add_argument("--photos", help="the photo backgrounds of scripts/backgrounds.sh ($PHOTOS)")
+    p.add_argument("--dry-run", action="store_true", help="print each step with its status, run nothing")
+    return p
+
+
+def _mark_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="deep6dpose-recipe-mark", description="store a recipe in a checkpoint's summary")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--recipe", required=True, choices=sorted(RECIPES))
+    p.add_argument("--out", required=True)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``deep6dpose-recipe NAME --data DIR --runs DIR [--lmo DIR] [--photos DIR] [--dry-run]``."""
+    from .cli import run_cli
+
+    args = _parser().parse_args(argv)
+    failed: list[int] = []
+
+    def work() -> str | None:
+        env = {"DATA": args.data or "", "RUNS": args.runs or "", "LMO": args.lmo or "", "PHOTOS": args.photos or ""}
+        steps = plan(args.recipe, env)
+        for k, (step, argv_, status) in enumerate(steps, start=1):
+            print(f"[{k}/{len(steps)}] {status} {step.name}: {' '.join([step.tool, *map(shlex.quote, argv_)])}",
+                  flush=True)
+            if args.dry_run or status == "done":
+                continue
+            if step.tool == "deep6dpose-recipe-mark":
+                rc = mark_main(argv_)
+            else:
+                rc = subprocess.call([sys.executable, "-m", TOOLS[step.tool], *argv_])
+            if rc != 0:
+                failed.append(rc)
+                return f"step {step.name} failed (exit {rc}); run the same command again to go on from there"
+        return None if args.dry_run else f"{args.recipe}: all {len(steps)} steps done"
+
+    rc = run_cli(work)
+    return failed[0] if rc == 0 and failed else rc
+
+
+def mark_main(argv: Sequence[str] | None = None) -> int:
+    """``deep6dpose-recipe-mark --checkpoint F --recipe NAME --out F2``."""
+    from .cli import run_cli
+
+    args = _mark_parser().parse_args(argv)
+    return run_cli(lambda: f"wrote {mark(args.checkpoint, args.recipe, args.out)}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
