@@ -350,6 +350,53 @@ def check_intrinsics(K: Any, image_size: tuple[int, int] | None = None, name: st
     return K
 
 
+class Camera:
+    """A pinhole camera: the intrinsics ``K`` (3, 3) in pixels of an image of ``size`` = (height, width), checked
+    once when made (:func:`check_intrinsics`, :func:`check_image_size`), as kornia's ``PinholeCamera``. The one
+    place where K is scaled to another image size or cropped with the image.
+
+    >>> cam = Camera([[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]], (480, 640))
+    >>> cam.scaled_to((240, 320)).K[0].tolist(), cam.cropped(100, 50, (240, 320)).K[:2, 2].tolist()
+    ([250.0, 0.0, 159.5], [219.5, 189.5])
+    """
+
+    __slots__ = ("K", "size")
+
+    def __init__(self, K: Any, size: Any, name: str = "K") -> None:
+        self.size: tuple[int, int] = check_image_size(size, f"{name} image size")
+        self.K: np.ndarray = check_intrinsics(K, self.size, name=name)
+        self.K.setflags(write=False)
+
+    @property
+    def height(self) -> int:
+        return self.size[0]
+
+    @property
+    def width(self) -> int:
+        return self.size[1]
+
+    def scaled_to(self, size: tuple[int, int]) -> Camera:
+        """The camera of the same view resized to ``size`` = (h, w) (pixel centres kept aligned)."""
+        h, w = check_image_size(size)
+        return Camera(scale_intrinsics(self.K, w / self.width, h / self.height), (h, w))
+
+    def cropped(self, x0: int, y0: int, size: tuple[int, int]) -> Camera:
+        """The camera of the ``size`` = (h, w) window whose top-left pixel is (x0, y0): K's principal point moves,
+        nothing else (it may then lie far outside a small window of a large image, which is not an error here)."""
+        K = np.array(self.K)
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        cam = Camera.__new__(Camera)
+        cam.size = check_image_size(size, "crop size")
+        cam.K = check_intrinsics(K)
+        cam.K.setflags(write=False)
+        return cam
+
+    def __repr__(self) -> str:
+        return f"Camera(fx={self.K[0, 0]:g}, fy={self.K[1, 1]:g}, cx={self.K[0, 2]:g}, cy={self.K[1, 2]:g}, " \
+               f"size={self.size})"
+
+
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Intrinsics of an image resized by (sx, sy), with pixel centres kept aligned (``c' = (c + 0.5) s - 0.5``).
 

@@ -185,9 +185,7 @@ class Predictor:
 
     def intrinsics_for(self, image_hw: tuple[int, int]) -> np.ndarray:
         """The checkpoint's default K scaled to an image of (height, width)."""
-        h0, w0 = self.image_size
-        h, w = image_hw
-        return geometry.scale_intrinsics(self.default_K, w / w0, h / h0)
+        return np.array(geometry.Camera(self.default_K, self.image_size).scaled_to(image_hw).K)
 
     def __call__(self, image: Any, K: Any = None, score_threshold: float | None = None, refine: bool | None = None,
                  object_points: Mapping[int, np.ndarray] | None = None) -> list[Detection]:

@@ -458,12 +458,9 @@ class Renderer:
 
     @staticmethod
     def _check_K(K: Any) -> np.ndarray:
-        try:
-            K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        except (TypeError, ValueError):
-            raise InputError(f"K must be a (3, 3) intrinsic matrix, got shape {np.shape(K)}") from None
-        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise InputError(f"K must be finite with positive focal lengths, got {K.tolist()}")
+        from .geometry import check_intrinsics  # lazily: geometry imports torch, which rendering does not need
+
+        K = check_intrinsics(K)
         if abs(K[0, 1]) > 1e-9:
             raise InputError(f"K must have zero skew for this renderer, got K[0, 1] = {K[0, 1]}")
         return K

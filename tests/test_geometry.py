@@ -215,3 +215,24 @@ def test_property_exp_log_exp(v):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-10)
     np.testing.assert_allclose(G.so3_exp(G.so3_log(R)), R, atol=1e-7)
     assert np.linalg.norm(G.so3_log(R)) <= math.pi + 1e-9
+
+
+def test_camera_checks_once_scales_and_crops():
+    from deep6dpose.errors import InputError
+    from deep6dpose.geometry import Camera, scale_intrinsics
+
+    K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+    cam = Camera(K, (480, 640))
+    assert cam.height == 480 and cam.width == 640 and not cam.K.flags.writeable
+    half = cam.scaled_to((240, 320))
+    assert np.allclose(half.K, scale_intrinsics(K, 0.5, 0.5)) and half.size == (240, 320)
+    win = cam.cropped(400, 200, (240, 320))
+    assert np.allclose(win.K[:2, 2], [325.3 - 400, 242.0 - 200]) and np.allclose(win.K[[0, 1], [0, 1]], K[[0, 1], [0, 1]])
+    big = Camera([[1000, 0, 960], [0, 1000, 540], [0, 0, 1]], (1080, 1920))
+    assert big.cropped(1600, 800, (240, 320)).K[0, 2] == -640  # far outside a small window: not an error
+    with pytest.raises(InputError, match="positive focal lengths"):
+        Camera([[0, 0, 320], [0, 500, 240], [0, 0, 1]], (480, 640))
+    with pytest.raises(InputError, match="far outside the 640x480 image"):
+        Camera([[500, 0, 5000], [0, 500, 240], [0, 0, 1]], (480, 640))
+    with pytest.raises(InputError, match="image size height must be an integer"):
+        Camera(K, (480.5, 640))

@@ -23,8 +23,8 @@ import numpy as np
 
 from ..errors import BOPFormatError, Deep6DPoseError, InputError
 from ..geometry import (
+    Camera,
     check_intrinsics,
-    scale_intrinsics,
     so3_log,
 )
 from ..structures import Detection, GTInstance
@@ -133,9 +133,7 @@ def encode_png(image: np.ndarray) -> bytes:
 
 def default_intrinsics(default_K: np.ndarray, train_size: tuple[int, int], image_size: tuple[int, int]) -> np.ndarray:
     """The checkpoint's default ``K`` (for its ``train_size`` = (h, w)) scaled to an image of ``image_size`` (h, w)."""
-    th, tw = train_size
-    h, w = image_size
-    return scale_intrinsics(np.asarray(default_K, np.float64), w / tw, h / th)
+    return np.array(Camera(default_K, train_size).scaled_to(image_size).K)
 
 
 def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[int, int] | None = None) -> np.ndarray:

@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import BOPFormatError, InputError
+from ..geometry import Camera
 from .bop import BOPDataset
 
 
@@ -161,9 +162,7 @@ class PoseDetectionDataset(Dataset):
             x0, y0 = self._window(rng, H, W, ch, cw, kept)
             rgb = rgb[y0:y0 + ch, x0:x0 + cw]
             masks = [m[y0:y0 + ch, x0:x0 + cw] for m in masks]
-            K = K.copy()
-            K[0, 2] -= x0
-            K[1, 2] -= y0
+            K = np.array(Camera(K, (H, W)).cropped(x0, y0, (ch, cw)).K)
             H, W = ch, cw
 
         boxes, keep_masks, keep_g = [], [], []
