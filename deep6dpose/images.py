@@ -2,6 +2,11 @@
 
 Handles grayscale, palette, RGBA (alpha dropped), CMYK, 16-bit and float images, EXIF orientation, and refuses
 empty, corrupt, truncated and oversized files (Pillow's decompression-bomb guard, with a project limit).
+
+The rules shared with the dataset reader (:func:`deep6dpose.data.bop.load_image`, OpenCV): more than 8 bits per
+channel are mapped by :func:`to_uint8`; the size limits are :data:`MAX_PIXELS`. The one difference is EXIF
+orientation: an upload is turned upright, a dataset image is not (its ``cam_K`` and masks refer to the stored
+pixel grid).
 """
 
 from __future__ import annotations
@@ -30,11 +35,21 @@ def _describe(source: Any, name: str | None) -> str:
     return "the image"
 
 
+def to_uint8(a: np.ndarray, full_scale: float) -> np.ndarray:
+    """Pixel values of ``[0, full_scale]`` (65535 for 16-bit images) mapped to uint8, ``round(v / full_scale * 255)``:
+    the one rule for images of more than 8 bits, for uploads (:func:`read_image`) and dataset images
+    (:func:`deep6dpose.data.bop.load_image`) alike.
+
+    >>> to_uint8(np.array([0, 128, 32767, 65535], np.uint16), 65535.0).tolist()
+    [0, 0, 127, 255]
+    """
+    return np.clip(np.asarray(a, np.float64) / full_scale * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
 def _to_rgb8(img: Image.Image) -> np.ndarray:
     if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
         a = np.asarray(img, dtype=np.float64)
-        hi = 65535.0 if img.mode.startswith("I;16") or a.max() > 255 else 255.0
-        a = np.clip(a / hi * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        a = to_uint8(a, 65535.0 if img.mode.startswith("I;16") or a.max() > 255 else 255.0)
         return np.repeat(a[:, :, None], 3, axis=2)
     if img.mode != "RGB":
         img = img.convert("RGB")

@@ -812,3 +812,13 @@ def test_uploaded_checkpoint_over_the_limit(monkeypatch, tmp_path, good_checkpoi
     errors = [str(e.value) for e in at.sidebar.error]
     assert len(errors) == 1 and errors[0].startswith("big.safetensors:") and "allowed for an uploaded checkpoint" in \
         errors[0], errors
+
+
+def test_uploads_and_dataset_images_share_the_16_bit_rule():
+    """The app's reader (Pillow) and the dataset reader (OpenCV) map a 16-bit image to the same 8-bit pixels."""
+    path = BAD / "images" / "gray16.png"
+    up = read_image(path)
+    ds = bop.load_image(path)
+    assert up.dtype == ds.dtype == np.uint8 and np.array_equal(up, ds)
+    raw = np.asarray(Image.open(path), np.float64)
+    assert np.array_equal(ds[:, :, 0], np.clip(raw / 65535 * 255 + 0.5, 0, 255).astype(np.uint8))

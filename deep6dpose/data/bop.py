@@ -859,6 +859,8 @@ def load_image(path: PathLike) -> np.ndarray:
     """
     import cv2
 
+    from ..images import to_uint8
+
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: image file not found")
@@ -868,7 +870,7 @@ def load_image(path: PathLike) -> np.ndarray:
     if im is None:
         raise BOPFormatError(f"{path}: cannot decode image")
     if im.dtype == np.uint16:
-        im = (im // 257).astype(np.uint8)
+        im = to_uint8(im, 65535.0)  # the uploads' rule (deep6dpose.images)
     if im.ndim == 2:
         im = np.repeat(im[:, :, None], 3, axis=2)
     elif im.shape[2] == 4:
