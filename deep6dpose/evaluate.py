@@ -87,8 +87,8 @@ def keep_best_per_object(dets: list[Detection]) -> list[Detection]:
 
 
 def evaluate_dataset(
-    predictor: Callable[..., list[Detection]],
-    dataset: Any,
+    predictor: PredictorLike,
+    dataset: DatasetLike,
     *,
     model_points: Mapping[int, np.ndarray] | None = None,
     models_info: Mapping[int, Mapping[str, Any]] | None = None,

@@ -1020,7 +1020,7 @@ class _SceneJSON:
     """The JSON files of one scene, kept in memory and rewritten atomically, ``scene_gt.json`` last: BOP's three
     and ``scene_synth.json`` (im_id -> the image's random choices, :attr:`Sample.meta`; not a BOP file).
 
-    (``data/bop.py``'s :class:`SceneWriter` writes images itself in ``add_image``; here the image files are
+    (a writer of whole scenes would write each image itself as it is added; here the image files are
     written by the worker processes, so only the JSON side is needed, with the same ordering guarantee.)
     """
 

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from deep6dpose.data import bop
+from bop_writer import SceneWriter
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 LMO = SHARED / "data" / "lmo"
@@ -219,7 +220,7 @@ def make_tiny_bop(root: Path, image_ext: str = ".png") -> TinyBOP:
             (3, rot("z", 10), [0.0, 0.0, 700.0])],  # obj 3 hidden behind obj 2
         7: [(1, rot("z", 120) @ rot("x", 80), [10.0, 5.0, 450.0]), (3, rot("y", 15), [-10.0, 0.0, 900.0])],
     }
-    with bop.SceneWriter(split_dir, 0, image_ext=image_ext) as w:
+    with SceneWriter(split_dir, 0, image_ext=image_ext) as w:
         for im_id, insts in scenes.items():
             full = [silhouette(meshes[o][0], R, np.array(t), K_TINY) for o, R, t in insts]
             order = np.argsort([t[2] for _, _, t in insts])  # near to far

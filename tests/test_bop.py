@@ -1,4 +1,4 @@
-"""Tests of deep6dpose.data.bop: models, BOP JSON files, masks, symmetries, BOPDataset and SceneWriter."""
+"""Tests of deep6dpose.data.bop: models, BOP JSON files, masks, symmetries, BOPDataset."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from scipy.spatial.distance import pdist
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError
 from deep6dpose.geometry import so3_exp
+from bop_writer import SceneWriter
 
 from conftest import cube_mesh, rot
 
@@ -170,7 +171,7 @@ def test_dataset_path_resolution(tiny_bop, tmp_path):
     assert bop.BOPDataset(tiny_bop.split_dir).images == bop.BOPDataset(tiny_bop.root, split="train").images
     assert bop.BOPDataset(tiny_bop.split_dir).models_info.keys() == {1, 2, 3}  # models found next to the split
     # a second split makes the root ambiguous
-    w = bop.SceneWriter(tiny_bop.root / "val", 1)
+    w = SceneWriter(tiny_bop.root / "val", 1)
     w.add_image(0, tiny_bop.images[0]["rgb"], tiny_bop.images[0]["K"], tiny_bop.images[0]["instances"])
     w.flush()
     with pytest.raises(BOPFormatError, match=r"several splits \['train', 'val'\]"):
@@ -188,7 +189,7 @@ def test_dataset_path_resolution(tiny_bop, tmp_path):
 def test_scene_writer_resume_and_visibility(tiny_bop):
     scene_dir = tiny_bop.split_dir / "000000"
     ref = tiny_bop.images[4]
-    w = bop.SceneWriter(tiny_bop.split_dir, 0, image_ext=".jpg")
+    w = SceneWriter(tiny_bop.split_dir, 0, image_ext=".jpg")
     assert w.im_ids == {0, 4, 7}  # resumed from the existing JSON
     w.add_image(9, ref["rgb"], ref["K"], ref["instances"], masks=ref["masks"], masks_visib=ref["masks_visib"])
     assert (scene_dir / "rgb" / "000009.jpg").is_file() and (scene_dir / "mask_visib" / "000009_000002.png").is_file()
@@ -447,7 +448,7 @@ def test_textured_ply_with_parent_relative_texture(tmp_path):
 
 
 def test_scene_writer_rejects_bad_poses(tmp_path):
-    w = bop.SceneWriter(tmp_path, 0)
+    w = SceneWriter(tmp_path, 0)
     rgb = np.zeros((4, 4, 3), np.uint8)
     with pytest.raises(ValueError, match="instance 0 cam_R_m2c is not a rotation"):
         w.add_image(0, rgb, np.eye(3), [{"obj_id": 1, "cam_R_m2c": 2 * np.eye(3), "cam_t_m2c": [0, 0, 100]}])

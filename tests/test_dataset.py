@@ -9,6 +9,7 @@ import torch
 from deep6dpose.data import bop
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import BOPFormatError, InputError
+from bop_writer import SceneWriter
 
 torch.set_num_threads(1)
 
@@ -131,7 +132,7 @@ def test_collate_and_dataloader(tiny_bop):
 
 def test_image_without_visible_instances(tmp_path, tiny_bop):
     ref = tiny_bop.images[0]
-    with bop.SceneWriter(tmp_path / "s" / "test", 1) as w:
+    with SceneWriter(tmp_path / "s" / "test", 1) as w:
         w.add_image(0, ref["rgb"], ref["K"], [], masks_visib=[])
     ds = PoseDetectionDataset(bop.BOPDataset(tmp_path / "s", models={1: {"diameter": 40.0}}), [1])
     _, tgt = ds[0]

@@ -23,6 +23,7 @@ from deep6dpose.geometry import so3_exp
 from deep6dpose.data.bop_results import load_bop_results
 from deep6dpose.metrics import box_iou
 from deep6dpose.structures import Detection
+from bop_writer import SceneWriter
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 LMO = SHARED / "data" / "lmo"
@@ -69,7 +70,7 @@ def tiny_bop(tmp_path_factory) -> Path:
         [(2, [0, 0, 500], _rect(55, 35, 75, 65))],
         [(1, [0, 0, 600], _rect(40, 30, 80, 60)), (1, [100, 50, 900], _rect(100, 70, 102, 72))],
     ]
-    with bop.SceneWriter(root / "test", scene_id=3) as w:
+    with SceneWriter(root / "test", scene_id=3) as w:
         for im_id, insts in enumerate(images):
             full = [m for _, _, m in insts]
             full[-1] = _rect(90, 60, 118, 90) if im_id == 2 else full[-1]  # the last of image 2 is mostly hidden
