@@ -155,6 +155,17 @@ def _via_file(data: bytes, name: str, loader: Callable[[Path], T]) -> T:
             raise BOPFormatError(f"{name}: not valid JSON ({e})") from None
 
 
+def _pick_im_id(entries: Mapping[int, Any], im_id: int | None, name: str, plural: str, what: str) -> int:
+    """``im_id`` when the file has it, the first entry when None; BOPFormatError naming the file otherwise."""
+    if not entries:
+        raise BOPFormatError(f"{name}: no {plural} in the file")
+    if im_id is None:
+        return min(entries)
+    if im_id not in entries:
+        raise BOPFormatError(f"{name}: no {what} for im_id {im_id} (file has {sorted(entries)[:10]} ...)")
+    return im_id
+
+
 def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
                       image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, str]:
     """Intrinsics from an uploaded BOP ``camera.json`` or ``scene_camera.json``.
@@ -182,12 +193,7 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
             note += f", scaled to {image_size[1]}x{image_size[0]}"
     else:
         cams = _via_file(data, name, load_scene_camera)
-        if not cams:
-            raise BOPFormatError(f"{name}: no cameras in the file")
-        if im_id is None:
-            im_id = min(cams)
-        if im_id not in cams:
-            raise BOPFormatError(f"{name}: no camera for im_id {im_id} (file has {sorted(cams)[:10]} ...)")
+        im_id = _pick_im_id(cams, im_id, name, "cameras", "camera")
         K, note = cams[im_id]["cam_K"], f"{name}: scene_camera.json, im_id {im_id}"
     try:
         return check_intrinsics(K, image_size, name=f"{name} cam_K"), note
@@ -224,12 +230,7 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
 
     known = {int(k): v for k, v in models_info.items()}
     gt = _via_file(data, name, lambda p: load_scene_gt(p, known))
-    if not gt:
-        raise BOPFormatError(f"{name}: no images in the file")
-    if im_id is None:
-        im_id = min(gt)
-    if im_id not in gt:
-        raise BOPFormatError(f"{name}: no ground truth for im_id {im_id} (file has {sorted(gt)[:10]} ...)")
+    im_id = _pick_im_id(gt, im_id, name, "images", "ground truth")
     infos = None
     if info_data is not None:
         all_infos = _via_file(info_data, info_name, load_scene_gt_info)
