@@ -32,9 +32,7 @@ import argparse
 import dataclasses
 import hashlib
 import math
-import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -54,6 +52,7 @@ from .model import Deep6DPose, build_model, coords_loss
 from .pnp import solve_pose
 from .pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
 from .symmetry import canonical_pose
+from .stage_loop import train_epochs
 from .train import lr_factor, write_history
 
 STATE_FILE = "coords_stage_state.pt"
@@ -347,54 +346,15 @@ def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], 
             torch.save({**modules_state(), "optimizer": opt.state_dict(), **st}, tmp)
         write_history(out, st["history"])
 
-    stop = {"flag": False}
-    previous = {sig: signal.signal(sig, lambda *_: stop.__setitem__("flag", True))
-                for sig in (signal.SIGTERM, signal.SIGINT)}
+    train_epochs(
+        st, optimizer=opt, params=params, epochs=args.epochs, num_samples=n, steps_per_epoch=steps_per_epoch,
+        batch_size=args.batch_size, seed=args.seed,
+        lr_at=lambda step: args.lr * lr_factor(step, total, [], args.warmup, "cosine"),
+        batch_loss=lambda idx: (_loss(model, train, idx)[0], {}),
+        validate=lambda: validate(model, val, args.batch_size), save=save,
+        set_training=heads.coords_head.train, loss_name="loss_coords", log_every=args.log_every,
+        checkpoint_every_min=args.checkpoint_every_min, time_limit_min=args.time_limit_min)
     history = st["history"]
-    last_save, t0 = time.time(), time.time()
-    deadline = t0 + args.time_limit_min * 60 if args.time_limit_min else None
-    try:
-        while st["epoch"] < args.epochs and not stop["flag"]:
-            perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 1000 + st["epoch"]))
-            heads.coords_head.train()
-            while st["step_in_epoch"] < steps_per_epoch and not stop["flag"]:
-                if deadline is not None and time.time() > deadline:
-                    stop["flag"] = True
-                    break
-                t_step = time.time()
-                s = st["step_in_epoch"] * args.batch_size
-                for g in opt.param_groups:
-                    g["lr"] = args.lr * lr_factor(st["step"], total, [], args.warmup, "cosine")
-                loss, _, _ = _loss(model, train, perm[s:s + args.batch_size])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 10.0)
-                opt.step()
-                st["step"] += 1
-                st["step_in_epoch"] += 1
-                st["seconds"] += time.time() - t_step
-                if st["step"] % args.log_every == 0 or st["step"] == 1:
-                    history.append({"iteration": st["step"], "epoch": st["epoch"], "lr": opt.param_groups[0]["lr"],
-                                    "loss_coords": loss.item(),
-                                    "samples_per_s": args.batch_size / max(time.time() - t_step, 1e-9)})
-                if time.time() - last_save > args.checkpoint_every_min * 60:
-                    save()
-                    last_save = time.time()
-            if st["step_in_epoch"] >= steps_per_epoch:
-                heads.coords_head.eval()
-                v = validate(model, val, args.batch_size)
-                if history:
-                    history[-1].update(v)
-                print(f"epoch {st['epoch'] + 1}/{args.epochs}: step {st['step']}, train loss "
-                      f"{history[-1]['loss_coords']:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
-                      + f", {time.time() - t0:.0f} s", flush=True)
-                st["epoch"] += 1
-                st["step_in_epoch"] = 0
-            save()
-            last_save = time.time()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     heads.coords_head.eval()
     last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
     return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,

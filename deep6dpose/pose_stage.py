@@ -42,9 +42,7 @@ import argparse
 import dataclasses
 import hashlib
 import math
-import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -60,6 +58,7 @@ from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
 from .fileio import atomic_output
 from .model import Deep6DPose, build_model, decode_poses, pose_loss
+from .stage_loop import train_epochs
 from .train import symmetry_rotations, write_history
 
 STATE_FILE = "pose_stage_state.pt"
@@ -410,54 +409,22 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
                         "set": list(args.set), **st}, tmp)
         write_history(out, st["history"])
 
-    stop = {"flag": False}
-    previous = {sig: signal.signal(sig, lambda *_: stop.__setitem__("flag", True))
-                for sig in (signal.SIGTERM, signal.SIGINT)}
     sym = heads.sym_rotations if cfg.symmetry == "min" else None
+
+    def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        b = _batch(train, idx)
+        terms: dict[str, float] = {}
+        pose = heads.pose_predictor(heads.pose_head(b["feats"]), b["labels"])
+        loss = pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg, terms=terms)
+        return loss, {f"pose_{k}": v for k, v in terms.items()}
+
+    train_epochs(
+        st, optimizer=opt, params=params, epochs=args.epochs, num_samples=n, steps_per_epoch=steps_per_epoch,
+        batch_size=args.batch_size, seed=_branch_seed(args),
+        lr_at=lambda step: args.lr * _lr_factor(step, total, args.warmup), batch_loss=batch_loss,
+        validate=lambda: validate(model, val, args.batch_size), save=save, set_training=heads.pose_head.train,
+        loss_name="loss_pose", log_every=args.log_every, checkpoint_every_min=args.checkpoint_every_min)
     history = st["history"]
-    last_save, t0 = time.time(), time.time()
-    try:
-        while st["epoch"] < args.epochs and not stop["flag"]:
-            perm = torch.randperm(n, generator=torch.Generator().manual_seed(_branch_seed(args) * 1000 + st["epoch"]))
-            heads.pose_head.train()
-            while st["step_in_epoch"] < steps_per_epoch and not stop["flag"]:
-                t_step = time.time()
-                s = st["step_in_epoch"] * args.batch_size
-                b = _batch(train, perm[s:s + args.batch_size])
-                for g in opt.param_groups:
-                    g["lr"] = args.lr * _lr_factor(st["step"], total, args.warmup)
-                terms: dict[str, float] = {}
-                pose = heads.pose_predictor(heads.pose_head(b["feats"]), b["labels"])
-                loss = pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg, terms=terms)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 10.0)
-                opt.step()
-                st["step"] += 1
-                st["step_in_epoch"] += 1
-                st["seconds"] += time.time() - t_step
-                if st["step"] % args.log_every == 0 or st["step"] == 1:
-                    history.append({"iteration": st["step"], "epoch": st["epoch"], "lr": opt.param_groups[0]["lr"],
-                                    "loss_pose": loss.item(), **{f"pose_{k}": v for k, v in terms.items()},
-                                    "samples_per_s": args.batch_size / max(time.time() - t_step, 1e-9)})
-                if time.time() - last_save > args.checkpoint_every_min * 60:
-                    save()
-                    last_save = time.time()
-            if st["step_in_epoch"] >= steps_per_epoch:
-                heads.pose_head.eval()
-                v = validate(model, val, args.batch_size)
-                if history:
-                    history[-1].update(v)
-                print(f"epoch {st['epoch'] + 1}/{args.epochs}: step {st['step']}, train loss "
-                      f"{history[-1]['loss_pose']:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
-                      + f", {time.time() - t0:.0f} s", flush=True)
-                st["epoch"] += 1
-                st["step_in_epoch"] = 0
-            save()
-            last_save = time.time()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     heads.pose_head.eval()
     last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
     return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,
