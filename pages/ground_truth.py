@@ -6,12 +6,7 @@ import streamlit as st
 from deep6dpose.app import ui
 
 st.title("Prediction vs. ground truth")
-predictor, checkpoint_path = ui.sidebar_checkpoint()
-if predictor is None:
-    st.info("Choose or upload a checkpoint in the sidebar to run the model.")
-    st.stop()
-threshold = ui.sidebar_threshold(predictor)
-objects = ui.sidebar_object_models(predictor)
+predictor, checkpoint_path, threshold, objects = ui.page_model()
 refine_points = ui.sidebar_refine(predictor, objects)
 ui.sidebar_one_per_object()
 case = ui.gt_source_picker(predictor, objects)

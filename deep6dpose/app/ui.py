@@ -169,6 +169,16 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     return predictor, path
 
 
+def page_model() -> tuple[Any, Path | None, float, sup.ObjectModels]:
+    """The sidebar of a page that runs the model: checkpoint, threshold, object models. Stops the page with a
+    note when no checkpoint is chosen. Returns (predictor, its path, the score threshold, its object models)."""
+    predictor, checkpoint_path = sidebar_checkpoint()
+    if predictor is None:
+        st.info("Choose or upload a checkpoint in the sidebar to run the model.")
+        st.stop()
+    return predictor, checkpoint_path, sidebar_threshold(predictor), sidebar_object_models(predictor)
+
+
 def checkpoint_label() -> str | None:
     """The chosen checkpoint's file name as the user knows it (an upload's own name), or None."""
     active = st.session_state.get("_ckpt_active")
