@@ -1220,3 +1220,19 @@ def test_selecting_a_detection_row_highlights_it_in_the_overlay(fake):
     at.run()
     (img,) = _images(at)
     assert "highlighted" not in img.proto.imgs[0].caption and before is not None
+
+
+def test_an_unexpected_model_failure_shows_one_line_with_a_reference_and_no_server_path(fake, monkeypatch, caplog):
+    def broken(*a, **k):
+        raise RuntimeError("/srv/deep6dpose/secret/path/model.py: tensor mismatch")
+
+    monkeypatch.setattr(FakePredictor, "__call__", lambda self, *a, **k: broken())
+    at = _app()
+    with caplog.at_level("ERROR"):
+        _upload(at, "scene.png", _rgb_png())
+    (err,) = _texts(at.error)
+    assert err.startswith("scene.png: prediction: failed unexpectedly (RuntimeError); reference ")
+    assert "/srv" not in err and "secret" not in err
+    ref = err.rsplit("reference ", 1)[1].split()[0]
+    logged = [r for r in caplog.records if ref in r.getMessage()]
+    assert logged and logged[0].exc_info is not None  # the traceback is in the server log under that reference

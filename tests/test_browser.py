@@ -158,12 +158,22 @@ def test_drop_image_overlay_and_viewer(app_url):
             page.wait_for_timeout(4000)  # let the embedded scene draw
             page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
             # The model-outline layer: each mesh rendered at its pose (drawn on the overlay, same page).
-            page.get_by_text("Model outlines", exact=False).first.click()
-            page.get_by_text("detection", exact=False).first.wait_for(timeout=180_000)
-            page.wait_for_timeout(6000)
+            # Only the outlines: the other layers off (each click redraws the overlay).
+            page.get_by_test_id("stSidebar").get_by_text("Overlay", exact=True).first.click()  # the expander
+            layers = ("Masks", "2D boxes", "3D boxes", "Object axes (x y z = R G B)")
+            for label in ("Model outlines (meshes rendered at the poses)", *layers):
+                before = page.get_by_test_id("stImage").first.locator("img").get_attribute("src")
+                page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
+                page.wait_for_function(
+                    "s => { const i = document.querySelector('[data-testid=stImage] img'); return i && i.src !== s; }",
+                    arg=before, timeout=180_000)
+            page.wait_for_timeout(1500)
             assert not page.get_by_test_id("stException").count()
             page.get_by_test_id("stImage").first.screenshot(path=str(shots / "predict_outlines.png"),
                                                            timeout=180_000)
+            for label in layers:  # back on for the pages that follow
+                page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
+                page.wait_for_timeout(1500)
 
             nav = page.get_by_test_id("stSidebarNav")
             if any((ROOT / "assets" / "samples").glob("*/[0-9]*/scene_gt.json")):
@@ -185,10 +195,13 @@ def test_drop_image_overlay_and_viewer(app_url):
                 _drop_iframes(page)
                 nav.get_by_text("Evaluate").click()
                 page.get_by_role("button", name="Run evaluation").first.click()
-                page.get_by_text("Images, worst first", exact=False).first.wait_for(timeout=300_000)
+                worst = page.get_by_text("Images, worst first", exact=False).first
+                worst.wait_for(timeout=300_000)
                 page.wait_for_timeout(2000)
                 assert not page.get_by_test_id("stException").count()
-                page.screenshot(path=str(shots / "evaluate.png"), full_page=True, timeout=180_000)
+                page.get_by_role("button", name="Open in Ground truth").first.scroll_into_view_if_needed()
+                page.wait_for_timeout(1000)
+                page.screenshot(path=str(shots / "evaluate.png"), timeout=180_000)
                 page.get_by_role("button", name="Open in Ground truth").first.click()
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 assert not page.get_by_test_id("stException").count()

@@ -99,6 +99,17 @@ def show_error(e: BaseException, what: str = "") -> None:
     st.error(f"{what}: {msg}" if what and what not in msg else msg)
 
 
+def unexpected_error(e: BaseException, what: str) -> str:
+    """Log an error the user did not cause, with its traceback and a short reference, and return the one line
+    the page shows: what failed, the exception's type and the reference, no message (it may hold server paths)."""
+    import logging
+    import uuid
+
+    ref = uuid.uuid4().hex[:8]
+    logging.getLogger(__name__).error("%s failed (reference %s)", what, ref, exc_info=e)
+    return f"{what}: failed unexpectedly ({type(e).__name__}); reference {ref} in the server log"
+
+
 def _named(msg: str, path: Path, label: str) -> str:
     """A message about ``path`` with the file named as the user knows it (an upload's temporary path hidden)."""
     msg = msg.replace(str(path), label)
@@ -615,7 +626,6 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     ``upload_scene_id``: the BOP ``scene_id`` the CSV gives an uploaded image (a bundled sample's name holds its
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
-    import logging
 
     from ..viz.overlay import draw_detections, instance_color
 
@@ -643,9 +653,8 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 run.error = str(e)
                 show_error(e, name)
             except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
-                logging.getLogger(__name__).exception("prediction failed on %s", name)
-                run.error = f"{type(e).__name__}: {e}"
-                st.error(f"{name}: prediction failed ({run.error})")
+                run.error = unexpected_error(e, f"{name}: prediction")
+                st.error(run.error)
             else:
                 run.image, run.K, run.detections, run.time_s = image, K, dets, dt
                 h, w = image.shape[:2]
@@ -758,10 +767,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
         show_error(e, name)
         return None
     except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
-        import logging
-
-        logging.getLogger(__name__).exception("prediction failed on the video %s", name)
-        st.error(f"{name}: prediction failed ({type(e).__name__}: {e})")
+        st.error(unexpected_error(e, f"{name}: prediction"))
         return None
     n = len(run.frames)
     st.markdown(f"**{name}**: {n} frames"
