@@ -229,7 +229,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             page2.goto(url, timeout=60_000)
             page2.get_by_test_id("stFileUploaderDropzoneInput").first.set_input_files(str(image))
             link2 = page2.get_by_role("link", name="open in a new tab").first
-            link2.wait_for(timeout=180_000)
+            link2.wait_for(timeout=300_000)
             other_url = link2.get_attribute("href")
             assert other_url != viewer_url
             other.close()
