@@ -120,6 +120,80 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
             "detections": dets, "uploads_timed": len(ts)}
 
 
+def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float) -> dict[str, Any]:
+    """The same uploads in a real browser: ``streamlit run app.py`` as a server, Debian's chromium driven by
+    Playwright. Each image goes to a fresh page (a new session, so earlier uploads are not redrawn); the time runs
+    from handing the file to the page's uploader until the overlay of that file is shown (its caption names it),
+    so it includes the upload over the websocket, the rerun and the image's transfer and display."""
+    import socket
+    import subprocess
+    import urllib.request
+
+    from playwright.sync_api import sync_playwright
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        raise AppMissing("chromium is not installed (apt-get install -y chromium): no browser to measure with")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = dict(os.environ, DEEP6DPOSE_CHECKPOINTS=str(ckpt_dir), DEEP6DPOSE_VIEWER="0")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_app_browser_"))
+    log = open(tmp / "streamlit.log", "wb")  # noqa: SIM115 - closed below, after the server
+    proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(APP), "--server.headless", "true",
+                             "--server.address", "127.0.0.1", "--server.port", str(port),
+                             "--browser.gatherUsageStats", "false"], cwd=common.ROOT, env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    ts, pred_ms = [], []
+    try:
+        deadline = time.time() + timeout
+        while True:
+            try:
+                with urllib.request.urlopen(url + "/_stcore/health", timeout=2) as r:
+                    if r.read().strip() == b"ok":
+                        break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.time() > deadline:
+                raise AppMissing(f"streamlit did not start: {(tmp / 'streamlit.log').read_text()[-1000:]}")
+            time.sleep(0.3)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=["--headless", "--no-sandbox", "--disable-gpu"])
+            try:
+                for i, rgb in enumerate(images):
+                    path = tmp / f"bench_{i:04d}.png"
+                    path.write_bytes(_png(rgb))
+                    page = browser.new_page(viewport={"width": 1400, "height": 1400})
+                    page.goto(url, timeout=timeout * 1000)
+                    drop = page.get_by_test_id("stFileUploaderDropzoneInput").first
+                    drop.wait_for(state="attached", timeout=timeout * 1000)
+                    h, w = rgb.shape[:2]
+                    caption = page.get_by_text(f"{path.name}: {w}x{h} px", exact=False).first
+                    t = time.perf_counter()
+                    drop.set_input_files(str(path))
+                    caption.wait_for(timeout=timeout * 1000)
+                    page.get_by_test_id("stImage").first.locator("img").wait_for(timeout=timeout * 1000)
+                    dt = time.perf_counter() - t
+                    found = re.search(r"(\d+) detections? in (\d+) ms", page.inner_text("body"))
+                    page.close()
+                    if i >= warmup:
+                        ts.append(dt)
+                        pred_ms.append(float(found.group(2)) if found else float("nan"))
+            finally:
+                browser.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"upload_to_overlay": common.summarize(ts), "predictor_ms_median": float(np.nanmedian(pred_ms)),
+            "uploads_timed": len(ts)}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", default=None, help="checkpoint to load in the app (default: random fast weights)")
@@ -129,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=8, help="timed uploads (default 8)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--timeout", type=float, default=120.0, help="seconds allowed per app rerun")
+    p.add_argument("--browser", action="store_true",
+                   help="also time the uploads in a real browser (streamlit run + chromium via Playwright)")
     p.add_argument("--out-json", default="out/bench_app.json")
     p.add_argument("--out-md", default="out/bench_app.md")
     return p
@@ -155,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = run_app(rgbs, ckpt_dir, a.warmup, a.timeout)
         direct = direct_calls(next(ckpt_dir.glob("*.safetensors")), rgbs, a.warmup)
+        if a.browser:
+            res["browser"] = run_browser(rgbs, ckpt_dir, a.warmup, a.timeout)
     except AppMissing as e:
         print(f"bench_app: {e}", file=sys.stderr)
         return 2
@@ -174,6 +252,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{direct['p90_ms']:.0f} ms |",
           f"| in-app call / direct call (medians) | {res['predictor_ms_median'] / direct['median_ms']:.2f}x |",
           f"| detections shown per image | {', '.join(map(str, res['detections']))} |"]
+    if "browser" in res:
+        b = res["browser"]
+        md += [f"| in chromium (streamlit run; file handed to the uploader -> its overlay shown), median / p90 "
+               f"({b['upload_to_overlay']['n']} uploads) | {b['upload_to_overlay']['median_ms']:.0f} / "
+               f"{b['upload_to_overlay']['p90_ms']:.0f} ms |",
+               f"| of which the predictor call in the browser session, median | {b['predictor_ms_median']:.0f} ms |"]
     common.write_outputs(rec, md, a.out_json, a.out_md)
     return 0
 
