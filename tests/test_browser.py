@@ -157,9 +157,15 @@ def test_drop_image_overlay_and_viewer(app_url):
                 assert r.status == 200
             page.wait_for_timeout(4000)  # let the embedded scene draw
             page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
+            # The rest of this session runs without the embedded viewer: software WebGL in this headless chromium
+            # takes a core while a scene is shown. The session's viewer server keeps running (opened below).
+            _drop_iframes(page)
+            sidebar = page.get_by_test_id("stSidebar")
+            sidebar.get_by_text("3D viewer", exact=True).first.click()
+            page.get_by_role("link", name="open in a new tab").wait_for(state="detached", timeout=180_000)
             # The model-outline layer: each mesh rendered at its pose (drawn on the overlay, same page).
             # Only the outlines: the other layers off (each click redraws the overlay).
-            page.get_by_test_id("stSidebar").get_by_text("Overlay", exact=True).first.click()  # the expander
+            sidebar.get_by_text("Overlay", exact=True).first.click()  # the expander
             layers = ("Masks", "2D boxes", "3D boxes", "Object axes (x y z = R G B)")
             for label in ("Model outlines (meshes rendered at the poses)", *layers):
                 before = page.get_by_test_id("stImage").first.locator("img").get_attribute("src")
@@ -171,9 +177,6 @@ def test_drop_image_overlay_and_viewer(app_url):
             assert not page.get_by_test_id("stException").count()
             page.get_by_test_id("stImage").first.screenshot(path=str(shots / "predict_outlines.png"),
                                                            timeout=180_000)
-            for label in layers:  # back on for the pages that follow
-                page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
-                page.wait_for_timeout(1500)
 
             nav = page.get_by_test_id("stSidebarNav")
             if any((ROOT / "assets" / "samples").glob("*/[0-9]*/scene_gt.json")):
@@ -187,7 +190,7 @@ def test_drop_image_overlay_and_viewer(app_url):
                 page.wait_for_function("t => !document.body.innerText.includes(t)", arg=first.split(":")[0],
                                        timeout=180_000)
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
-                page.wait_for_timeout(10000)  # the embedded scene fades in; at 4 s it was caught half drawn
+                page.wait_for_timeout(2000)
                 assert not page.get_by_test_id("stException").count()
                 page.screenshot(path=str(shots / "ground_truth.png"), full_page=True, timeout=180_000)
 
