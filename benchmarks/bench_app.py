@@ -126,8 +126,6 @@ def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: 
     from handing the file to the page's uploader until the overlay of that file is shown (its caption names it),
     so it includes the upload over the websocket, the rerun and the image's transfer and display."""
     import socket
-    import subprocess
-    import urllib.request
 
     from playwright.sync_api import sync_playwright
 
@@ -139,26 +137,10 @@ def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: 
         port = sock.getsockname()[1]
     env = dict(os.environ, DEEP6DPOSE_CHECKPOINTS=str(ckpt_dir), DEEP6DPOSE_VIEWER="0")
     tmp = Path(tempfile.mkdtemp(prefix="bench_app_browser_"))
-    log = open(tmp / "streamlit.log", "wb")  # noqa: SIM115 - closed below, after the server
-    proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(APP), "--server.headless", "true",
-                             "--server.address", "127.0.0.1", "--server.port", str(port),
-                             "--browser.gatherUsageStats", "false"], cwd=common.ROOT, env=env, stdout=log,
-                            stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
     ts, pred_ms = [], []
     try:
-        deadline = time.time() + timeout
-        while True:
-            try:
-                with urllib.request.urlopen(url + "/_stcore/health", timeout=2) as r:
-                    if r.read().strip() == b"ok":
-                        break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.time() > deadline:
-                raise AppMissing(f"streamlit did not start: {(tmp / 'streamlit.log').read_text()[-1000:]}")
-            time.sleep(0.3)
-        with sync_playwright() as pw:
+        with common.streamlit_server(port, env, ("--server.address", "127.0.0.1"), tmp / "streamlit.log",
+                                     timeout) as url, sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=chromium, args=["--headless", "--no-sandbox", "--disable-gpu"])
             try:
                 for i, rgb in enumerate(images):
@@ -185,12 +167,6 @@ def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: 
             finally:
                 browser.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
         shutil.rmtree(tmp, ignore_errors=True)
     return {"upload_to_overlay": common.summarize(ts), "predictor_ms_median": float(np.nanmedian(pred_ms)),
             "uploads_timed": len(ts)}

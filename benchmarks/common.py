@@ -257,6 +257,47 @@ def busy_processes(n: int, seconds: float) -> Iterator[list[subprocess.Popen]]:
             p.wait(timeout=30)
 
 
+@contextlib.contextmanager
+def streamlit_server(port: int, env: dict[str, str], flags: Sequence[str] = (), log: Path | None = None,
+                     timeout_s: float = 120.0) -> Iterator[str]:
+    """``streamlit run app.py`` on 127.0.0.1:``port`` (plus ``flags``) while the block runs; yields its URL once
+    ``/_stcore/health`` answers, then terminates it (killed after 20 s). Output goes to ``log`` (else nowhere).
+
+    Raises:
+        RuntimeError: the server exited or did not answer within ``timeout_s`` (the log's end in the message).
+    """
+    import urllib.request
+
+    out = open(log, "wb") if log is not None else subprocess.DEVNULL  # noqa: SIM115 - closed below
+    proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(ROOT / "app.py"), "--server.headless",
+                             "true", "--server.port", str(port), "--browser.gatherUsageStats", "false", *flags],
+                            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                with urllib.request.urlopen(url + "/_stcore/health", timeout=2) as r:
+                    if r.read().strip() == b"ok":
+                        break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                tail = Path(log).read_text(errors="replace")[-2000:] if log is not None else ""
+                raise RuntimeError(f"streamlit did not start (exit code {proc.poll()}): {tail}")
+            time.sleep(0.3)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        if log is not None:
+            out.close()
+
+
 # ----------------------------------------------------------------------------------------------- output
 def write_outputs(record: dict[str, Any], md_lines: list[str], out_json: str | os.PathLike, out_md: str | os.PathLike,
                   quiet: bool = False) -> None:

@@ -80,6 +80,7 @@ def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, nam
         if a.ndim != 3 or a.shape[2] != 3:
             raise InputError(f"{what}: expected an HxWx3 RGB array, got shape {source.shape}")
         rgb = np.ascontiguousarray(a)
+        _check_size(what, rgb.shape[1], rgb.shape[0])
     else:
         if isinstance(source, Image.Image):
             img = source
@@ -108,7 +109,6 @@ def read_image(source: str | os.PathLike | bytes | Image.Image | np.ndarray, nam
             rgb = _to_rgb8(img)
         except (OSError, SyntaxError, ValueError) as e:
             raise InputError(f"{what}: corrupt or truncated image ({e})") from None
-    _check_size(what, rgb.shape[1], rgb.shape[0])
     return rgb
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import shutil
 import socket
-import subprocess
 import sys
 import time
 import urllib.request
@@ -21,6 +20,8 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import common  # noqa: E402 - benchmarks/common.py: streamlit_server
 SHOTS_ENV = "DEEP6DPOSE_SCREENSHOTS"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -99,35 +100,11 @@ def app_url(tmp_path_factory):
     ckpts = _checkpoint_dir(tmp)
     if ckpts is not None:
         env["DEEP6DPOSE_CHECKPOINTS"] = str(ckpts)
-    port = _free_port()
-    log = open(tmp / "streamlit.log", "wb")  # noqa: SIM115 - the server outlives this block; closed below
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "streamlit", "run", str(ROOT / "app.py"), "--server.headless", "true",
-         "--server.address", "127.0.0.1", "--server.port", str(port), "--browser.gatherUsageStats", "false"],
-        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(url + "/_stcore/health", timeout=2) as r:
-                    if r.read().strip() == b"ok":
-                        break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"streamlit did not start: {(tmp / 'streamlit.log').read_text()[-2000:]}")
-            time.sleep(0.5)
+    # The session's viser servers live in the server process and end with it.
+    with common.streamlit_server(_free_port(), env, ("--server.address", "127.0.0.1"), tmp / "streamlit.log") as url:
         # The checkout is written only when asked, and README screenshots come from the bundled checkpoint only.
         asked = os.environ.get(SHOTS_ENV)
         yield url, tmp, (ROOT / asked if asked and ckpts is None else tmp / "screenshots")
-    finally:
-        proc.terminate()  # the session's viser servers live in this process and end with it
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
 
 
 def test_drop_image_overlay_and_viewer(app_url):

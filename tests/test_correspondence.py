@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from deep6dpose.coords import cell_centres, instance_coordinates, model_coordinates, sample_on_boxes
-from deep6dpose.data.bop import load_models_info, load_ply
+from deep6dpose.data.bop import load_ply
 from deep6dpose.pnp import solve_pose
 from deep6dpose.symmetry import axis_rotation, canonical_pose
 

@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import os
 import socket
-import subprocess
 import sys
-import time
 import tomllib
-import urllib.request
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
+sys.path.insert(0, str(REPO / "benchmarks"))
+import common  # noqa: E402 - benchmarks/common.py: streamlit_server
 
 
 def _other_address() -> str | None:
@@ -67,30 +66,10 @@ def test_streamlit_server_binds_loopback_unless_opted_in(how, env_extra, flags):
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("STREAMLIT_")}
     env |= {"DEEP6DPOSE_VIEWER": "0", "PYTHONPATH": str(REPO), **env_extra}
-    proc = subprocess.Popen([PY, "-m", "streamlit", "run", "app.py", "--server.port", str(port),
-                             "--server.headless", "true", *flags], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/_stcore/health", timeout=2) as r:
-                    assert r.status == 200
-                    break
-            except OSError:
-                assert proc.poll() is None, "streamlit exited"
-                assert time.monotonic() < deadline, "streamlit did not start"
-                time.sleep(0.5)
+    with common.streamlit_server(port, env, flags, timeout_s=90):
         other = _other_address()
         if other is not None:
             assert _reachable(other, port) == (how != "default"), (how, other, port)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def test_viewer_binds_loopback_by_default(monkeypatch):

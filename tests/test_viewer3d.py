@@ -296,8 +296,6 @@ def _toggle_message(handle, value: bool) -> bytes:
 def test_foreign_websocket_clients_get_no_scene_and_cannot_steer(viewer):
     """A local process that finds a session's viewer port, without the secret in the session's URL, is closed
     before it receives the uploaded image or sends a GUI change; the owner's URL gets the scene."""
-    import cv2
-
     rng = np.random.default_rng(3)
     img = rng.integers(0, 255, (240, 320, 3), np.uint8)
     viewer.show(img, K, [Detection(1, "tetra", 0.9, np.zeros(4), np.zeros((240, 320), bool), np.eye(3),

@@ -607,9 +607,6 @@ class EvaluationStore:
         with self._lock:
             return self._items.get(key)
 
-    def __len__(self) -> int:
-        return len(self._items)
-
 
 def _data_names(data: Any) -> str:
     """Folder names of a summary's ``data`` entry (a path or a list of paths)."""
