@@ -1,8 +1,8 @@
 """deep6dpose Streamlit app: 6D object poses from one RGB image (run ``streamlit run app.py``).
 
-The pages under ``pages/`` are thin; each starts with the shared sidebar (:mod:`deep6dpose.app.ui`): checkpoint,
+The pages under ``pages/`` are thin; each starts with the shared sidebar (:mod:`deep6dpose.app.sidebar`): checkpoint,
 score threshold, object models, camera K. Their values are kept in the session state outside the widgets'
-own keys, so they persist while the user moves between pages (:func:`deep6dpose.app.ui.persistent`).
+own keys, so they persist while the user moves between pages (:func:`deep6dpose.app.widgets.persistent`).
 """
 
 import streamlit as st

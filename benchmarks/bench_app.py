@@ -84,7 +84,7 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
         raise AppMissing(f"{APP} does not exist: the Streamlit app has to be written before it can be measured")
     from streamlit.testing.v1 import AppTest
 
-    os.environ["DEEP6DPOSE_CHECKPOINTS"] = str(ckpt_dir)  # deep6dpose.app.ui.CHECKPOINTS_ENV
+    os.environ["DEEP6DPOSE_CHECKPOINTS"] = str(ckpt_dir)  # deep6dpose.app.sidebar.CHECKPOINTS_ENV
     os.environ["DEEP6DPOSE_VIEWER"] = "0"  # the 3D viewer (a viser server) is not part of upload-to-overlay
     t = time.perf_counter()
     at = AppTest.from_file(str(APP), default_timeout=timeout)

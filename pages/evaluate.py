@@ -2,8 +2,9 @@
 
 import streamlit as st
 
-from deep6dpose.app import ui
+from deep6dpose.app.sidebar import page_model
+from deep6dpose.app.panels.evaluate import evaluate_panel
 
 st.title("Evaluate on a BOP dataset")
-predictor, checkpoint_path, threshold, objects = ui.page_model()
-ui.evaluate_panel(predictor, threshold, checkpoint_path, objects)
+predictor, checkpoint_path, threshold, objects = page_model()
+evaluate_panel(predictor, threshold, checkpoint_path, objects)

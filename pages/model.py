@@ -2,9 +2,10 @@
 
 import streamlit as st
 
-from deep6dpose.app import ui
+from deep6dpose.app.sidebar import sidebar_checkpoint
+from deep6dpose.app.panels.model import method_notes, model_panel
 
 st.title("Model / About")
-_, checkpoint_path = ui.sidebar_checkpoint()
-ui.model_panel(checkpoint_path)
-ui.method_notes()
+_, checkpoint_path = sidebar_checkpoint()
+model_panel(checkpoint_path)
+method_notes()

@@ -428,16 +428,16 @@ def _png(h: int = H_K, w: int = W_K, seed: int = 0) -> bytes:
 @pytest.fixture
 def fake_app(monkeypatch, tmp_path):
     """The app wired to the fake predictor (one bundled 'checkpoint'), viewer off, cwd in a temporary folder."""
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
 
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
     (ckpts / "fake.safetensors").write_bytes(b"fake")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.chdir(tmp_path)
     predictor = FakePredictor()
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: predictor)
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: predictor)
     return predictor
 
 
@@ -582,10 +582,10 @@ def _as_upload(name: str) -> str:
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
 def test_uploaded_bad_checkpoint_message(name, monkeypatch, tmp_path):
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
 
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))  # no bundled checkpoint
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path / "none"))  # no bundled checkpoint
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.chdir(tmp_path)
     at = _app()
     _upload(at, "ckpt_upload", _as_upload(name), (BAD / "checkpoints" / name).read_bytes(), "application/octet-stream")
@@ -600,11 +600,11 @@ def test_bad_checkpoints_then_a_good_one_predicts(monkeypatch, tmp_path, good_ch
     """One session: every bad checkpoint in turn (a message each), then a real one predicts a good image."""
     import torch
 
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
 
     torch.set_num_threads(1)
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path / "none"))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.chdir(tmp_path)
     at = _app()
     for name in sorted(BAD_CHECKPOINTS):
@@ -802,10 +802,10 @@ def test_app_routes_show_the_byte_limit_message(fake_app, monkeypatch):
 
 
 def test_uploaded_checkpoint_over_the_limit(monkeypatch, tmp_path, good_checkpoint):
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
 
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path / "none"))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path / "none"))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "checkpoint", 1000)
     at = _app()
     _upload(at, "ckpt_upload", "big.safetensors", Path(good_checkpoint).read_bytes(), "application/octet-stream")

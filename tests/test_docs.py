@@ -79,3 +79,30 @@ def test_documented_command_parses(argv: list[str]) -> None:
         parse_args(args)
     except SystemExit as e:  # argparse: unknown option, bad value
         pytest.fail(f"{' '.join(argv)}: does not parse (exit {e.code})")
+
+
+def _architecture_tree() -> set[str]:
+    """The paths the tree of docs/architecture.md lists under ``deep6dpose/`` (indentation gives the folder)."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    block = re.search(r"```\n(deep6dpose/\n.*?)```", text, flags=re.S)[1]
+    listed, stack = set(), []  # stack: (indent, folder)
+    for line in block.splitlines():
+        m = re.match(r"( *)(\S+)", line)
+        if not m or not re.fullmatch(r"[\w.]+/?|[\w.]+/", m[2]) or not (m[2].endswith(".py") or m[2].endswith("/")):
+            continue
+        indent, name = len(m[1]), m[2]
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        path = "/".join([s for _, s in stack] + [name.rstrip("/")])
+        if name.endswith("/"):
+            stack.append((indent, name.rstrip("/")))
+        else:
+            listed.add(path)
+    return listed
+
+
+def test_the_architecture_page_lists_every_module_where_it_is():
+    listed = _architecture_tree()
+    modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "deep6dpose").rglob("*.py")}
+    assert modules - listed == set(), "modules missing from docs/architecture.md"
+    assert {p for p in listed if p.startswith("deep6dpose/")} - modules == set(), "listed but not there"

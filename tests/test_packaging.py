@@ -66,4 +66,4 @@ def test_the_core_imports_without_streamlit_and_only_the_app_package_imports_it(
     offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "deep6dpose").rglob("*.py")
                  if p.relative_to(ROOT / "deep6dpose").parts[0] != "app" and pattern.search(p.read_text())]
     assert offenders == []
-    assert pattern.search((ROOT / "deep6dpose" / "app" / "ui.py").read_text())  # the check can see an import
+    assert pattern.search((ROOT / "deep6dpose" / "app" / "sidebar.py").read_text())  # the check can see an import

@@ -68,15 +68,15 @@ def test_predict_page_runs_a_video_frame_by_frame(monkeypatch, tmp_path):
     from test_app import FakePredictor, _app, _texts
 
     from deep6dpose.app import support as sup
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
 
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
     (ckpts / "fake.safetensors").write_bytes(b"fake")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     fake = FakePredictor()
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: fake)
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: fake)
     at = _app()
     at.file_uploader(key="video").upload("clip.mp4", _clip(h=240, w=320), "video/mp4").run()
     assert not at.exception and not at.error, (at.exception, _texts(at.error))

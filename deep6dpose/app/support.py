@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from ..errors import BOPFormatError, Deep6DPoseError, InputError
+from ..fileio import user_path
 from ..geometry import (
     Camera,
     check_intrinsics,
@@ -887,7 +888,11 @@ def resolve_object_models(checkpoint_stem: str, names: Mapping[int, str], models
         user_folder: a folder the user typed (blank or None: search). shared_data: ``../shared/data`` by default.
     """
     if user_folder is not None and str(user_folder).strip():
-        p = Path(str(user_folder).strip()).expanduser()
+        try:
+            p = user_path(user_folder)
+        except InputError as e:
+            return ObjectModels(None, "boxes", f"{e}; 3D boxes from the checkpoint's models_info stand in for the "
+                                               "meshes")
         if not p.is_dir():
             return ObjectModels(None, "boxes", f"{p}: not a folder; 3D boxes from the checkpoint's models_info "
                                                "stand in for the meshes")

@@ -154,7 +154,7 @@ class ViewerServer:
 
         The check runs in viser's own connection handler, which awaits it before it starts sending the scene to
         the client or reading the client's messages; a refused client is closed (code 1008). It reaches into
-        viser's websocket server (the pinned viser version; ``tests/test_viewer3d.py`` checks that foreign
+        viser's websocket server (the pinned viser version; ``tests/viz/test_viewer3d.py`` checks that foreign
         clients get nothing), and refuses to serve at all when that server is not there to guard.
         """
         ws = getattr(self._server, "_websock_server", None)

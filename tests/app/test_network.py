@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 sys.path.insert(0, str(REPO / "benchmarks"))
 import common  # noqa: E402 - benchmarks/common.py: streamlit_server

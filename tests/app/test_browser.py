@@ -1,7 +1,7 @@
 """End to end in a real browser: ``streamlit run app.py`` as a subprocess, Debian's chromium driven by Python
 Playwright drops an image on the uploader, waits for the overlay, follows the 3D-viewer link, and saves
 screenshots into tmp. The README's ``docs/screenshots/`` are refreshed only on request, from the bundled checkpoint:
-``DEEP6DPOSE_SCREENSHOTS=docs/screenshots .venv/bin/python -m pytest tests/test_browser.py``.
+``DEEP6DPOSE_SCREENSHOTS=docs/screenshots .venv/bin/python -m pytest tests/app/test_browser.py``.
 
 Skips when chromium is not installed (``apt-get install -y chromium``); ``playwright install`` is never used.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import common  # noqa: E402 - benchmarks/common.py: streamlit_server
 SHOTS_ENV = "DEEP6DPOSE_SCREENSHOTS"

@@ -12,7 +12,7 @@ from scipy.spatial.distance import pdist
 from deep6dpose.data import bop
 from deep6dpose.data import objects as objects_mod
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ASSETS = REPO / "assets" / "objects"
 
 # A rotation S is a symmetry when (almost) every vertex mapped by S lands on a vertex (within 1% of the diameter:

@@ -13,7 +13,7 @@ from deep6dpose.symmetry import axis_rotation
 
 pytest.importorskip("moderngl")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OBJECTS = ROOT / "assets" / "objects"
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 H, W = 480, 640

@@ -8,7 +8,7 @@ sessions' tables differ from one another (no cross-talk), and every session has 
 port and URL, each answering). The per-session latency under this load is printed (p50 / p95); the test asserts
 correctness, not speed. Reproduce the figures with::
 
-    .venv/bin/pytest tests/test_concurrency.py -q -s    (with nothing else running on the machine)
+    .venv/bin/pytest tests/app/test_concurrency.py -q -s    (with nothing else running on the machine)
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from PIL import Image
 from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
 
-APP = str(Path(__file__).resolve().parents[1] / "app.py")
+APP = str(Path(__file__).resolve().parents[2] / "app.py")
 N_SESSIONS = 8
 THRESHOLD = 0.05  # an untrained network scores every class about equally: a low threshold gives many detections
 K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 119.5], [0.0, 0.0, 1.0]])
@@ -84,13 +84,13 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
     from streamlit.testing.v1 import AppTest
 
     from deep6dpose.inference import Predictor
-    from deep6dpose.app import ui
+    from deep6dpose.app import sidebar, viewer_panel
     from deep6dpose.app.viewers import registry
 
     torch.set_num_threads(1)
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(checkpoint.parent))
-    monkeypatch.setenv(ui.VIEWER_ENV, "1")
-    ui.load_predictor.clear()
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(checkpoint.parent))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "1")
+    sidebar.load_predictor.clear()
 
     images = [_image(i) for i in range(N_SESSIONS)]
     # Reference: the same checkpoint, single-threaded, one image at a time, K as the page computes it.
@@ -151,10 +151,10 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
             with urllib.request.urlopen(u, timeout=10) as r:
                 assert r.status == 200
         assert len(registry().sessions()) == N_SESSIONS
-        assert len({id(ui.load_predictor(str(checkpoint), checkpoint.stat().st_mtime_ns))}) == 1
+        assert len({id(sidebar.load_predictor(str(checkpoint), checkpoint.stat().st_mtime_ns))}) == 1
     finally:
         registry().stop_all()
-        ui.load_predictor.clear()
+        sidebar.load_predictor.clear()
     lat = np.array(latencies)
     print(f"\n{N_SESSIONS} concurrent sessions, one shared Predictor (CPU, torch threads 1): per-session latency "
           f"p50 {np.percentile(lat, 50):.2f} s, p95 {np.percentile(lat, 95):.2f} s, max {lat.max():.2f} s; "

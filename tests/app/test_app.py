@@ -20,9 +20,9 @@ from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
 from deep6dpose.geometry import box3d_corners, project_points
 from deep6dpose.structures import Detection
-from deep6dpose.app import ui
+from deep6dpose.app import sidebar, viewer_panel
 
-APP = str(Path(__file__).resolve().parents[1] / "app.py")
+APP = str(Path(__file__).resolve().parents[2] / "app.py")
 H, W = 240, 320
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]])
 CUBE = {"min_x": -40.0, "min_y": -40.0, "min_z": -40.0, "size_x": 80.0, "size_y": 80.0, "size_z": 80.0,
@@ -104,11 +104,11 @@ def fake(monkeypatch, tmp_path, sample_dataset):
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
     (ckpts / "fake.safetensors").write_bytes(b"fake")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.setattr(sup, "SAMPLES_DIR", sample_dataset)
     predictor = FakePredictor()
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: predictor)
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: predictor)
     return predictor
 
 
@@ -288,7 +288,7 @@ def test_predict_bundled_sample_picker(fake):
 def test_predict_with_viewer_embeds_session_scene(fake, monkeypatch):
     from deep6dpose.app.viewers import registry
 
-    monkeypatch.setenv(ui.VIEWER_ENV, "1")
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "1")
     at = _app()
     try:
         _upload(at, "a.png", _rgb_png())
@@ -405,8 +405,8 @@ def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatc
     import torch
 
     torch.set_num_threads(1)
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(real_checkpoint.parent))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(real_checkpoint.parent))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     at = _app()
     _upload(at, "photo.png", _rgb_png(300, 400))
     assert not at.error, _texts(at.error)
@@ -423,7 +423,7 @@ def test_model_page_and_predict_with_real_checkpoint(real_checkpoint, monkeypatc
     assert any("Training history" in t and "2.0 h" in t for t in _texts(at.markdown))
 
 
-BUNDLED_SAMPLES = Path(__file__).resolve().parents[1] / "assets" / "samples"
+BUNDLED_SAMPLES = Path(__file__).resolve().parents[2] / "assets" / "samples"
 
 
 @pytest.mark.skipif(not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")), reason="assets/samples not built yet")
@@ -445,11 +445,11 @@ def test_ground_truth_page_on_the_bundled_samples(monkeypatch, tmp_path):
                               g.t + np.array([5.0, 0.0, 0.0])) for g in ds.gt(i)]
 
     oracle = Oracle()
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: oracle)
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: oracle)
     ckpts = tmp_path
     (ckpts / "oracle.safetensors").write_bytes(b"x")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(ckpts))
     at = _app()
     at.switch_page("pages/ground_truth.py").run()
     assert not at.exception and not at.error, _texts(at.error)
@@ -566,8 +566,8 @@ def test_store_upload_is_content_addressed(tmp_path):
 
 
 def test_uploaded_bad_checkpoint_gives_message_and_page_lives(monkeypatch, tmp_path):
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path))  # no bundled checkpoint: the upload is the only option
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path))  # no bundled checkpoint: the upload is the only option
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     at = _app()
     assert at.selectbox(key="ckpt_choice").options == ["Upload a checkpoint ..."]
     assert any("Choose or upload a checkpoint" in t for t in _texts(at.info))
@@ -584,7 +584,7 @@ def test_uploaded_bad_checkpoint_gives_message_and_page_lives(monkeypatch, tmp_p
     assert errors and all(e.startswith("mine.safetensors") and "deep6dpose_uploads" not in e for e in errors), errors
 
 
-BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / ui.DEFAULT_CHECKPOINT
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[2] / "assets" / "checkpoints" / sidebar.DEFAULT_CHECKPOINT
 
 
 @pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
@@ -596,10 +596,10 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
     from deep6dpose.data.bop import BOPDataset
 
     torch.set_num_threads(1)
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
-    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
+    monkeypatch.delenv(sidebar.CHECKPOINTS_ENV, raising=False)
     at = _app()
-    assert at.selectbox(key="ckpt_choice").value == ui.DEFAULT_CHECKPOINT
+    assert at.selectbox(key="ckpt_choice").value == sidebar.DEFAULT_CHECKPOINT
     first = at.multiselect(key="sample_images").options[0]
     at.multiselect(key="sample_images").select(first).run()
     assert not at.exception and not at.error, _texts(at.error)
@@ -617,8 +617,8 @@ def _bundled_app_on_first_sample(monkeypatch):
     import torch
 
     torch.set_num_threads(1)
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
-    monkeypatch.delenv(ui.CHECKPOINTS_ENV, raising=False)
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
+    monkeypatch.delenv(sidebar.CHECKPOINTS_ENV, raising=False)
     at = _app()
     first = at.multiselect(key="sample_images").options[0]
     at.multiselect(key="sample_images").select(first).run()
@@ -691,12 +691,12 @@ def two_checkpoints(monkeypatch, tmp_path, sample_dataset):
                   "lmo.safetensors": FakePredictor(LMO_CLASSES, LMO_INFO, score_threshold=0.75)}
     for name in predictors:
         (ckpts / name).write_bytes(b"fake")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(ckpts))
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(ckpts))
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.setattr(sup, "SAMPLES_DIR", sample_dataset)
     monkeypatch.setattr(sup, "SHARED_DATA_DIR", tmp_path / "no_shared", raising=False)  # (absent in old versions)
-    monkeypatch.setattr(ui, "DEFAULT_CHECKPOINT", "cubes.safetensors")
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: predictors[Path(path).name])
+    monkeypatch.setattr(sidebar, "DEFAULT_CHECKPOINT", "cubes.safetensors")
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: predictors[Path(path).name])
     return predictors
 
 
@@ -812,7 +812,7 @@ def _under(paths, folder: Path) -> list[Path]:
 def test_lmo_viewer_uses_lmo_meshes_never_the_bundled_objects(lmo_data, ply_reads, monkeypatch):
     from deep6dpose.app.viewers import registry
 
-    monkeypatch.setenv(ui.VIEWER_ENV, "1")
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "1")
     at = _app()
     try:
         at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
@@ -907,10 +907,10 @@ def test_ground_truth_page_scores_as_evaluate_does(monkeypatch, tmp_path):
     oracle = Oracle()
     report = evaluate_dataset(oracle, ds, max_images=1, progress=False)
     expected = {r.gt_id: r.add_s for r in report.results[0].rows}
-    monkeypatch.setenv(ui.VIEWER_ENV, "0")
-    monkeypatch.setattr(ui, "load_predictor", lambda path, mtime: oracle)
+    monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime: oracle)
     (tmp_path / "oracle.safetensors").write_bytes(b"x")
-    monkeypatch.setenv(ui.CHECKPOINTS_ENV, str(tmp_path))
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path))
     at = _app()
     at.switch_page("pages/ground_truth.py").run()
     assert not at.exception and not at.error and not at.warning, (_texts(at.error), _texts(at.warning))

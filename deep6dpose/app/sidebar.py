@@ -1,0 +1,345 @@
+"""The shared sidebar: checkpoint, score threshold, object models, refinement, overlay layers, camera K.
+
+The pages (``pages/*.py``) start with these; their values persist across pages (:func:`deep6dpose.app.widgets.persistent`).
+The logic behind them (decoding, parsing, object sets) lives in :mod:`deep6dpose.app.support`, tested without
+Streamlit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import streamlit as st
+
+from . import support as sup
+from ..errors import Deep6DPoseError, InputError
+from .widgets import kept, named, persistent, set_kept
+
+
+CHECKPOINTS_ENV = "DEEP6DPOSE_CHECKPOINTS"  # folder of bundled checkpoints (default assets/checkpoints)
+_UPLOADED = "Upload a checkpoint ..."
+DEFAULT_CHECKPOINT = "objects.safetensors"  # the bundled objects' model, matching assets/samples
+
+
+def checkpoints_dir() -> Path:
+    """Folder of the bundled checkpoints: ``$DEEP6DPOSE_CHECKPOINTS`` or ``assets/checkpoints``."""
+    return Path(os.environ.get(CHECKPOINTS_ENV) or sup.CHECKPOINTS_DIR)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Checkpoint, threshold, object models
+# ------------------------------------------------------------------------------------------------------------
+
+
+@st.cache_resource(show_spinner="Loading the checkpoint ...", max_entries=4)
+def load_predictor(path: str, mtime_ns: int, pose_source: str | None = None) -> Any:
+    """One :class:`deep6dpose.inference.Predictor` per checkpoint file version and pose source, shared by all
+    sessions (it is thread-safe and read-only). ``pose_source`` None: the checkpoint's own."""
+    from ..inference import Predictor
+
+    return Predictor.from_checkpoint(path, pose_source=pose_source)
+
+
+def _ckpt_upload_changed() -> None:
+    """The checkpoint uploader was cleared or given another file: forget the file uploaded before."""
+    if st.session_state.get("ckpt_upload") is None:
+        st.session_state.pop("_ckpt_uploaded", None)
+
+
+def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
+    """The sidebar's checkpoint picker (bundled files or an upload), kept across pages.
+
+    Returns:
+        (predictor or None, its path). The checkpoint's name is :func:`checkpoint_label`.
+    """
+    ss = st.session_state
+    bundled = sup.bundled_checkpoints(checkpoints_dir())
+    options = [p.name for p in bundled] + [_UPLOADED]
+    default = DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT in options else options[0]
+    choice = st.sidebar.selectbox("Checkpoint", options, **persistent("ckpt_choice", default, lambda v: v in options),
+                                  help="Bundled checkpoints from assets/checkpoints, or your own .safetensors file")
+    path: Path | None = None
+    if choice == _UPLOADED:
+        up = st.sidebar.file_uploader("Checkpoint file (.safetensors)", type=["safetensors"], key="ckpt_upload",
+                                      on_change=_ckpt_upload_changed)
+        earlier = ss.get("_ckpt_uploaded")
+        if up is not None:
+            try:
+                path, label = sup.store_upload(up.getvalue(), up.name), up.name
+            except InputError as e:
+                st.sidebar.error(str(e))
+                ss["_ckpt_active"] = None
+                return None, None
+            ss["_ckpt_uploaded"] = (str(path), label)
+        elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
+            path, label = Path(earlier[0]), earlier[1]
+            st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
+        else:
+            ss["_ckpt_active"] = None
+            return None, None
+    else:
+        path = bundled[options.index(choice)]
+        label = path.name
+    ss["_ckpt_active"] = (str(path), label)
+    try:
+        predictor = load_predictor(str(path), path.stat().st_mtime_ns)
+        if getattr(getattr(predictor, "config", None), "coords_head", False):
+            sources = {"regress": "regressed (the pose head)", "pnp": "PnP on the predicted coordinates"}
+            own = predictor.pose_source
+            pick = st.sidebar.radio(
+                "Pose from", list(sources), format_func=lambda k: sources[k] + (" (default)" if k == own else ""),
+                **persistent("pose_source", own, lambda v: v in sources),
+                help="this checkpoint has an object-coordinate head: its poses can come from the regression or "
+                     "from PnP-RANSAC on the coordinate maps (which the Predict page then shows)")
+            if pick != own:
+                predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
+    except Deep6DPoseError as e:
+        st.sidebar.error(named(str(e), path, label))
+        return None, path
+    except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
+        st.sidebar.error(named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label))
+        return None, path
+    st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
+                       f"{predictor.image_size[0]} px")
+    return predictor, path
+
+
+def page_model() -> tuple[Any, Path | None, float, sup.ObjectModels]:
+    """The sidebar of a page that runs the model: checkpoint, threshold, object models. Stops the page with a
+    note when no checkpoint is chosen. Returns (predictor, its path, the score threshold, its object models)."""
+    predictor, checkpoint_path = sidebar_checkpoint()
+    if predictor is None:
+        st.info("Choose or upload a checkpoint in the sidebar to run the model.")
+        st.stop()
+    return predictor, checkpoint_path, sidebar_threshold(predictor), sidebar_object_models(predictor)
+
+
+def checkpoint_label() -> str | None:
+    """The chosen checkpoint's file name as the user knows it (an upload's own name), or None."""
+    active = st.session_state.get("_ckpt_active")
+    return active[1] if active else None
+
+
+def calibrated_threshold(predictor: Any) -> float:
+    """The checkpoint's own score threshold (``Predictor.score_threshold``: its config's ``box_score_thresh``,
+    which ``deep6dpose.calibrate`` sets), as the slider shows it."""
+    return round(float(np.clip(predictor.score_threshold, 0.05, 1.0)), 2)
+
+
+def _threshold_set_by_user() -> None:
+    st.session_state["_thr_explicit"] = True
+
+
+def _use_calibrated(value: float) -> None:
+    set_kept("score_threshold", value)
+    st.session_state["_thr_explicit"] = False
+
+
+def sidebar_threshold(predictor: Any) -> float:
+    """Sidebar slider for the minimum detection score, kept across pages.
+
+    It starts at the checkpoint's calibrated threshold; choosing another checkpoint moves it to that one's
+    calibrated threshold (and says so), unless the user has moved the slider, in which case their value stays and
+    the caption names the calibrated one with a button to go back to it.
+    """
+    ss = st.session_state
+    calibrated = calibrated_threshold(predictor)
+    active = ss.get("_ckpt_active")
+    name = Path(active[1]).stem if active else "the checkpoint"
+    switched = "_thr_for" in ss and ss["_thr_for"] != active
+    if ss.get("_thr_for") != active:
+        if not ss.get("_thr_explicit") or kept("score_threshold") is None:
+            set_kept("score_threshold", calibrated)
+        ss["_thr_for"] = active
+    value = st.sidebar.slider("Score threshold", 0.05, 1.0, step=0.05,
+                              **persistent("score_threshold", calibrated, on_change=_threshold_set_by_user))
+    if abs(value - calibrated) < 1e-9:
+        st.sidebar.caption(f"{'Set to ' if switched else ''}{name}'s calibrated threshold ({calibrated:.2f})")
+    else:
+        st.sidebar.caption(f"Your threshold; {name}'s calibrated one is {calibrated:.2f}")
+        st.sidebar.button(f"Use {calibrated:.2f}", key="thr_calibrated", on_click=_use_calibrated,
+                          args=(calibrated,))
+    return float(value)
+
+
+def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
+    """Where the checkpoint's object models come from (for the 3D viewer, the overlays and the metrics), shown
+    in the sidebar: found automatically (``assets/objects`` for the bundled objects, ``../shared/data/<name>/models``
+    next to the repository), or a folder the user types (kept per checkpoint); otherwise 3D boxes from the
+    checkpoint's ``models_info``. A folder is only used when its objects are the checkpoint's (ids, names,
+    diameters), so another set's meshes are never drawn by id."""
+    active = st.session_state.get("_ckpt_active")
+    stem = Path(active[1]).stem if active else ""
+    key = f"models_dir_{hashlib.sha1(str(active).encode()).hexdigest()[:10]}"
+    with st.sidebar.expander("Object models", expanded=False):
+        typed = st.text_input("BOP models folder (blank: found automatically)", **persistent(key, ""),
+                              help="A folder with models_info.json and obj_000001.ply ... of this checkpoint's "
+                                   "objects (e.g. $DATA/lmo/models)")
+        found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        for line in found.problems[:8]:
+            st.caption(line)
+    (st.sidebar.warning if found.problems or (typed.strip() and found.folder is None) else st.sidebar.caption)(
+        found.note)
+    return found
+
+
+@st.cache_resource(show_spinner="Reading the object models ...", max_entries=8)
+def _model_vertices(folder: str, obj_ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+    """Model vertices (mm) of a models folder, read once per folder for every session."""
+    return sup.evaluation_points(folder, obj_ids)[0]
+
+
+def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> dict[int, np.ndarray] | None:
+    """The sidebar switch of the silhouette refinement (:mod:`deep6dpose.refine`), kept across pages.
+
+    Returns:
+        the object models' vertices the refinement fits when it is on, else None. It needs the meshes, so it is
+        off (and says why) when the checkpoint's object models were not found.
+    """
+    available = objects.folder is not None
+    on = st.sidebar.checkbox(
+        "Refine poses on the masks", **persistent("refine", False), disabled=not available,
+        help="a few gradient steps that fit each object's projected model to its predicted mask (depth and tilt "
+             "above all); a fit that stays poor keeps the network's pose. It needs the object models"
+             + ("" if available else ": none were found for this checkpoint (see Object models)"))
+    if not (on and available):
+        return None
+    return _model_vertices(str(objects.folder), tuple(sorted(predictor.names)))
+
+
+@dataclass
+class OverlayOptions:
+    """Which layers :func:`deep6dpose.viz.overlay.draw_detections` draws (its keyword arguments)."""
+
+    show_masks: bool = True
+    show_boxes: bool = True
+    show_box3d: bool = True
+    show_axes: bool = True
+    show_coords: bool = True  # a second image: the predicted object-coordinate maps (a coordinate head only)
+    show_models: bool = False  # the meshes rendered at their poses, outlined (needs the object models)
+
+    def layers(self) -> dict[str, bool]:
+        """The keyword arguments of :func:`deep6dpose.viz.overlay.draw_detections`."""
+        return {"show_masks": self.show_masks, "show_boxes": self.show_boxes, "show_box3d": self.show_box3d,
+                "show_axes": self.show_axes}
+
+
+def sidebar_overlay_options() -> OverlayOptions:
+    """Sidebar checkboxes for the overlay layers (kept across pages)."""
+    with st.sidebar.expander("Overlay", expanded=False):
+        return OverlayOptions(
+            show_masks=st.checkbox("Masks", **persistent("ov_masks", True)),
+            show_boxes=st.checkbox("2D boxes", **persistent("ov_boxes", True)),
+            show_box3d=st.checkbox("3D boxes", **persistent("ov_box3d", True)),
+            show_axes=st.checkbox("Object axes (x y z = R G B)", **persistent("ov_axes", True)),
+            show_coords=st.checkbox("Coordinate maps (checkpoints with a coordinate head)",
+                                    **persistent("ov_coords", True),
+                                    help="each detection's predicted model coordinates x, y, z as red, green, "
+                                         "blue: the 2D-3D correspondences its PnP pose is solved from"),
+            show_models=model_outlines_checkbox(),
+        )
+
+
+def model_outlines_checkbox() -> bool:
+    """The switch of the model-outline layer (kept across pages)."""
+    return st.checkbox("Model outlines (meshes rendered at the poses)", **persistent("ov_models", False),
+                       help="each object's mesh rendered at its pose with the OpenGL renderer, its silhouette "
+                            "outlined in the detection's colour (on the Ground-truth page: ground truth green, "
+                            "prediction red); needs the object models, about 0.4 s per image")
+
+
+def overlay_meshes(on: bool, folder: Path | None, obj_ids: Sequence[int]) -> dict[int, Any] | None:
+    """The meshes the model-outline layer draws, or None when that layer is off or cannot be drawn (no models
+    folder, no OpenGL: said in the sidebar)."""
+    if not on:
+        return None
+    from ..viz.mesh_overlay import renderer_available
+    from ..viz.viewer3d import load_meshes
+
+    if folder is None:
+        st.sidebar.caption("Model outlines need the object models (see Object models).")
+        return None
+    if not renderer_available():
+        st.sidebar.caption("Model outlines need OpenGL (moderngl with Mesa EGL), which is not available here.")
+        return None
+    return load_meshes(folder, obj_ids) or None
+
+
+@dataclass
+class IntrinsicsChoice:
+    """What the sidebar says about K: the checkpoint default, four edited values, or an uploaded camera file."""
+
+    mode: str
+    values: tuple[float, float, float, float] | None = None
+    camera_file: tuple[str, bytes] | None = None
+
+    def resolve(self, predictor: Any, image_size: tuple[int, int], im_id: int | None = None) -> tuple[np.ndarray, str]:
+        """K (3, 3) for an image of (h, w) and a note saying where it came from. Raises InputError / BOPFormatError."""
+        if self.mode == "edit" and self.values is not None:
+            return sup.K_from_values(*self.values, image_size=image_size), "edited in the sidebar"
+        if self.mode == "file" and self.camera_file is not None:
+            name, data = self.camera_file
+            return sup.parse_camera_file(data, name, im_id=im_id, image_size=image_size)
+        K = sup.default_intrinsics(predictor.default_K, predictor.image_size, image_size)
+        return K, f"checkpoint default scaled to {image_size[1]}x{image_size[0]}"
+
+
+_K_MODES = ["checkpoint default", "edit fx fy cx cy", "camera file"]
+
+
+def _k_file_changed() -> None:
+    """The camera-file uploader was cleared or given another file: forget the file uploaded before."""
+    if st.session_state.get("k_file") is None:
+        st.session_state.pop("_k_file", None)
+
+
+def sidebar_intrinsics(predictor: Any, example_size: tuple[int, int] | None) -> IntrinsicsChoice:
+    """Sidebar widgets for K, kept across pages. ``example_size`` (h, w): the first image's size, to prefill the
+    edited values the first time they are shown."""
+    ss = st.session_state
+    with st.sidebar.expander("Camera intrinsics", expanded=False):
+        mode = st.radio("K from", _K_MODES, **persistent("k_mode", _K_MODES[0], lambda v: v in _K_MODES),
+                        help="The default is the training camera scaled to each image's size.")
+        if mode == "edit fx fy cx cy":
+            K0 = sup.default_intrinsics(predictor.default_K, predictor.image_size, example_size or predictor.image_size)
+            c1, c2 = st.columns(2)
+            fx = c1.number_input("fx (px)", format="%.2f", **persistent("k_fx", float(K0[0, 0])))
+            fy = c2.number_input("fy (px)", format="%.2f", **persistent("k_fy", float(K0[1, 1])))
+            cx = c1.number_input("cx (px)", format="%.2f", **persistent("k_cx", float(K0[0, 2])))
+            cy = c2.number_input("cy (px)", format="%.2f", **persistent("k_cy", float(K0[1, 2])))
+            return IntrinsicsChoice("edit", values=(fx, fy, cx, cy))
+        if mode == "camera file":
+            up = st.file_uploader("scene_camera.json or camera.json", type=["json"], key="k_file",
+                                  on_change=_k_file_changed)
+            if up is not None:
+                ss["_k_file"] = (up.name, up.getvalue())
+            elif ss.get("_k_file") is not None:  # uploaded on another page
+                st.caption(f"Using {ss['_k_file'][0]}, uploaded earlier (drop another file to replace it).")
+            else:
+                st.caption("No file yet: using the checkpoint default.")
+            if ss.get("_k_file") is not None:
+                return IntrinsicsChoice("file", camera_file=ss["_k_file"])
+        return IntrinsicsChoice("default")
+
+
+def sidebar_upload_scene_id() -> int:
+    """The BOP ``scene_id`` written in the results CSV of uploaded images (a bundled sample's name holds its own)."""
+    with st.sidebar.expander("Downloads", expanded=False):
+        return int(st.number_input("scene_id of uploaded images (BOP CSV)", min_value=0, step=1,
+                                   **persistent("upload_scene_id", 0),
+                                   help="The im_id is read from a BOP file name (000003.png), else the image's "
+                                        "place in the batch."))
+
+
+def sidebar_one_per_object() -> bool:
+    """The sidebar switch of the single-instance protocol (LM-O / LINEMOD: at most one detection per object and
+    image, the highest-scoring), kept across pages."""
+    return st.sidebar.checkbox("One detection per object", **persistent("one_per_object", False),
+                               help="keep only each object's highest-scoring detection, the LM-O / LINEMOD "
+                                    "protocol (deep6dpose-evaluate --best-per-object)")
