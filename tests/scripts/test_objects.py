@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,9 +12,20 @@ from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import pdist
 
 from deep6dpose.data import bop
-from deep6dpose.data import objects as objects_mod
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def _load_script(name: str):
+    """A script of ``scripts/`` imported as a module (scripts are not part of the installed package)."""
+    spec = importlib.util.spec_from_file_location(f"scripts_{name}", REPO / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (dataclasses look their module up there)
+    spec.loader.exec_module(module)
+    return module
+
+
+objects_mod = _load_script("objects")
 ASSETS = REPO / "assets" / "objects"
 
 # A rotation S is a symmetry when (almost) every vertex mapped by S lands on a vertex (within 1% of the diameter:
@@ -75,7 +88,7 @@ def test_committed_folder_is_a_bop_models_folder(infos):
 
 def test_cli_regenerates_identical_bytes(tmp_path):
     out = tmp_path / "objects"
-    objects_mod.main(["--out", str(out)])  # the code path of `python -m deep6dpose.data.objects --out DIR`
+    objects_mod.main(["--out", str(out)])  # the code path of `python scripts/objects.py --out DIR`
     committed = sorted(p.name for p in ASSETS.iterdir() if p.is_file())
     assert sorted(p.name for p in out.iterdir()) == committed
     for name in committed:

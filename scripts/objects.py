@@ -1,6 +1,7 @@
-"""The procedural bundled objects of ``assets/objects`` (BOP models layout), and the CLI that regenerates them.
+"""The procedural bundled objects of ``assets/objects`` (BOP models layout): the script that made them, kept
+outside the library (nothing at run time needs it).
 
-``python -m deep6dpose.data.objects --out assets/objects [--preview docs/objects.png]`` writes
+``python scripts/objects.py --out assets/objects [--preview docs/objects.png]`` writes
 ``obj_000001.ply`` ... (binary PLY: ``x y z`` mm, ``nx ny nz``, ``red green blue`` uchar) and
 ``models_info.json`` (diameter, extents, declared symmetries, a human ``name``). The output is deterministic:
 the same bytes on every run (no randomness except fixed-seed generators, no timestamps).
@@ -28,8 +29,8 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from . import bop
-from ..fileio import atomic_write_bytes
+from deep6dpose.data import bop
+from deep6dpose.fileio import atomic_write_bytes
 
 # A colour spec of a part: an RGB triple, an (H, W, 3) uint8 print image sampled at the vertex (u, v), or a
 # function (u, v, P) -> (nv, nu, 3) RGB of the grid's parameters and positions (mm).
@@ -963,7 +964,7 @@ def save_preview(models_dir: str | Path, png_path: str | Path, size: int = 260, 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """CLI: ``python -m deep6dpose.data.objects --out assets/objects [--preview docs/objects.png]``."""
+    """CLI: ``python scripts/objects.py --out assets/objects [--preview docs/objects.png]``."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, help="output folder (BOP models layout)")
     ap.add_argument("--preview", default=None, help="also write a PNG grid preview of the objects here")
