@@ -52,8 +52,7 @@ from .model import Deep6DPose, build_model, coords_loss
 from .pnp import solve_pose
 from .pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
 from .symmetry import canonical_pose
-from .stage_loop import train_epochs
-from .train import lr_factor, write_history
+from .training_loop import lr_factor, train_epochs, write_history
 
 STATE_FILE = "coords_stage_state.pt"
 MODEL_FILE = "model.safetensors"

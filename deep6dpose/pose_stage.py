@@ -58,8 +58,8 @@ from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
 from .fileio import atomic_output
 from .model import Deep6DPose, build_model, decode_poses, pose_loss
-from .stage_loop import train_epochs
-from .train import symmetry_rotations, write_history
+from .train import symmetry_rotations
+from .training_loop import train_epochs, warmup_then_cosine, write_history
 
 STATE_FILE = "pose_stage_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -336,12 +336,6 @@ def rotation_errors_deg(R_pred: torch.Tensor, R_gt: torch.Tensor, labels: torch.
     return torch.rad2deg(torch.arccos(((tr - 1) / 2).clamp(-1, 1))).min(dim=1).values
 
 
-def _lr_factor(step: int, total: int, warmup: int) -> float:
-    if step < warmup:
-        return (step + 1) / warmup
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
-
-
 def _batch(data: dict[str, torch.Tensor | MappedRows], idx: torch.Tensor) -> dict[str, torch.Tensor]:
     out = {f: data[f][idx] for f in _FIELDS}
     out["feats"] = out["feats"].float()
@@ -421,7 +415,7 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
     train_epochs(
         st, optimizer=opt, params=params, epochs=args.epochs, num_samples=n, steps_per_epoch=steps_per_epoch,
         batch_size=args.batch_size, seed=_branch_seed(args),
-        lr_at=lambda step: args.lr * _lr_factor(step, total, args.warmup), batch_loss=batch_loss,
+        lr_at=lambda step: args.lr * warmup_then_cosine(step, total, args.warmup), batch_loss=batch_loss,
         validate=lambda: validate(model, val, args.batch_size), save=save, set_training=heads.pose_head.train,
         loss_name="loss_pose", log_every=args.log_every, checkpoint_every_min=args.checkpoint_every_min)
     history = st["history"]

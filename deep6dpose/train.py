@@ -13,8 +13,6 @@ device; gloo on CPU, nccl on CUDA). Each rank draws a disjoint share of every ep
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import math
 import os
 import random
@@ -35,8 +33,10 @@ from .config import ModelConfig, get_config, with_overrides
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
-from .fileio import atomic_output, atomic_write_text
+from .fileio import atomic_output
 from .model import build_model, count_parameters, weighted_loss
+from .training_loop import (SaveClock, StopSignals, lr_factor, optimizer_step, set_lr, subsample_history,
+                            write_history)
 
 STATE_FILE = "train_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -73,78 +73,6 @@ def _worker_init(worker_id: int) -> None:
     before the save)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-
-# ----------------------------------------------------------------------------------------------- schedule
-def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: str) -> float:
-    """Learning-rate multiplier at iteration ``it``: linear warm-up, then step (x0.1 at each fraction of
-    ``total`` in ``steps``; the paper drops at 150k of 350k) or cosine."""
-    w = min(1.0, (it + 1) / warmup) if warmup > 0 else 1.0
-    if schedule == "cosine":
-        return w * 0.5 * (1 + math.cos(math.pi * min(it, total) / max(total, 1)))
-    return w * 0.1 ** sum(it >= s * total for s in steps)
-
-
-# ----------------------------------------------------------------------------------------------- files
-def write_history(out: Path, history: list[dict[str, float]]) -> None:
-    """``history.csv`` (one row per logged iteration) and ``loss_curves.png``, both atomically."""
-    if not history:
-        return
-    keys = list(history[0].keys())
-    for row in history:
-        keys += [k for k in row if k not in keys]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=keys)
-    w.writeheader()
-    w.writerows(history)
-    atomic_write_text(out / "history.csv", buf.getvalue())
-    plot_history(history, out / "loss_curves.png")
-
-
-def plot_history(history: list[dict[str, float]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    its = np.array([h["iteration"] for h in history])
-    loss_keys = [k for k in history[0] if k.startswith("loss")]
-    fig, ax = plt.subplots(1, 1, figsize=(8, 4.5), dpi=100)
-    for k in loss_keys:
-        v = np.array([h.get(k, np.nan) for h in history], dtype=float)
-        n = max(1, len(v) // 50)  # running mean over ~2% of the run
-        sm = np.convolve(v, np.ones(n) / n, mode="valid")
-        ax.plot(its[n - 1 :], sm, label=k, lw=1.5 if k == "loss" else 1.0)
-    # Validation losses are logged once per epoch: points, not a running mean.
-    for k in sorted({k for h in history for k in h if k.startswith("val_loss")}):
-        v = np.array([h.get(k, np.nan) for h in history], dtype=float)
-        ok = np.isfinite(v)
-        if ok.any():
-            ax.plot(its[ok], v[ok], "o--", label=k, lw=1.0, ms=4)
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("loss (running mean)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
-    fig.tight_layout()
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-
-
-def subsample_history(history: list[dict[str, float]], n: int = 400) -> dict[str, list[float]]:
-    """Columns of the history, thinned to at most ``n`` rows (means over windows) for the checkpoint summary."""
-    if not history:
-        return {}
-    step = max(1, math.ceil(len(history) / n))
-    keys = [k for k in history[0] if k == "iteration" or k.startswith("loss")]
-    out: dict[str, list[float]] = {k: [] for k in keys}
-    for s in range(0, len(history), step):
-        win = history[s : s + step]
-        for k in keys:
-            vals = [h[k] for h in win if k in h]
-            out[k].append(float(win[-1][k]) if k == "iteration" else float(np.mean(vals)) if vals else float("nan"))
-    return out
 
 
 # ----------------------------------------------------------------------------------------------- setup
@@ -367,78 +295,66 @@ def train(args: argparse.Namespace) -> Path:
         save_checkpoint(out / MODEL_FILE, make_checkpoint(model, cfg, classes, models_info, datasets, summary))
         write_history(out, history)
 
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):  # finish the step, save, exit
-        stop["flag"] = True
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
     bar = None
     if main_proc and not args.no_progress:
         from tqdm import tqdm
 
         bar = tqdm(total=args.iterations, initial=it, desc="train", dynamic_ncols=True)
     t_start = time.time()
-    last_save = time.time()
+    clock = SaveClock(args.checkpoint_every_min)
     amp = args.amp and device.type == "cuda"
     model.train()
-    while it < args.iterations and not stop["flag"]:
-        dataset.set_epoch(epoch)
-        sampler = EpochSampler(len(dataset), args.seed, epoch, rank, world, args.batch_size, batch_in_epoch)
-        loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
-                            num_workers=args.workers, persistent_workers=False, worker_init_fn=_worker_init,
-                            generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG untouched
-        t_iter = time.time()
-        for images, targets in loader:
-            images = [im.to(device, non_blocking=True) for im in images]
-            targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-            for g in opt.param_groups:
-                g["lr"] = args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule)
-            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
-                losses = ddp_model(images, targets)
-                loss = weighted_loss(losses, cfg)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at iteration {it}: { {k: v.item() for k, v in losses.items()} }")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
-            opt.step()
-            it += 1
-            batch_in_epoch += 1
-            images_seen += len(images) * world
-            dt = time.time() - t_iter
+    with StopSignals() as stop:  # a signal finishes the step, saves and returns
+        while it < args.iterations and not stop.requested:
+            dataset.set_epoch(epoch)
+            sampler = EpochSampler(len(dataset), args.seed, epoch, rank, world, args.batch_size, batch_in_epoch)
+            loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
+                                num_workers=args.workers, persistent_workers=False, worker_init_fn=_worker_init,
+                                generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG untouched
             t_iter = time.time()
-            train_seconds += dt
-            if it % args.log_every == 0 or it == 1:
-                row = {"iteration": it, "lr": opt.param_groups[0]["lr"], "loss": loss.item(),
-                       **{k: v.item() for k, v in losses.items()},
-                       **{f"pose_{k}": v for k, v in model.roi_heads.pose_terms.items()},
-                       "img_per_s": len(images) * world / max(dt, 1e-9)}
-                history.append(row)
+            for images, targets in loader:
+                images = [im.to(device, non_blocking=True) for im in images]
+                targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+                set_lr(opt, args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule))
+                with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+                    losses = ddp_model(images, targets)
+                    loss = weighted_loss(losses, cfg)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"non-finite loss at iteration {it}: { {k: v.item() for k, v in losses.items()} }")
+                optimizer_step(opt, params, loss)
+                it += 1
+                batch_in_epoch += 1
+                images_seen += len(images) * world
+                dt = time.time() - t_iter
+                t_iter = time.time()
+                train_seconds += dt
+                if it % args.log_every == 0 or it == 1:
+                    row = {"iteration": it, "lr": opt.param_groups[0]["lr"], "loss": loss.item(),
+                           **{k: v.item() for k, v in losses.items()},
+                           **{f"pose_{k}": v for k, v in model.roi_heads.pose_terms.items()},
+                           "img_per_s": len(images) * world / max(dt, 1e-9)}
+                    history.append(row)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
+                                        ips=f"{row['img_per_s']:.2f}")
+                    elif main_proc and (it % (args.log_every * 10) == 0 or it == 1):
+                        # --no-progress (logs, batch jobs): a plain line every 10 history rows instead of a bar
+                        print(f"iteration {it}/{args.iterations}: loss {row['loss']:.3f}, pose {row.get('loss_pose', 0):.3f}, "
+                              f"lr {row['lr']:.2e}, {row['img_per_s']:.2f} img/s", flush=True)
                 if bar is not None:
-                    bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
-                                    ips=f"{row['img_per_s']:.2f}")
-                elif main_proc and (it % (args.log_every * 10) == 0 or it == 1):
-                    # --no-progress (logs, batch jobs): a plain line every 10 history rows instead of a bar
-                    print(f"iteration {it}/{args.iterations}: loss {row['loss']:.3f}, pose {row.get('loss_pose', 0):.3f}, "
-                          f"lr {row['lr']:.2e}, {row['img_per_s']:.2f} img/s", flush=True)
-            if bar is not None:
-                bar.update(1)
-            due = time.time() - last_save > args.checkpoint_every_min * 60 or (
-                args.checkpoint_every_iters and it % args.checkpoint_every_iters == 0)
-            out_of_time = args.time_limit_min and time.time() - t_start > args.time_limit_min * 60
-            if out_of_time or (args.stop_at and it >= args.stop_at):
-                stop["flag"] = True
-            if due or it >= args.iterations or stop["flag"]:
-                save(final=it >= args.iterations)
-                last_save = time.time()
-            if it >= args.iterations or stop["flag"]:
-                break
-        else:
-            epoch += 1
-            batch_in_epoch = 0
+                    bar.update(1)
+                due = clock.due() or (args.checkpoint_every_iters and it % args.checkpoint_every_iters == 0)
+                out_of_time = args.time_limit_min and time.time() - t_start > args.time_limit_min * 60
+                if out_of_time or (args.stop_at and it >= args.stop_at):
+                    stop.requested = True
+                if due or it >= args.iterations or stop.requested:
+                    save(final=it >= args.iterations)
+                    clock.saved()
+                if it >= args.iterations or stop.requested:
+                    break
+            else:
+                epoch += 1
+                batch_in_epoch = 0
     if bar is not None:
         bar.close()
     if world > 1:

@@ -16,7 +16,8 @@ import torch
 
 from conftest import make_tiny_bop
 from deep6dpose.inference import Predictor
-from deep6dpose.train import EpochSampler, lr_factor, main
+from deep6dpose.train import EpochSampler, main
+from deep6dpose.training_loop import lr_factor
 
 COMMON = ["--iterations", "{n}", "--batch-size", "1", "--workers", "0", "--threads", "1", "--log-every", "1",
           "--no-progress", "--min-visib-fract", "0", "--warmup", "2", "--seed", "3",
