@@ -8,13 +8,16 @@ never a traceback; anything else is a bug and keeps its traceback. Every command
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, TypeVar
 
 from .errors import Deep6DPoseError, InputError
 from .threads import ensure_configured
 
+O = TypeVar("O")
 USER_ERRORS: tuple[type[BaseException], ...] = (Deep6DPoseError, FileNotFoundError)
 
 
@@ -50,3 +53,14 @@ def check_model_and_data(checkpoint: str, data: str, max_images: int | None) -> 
         raise InputError(f"--data {data}: folder not found")
     if max_images is not None and max_images < 1:
         raise InputError(f"--max-images must be >= 1, got {max_images}")
+
+
+def parse_options(parser: argparse.ArgumentParser, argv: list[str] | None, options: type[O]) -> O:
+    """Parse ``argv`` into the command's typed options record (a dataclass whose fields are the parser's
+    destinations, so the two cannot drift apart: a missing or extra field is a ``TypeError`` on every parse)."""
+    return options(**vars(parser.parse_args(argv)))
+
+
+def options_record(options: Any) -> dict[str, Any]:
+    """A command's options as the plain dict a checkpoint's summary stores (``summary["options"]``)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(options).items()}

@@ -33,6 +33,7 @@ import dataclasses
 import hashlib
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -41,7 +42,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, run_cli
+from .cli import USER_ERRORS, options_record, parse_options, run_cli
 from .config import ModelConfig
 from .coords import instance_coordinates, render_depth, sample_on_boxes
 from .data.bop import BOPDataset
@@ -142,7 +143,7 @@ class _MeshRenderer:
             self._r = None
 
 
-def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], args: argparse.Namespace,
+def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], args: CoordsStageOptions,
               out_size: int) -> str:
     """What a shard depends on: network, images, sampling options, seed, target grid and layout version."""
     h = hashlib.sha256()
@@ -169,7 +170,7 @@ def _stored_key(path: Path) -> str | None:
 
 @torch.no_grad()
 def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, models_info: dict[int, dict], classes: list[int],
-                cache_dir: Path, args: argparse.Namespace, progress: Callable[[int, int], None] | None = None
+                cache_dir: Path, args: CoordsStageOptions, progress: Callable[[int, int], None] | None = None
                 ) -> list[Path]:
     """Write the shards of features and coordinate targets (see the module docstring); returns their paths."""
     assert model.roi_heads.coords_predictor is not None
@@ -308,7 +309,7 @@ def validate(model: Deep6DPose, data: dict[str, Any], batch_size: int, max_pnp: 
             "val_pnp_solved": solved / max(tried, 1)}
 
 
-def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], args: argparse.Namespace,
+def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], args: CoordsStageOptions,
                  out: Path) -> dict[str, Any]:
     """Train the coordinate head on cached samples; resumable through ``OUT/coords_stage_state.pt``.
 
@@ -363,7 +364,43 @@ def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], 
 
 
 # ----------------------------------------------------------------------------------------------- CLI
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+@dataclass
+class CoordsStageOptions:
+    """The options of ``deep6dpose-coords-stage`` (one field per flag, ``--help`` explains each); stored in the
+    output checkpoint's ``summary["coords_stage"]["options"]``."""
+
+    checkpoint: str  # the detector the coordinate head is trained on
+    data: list[str]
+    out: str
+    split: str | None = None
+    resume: bool = False
+    cache: str | None = None
+    pose_source: str = "pnp"  # written into the output checkpoint: regress | pnp | auto
+    coords_from: str | None = None  # start the head from this checkpoint's
+    no_mask_init: bool = False
+    epochs: int = 4
+    batch_size: int = 32  # RoIs per step
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    jitter: int = 2
+    sigma_centre: float = 0.05
+    sigma_scale: float = 0.07
+    max_images: int | None = None
+    shard_images: int = 250
+    val_shards: int = 1
+    min_visib_fract: float = 0.1
+    no_augment: bool = False
+    workers: int = 1
+    threads: int = 0
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every_min: float = 5.0
+    time_limit_min: float = 0.0
+    no_progress: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
     p = argparse.ArgumentParser(prog="python -m deep6dpose.coords_stage", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
     p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
@@ -399,10 +436,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--time-limit-min", type=float, default=0.0, help="stop training (and save) after this long; 0: "
                                                                       "no limit")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    return parse_options(p, argv, CoordsStageOptions)
 
 
-def run(args: argparse.Namespace) -> Path:
+def run(args: CoordsStageOptions) -> Path:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -472,7 +509,7 @@ def run(args: argparse.Namespace) -> Path:
     for prefix, mod in zip(COORDS_PREFIXES, (model.roi_heads.coords_head, model.roi_heads.coords_predictor)):
         for k, v in mod.state_dict().items():
             state[prefix + k] = v.detach().clone()
-    record = {"from": str(args.checkpoint), **summary}
+    record = {"from": str(args.checkpoint), **summary, "options": options_record(args)}
     if "coords_stage" in base.summary:
         record["previous"] = base.summary["coords_stage"]
     ckpt = Checkpoint(state_dict=state, config=cfg.replace(backbone_weights=base.config.backbone_weights),

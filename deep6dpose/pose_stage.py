@@ -43,6 +43,7 @@ import dataclasses
 import hashlib
 import math
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -51,7 +52,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, run_cli
+from .cli import USER_ERRORS, options_record, parse_options, run_cli
 from .config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
@@ -365,7 +366,7 @@ def validate(model: Deep6DPose, data: dict[str, torch.Tensor | MappedRows], batc
 
 
 def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedRows],
-                      val: dict[str, torch.Tensor | MappedRows], args: argparse.Namespace, out: Path) -> dict[str, Any]:
+                      val: dict[str, torch.Tensor | MappedRows], args: PoseStageOptions, out: Path) -> dict[str, Any]:
     """Train ``pose_head`` + ``pose_predictor`` on cached features; resumable through ``OUT/pose_stage_state.pt``.
 
     SIGTERM / SIGINT finish the current step, save and return (the previous handlers are restored).
@@ -428,7 +429,41 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
 
 
 # ----------------------------------------------------------------------------------------------- CLI
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+@dataclass
+class PoseStageOptions:
+    """The options of ``deep6dpose-pose-stage`` (one field per flag, ``--help`` explains each); stored in the
+    output checkpoint's ``summary["pose_stage"]["options"]``."""
+
+    checkpoint: str  # the detector whose pose branch is trained
+    data: list[str]
+    out: str
+    split: str | None = None
+    resume: bool = False
+    cache: str | None = None  # feature cache folder (default OUT/cache)
+    fresh_pose_branch: bool = False
+    set: list[str] = field(default_factory=list)  # KEY=JSON pose-field changes
+    epochs: int = 6
+    batch_size: int = 256  # RoIs per step
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 100  # steps, then cosine decay
+    jitter: int = 4  # perturbed boxes per ground-truth instance
+    sigma_centre: float = 0.05
+    sigma_scale: float = 0.07
+    shard_images: int = 250
+    val_shards: int = 1
+    min_visib_fract: float = 0.1
+    no_augment: bool = False
+    workers: int = 1
+    threads: int = 0
+    seed: int = 0
+    branch_seed: int | None = None
+    log_every: int = 20
+    checkpoint_every_min: float = 5.0
+    no_progress: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> PoseStageOptions:
     p = argparse.ArgumentParser(prog="python -m deep6dpose.pose_stage", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
     p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
@@ -464,15 +499,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--checkpoint-every-min", type=float, default=5.0)
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    return parse_options(p, argv, PoseStageOptions)
 
 
-def _branch_seed(args: argparse.Namespace) -> int:
+def _branch_seed(args: PoseStageOptions) -> int:
     """Seed of the training order and of a fresh branch's initialisation: ``--branch-seed``, else ``--seed``."""
     return args.seed if args.branch_seed is None else args.branch_seed
 
 
-def run(args: argparse.Namespace) -> Path:
+def run(args: PoseStageOptions) -> Path:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -520,7 +555,7 @@ def run(args: argparse.Namespace) -> Path:
     for prefix, mod in zip(POSE_PREFIXES, (model.roi_heads.pose_head, model.roi_heads.pose_predictor)):
         for k, v in mod.state_dict().items():
             state[prefix + k] = v.detach().clone()
-    summary = {**summary, "branch_seed": _branch_seed(args)}
+    summary = {**summary, "branch_seed": _branch_seed(args), "options": options_record(args)}
     if args.fresh_pose_branch:
         summary = {**summary, "fresh_pose_branch": True}
     if args.fresh_pose_branch or args.set:

@@ -19,6 +19,7 @@ import random
 import signal
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from .cli import run_cli
+from .cli import options_record, parse_options, run_cli
 from .config import ModelConfig, get_config, with_overrides
 from .data.bop import BOPDataset, symmetry_transformations
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
@@ -76,7 +77,44 @@ def _worker_init(worker_id: int) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- setup
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+@dataclass
+class TrainOptions:
+    """The options of ``deep6dpose-train`` (one field per flag, ``--help`` explains each); stored in the state
+    file and, as ``summary["options"]``, in the checkpoint. The defaults are the paper's."""
+
+    data: list[str]  # BOP dataset roots or split folders
+    out: str
+    split: str | None = None
+    config: str = "fast"  # preset: fast | paper
+    set: list[str] = field(default_factory=list)  # KEY=JSON config overrides
+    resume: bool = False
+    init: str | None = None  # checkpoint to fine-tune
+    freeze: list[str] = field(default_factory=list)  # parameter-name prefixes kept fixed
+    iterations: int = 350_000
+    batch_size: int = 1  # images per process and iteration
+    optimizer: str = "sgd"  # sgd | adamw
+    lr: float = 1e-3
+    weight_decay: float = 5e-4
+    schedule: str = "step"  # step | cosine
+    lr_steps: list[float] = field(default_factory=lambda: [150 / 350])  # fractions of iterations, lr x0.1 at each
+    warmup: int = 200  # iterations
+    crop: list[int] | None = None  # [H, W] training window
+    min_visib_fract: float = 0.1
+    no_augment: bool = False
+    workers: int = 1
+    threads: int = 0  # 0: all cores / processes
+    device: str = "auto"
+    amp: bool = False
+    seed: int = 0
+    log_every: int = 10  # iterations between history rows
+    checkpoint_every_min: float = 10.0
+    checkpoint_every_iters: int = 0
+    time_limit_min: float = 0.0
+    stop_at: int = 0  # stop (resumable) at this iteration, keeping the schedule of iterations
+    no_progress: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> TrainOptions:
     p = argparse.ArgumentParser(prog="python -m deep6dpose.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
     p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
@@ -116,10 +154,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stop-at", type=int, default=0, metavar="N",
                    help="stop (and save, resumable) at iteration N, keeping the lr schedule of --iterations (0: off)")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    return parse_options(p, argv, TrainOptions)
 
 
-def build_config(args: argparse.Namespace) -> ModelConfig:
+def build_config(args: TrainOptions) -> ModelConfig:
     return with_overrides(get_config(args.config), args.set)
 
 
@@ -197,7 +235,7 @@ def make_checkpoint(model: torch.nn.Module, cfg: ModelConfig, classes, models_in
 
 
 # ----------------------------------------------------------------------------------------------- main loop
-def train(args: argparse.Namespace) -> Path:
+def train(args: TrainOptions) -> Path:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -277,7 +315,7 @@ def train(args: argparse.Namespace) -> Path:
             "model": model.state_dict(), "optimizer": opt.state_dict(), "iteration": it, "epoch": epoch,
             "batch_in_epoch": batch_in_epoch, "history": history, "images_seen": images_seen,
             "train_seconds": train_seconds, "torch_rng": torch.get_rng_state(),
-            "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": vars(args),
+            "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": options_record(args),
             "init_record": init_record,
         }
         with atomic_output(state_path) as tmp:
@@ -287,7 +325,7 @@ def train(args: argparse.Namespace) -> Path:
             "data": [str(d) for d in args.data], "crop": args.crop, "batch_size": args.batch_size * world,
             "optimizer": args.optimizer, "lr": args.lr, "schedule": args.schedule, "seed": args.seed,
             "parameters": count_parameters(model), "device": str(device), "processes": world,
-            "final": final, "loss_history": subsample_history(history),
+            "final": final, "options": options_record(args), "loss_history": subsample_history(history),
             "last_losses": history[-1] if history else {},
         }
         if init_record is not None:

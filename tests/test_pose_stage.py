@@ -94,6 +94,7 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     assert new.classes == base.classes and new.summary["iterations"] == 7
     ps = new.summary["pose_stage"]
     assert ps["finished"] and ps["epochs"] == 2 and ps["train_samples"] > 0 and ps["val_samples"] > 0
+    assert ps["options"]["epochs"] == 2 and ps["options"]["checkpoint"] == str(ckpt)  # the typed options, stored
     assert math.isfinite(ps["val_median_re_deg"])
     rows = list(csv.DictReader(open(out / "history.csv")))
     assert int(rows[-1]["iteration"]) == ps["steps"] and {"loss_pose", "pose_rot", "pose_depth"} <= set(rows[0])

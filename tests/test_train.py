@@ -16,7 +16,8 @@ import torch
 
 from conftest import make_tiny_bop
 from deep6dpose.inference import Predictor
-from deep6dpose.train import EpochSampler, main
+from deep6dpose.cli import options_record
+from deep6dpose.train import EpochSampler, main, parse_args
 from deep6dpose.training_loop import lr_factor
 
 COMMON = ["--iterations", "{n}", "--batch-size", "1", "--workers", "0", "--threads", "1", "--log-every", "1",
@@ -46,6 +47,9 @@ def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path:
     p = Predictor.from_checkpoint(out / "model.safetensors", device="cpu")
     assert [o for o, _ in p.classes] == [1, 2, 3]
     assert p.summary["iterations"] == 4 and len(p.summary["loss_history"]["loss"]) == 4
+    # the typed options are stored as parsed (the recipe of a checkpoint can be read back from it)
+    assert p.summary["options"] == options_record(parse_args(args(data, out, 4)))
+    assert p.summary["options"]["set"][-1] == "box_head_dim=64" and p.summary["options"]["iterations"] == 4
     assert main(args(data, tmp_path / "other", 4, "--resume")) == 2  # nothing to resume: one clear error
     # fine-tuning from it keeps what the starting checkpoint had been trained with
     assert main(args(data, tmp_path / "tuned", 2, "--init", str(out / "model.safetensors"))) == 0
@@ -164,3 +168,23 @@ def test_stop_at_saves_a_resumable_state_on_the_full_schedule(data: Path, tmp_pa
     b = list(csv.DictReader(open(full / "history.csv")))
     assert [int(r["iteration"]) for r in a] == list(range(1, 7))
     assert [float(r["lr"]) for r in a] == [float(r["lr"]) for r in b]
+
+
+@pytest.mark.parametrize("module", ["deep6dpose.train", "deep6dpose.pose_stage", "deep6dpose.coords_stage"])
+def test_each_training_cli_parses_into_its_typed_options(module: str):
+    """Every flag is a field of the command's options dataclass and back (parse_options refuses a drift)."""
+    import argparse
+    import dataclasses
+    import importlib
+
+    mod = importlib.import_module(module)
+    argv = ["--data", "D", "--out", "O"] + ([] if module.endswith("train") else ["--checkpoint", "C"])
+    opts = mod.parse_args(argv)
+    assert dataclasses.is_dataclass(opts) and not isinstance(opts, argparse.Namespace)
+    fields = {f.name: f for f in dataclasses.fields(opts)}
+    for name, f in fields.items():  # the dataclass defaults are the parser's
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if name not in ("data", "out", "checkpoint"):
+            assert getattr(opts, name) == default, name
+    assert opts.data == ["D"] and opts.out == "O"
