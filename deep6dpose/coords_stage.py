@@ -28,7 +28,6 @@ Every other weight of ``IN`` is unchanged, so detections, masks and the regresse
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import math
@@ -52,6 +51,7 @@ from .fileio import atomic_output
 from .model import Deep6DPose, build_model, coords_loss
 from .pnp import solve_pose
 from .pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
+from .stage_options import CachedStageOptions, stage_parser
 from .symmetry import canonical_pose
 from .training_loop import lr_factor, train_epochs, write_history
 
@@ -365,49 +365,19 @@ def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], 
 
 # ----------------------------------------------------------------------------------------------- CLI
 @dataclass
-class CoordsStageOptions:
-    """The options of ``deep6dpose-coords-stage`` (one field per flag, ``--help`` explains each); stored in the
-    output checkpoint's ``summary["coords_stage"]["options"]``."""
+class CoordsStageOptions(CachedStageOptions):
+    """The options of ``deep6dpose-coords-stage``; stored in the output checkpoint's
+    ``summary["coords_stage"]["options"]``."""
 
-    checkpoint: str  # the detector the coordinate head is trained on
-    data: list[str]
-    out: str
-    split: str | None = None
-    resume: bool = False
-    cache: str | None = None
     pose_source: str = "pnp"  # written into the output checkpoint: regress | pnp | auto
     coords_from: str | None = None  # start the head from this checkpoint's
     no_mask_init: bool = False
-    epochs: int = 4
-    batch_size: int = 32  # RoIs per step
-    lr: float = 5e-4
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    jitter: int = 2
-    sigma_centre: float = 0.05
-    sigma_scale: float = 0.07
     max_images: int | None = None
-    shard_images: int = 250
-    val_shards: int = 1
-    min_visib_fract: float = 0.1
-    no_augment: bool = False
-    workers: int = 1
-    threads: int = 0
-    seed: int = 0
-    log_every: int = 20
-    checkpoint_every_min: float = 5.0
     time_limit_min: float = 0.0
-    no_progress: bool = False
 
 
 def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.coords_stage", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
-    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
-    p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
-    p.add_argument("--out", required=True, help="output folder (cache/, state, model.safetensors, history)")
-    p.add_argument("--resume", action="store_true", help="continue the training from OUT/coords_stage_state.pt")
-    p.add_argument("--cache", default=None, help="cache folder (default OUT/cache)")
+    p = stage_parser("python -m deep6dpose.coords_stage", __doc__.split("\n\n")[0], CoordsStageOptions, STATE_FILE)
     p.add_argument("--pose-source", default="pnp", choices=("regress", "pnp", "auto"),
                    help="the pose_source written into the output checkpoint")
     p.add_argument("--coords-from", default=None, metavar="FILE",
@@ -415,27 +385,9 @@ def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
                         "e.g. to put a trained head on a detector fine-tuned with a frozen backbone (--epochs 0)")
     p.add_argument("--no-mask-init", action="store_true", help="start a new head from random weights, not the mask "
                                                                 "head's")
-    p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--warmup", type=int, default=100, help="linear warm-up steps, then cosine decay")
-    p.add_argument("--jitter", type=int, default=2, help="perturbed boxes per ground-truth instance")
-    p.add_argument("--sigma-centre", type=float, default=0.05)
-    p.add_argument("--sigma-scale", type=float, default=0.07)
     p.add_argument("--max-images", type=int, default=None, help="use only the first N images of the data")
-    p.add_argument("--shard-images", type=int, default=250)
-    p.add_argument("--val-shards", type=int, default=1, help="last shards held out for validation")
-    p.add_argument("--min-visib-fract", type=float, default=0.1)
-    p.add_argument("--no-augment", action="store_true", help="no photometric augmentation of the cached images")
-    p.add_argument("--workers", type=int, default=1, help="image-decoding processes while caching")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log-every", type=int, default=20)
-    p.add_argument("--checkpoint-every-min", type=float, default=5.0)
     p.add_argument("--time-limit-min", type=float, default=0.0, help="stop training (and save) after this long; 0: "
                                                                       "no limit")
-    p.add_argument("--no-progress", action="store_true")
     return parse_options(p, argv, CoordsStageOptions)
 
 

@@ -38,7 +38,6 @@ which the trained weights fit whatever their value.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import math
@@ -59,6 +58,7 @@ from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from .errors import Deep6DPoseError, InputError
 from .fileio import atomic_output
 from .model import Deep6DPose, build_model, decode_poses, pose_loss
+from .stage_options import CachedStageOptions, stage_parser
 from .train import symmetry_rotations
 from .training_loop import train_epochs, warmup_then_cosine, write_history
 
@@ -430,75 +430,30 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
 
 # ----------------------------------------------------------------------------------------------- CLI
 @dataclass
-class PoseStageOptions:
-    """The options of ``deep6dpose-pose-stage`` (one field per flag, ``--help`` explains each); stored in the
-    output checkpoint's ``summary["pose_stage"]["options"]``."""
+class PoseStageOptions(CachedStageOptions):
+    """The options of ``deep6dpose-pose-stage``; stored in the output checkpoint's
+    ``summary["pose_stage"]["options"]``."""
 
-    checkpoint: str  # the detector whose pose branch is trained
-    data: list[str]
-    out: str
-    split: str | None = None
-    resume: bool = False
-    cache: str | None = None  # feature cache folder (default OUT/cache)
     fresh_pose_branch: bool = False
     set: list[str] = field(default_factory=list)  # KEY=JSON pose-field changes
-    epochs: int = 6
-    batch_size: int = 256  # RoIs per step
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    warmup: int = 100  # steps, then cosine decay
-    jitter: int = 4  # perturbed boxes per ground-truth instance
-    sigma_centre: float = 0.05
-    sigma_scale: float = 0.07
-    shard_images: int = 250
-    val_shards: int = 1
-    min_visib_fract: float = 0.1
-    no_augment: bool = False
-    workers: int = 1
-    threads: int = 0
-    seed: int = 0
     branch_seed: int | None = None
-    log_every: int = 20
-    checkpoint_every_min: float = 5.0
-    no_progress: bool = False
+    epochs: int = 6
+    batch_size: int = 256
+    lr: float = 1e-3
+    jitter: int = 4
 
 
 def parse_args(argv: list[str] | None = None) -> PoseStageOptions:
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.pose_stage", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
-    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
-    p.add_argument("--split", default=None, help="split folder under each --data root (default: the only one)")
-    p.add_argument("--out", required=True, help="output folder (cache/, state, model.safetensors, history)")
-    p.add_argument("--resume", action="store_true", help="continue the training from OUT/pose_stage_state.pt")
-    p.add_argument("--cache", default=None, help="feature cache folder (default OUT/cache; runs on the same "
-                                                  "checkpoint and data can share one)")
+    p = stage_parser("python -m deep6dpose.pose_stage", __doc__.split("\n\n")[0], PoseStageOptions, STATE_FILE,
+                     "seed of the cached sampling and augmentation (and, without --branch-seed, of the training)")
     p.add_argument("--fresh-pose-branch", action="store_true",
                    help="start the pose head and predictor from the network's initialisation, not IN's weights")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="change a pose field of the config, e.g. --set beta=6: with --fresh-pose-branch one of "
                         f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the training-only fields "
                         f"{', '.join(POSE_TRAINING_FIELDS)}")
-    p.add_argument("--epochs", type=int, default=6)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--warmup", type=int, default=100, help="linear warm-up steps, then cosine decay")
-    p.add_argument("--jitter", type=int, default=4, help="perturbed boxes per ground-truth instance")
-    p.add_argument("--sigma-centre", type=float, default=0.05)
-    p.add_argument("--sigma-scale", type=float, default=0.07)
-    p.add_argument("--shard-images", type=int, default=250)
-    p.add_argument("--val-shards", type=int, default=1, help="last shards held out for validation")
-    p.add_argument("--min-visib-fract", type=float, default=0.1)
-    p.add_argument("--no-augment", action="store_true", help="no photometric augmentation of the cached images")
-    p.add_argument("--workers", type=int, default=1, help="image-decoding processes while caching")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the cached sampling and augmentation (and, without "
-                                                        "--branch-seed, of the training)")
     p.add_argument("--branch-seed", type=int, default=None,
                    help="seed of the training order and a fresh branch's initialisation only: repeats on one cache")
-    p.add_argument("--log-every", type=int, default=20)
-    p.add_argument("--checkpoint-every-min", type=float, default=5.0)
-    p.add_argument("--no-progress", action="store_true")
     return parse_options(p, argv, PoseStageOptions)
 
 
