@@ -17,12 +17,12 @@ import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from ..errors import BOPFormatError, Deep6DPoseError, InputError
-from ..fileio import user_path
+from ..fileio import parse_json, user_path
 from ..geometry import (
     Camera,
     check_intrinsics,
@@ -38,7 +38,6 @@ OBJECTS_DIR = ASSETS / "objects"
 SHARED_DATA_DIR = REPO_ROOT.parent / "shared" / "data"  # real datasets next to the repository, when present
 
 
-T = TypeVar("T")
 
 # Bytes allowed per uploaded file, by kind (Streamlit's server.maxUploadSize, 200 MB, bounds them all). A kind's
 # limit is checked before the file is parsed: a 199 MB scene_gt.json took 88 s and 4 GB to refuse by content.
@@ -142,18 +141,10 @@ def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[
     return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], image_size, name="intrinsics (fx, fy, cx, cy)")
 
 
-def _via_file(data: bytes, name: str, loader: Callable[[Path], T]) -> T:
-    """Run a path-based BOP loader on uploaded bytes; messages name the upload instead of the temporary file."""
+def _upload_json(data: bytes, name: str) -> Any:
+    """An uploaded JSON file, size-checked and parsed once; BOPFormatError naming it when it is not JSON."""
     check_upload_size(data, name, "json")
-    with tempfile.TemporaryDirectory(prefix="deep6dpose_upload_") as d:
-        p = Path(d) / (Path(name).name or "upload.json")
-        p.write_bytes(data)
-        try:
-            return loader(p)
-        except Deep6DPoseError as e:
-            raise type(e)(str(e).replace(str(p), name)) from None
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise BOPFormatError(f"{name}: not valid JSON ({e})") from None
+    return parse_json(data, name, BOPFormatError)
 
 
 def _pick_im_id(entries: Mapping[int, Any], im_id: int | None, name: str, plural: str, what: str) -> int:
@@ -182,18 +173,15 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
     """
     from ..data.bop import load_camera, load_scene_camera
 
-    from ..fileio import parse_json
-
-    check_upload_size(data, name, "json")
-    content = parse_json(data, name, BOPFormatError)
+    content = _upload_json(data, name)
     if isinstance(content, dict) and "fx" in content:
-        cam = _via_file(data, name, load_camera)
+        cam = load_camera(name, content=content)
         K, note = cam["K"], f"{name}: camera.json ({cam['width']}x{cam['height']})"
         if image_size is not None and (cam["height"], cam["width"]) != tuple(image_size):
             K = default_intrinsics(K, (cam["height"], cam["width"]), image_size)
             note += f", scaled to {image_size[1]}x{image_size[0]}"
     else:
-        cams = _via_file(data, name, load_scene_camera)
+        cams = load_scene_camera(name, content=content)
         im_id = _pick_im_id(cams, im_id, name, "cameras", "camera")
         K, note = cams[im_id]["cam_K"], f"{name}: scene_camera.json, im_id {im_id}"
     try:
@@ -230,11 +218,11 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
     from ..data.bop import gt_instances, load_scene_gt, load_scene_gt_info
 
     known = {int(k): v for k, v in models_info.items()}
-    gt = _via_file(data, name, lambda p: load_scene_gt(p, known))
+    gt = load_scene_gt(name, known, content=_upload_json(data, name))
     im_id = _pick_im_id(gt, im_id, name, "images", "ground truth")
     infos = None
     if info_data is not None:
-        all_infos = _via_file(info_data, info_name, load_scene_gt_info)
+        all_infos = load_scene_gt_info(info_name, content=_upload_json(info_data, info_name))
         if im_id not in all_infos:
             raise BOPFormatError(f"{info_name}: no entry for im_id {im_id} (file has {sorted(all_infos)[:10]} ...)")
         infos = all_infos[im_id]

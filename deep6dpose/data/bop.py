@@ -97,6 +97,15 @@ def load_json(path: PathLike) -> Any:
     return parse_json(data, str(path), BOPFormatError)
 
 
+_READ: Any = object()  # a loader's ``content`` default: read the file at ``path``
+
+
+def _document(path: Path, content: Any) -> Any:
+    """The JSON document a loader validates: ``content`` when the caller already parsed it (an upload, named by
+    ``path`` in messages), else the file at ``path``."""
+    return load_json(path) if content is _READ else content
+
+
 def _int_key(path: Path, key: str, what: str) -> int:
     try:
         return int(key)
@@ -453,16 +462,19 @@ def _check_K(path: Path, where: str, value: Any) -> np.ndarray:
         raise BOPFormatError(f"{path}: {where}{', ' if where else ''}{e}") from None
 
 
-def load_camera(path: PathLike) -> dict:
+def load_camera(path: PathLike, *, content: Any = _READ) -> dict:
     """Load a dataset's ``camera.json``.
 
+    Args:
+        content: the document already parsed (an upload; ``path`` then only names it in messages), else ``path``
+            is read.
     Returns:
         ``{"K": (3, 3) float64, "width": int, "height": int, "depth_scale": float, "fx", "fy", "cx", "cy"}``.
     Raises:
         BOPFormatError: missing file or key, non-finite or non-positive values.
     """
     path = Path(path)
-    data = load_json(path)
+    data = _document(path, content)
     if not isinstance(data, dict):
         raise BOPFormatError(f"{path}: expected an object with fx, fy, cx, cy, width, height, got {type(data).__name__}")
     vals = {}
@@ -493,9 +505,12 @@ def save_camera(path: PathLike, K: np.ndarray, width: int, height: int, depth_sc
     atomic_write_bytes(path, (json.dumps(json_value(content), indent=2, sort_keys=True) + "\n").encode())
 
 
-def load_scene_camera(path: PathLike) -> dict[int, dict]:
+def load_scene_camera(path: PathLike, *, content: Any = _READ) -> dict[int, dict]:
     """Load ``scene_camera.json``.
 
+    Args:
+        content: the document already parsed (an upload; ``path`` then only names it in messages), else ``path``
+            is read.
     Returns:
         {im_id: {"cam_K": (3, 3) float64, "depth_scale": float, and when present "cam_R_w2c": (3, 3),
         "cam_t_w2c": (3,) mm}}.
@@ -503,7 +518,7 @@ def load_scene_camera(path: PathLike) -> dict[int, dict]:
         BOPFormatError: unparsable JSON, a non-integer im_id, missing ``cam_K``, wrong sizes, non-finite values.
     """
     path = Path(path)
-    data = load_json(path)
+    data = _document(path, content)
     if not isinstance(data, dict):
         raise BOPFormatError(f"{path}: expected an object {{im_id: camera}}, got {type(data).__name__}")
     out: dict[int, dict] = {}
@@ -539,13 +554,15 @@ MAX_GT_INSTANCES = 1000
 drove the 3D viewer past 8 GB)."""
 
 
-def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = None) -> dict[int, list[dict]]:
+def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = None, *, content: Any = _READ) -> dict[int, list[dict]]:
     """Load ``scene_gt.json`` and validate every pose.
 
     Args:
         path: the JSON file.
         models_info: optional :func:`load_models_info` result; when given, every ``obj_id`` must be in it and the
             units check below uses the diameters.
+        content: the document already parsed (an upload; ``path`` then only names it in messages), else ``path``
+            is read.
     Returns:
         {im_id: [{"obj_id": int, "cam_R_m2c": (3, 3) float64, "cam_t_m2c": (3,) float64 mm}, ...]} in file order
         (the list index is the ``gt_id`` used by mask file names).
@@ -556,7 +573,7 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
             :data:`MAX_GT_INSTANCES` instances in one image.
     """
     path = Path(path)
-    data = load_json(path)
+    data = _document(path, content)
     if not isinstance(data, dict):
         raise BOPFormatError(f"{path}: expected an object {{im_id: [instances]}}, got {type(data).__name__}")
     out: dict[int, list[dict]] = {}
@@ -623,9 +640,12 @@ def save_scene_gt(path: PathLike, scene_gt: Mapping[int, Sequence[Mapping]]) -> 
 _GT_INFO_INT_KEYS = ("px_count_all", "px_count_valid", "px_count_visib")
 
 
-def load_scene_gt_info(path: PathLike) -> dict[int, list[dict]]:
+def load_scene_gt_info(path: PathLike, *, content: Any = _READ) -> dict[int, list[dict]]:
     """Load ``scene_gt_info.json``.
 
+    Args:
+        content: the document already parsed (an upload; ``path`` then only names it in messages), else ``path``
+            is read.
     Returns:
         {im_id: [{"bbox_obj": (4,) int64 x, y, w, h, "bbox_visib": (4,) int64 x, y, w, h (-1s when invisible),
         "px_count_all", "px_count_valid", "px_count_visib": int, "visib_fract": float}, ...]} aligned with
@@ -636,7 +656,7 @@ def load_scene_gt_info(path: PathLike) -> dict[int, list[dict]]:
             ``visib_fract`` outside [0, 1].
     """
     path = Path(path)
-    data = load_json(path)
+    data = _document(path, content)
     if not isinstance(data, dict):
         raise BOPFormatError(f"{path}: expected an object {{im_id: [infos]}}, got {type(data).__name__}")
     out: dict[int, list[dict]] = {}

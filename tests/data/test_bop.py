@@ -455,3 +455,18 @@ def test_scene_writer_rejects_bad_poses(tmp_path):
     with pytest.raises(ValueError, match="masks_visib has 0 entries for 1 instances"):
         w.add_image(0, rgb, np.eye(3), [{"obj_id": 1, "cam_R_m2c": np.eye(3), "cam_t_m2c": [0, 0, 100]}], masks_visib=[])
     assert not (tmp_path / "000000" / "rgb").exists()  # nothing written for rejected images
+
+
+def test_loaders_validate_an_already_parsed_document_named_by_path():
+    """An upload is parsed once and validated by the same loaders; the path then only names it (no file read)."""
+    cams = bop.load_scene_camera("upload.json", content={"0": {"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1]}})
+    assert cams[0]["cam_K"][0, 0] == 500
+    cam = bop.load_camera("camera.json", content={"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 640,
+                                                  "height": 480})
+    assert (cam["width"], cam["height"]) == (640, 480)
+    with pytest.raises(bop.BOPFormatError, match=r"^upload\.json: im_id 0, missing key .cam_K."):
+        bop.load_scene_camera("upload.json", content={"0": {}})
+    with pytest.raises(bop.BOPFormatError, match=r"^gt\.json: expected an object"):
+        bop.load_scene_gt("gt.json", content=[1, 2])
+    with pytest.raises(bop.BOPFormatError, match=r"^info\.json: expected an object"):
+        bop.load_scene_gt_info("info.json", content=None)  # JSON null is a document too, not "read the file"
