@@ -19,6 +19,7 @@ import streamlit as st
 
 from . import support as sup
 from ..errors import Deep6DPoseError, InputError
+from ..geometry import Camera
 from .widgets import kept, named, persistent, set_kept
 
 
@@ -286,7 +287,7 @@ class IntrinsicsChoice:
         if self.mode == "file" and self.camera_file is not None:
             name, data = self.camera_file
             return sup.parse_camera_file(data, name, im_id=im_id, image_size=image_size)
-        K = sup.default_intrinsics(predictor.default_K, predictor.image_size, image_size)
+        K = np.array(Camera(predictor.default_K, predictor.image_size).scaled_to(image_size).K)
         return K, f"checkpoint default scaled to {image_size[1]}x{image_size[0]}"
 
 
@@ -307,7 +308,7 @@ def sidebar_intrinsics(predictor: Any, example_size: tuple[int, int] | None) -> 
         mode = st.radio("K from", _K_MODES, **persistent("k_mode", _K_MODES[0], lambda v: v in _K_MODES),
                         help="The default is the training camera scaled to each image's size.")
         if mode == "edit fx fy cx cy":
-            K0 = sup.default_intrinsics(predictor.default_K, predictor.image_size, example_size or predictor.image_size)
+            K0 = Camera(predictor.default_K, predictor.image_size).scaled_to(example_size or predictor.image_size).K
             c1, c2 = st.columns(2)
             fx = c1.number_input("fx (px)", format="%.2f", **persistent("k_fx", float(K0[0, 0])))
             fy = c2.number_input("fy (px)", format="%.2f", **persistent("k_fy", float(K0[1, 1])))

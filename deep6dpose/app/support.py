@@ -131,11 +131,6 @@ def encode_png(image: np.ndarray) -> bytes:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def default_intrinsics(default_K: np.ndarray, train_size: tuple[int, int], image_size: tuple[int, int]) -> np.ndarray:
-    """The checkpoint's default ``K`` (for its ``train_size`` = (h, w)) scaled to an image of ``image_size`` (h, w)."""
-    return np.array(Camera(default_K, train_size).scaled_to(image_size).K)
-
-
 def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[int, int] | None = None) -> np.ndarray:
     """Build and validate ``K`` from its four values (pixels); InputError names what is wrong."""
     return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], image_size, name="intrinsics (fx, fy, cx, cy)")
@@ -178,7 +173,7 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
         cam = load_camera(name, content=content)
         K, note = cam["K"], f"{name}: camera.json ({cam['width']}x{cam['height']})"
         if image_size is not None and (cam["height"], cam["width"]) != tuple(image_size):
-            K = default_intrinsics(K, (cam["height"], cam["width"]), image_size)
+            K = np.array(Camera(K, (cam["height"], cam["width"])).scaled_to(image_size).K)
             note += f", scaled to {image_size[1]}x{image_size[0]}"
     else:
         cams = load_scene_camera(name, content=content)

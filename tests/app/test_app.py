@@ -18,7 +18,7 @@ from PIL import Image
 
 from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
-from deep6dpose.geometry import box3d_corners, project_points
+from deep6dpose.geometry import Camera, box3d_corners, project_points
 from deep6dpose.structures import Detection
 from deep6dpose.app import sidebar, viewer_panel
 
@@ -52,7 +52,7 @@ class FakePredictor:
         self.calls += 1
         image = np.asarray(image)
         h, w = image.shape[:2]
-        K = sup.default_intrinsics(self.default_K, self.image_size, (h, w)) if K is None else np.asarray(K)
+        K = Camera(self.default_K, self.image_size).scaled_to((h, w)).K if K is None else np.asarray(K)
         uv = project_points(box3d_corners(CUBE), np.eye(3), T1, K)
         box = np.concatenate([uv.min(0), uv.max(0)])
         mask = np.zeros((h, w), bool)

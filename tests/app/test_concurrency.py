@@ -25,6 +25,7 @@ from PIL import Image
 
 from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
+from deep6dpose.geometry import Camera
 
 APP = str(Path(__file__).resolve().parents[2] / "app.py")
 N_SESSIONS = 8
@@ -97,7 +98,7 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
     ref = Predictor.from_checkpoint(checkpoint, device="cpu")
     expected = []
     for a in images:
-        Ki = sup.default_intrinsics(ref.default_K, ref.image_size, a.shape[:2])
+        Ki = Camera(ref.default_K, ref.image_size).scaled_to(a.shape[:2]).K
         dets = ref(a, K=Ki, score_threshold=THRESHOLD)
         expected.append([(r["object"], r["score"], r["t_x (mm)"], r["t_y (mm)"], r["t_z (mm)"],
                           r["rotation angle (deg)"]) for r in sup.detection_rows(dets)])
