@@ -43,13 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    from deep6dpose.app import support as sup
+    from deep6dpose.app import evaluation
     from deep6dpose.checkpoint import load_checkpoint
     from deep6dpose.inference import Predictor
 
     rgbs, Ks, source = common.load_images(a.images, a.num_images, tuple(a.size), a.split)
     ckpt = load_checkpoint(a.checkpoint)  # read once; one Predictor per pose source is built from it
-    vertices, missing = sup.evaluation_points(a.models, [o for o, _ in ckpt.classes])
+    vertices, missing = evaluation.evaluation_points(a.models, [o for o, _ in ckpt.classes])
     if missing:
         raise SystemExit(f"--models {a.models}: no model files for obj_ids {missing}")
     points = None

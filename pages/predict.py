@@ -4,6 +4,8 @@ the results."""
 import streamlit as st
 
 from deep6dpose.app import support as sup
+
+from deep6dpose.app.uploads import image_size_of
 from deep6dpose.app.sidebar import (overlay_meshes, sidebar_checkpoint, sidebar_intrinsics, sidebar_object_models,
                                     sidebar_one_per_object, sidebar_overlay_options, sidebar_refine, sidebar_threshold,
                                     sidebar_upload_scene_id)
@@ -30,7 +32,7 @@ objects = sidebar_object_models(predictor)
 refine_points = sidebar_refine(predictor, objects)
 sidebar_one_per_object()
 options = sidebar_overlay_options()
-choice = sidebar_intrinsics(predictor, sup.image_size_of(files[0][1]) if files else None)
+choice = sidebar_intrinsics(predictor, image_size_of(files[0][1]) if files else None)
 scene_id = sidebar_upload_scene_id()
 viewer_on = viewer_enabled()
 if not files and video is None:

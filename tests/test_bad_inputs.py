@@ -36,6 +36,7 @@ from PIL import Image
 
 from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
+from deep6dpose.app import uploads
 from deep6dpose.checkpoint import load_checkpoint
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
@@ -257,7 +258,7 @@ def test_far_principal_point_is_refused_for_its_image():
     with pytest.raises(InputError, match=r"principal point \(5000.0, 242.0\) is far outside the 640x480 image"):
         check_intrinsics(K, (H_K, W_K))  # ... but not for a 640 x 480 image
     with pytest.raises(InputError, match="far outside"):
-        sup.parse_camera_file(path.read_bytes(), FAR_PP, image_size=(H_K, W_K))
+        uploads.parse_camera_file(path.read_bytes(), FAR_PP, image_size=(H_K, W_K))
 
 
 @pytest.mark.parametrize("name", sorted(BAD_GT))
@@ -761,42 +762,42 @@ def test_no_torch_load_without_weights_only_true():
 
 
 def test_upload_byte_limits_refuse_before_parsing(monkeypatch):
-    """Each kind's limit (``deep6dpose.app.support.MAX_UPLOAD_BYTES``) is checked before the file is read, and the message
+    """Each kind's limit (``deep6dpose.app.uploads.MAX_UPLOAD_BYTES``) is checked before the file is read, and the message
     names the file, its size and the setting: a 17 MB scene_gt.json is refused at once instead of parsed."""
     big_json = b" " * (17 * 2**20) + GOOD_GT  # valid JSON, 17 MB
     K = np.asarray(mbi.K_GOOD, np.float64).reshape(3, 3)
     with pytest.raises(InputError, match=r"^scene_gt\.json: 17\.0 MB is more than the 16 MB allowed for an uploaded "
-                                         r"json file \(deep6dpose\.app\.support\.MAX_UPLOAD_BYTES\['json'\]\)"):
-        sup.parse_scene_gt_file(big_json, "scene_gt.json", OBJECTS_INFO, K, (480, 640))
+                                         r"json file \(deep6dpose\.app\.uploads\.MAX_UPLOAD_BYTES\['json'\]\)"):
+        uploads.parse_scene_gt_file(big_json, "scene_gt.json", OBJECTS_INFO, K, (480, 640))
     with pytest.raises(InputError, match=r"^scene_gt_info\.json: 17\.0 MB is more than"):
-        sup.parse_scene_gt_file(GOOD_GT, "scene_gt.json", OBJECTS_INFO, K, (480, 640), info_data=big_json)
+        uploads.parse_scene_gt_file(GOOD_GT, "scene_gt.json", OBJECTS_INFO, K, (480, 640), info_data=big_json)
     with pytest.raises(InputError, match=r"^cam\.json: 17\.0 MB is more than"):
-        sup.parse_camera_file(big_json, "cam.json")
+        uploads.parse_camera_file(big_json, "cam.json")
     # The same files under the limit are parsed (so the limit, not the content, refused them above).
-    gts, _ = sup.parse_scene_gt_file(b" " * (15 * 2**20) + GOOD_GT, "scene_gt.json", OBJECTS_INFO, K, (480, 640))
+    gts, _ = uploads.parse_scene_gt_file(b" " * (15 * 2**20) + GOOD_GT, "scene_gt.json", OBJECTS_INFO, K, (480, 640))
     assert len(gts) == 1
 
     png = (BAD / "images" / "gray.png").read_bytes()
-    assert sup.decode_image(png, "photo.png")[0].shape == (64, 96, 3)  # fine under the default limit
-    monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "image", 500)
+    assert uploads.decode_image(png, "photo.png")[0].shape == (64, 96, 3)  # fine under the default limit
+    monkeypatch.setitem(uploads.MAX_UPLOAD_BYTES, "image", 500)
     assert len(png) > 500
     with pytest.raises(InputError, match=r"^photo\.png: 0\.0 MB is more than the 0 MB allowed for an uploaded image"):
-        sup.decode_image(png, "photo.png")
-    monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "checkpoint", 10)
+        uploads.decode_image(png, "photo.png")
+    monkeypatch.setitem(uploads.MAX_UPLOAD_BYTES, "checkpoint", 10)
     with pytest.raises(InputError, match=r"^m\.safetensors: .* allowed for an uploaded checkpoint file"):
         sup.store_upload(b"x" * 11, "m.safetensors")
 
 
 def test_app_routes_show_the_byte_limit_message(fake_app, monkeypatch):
     """The upload routes of the Ground-truth page and the checkpoint uploader show the limit's message."""
-    monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "json", 100)
+    monkeypatch.setitem(uploads.MAX_UPLOAD_BYTES, "json", 100)
     at = _app()
     at.switch_page("pages/ground_truth.py")
     _run(at)
     _gt_upload_case(at, b" " * 200 + GOOD_GT, "scene_gt.json")
     errors = _errors(at)
     assert len(errors) == 1 and errors[0].startswith("scene_gt.json:") and "allowed for an uploaded json" in errors[0]
-    monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "json", 16 * 2**20)
+    monkeypatch.setitem(uploads.MAX_UPLOAD_BYTES, "json", 16 * 2**20)
     _gt_upload_case(at, GOOD_GT)
     assert not at.error, _errors(at)
 
@@ -806,7 +807,7 @@ def test_uploaded_checkpoint_over_the_limit(monkeypatch, tmp_path, good_checkpoi
 
     monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(tmp_path / "none"))
     monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
-    monkeypatch.setitem(sup.MAX_UPLOAD_BYTES, "checkpoint", 1000)
+    monkeypatch.setitem(uploads.MAX_UPLOAD_BYTES, "checkpoint", 1000)
     at = _app()
     _upload(at, "ckpt_upload", "big.safetensors", Path(good_checkpoint).read_bytes(), "application/octet-stream")
     errors = [str(e.value) for e in at.sidebar.error]

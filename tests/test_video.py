@@ -67,7 +67,7 @@ def test_predict_page_runs_a_video_frame_by_frame(monkeypatch, tmp_path):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from test_app import FakePredictor, _app, _texts
 
-    from deep6dpose.app import support as sup
+    from deep6dpose.app import tables
     from deep6dpose.app import sidebar, viewer_panel
 
     ckpts = tmp_path / "ckpts"
@@ -89,7 +89,7 @@ def test_predict_page_runs_a_video_frame_by_frame(monkeypatch, tmp_path):
     run = next(iter(at.session_state["_video_cache"].values()))
     rows = [line.split(",") for line in run.csv.strip().splitlines()[1:]]
     assert [int(r[1]) for r in rows] == list(range(10)) and {r[2] for r in rows} == {"1"}
-    tracks = sup.pose_tracks(run.detections, fake.names)
+    tracks = tables.pose_tracks(run.detections, fake.names)
     assert [t["frame"] for t in tracks] == list(range(10)) and {t["t_z (mm)"] for t in tracks} == {600.0}
     # A rerun (a toggle) does not run the network again.
     at.checkbox(key="ov_masks").uncheck().run()

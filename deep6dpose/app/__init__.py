@@ -1,7 +1,9 @@
-"""The Streamlit app's code: widgets and page panels (:mod:`.ui`), the per-session viewer registry
-(:mod:`.viewers`) and the app's testable helpers without Streamlit (:mod:`.support`: uploads, limits, tables,
-downloads, object models, evaluation rows).
+"""The Streamlit app's code: the widgets (:mod:`.widgets`, :mod:`.sidebar`, :mod:`.viewer_panel`), one panels
+module per page (:mod:`.panels`), the per-session viewer registry (:mod:`.viewers`), and the app's helpers that run
+without Streamlit and are tested so: :mod:`.uploads` (user files to checked values, the byte limits),
+:mod:`.tables` (rows, downloads, the ground-truth figure), :mod:`.evaluation` (an evaluation run in the app) and
+:mod:`.support` (the files the app offers, each checkpoint's object models).
 
 This package is the only one that imports Streamlit; the rest of :mod:`deep6dpose` imports without it (tested in
-``tests/test_packaging.py``). The pages in ``pages/`` are thin: they call :mod:`.ui` only.
+``tests/test_packaging.py``). The pages in ``pages/`` are thin: they call the sidebar and their panels module.
 """

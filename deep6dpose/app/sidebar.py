@@ -18,6 +18,7 @@ import numpy as np
 import streamlit as st
 
 from . import support as sup
+from . import evaluation, uploads
 from ..errors import Deep6DPoseError, InputError
 from ..geometry import Camera
 from .widgets import kept, named, persistent, set_kept
@@ -193,7 +194,7 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
 @st.cache_resource(show_spinner="Reading the object models ...", max_entries=8)
 def _model_vertices(folder: str, obj_ids: tuple[int, ...]) -> dict[int, np.ndarray]:
     """Model vertices (mm) of a models folder, read once per folder for every session."""
-    return sup.evaluation_points(folder, obj_ids)[0]
+    return evaluation.evaluation_points(folder, obj_ids)[0]
 
 
 def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> dict[int, np.ndarray] | None:
@@ -283,10 +284,10 @@ class IntrinsicsChoice:
     def resolve(self, predictor: Any, image_size: tuple[int, int], im_id: int | None = None) -> tuple[np.ndarray, str]:
         """K (3, 3) for an image of (h, w) and a note saying where it came from. Raises InputError / BOPFormatError."""
         if self.mode == "edit" and self.values is not None:
-            return sup.K_from_values(*self.values, image_size=image_size), "edited in the sidebar"
+            return uploads.K_from_values(*self.values, image_size=image_size), "edited in the sidebar"
         if self.mode == "file" and self.camera_file is not None:
             name, data = self.camera_file
-            return sup.parse_camera_file(data, name, im_id=im_id, image_size=image_size)
+            return uploads.parse_camera_file(data, name, im_id=im_id, image_size=image_size)
         K = np.array(Camera(predictor.default_K, predictor.image_size).scaled_to(image_size).K)
         return K, f"checkpoint default scaled to {image_size[1]}x{image_size[0]}"
 

@@ -18,6 +18,9 @@ from PIL import Image
 
 from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
+from deep6dpose.app import evaluation
+from deep6dpose.app import tables
+from deep6dpose.app import uploads
 from deep6dpose.geometry import Camera, box3d_corners, project_points
 from deep6dpose.structures import Detection
 from deep6dpose.app import sidebar, viewer_panel
@@ -203,10 +206,10 @@ def test_results_zip_holds_what_it_lists():
     d2 = Detection(2, "ball", 0.7, np.array([5.0, 6, 50, 60]), np.zeros((H, W), bool), np.eye(3), T1 * 1.1)
     over = np.zeros((H, W, 3), np.uint8)
     over[3, 4] = (10, 20, 30)
-    items = [sup.BatchImage("000003.png", over, [d1, d2], K, 0.25, 2, 3),
-             sup.BatchImage("photo.jpg", over, [], K, None, 0, 1),
-             sup.BatchImage("000003.png", over, [d1], K, 0.5, 5, 3)]  # same name from another scene
-    z = zipfile.ZipFile(io.BytesIO(sup.results_zip(items)))
+    items = [tables.BatchImage("000003.png", over, [d1, d2], K, 0.25, 2, 3),
+             tables.BatchImage("photo.jpg", over, [], K, None, 0, 1),
+             tables.BatchImage("000003.png", over, [d1], K, 0.5, 5, 3)]  # same name from another scene
+    z = zipfile.ZipFile(io.BytesIO(tables.results_zip(items)))
     listed = [line.split("\t")[0] for line in z.read("MANIFEST.txt").decode().splitlines()]
     assert sorted(z.namelist()) == sorted([*listed, "MANIFEST.txt"])
     assert {"000003_overlay.png", "000003_2_overlay.png", "photo_detections.json", "bop_results.csv"} <= set(listed)
@@ -469,7 +472,7 @@ def test_ground_truth_page_on_the_bundled_samples(monkeypatch, tmp_path):
 def test_detection_rows_axis_angle_and_distance():
     Rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     d = Detection(3, "mug", 0.8, np.zeros(4), np.zeros((4, 4), bool), Rz90, np.array([30.0, 40.0, 1200.0]))
-    (row,) = sup.detection_rows([d])
+    (row,) = tables.detection_rows([d])
     assert row["rotation angle (deg)"] == pytest.approx(90.0) and row["rotation axis"] == "(+0.00, +0.00, +1.00)"
     assert row["distance (mm)"] == pytest.approx(np.linalg.norm([30, 40, 1200]), abs=0.05)
     assert (row["object"], row["obj_id"], row["t_z (mm)"]) == ("mug", 3, 1200.0)
@@ -506,42 +509,42 @@ def test_detections_json_and_bop_csv_round_trip(tmp_path):
 
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     d = Detection(3, "mug", 0.8, np.array([1, 2, 3, 4.0]), np.ones((4, 4), bool), R, np.array([1.0, 2.0, 900.0]))
-    content = json.loads(sup.detections_json([d], K, "a.png", (H, W), 0.25))
+    content = json.loads(tables.detections_json([d], K, "a.png", (H, W), 0.25))
     (e,) = content["detections"]
     assert np.allclose(np.reshape(e["cam_R_m2c"], (3, 3)), R) and e["cam_t_m2c"] == [1.0, 2.0, 900.0]
     assert e["mask_area_px"] == 16 and content["cam_K"] == K.reshape(9).tolist()
     p = tmp_path / "r.csv"
-    p.write_text(sup.bop_results_csv([d], scene_id=2, im_id=7, time_s=0.25))
+    p.write_text(tables.bop_results_csv([d], scene_id=2, im_id=7, time_s=0.25))
     (r,) = load_bop_results(p)
     assert (r["scene_id"], r["im_id"], r["obj_id"]) == (2, 7, 3) and np.allclose(np.reshape(r["R"], (3, 3)), R)
 
 
 def test_camera_files_are_parsed_and_scaled():
     cam = json.dumps({"fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}).encode()
-    K2, note = sup.parse_camera_file(cam, "camera.json", image_size=(240, 320))
+    K2, note = uploads.parse_camera_file(cam, "camera.json", image_size=(240, 320))
     assert np.allclose(K2, [[300, 0, 159.5], [0, 300, 119.5], [0, 0, 1]]) and "scaled" in note
     sc = json.dumps({"4": {"cam_K": [500.0, 0, 160, 0, 500.0, 120, 0, 0, 1]}}).encode()
-    K4, _ = sup.parse_camera_file(sc, "scene_camera.json", im_id=4)
+    K4, _ = uploads.parse_camera_file(sc, "scene_camera.json", im_id=4)
     assert K4[0, 0] == 500.0
     from deep6dpose.errors import BOPFormatError, InputError
 
     with pytest.raises(BOPFormatError, match="scene_camera.json: no camera for im_id 5"):
-        sup.parse_camera_file(sc, "scene_camera.json", im_id=5)
+        uploads.parse_camera_file(sc, "scene_camera.json", im_id=5)
     bad = json.dumps({"0": {"cam_K": [0.0, 0, 160, 0, 500.0, 120, 0, 0, 1]}}).encode()
     with pytest.raises((BOPFormatError, InputError), match="scene_camera.json"):
-        sup.parse_camera_file(bad, "scene_camera.json")
+        uploads.parse_camera_file(bad, "scene_camera.json")
 
 
 def test_scene_gt_upload_checks_objects_and_builds_boxes():
     from deep6dpose.errors import BOPFormatError
 
     gt = {"3": [{"obj_id": 1, "cam_R_m2c": np.eye(3).reshape(9).tolist(), "cam_t_m2c": T1.tolist()}]}
-    gts, im_id = sup.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {1: CUBE}, K, (H, W))
+    gts, im_id = uploads.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {1: CUBE}, K, (H, W))
     assert im_id == 3 and len(gts) == 1 and gts[0].obj_id == 1
     uv = project_points(box3d_corners(CUBE), np.eye(3), T1, K)
     assert np.allclose(gts[0].box, np.concatenate([uv.min(0), uv.max(0)]))
     with pytest.raises(BOPFormatError, match=r"scene_gt.json: .*obj_id 1 is not in models_info"):
-        sup.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {2: CUBE}, K, (H, W))
+        uploads.parse_scene_gt_file(json.dumps(gt).encode(), "scene_gt.json", {2: CUBE}, K, (H, W))
 
 
 def test_progress_dataset_reports_each_image():
@@ -554,7 +557,7 @@ def test_progress_dataset_reports_each_image():
             return i
 
     seen = []
-    wrapped = sup.ProgressDataset(DS(), lambda i, n: seen.append((i, n)))
+    wrapped = evaluation.ProgressDataset(DS(), lambda i, n: seen.append((i, n)))
     assert [wrapped.rgb(i) for i in range(3)] == [0, 1, 2] and seen == [(0, 3), (1, 3), (2, 3)]
     assert wrapped.names == {1: "x"} and len(wrapped) == 3
 
@@ -944,7 +947,7 @@ def test_predict_table_pose_first_csv_ids_and_blank_cells(fake, monkeypatch):
     (csv_button,) = [b for b in at.get("download_button") if b.proto.label == "BOP results CSV"]
     assert csv_button.proto.help == "scene_id 7, im_id 3"
     # A bundled sample's CSV has its own scene (from its name), whatever the uploads' scene_id.
-    assert sup.scene_id_from_name("test/000002/000005.png") == 2 and sup.scene_id_from_name("photo.png") is None
+    assert uploads.scene_id_from_name("test/000002/000005.png") == 2 and uploads.scene_id_from_name("photo.png") is None
     # The ground-truth table's unmatched row has blank cells, not "None", and keeps its numbers.
     at.switch_page("pages/ground_truth.py").run()
     (table,) = at.dataframe
@@ -959,7 +962,7 @@ def test_detection_rows_pose_source_columns():
     R, t, z = np.eye(3), np.array([0.0, 0.0, 500.0]), np.zeros(4)
     dets = [Detection(1, "a", 0.9, z, None, R, t, pose_source="pnp", inliers=42),
             Detection(2, "b", 0.8, z, None, R, t, pose_source="regress", inliers=3)]
-    rows = sup.detection_rows(dets)
+    rows = tables.detection_rows(dets)
     assert [(r["pose"], r["inliers"]) for r in rows] == [("pnp", 42), ("regress", None)]  # inliers: PnP's only
 
     @dataclass
@@ -970,7 +973,7 @@ def test_detection_rows_pose_source_columns():
         R: np.ndarray
         t: np.ndarray
 
-    assert "pose" not in sup.detection_rows([Bare(1, "a", 0.9, R, t)])[0]
+    assert "pose" not in tables.detection_rows([Bare(1, "a", 0.9, R, t)])[0]
 
 
 def test_object_sets_compared_by_ids_names_and_diameters(tmp_path):
@@ -1009,14 +1012,14 @@ def test_ground_truth_figure_labels_do_not_cover_one_another():
     gts = [GTInstance(o, np.eye(3), T1, np.array([40.0 + 4 * o, 60.0, 120.0, 100.0 + 6 * o]), gt_id=o)
            for o in (1, 2, 3)]
     labels = [(f"GT object {o}", (int(g.box[0]), int(g.box[3]))) for o, g in zip((1, 2, 3), gts)]
-    anchors = sup.place_labels(img.shape, labels)
-    rects = [sup._tag_rect(img.shape, t, a) for (t, _), a in zip(labels, anchors)]
+    anchors = tables.place_labels(img.shape, labels)
+    rects = [tables._tag_rect(img.shape, t, a) for (t, _), a in zip(labels, anchors)]
     for i in range(3):
         for j in range(i):
             a, b = rects[i], rects[j]
             assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (rects, anchors)
     assert all(0 <= r[0] and r[2] <= W and 0 <= r[1] and r[3] <= H for r in rects)
-    out = sup.gt_vs_pred_image(img, [], gts, K, {o: CUBE for o in (1, 2, 3)}, {}, {1: "a", 2: "b", 3: "c"})
+    out = tables.gt_vs_pred_image(img, [], gts, K, {o: CUBE for o in (1, 2, 3)}, {}, {1: "a", 2: "b", 3: "c"})
     tag = np.all(out == (0, 140, 0), axis=2)
     assert tag.sum() > 3 * 200  # three tags drawn, each of its own area
 
@@ -1036,7 +1039,7 @@ def _routes_agree(root: Path, i: int, with_info: bool = True) -> list:
     K = np.asarray(ds.K(i))
     folder = ds.gt(i, load_masks=False)
     info = (scene / "scene_gt_info.json").read_bytes() if with_info else None
-    up, got_id = sup.parse_scene_gt_file((scene / "scene_gt.json").read_bytes(), "scene_gt.json", ds.models_info, K,
+    up, got_id = uploads.parse_scene_gt_file((scene / "scene_gt.json").read_bytes(), "scene_gt.json", ds.models_info, K,
                                          ds.rgb(i).shape[:2], im_id=im_id, info_data=info)
     assert got_id == im_id and len(up) == len(folder)
     for a, b in zip(folder, up):
@@ -1078,10 +1081,10 @@ def test_gt_info_of_another_image_or_length_is_refused_by_name():
 
     infos = load_models_info(BUNDLED_SAMPLES / "models" / "models_info.json")
     with pytest.raises(BOPFormatError, match=r"mine_info.json: no entry for im_id 0"):
-        sup.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
+        uploads.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
                                 info_data=json.dumps({"7": info["0"]}).encode(), info_name="mine_info.json")
     with pytest.raises(BOPFormatError, match=r"mine_info.json: im_id 0: scene_gt_info has 1 entries for"):
-        sup.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
+        uploads.parse_scene_gt_file(gt, "scene_gt.json", infos, cam, (480, 640), im_id=0,
                                 info_data=json.dumps({"0": info["0"][:1]}).encode(), info_name="mine_info.json")
 
 
@@ -1138,10 +1141,10 @@ def test_evaluate_cancel_says_how_far_it_got(fake, sample_dataset):
 def test_eta_text_and_image_rows_worst_first():
     from deep6dpose.metrics import DatasetReport, FPRow, GTRow, ImageResult
 
-    assert sup.eta_text(0, 10, 0.0) == "0 / 10 images"
-    assert sup.eta_text(2, 10, 4.0) == "2 / 10 images, 16 s left"
-    assert sup.eta_text(1, 100, 10.0) == "1 / 100 images, 16.5 min left"
-    assert sup.eta_text(10, 10, 9.0) == "10 / 10 images"
+    assert evaluation.eta_text(0, 10, 0.0) == "0 / 10 images"
+    assert evaluation.eta_text(2, 10, 4.0) == "2 / 10 images, 16 s left"
+    assert evaluation.eta_text(1, 100, 10.0) == "1 / 100 images, 16.5 min left"
+    assert evaluation.eta_text(10, 10, 9.0) == "10 / 10 images"
 
     def row(im, matched, ok, te=10.0):
         return GTRow(0, im, 1, 0, 1.0, 10.0, "add", det_index=0 if matched else None, te=te if matched else None,
@@ -1152,7 +1155,7 @@ def test_eta_text_and_image_rows_worst_first():
     report.add_image(ImageResult(0, 1, [row(1, True, False, te=90.0)], [], {}))  # found, pose off
     report.add_image(ImageResult(0, 2, [row(2, False, False)], [FPRow(0, 2, 1, 0, 0.9, 0.1)], {}))  # 2 errors
     report.add_image(ImageResult(0, 3, [row(3, True, False, te=20.0)], [], {}))  # found, smaller te than 1
-    rows = sup.image_rows(report)
+    rows = evaluation.image_rows(report)
     assert [r["im_id"] for r in rows] == [2, 1, 3, 0]
     assert rows[0] | {} == {**rows[0], "missed": 1, "false pos.": 1, "found": 0, "median te (mm)": None}
     assert rows[-1]["ADD(-S) %"] == 100.0

@@ -24,7 +24,7 @@ import pytest
 from PIL import Image
 
 from conftest import write_untrained_checkpoint
-from deep6dpose.app import support as sup
+from deep6dpose.app import tables
 from deep6dpose.geometry import Camera
 
 APP = str(Path(__file__).resolve().parents[2] / "app.py")
@@ -101,7 +101,7 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
         Ki = Camera(ref.default_K, ref.image_size).scaled_to(a.shape[:2]).K
         dets = ref(a, K=Ki, score_threshold=THRESHOLD)
         expected.append([(r["object"], r["score"], r["t_x (mm)"], r["t_y (mm)"], r["t_z (mm)"],
-                          r["rotation angle (deg)"]) for r in sup.detection_rows(dets)])
+                          r["rotation angle (deg)"]) for r in tables.detection_rows(dets)])
     assert all(expected) and len({tuple(e) for e in expected}) == N_SESSIONS  # non-trivial, distinct answers
 
     sessions = []

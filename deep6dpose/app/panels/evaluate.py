@@ -10,15 +10,16 @@ from typing import Any
 import streamlit as st
 
 from .. import support as sup
+from .. import evaluation
 from ...errors import Deep6DPoseError
 from .ground_truth import object_names, open_dataset
 from ..widgets import persistent, set_kept, show_error, show_table, timed
 
 
 @st.cache_resource
-def evaluation_store() -> sup.EvaluationStore:
+def evaluation_store() -> evaluation.EvaluationStore:
     """The process's last evaluations (a reloaded page finds its last result again)."""
-    return sup.EvaluationStore()
+    return evaluation.EvaluationStore()
 
 
 def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | None,
@@ -58,15 +59,15 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                            + "; ".join(problems))
             n = min(max_images, len(ds.images))
             b2.button("Cancel", key="eval_cancel", help="Stops the evaluation after the image in progress")
-            bar = st.progress(0.0, text=sup.eta_text(0, n, 0.0))
+            bar = st.progress(0.0, text=evaluation.eta_text(0, n, 0.0))
             t0 = time.perf_counter()
 
             def tick(i: int, total: int) -> None:
                 ss["_eval_running"] = (i, total)
-                bar.progress(i / total, text=sup.eta_text(i, total, time.perf_counter() - t0))
+                bar.progress(i / total, text=evaluation.eta_text(i, total, time.perf_counter() - t0))
 
             ss["_eval_running"] = (0, n)
-            wrapped = sup.ProgressDataset(ds, tick, total=n)
+            wrapped = evaluation.ProgressDataset(ds, tick, total=n)
             report, dt = timed(evaluate_dataset, predictor, wrapped, score_threshold=threshold, max_images=n,
                                best_per_object=best, progress=False)
             ss.pop("_eval_running", None)
@@ -100,7 +101,7 @@ def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | 
                            "2D-pose %": [r["pose2d"] for r in rows]},
                           index=pd.Index([f"{r['name']} ({r['obj_id']})" for r in rows], name="object"))
         st.bar_chart(df, stack=False, sort=False)
-    worst = sup.image_rows(report)
+    worst = evaluation.image_rows(report)
     if worst:
         st.markdown("**Images, worst first** (missed + false positives, then ADD(-S) passes): pick one to see "
                     "it beside its ground truth")
@@ -117,7 +118,7 @@ def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | 
                        key="eval_dl_md")
     c2.download_button("Report (JSON)", report.to_json(), "report.json", "application/json", on_click="ignore",
                        key="eval_dl_json")
-    c3.download_button("BOP results CSV", sup.report_csv(report), "results.csv", "text/csv", on_click="ignore",
+    c3.download_button("BOP results CSV", evaluation.report_csv(report), "results.csv", "text/csv", on_click="ignore",
                        key="eval_dl_csv")
 
 

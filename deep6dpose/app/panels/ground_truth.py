@@ -13,6 +13,7 @@ import numpy as np
 import streamlit as st
 
 from .. import support as sup
+from .. import evaluation, tables, uploads
 from ...errors import Deep6DPoseError, InputError
 from ...fileio import user_path
 from ...structures import Detection, GTInstance
@@ -27,7 +28,7 @@ class GTCase:
     Attributes:
         models_info, names: the ground truth's objects (its dataset's; the checkpoint's for uploaded files).
         models_dir: meshes of those objects, or None (3D boxes).
-        points_source: what the ADD(-S) model points are read from (:func:`deep6dpose.app.support.evaluation_points`:
+        points_source: what the ADD(-S) model points are read from (:func:`deep6dpose.app.evaluation.evaluation_points`:
             a dataset or a models folder), or None (3D-box corners).
     """
 
@@ -158,13 +159,13 @@ def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
                    "scene_gt_info.json to score it as its dataset folder would be. The image's im_id is read from "
                    "its file name (000003.png -> 3) or set below. Its objects are taken to be the checkpoint's.")
         return None
-    image, notes = sup.decode_image(up_img.getvalue(), up_img.name)
+    image, notes = uploads.decode_image(up_img.getvalue(), up_img.name)
     for note in notes:
         st.warning(note)
-    im_id = sup.im_id_from_name(up_img.name)
+    im_id = uploads.im_id_from_name(up_img.name)
     im_id = int(st.number_input("im_id", min_value=0, value=im_id or 0, step=1, key="gt_im_id"))
-    K, _ = sup.parse_camera_file(up_cam.getvalue(), up_cam.name, im_id=im_id, image_size=image.shape[:2])
-    gts, im_id = sup.parse_scene_gt_file(up_gt.getvalue(), up_gt.name, predictor.models_info, K, image.shape[:2],
+    K, _ = uploads.parse_camera_file(up_cam.getvalue(), up_cam.name, im_id=im_id, image_size=image.shape[:2])
+    gts, im_id = uploads.parse_scene_gt_file(up_gt.getvalue(), up_gt.name, predictor.models_info, K, image.shape[:2],
                                          im_id=im_id, info_data=None if up_info is None else up_info.getvalue(),
                                          info_name="scene_gt_info.json" if up_info is None else up_info.name)
     return GTCase(title=f"{up_img.name} (im_id {im_id})", image=image, K=K, gts=gts,
@@ -180,7 +181,7 @@ def _points_for(case: GTCase, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
     pts: dict[int, np.ndarray] = {}
     missing = list(obj_ids)
     if case.points_source is not None:
-        pts, missing = sup.evaluation_points(case.points_source, obj_ids)
+        pts, missing = evaluation.evaluation_points(case.points_source, obj_ids)
     for o in missing:
         pts[o] = box3d_corners(case.models_info[o])
     if missing:
@@ -222,7 +223,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     except Deep6DPoseError as e:
         show_error(e, case.title)
         return None
-    both = sup.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
+    both = tables.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
                                 case.names)
     if meshes or gt_meshes:
         from ...viz.overlay import GT_COLOR, PRED_COLOR
@@ -237,7 +238,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     n_add = sum(r.add_pass for r in res.rows)
     st.markdown(f"**{case.title}**: {len(dets)} detections in {dt * 1000:.0f} ms; {n_match} / {len(res.rows)} "
                 f"ground-truth instances matched, {n_add} pass ADD(-S), {len(res.false_positives)} false positives.")
-    rows = sup.metrics_rows(res, case.names, dets)
+    rows = tables.metrics_rows(res, case.names, dets)
     present = set(rows[0]) if rows else set()
     show_table(rows, key="gt_metrics", column_config=METRICS_COLUMNS,
                column_order=[c for c in METRICS_ORDER if c in present] + sorted(present - set(METRICS_ORDER)))

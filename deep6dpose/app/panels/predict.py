@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from .. import support as sup
+from .. import evaluation, tables, uploads
 from ...errors import Deep6DPoseError
 from ...structures import Detection
 from ..sidebar import IntrinsicsChoice, OverlayOptions
@@ -78,17 +78,17 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
-    batch: list[sup.BatchImage] = []
+    batch: list[tables.BatchImage] = []
     for i, (name, data) in enumerate(files):
         run = ImageRun(name)
         runs.append(run)
         with st.container(border=True):
             st.subheader(name)
             try:
-                image, notes = sup.decode_image(data, name)
+                image, notes = uploads.decode_image(data, name)
                 for note in notes:
                     st.warning(note)
-                K, k_note = choice.resolve(predictor, image.shape[:2], im_id=sup.im_id_from_name(name))
+                K, k_note = choice.resolve(predictor, image.shape[:2], im_id=uploads.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
                 dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
                 picked = selected_row(f"table_{i}", len(dets))
@@ -120,27 +120,27 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 if not dets:
                     c2.info("No object found above the score threshold.")
                 stem = Path(name).stem
-                scene_id = sup.scene_id_from_name(name)
+                scene_id = uploads.scene_id_from_name(name)
                 scene_id = upload_scene_id if scene_id is None else scene_id
-                im_id = sup.im_id_from_name(name)
+                im_id = uploads.im_id_from_name(name)
                 im_id = i if im_id is None else im_id  # a photo's place in the batch
-                c2.download_button("Overlay PNG", sup.encode_png(overlay), f"{stem}_overlay.png", "image/png",
+                c2.download_button("Overlay PNG", uploads.encode_png(overlay), f"{stem}_overlay.png", "image/png",
                                    key=f"dl_png_{i}", on_click="ignore")
-                c2.download_button("Detections JSON", sup.detections_json(dets, K, name, (h, w), dt),
+                c2.download_button("Detections JSON", tables.detections_json(dets, K, name, (h, w), dt),
                                    f"{stem}_detections.json", "application/json", key=f"dl_json_{i}",
                                    on_click="ignore")
-                batch.append(sup.BatchImage(name, overlay, dets, K, dt, scene_id, im_id))
-                c2.download_button("BOP results CSV", sup.bop_results_csv(dets, scene_id, im_id, dt),
+                batch.append(tables.BatchImage(name, overlay, dets, K, dt, scene_id, im_id))
+                c2.download_button("BOP results CSV", tables.bop_results_csv(dets, scene_id, im_id, dt),
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
                                    help=f"scene_id {scene_id}, im_id {im_id}")
                 if dets:  # the whole width, so the pose columns show without scrolling sideways
-                    show_table(sup.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS,
+                    show_table(tables.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS,
                                on_select="rerun", selection_mode="single-row")
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
     if len(batch) > 1:
         st.download_button(f"All {len(batch)} images: overlays, detections and one BOP CSV (zip)",
-                           sup.results_zip(batch), "deep6dpose_results.zip", "application/zip", key="dl_zip",
+                           tables.results_zip(batch), "deep6dpose_results.zip", "application/zip", key="dl_zip",
                            on_click="ignore", help="MANIFEST.txt in the zip lists every file")
     return runs
 
@@ -183,7 +183,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     run = cache.get(key)
     try:
         if run is None:
-            sup.check_upload_size(data, name, "video")
+            uploads.check_upload_size(data, name, "video")
             frames, fps = read_video(data, name)
             K, _ = choice.resolve(predictor, frames[0].shape[:2])
             bar = st.progress(0.0, text=f"0 / {len(frames)} frames")
@@ -193,9 +193,9 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
                 dets, dt = predict_once(predictor, frame, K, threshold, refine_points)
                 dets_all.append(keep_best_per_object(list(dets)) if one_per_object else list(dets))
                 times.append(dt)
-                text = sup.eta_text(k + 1, len(frames), time.perf_counter() - t0).replace("images", "frames")
+                text = evaluation.eta_text(k + 1, len(frames), time.perf_counter() - t0).replace("images", "frames")
                 bar.progress((k + 1) / len(frames), text=text)
-            csv = sup.bop_results_csv_many([(d, upload_scene_id, k, t) for k, (d, t) in enumerate(zip(dets_all,
+            csv = tables.bop_results_csv_many([(d, upload_scene_id, k, t) for k, (d, t) in enumerate(zip(dets_all,
                                                                                                        times))])
             run = VideoRun(name, frames, fps, K, dets_all, times, {}, csv)
             cache.clear()  # one video per session: its frames take ~1 MB each
@@ -223,7 +223,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
                   f"per frame (median)")
     c1, c2 = st.columns([3, 2])
     c1.video(webm, format="video/webm")
-    tracks = sup.pose_tracks(run.detections, predictor.names)
+    tracks = tables.pose_tracks(run.detections, predictor.names)
     if tracks:
         import pandas as pd
 

@@ -1,0 +1,224 @@
+"""Uploaded files to checked values, without Streamlit: images, camera K, ground-truth files, and the byte limits.
+
+Everything that can go wrong with a user's file happens here and raises :class:`deep6dpose.errors.InputError` (or
+``BOPFormatError``) with a message that names the file and the problem, which the pages show with ``st.error``.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import BOPFormatError, InputError
+from ..fileio import parse_json
+from ..geometry import (
+    Camera,
+    check_intrinsics,
+)
+from ..structures import GTInstance
+
+
+# Bytes allowed per uploaded file, by kind (Streamlit's server.maxUploadSize, 200 MB, bounds them all). A kind's
+# limit is checked before the file is parsed: a 199 MB scene_gt.json took 88 s and 4 GB to refuse by content.
+MAX_UPLOAD_BYTES: dict[str, int] = {
+    "image": 100 * 2**20,  # a 50-megapixel PNG photo is 60-100 MB
+    "json": 16 * 2**20,  # a BOP scene_gt.json of 1000 images x 8 objects is about 1.5 MB
+    "checkpoint": 200 * 2**20,  # the bundled ones are ~30 MB
+    "video": 100 * 2**20,  # and at most deep6dpose.video.MAX_FRAMES frames
+}
+
+
+def check_upload_size(data: bytes, name: str, kind: str) -> None:
+    """Refuse an upload larger than ``MAX_UPLOAD_BYTES[kind]``, naming the file, its size and the limit.
+
+    Raises:
+        InputError: too large. KeyError: an unknown ``kind`` (a programming error).
+    """
+    limit = MAX_UPLOAD_BYTES[kind]
+    if len(data) > limit:
+        raise InputError(f"{name}: {len(data) / 2**20:.1f} MB is more than the {limit / 2**20:.0f} MB allowed for "
+                         f"an uploaded {kind} file (deep6dpose.app.uploads.MAX_UPLOAD_BYTES['{kind}'])")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Images
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
+    """Decode an uploaded image file to RGB with :func:`deep6dpose.images.read_image`, saying what was converted.
+
+    Args:
+        data: the file's bytes. name: its name, for messages.
+    Returns:
+        (image (H, W, 3) uint8 RGB, notes: human-readable conversion notes, e.g. "alpha channel ignored").
+    Raises:
+        InputError: empty, not an image, corrupt or truncated, too large (decompression-bomb guard) or too small.
+    """
+    from PIL import Image
+
+    from ..images import read_image
+
+    check_upload_size(data, name, "image")
+
+    rgb = read_image(bytes(data), name=name)
+    notes: list[str] = []
+    try:  # the header was already parsed once by read_image; this second look only names the conversion
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            im = Image.open(io.BytesIO(data))
+            mode, fmt, info = im.mode, im.format, im.info
+    except Exception:  # noqa: BLE001 - read_image accepted the file; without a header there is no note
+        return rgb, notes
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        notes.append(f"{name}: {'16-bit' if mode.startswith('I;16') else mode + '-mode'} grayscale image "
+                     "converted to 8-bit RGB")
+    elif mode in ("L", "1", "LA"):
+        notes.append(f"{name}: grayscale image converted to RGB")
+    elif mode == "CMYK":
+        notes.append(f"{name}: CMYK image converted to RGB")
+    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in info):
+        notes.append(f"{name}: transparency (alpha channel) ignored")
+    if fmt not in ("PNG", "JPEG", "MPO"):
+        notes.append(f"{name}: read as {fmt}")
+    return rgb, notes
+
+
+def image_size_of(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from an image file's header without decoding its pixels; None when unreadable."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+        return int(h), int(w)
+    except Exception:  # any unreadable file: the decoder reports it properly later
+        return None
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB to PNG bytes."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Intrinsics
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def K_from_values(fx: float, fy: float, cx: float, cy: float, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Build and validate ``K`` from its four values (pixels); InputError names what is wrong."""
+    return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], image_size, name="intrinsics (fx, fy, cx, cy)")
+
+
+def _upload_json(data: bytes, name: str) -> Any:
+    """An uploaded JSON file, size-checked and parsed once; BOPFormatError naming it when it is not JSON."""
+    check_upload_size(data, name, "json")
+    return parse_json(data, name, BOPFormatError)
+
+
+def _pick_im_id(entries: Mapping[int, Any], im_id: int | None, name: str, plural: str, what: str) -> int:
+    """``im_id`` when the file has it, the first entry when None; BOPFormatError naming the file otherwise."""
+    if not entries:
+        raise BOPFormatError(f"{name}: no {plural} in the file")
+    if im_id is None:
+        return min(entries)
+    if im_id not in entries:
+        raise BOPFormatError(f"{name}: no {what} for im_id {im_id} (file has {sorted(entries)[:10]} ...)")
+    return im_id
+
+
+def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
+                      image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, str]:
+    """Intrinsics from an uploaded BOP ``camera.json`` or ``scene_camera.json``.
+
+    Args:
+        data: file bytes. name: its name. im_id: which image of a ``scene_camera.json`` (default: the only or first
+            entry). image_size: (h, w) of the image it is used for; ``camera.json``'s K is scaled to it when its
+            width / height differ.
+    Returns:
+        (K (3, 3) pixels, a note saying where K came from).
+    Raises:
+        BOPFormatError / InputError: unparsable JSON, missing fields, invalid K.
+    """
+    from ..data.bop import load_camera, load_scene_camera
+
+    content = _upload_json(data, name)
+    if isinstance(content, dict) and "fx" in content:
+        cam = load_camera(name, content=content)
+        K, note = cam["K"], f"{name}: camera.json ({cam['width']}x{cam['height']})"
+        if image_size is not None and (cam["height"], cam["width"]) != tuple(image_size):
+            K = np.array(Camera(K, (cam["height"], cam["width"])).scaled_to(image_size).K)
+            note += f", scaled to {image_size[1]}x{image_size[0]}"
+    else:
+        cams = load_scene_camera(name, content=content)
+        im_id = _pick_im_id(cams, im_id, name, "cameras", "camera")
+        K, note = cams[im_id]["cam_K"], f"{name}: scene_camera.json, im_id {im_id}"
+    try:
+        return check_intrinsics(K, image_size, name=f"{name} cam_K"), note
+    except InputError as e:
+        raise InputError(str(e)) from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Ground truth from uploaded files
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mapping], K: np.ndarray,
+                        image_size: tuple[int, int], im_id: int | None = None, info_data: bytes | None = None,
+                        info_name: str = "scene_gt_info.json") -> tuple[list[GTInstance], int]:
+    """Ground truth of one image from an uploaded ``scene_gt.json`` (and optionally its ``scene_gt_info.json``).
+
+    The instances are built as a dataset folder's are (:func:`deep6dpose.data.bop.gt_instances`), so an image
+    scores the same whichever way it arrives: with ``scene_gt_info.json`` the boxes are its ``bbox_visib`` and the
+    visible fractions its ``visib_fract``; without it, the boxes of the projected 3D bounding boxes.
+
+    Args:
+        data: file bytes. name: its name. models_info: {obj_id: info} of the objects the model knows; an
+            ``obj_id`` outside it is an error. K: (3, 3) of the image. image_size: (h, w).
+        im_id: which image; default the only or first entry. info_data, info_name: the uploaded
+            ``scene_gt_info.json``, or None.
+    Returns:
+        (GT instances without masks, the im_id used).
+    Raises:
+        BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id (in either file), or a
+            ``scene_gt_info.json`` whose entries do not match the instances.
+    """
+    from ..data.bop import gt_instances, load_scene_gt, load_scene_gt_info
+
+    known = {int(k): v for k, v in models_info.items()}
+    gt = load_scene_gt(name, known, content=_upload_json(data, name))
+    im_id = _pick_im_id(gt, im_id, name, "images", "ground truth")
+    infos = None
+    if info_data is not None:
+        all_infos = load_scene_gt_info(info_name, content=_upload_json(info_data, info_name))
+        if im_id not in all_infos:
+            raise BOPFormatError(f"{info_name}: no entry for im_id {im_id} (file has {sorted(all_infos)[:10]} ...)")
+        infos = all_infos[im_id]
+    try:
+        return gt_instances(gt[im_id], infos, np.asarray(K, np.float64), known, im_id=im_id), im_id
+    except BOPFormatError as e:
+        raise BOPFormatError(f"{info_name}: {e}") from None
+
+
+def im_id_from_name(name: str) -> int | None:
+    """BOP image files are named by their im_id (``000003.png`` -> 3); None for other names."""
+    stem = Path(name).stem
+    return int(stem) if stem.isdigit() else None
+
+
+def scene_id_from_name(name: str) -> int | None:
+    """The scene of an image named as a BOP path (``test/000002/000003.png`` or ``000002/rgb/000003.png``, the
+    bundled samples' names) -> 2; None when the name holds no 6-digit scene folder."""
+    parts = [q for q in Path(name).parts[:-1] if q != "rgb"]
+    return int(parts[-1]) if parts and parts[-1].isdigit() and len(parts[-1]) == 6 else None
