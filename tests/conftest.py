@@ -168,6 +168,16 @@ def cube_mesh(size: float) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A random rotation (3, 3): a normalised Gaussian quaternion (uniform on SO(3)) as a matrix."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
 def rot(axis: str, deg: float) -> np.ndarray:
     a = np.deg2rad(deg)
     c, s = np.cos(a), np.sin(a)

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import random_rotation
+
 from deep6dpose.coords import cell_centres, instance_coordinates, model_coordinates, sample_on_boxes
 from deep6dpose.data.bop import load_ply
 from deep6dpose.pnp import solve_pose
@@ -19,13 +21,6 @@ OBJECTS = ROOT / "assets" / "objects"
 SHARED_LMO = ROOT.parent / "shared" / "data" / "lmo" / "models"
 
 
-def _rot(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _rot_err_deg(A: np.ndarray, B: np.ndarray) -> float:
@@ -40,7 +35,7 @@ def test_canonical_pose_is_the_same_for_equivalent_poses_discrete(seed: int) -> 
     flip[:3, :3] = axis_rotation(np.array([0.0, 0, 1]), np.pi)
     flip[:3, 3] = [2.0, -1.0, 0.0]  # with an offset, as BOP's symmetries may have
     info = {"symmetries_discrete": [flip.reshape(-1).tolist()]}
-    R, t = _rot(rng), rng.normal(size=3) * 50 + [0, 0, 800]
+    R, t = random_rotation(rng), rng.normal(size=3) * 50 + [0, 0, 800]
     R2, t2 = R @ flip[:3, :3], t + R @ flip[:3, 3]  # the same object seen in the equivalent pose
     a, b = canonical_pose(R, t, info), canonical_pose(R2, t2, info)
     assert np.allclose(a[0], b[0], atol=1e-9) and np.allclose(a[1], b[1], atol=1e-9)
@@ -53,7 +48,7 @@ def test_canonical_pose_is_the_same_for_equivalent_poses_continuous(seed: int) -
     rng = np.random.default_rng(seed)
     axis, offset = np.array([0.0, 1.0, 0.0]), np.array([5.0, 0.0, -3.0])
     info = {"symmetries_continuous": [{"axis": axis.tolist(), "offset": offset.tolist()}]}
-    R, t = _rot(rng), np.array([10.0, -20.0, 700.0])
+    R, t = random_rotation(rng), np.array([10.0, -20.0, 700.0])
     Rs = axis_rotation(axis, rng.uniform(0, 2 * np.pi))
     ts = offset - Rs @ offset
     a = canonical_pose(R, t, info)
@@ -65,7 +60,7 @@ def test_canonical_pose_is_the_same_for_equivalent_poses_continuous(seed: int) -
 
 
 def test_canonical_pose_without_symmetry_is_the_pose() -> None:
-    R, t = _rot(np.random.default_rng(3)), np.array([1.0, 2.0, 3.0])
+    R, t = random_rotation(np.random.default_rng(3)), np.array([1.0, 2.0, 3.0])
     for info in (None, {}, {"diameter": 100.0}):
         Rc, tc = canonical_pose(R, t, info)
         assert np.array_equal(Rc, R) and np.array_equal(tc, t)
@@ -74,7 +69,7 @@ def test_canonical_pose_without_symmetry_is_the_pose() -> None:
 # ----------------------------------------------------------------------------------------------- targets
 def test_model_coordinates_back_project_R_X_plus_t() -> None:
     K = np.array([[500.0, 0, 32], [0, 510, 24], [0, 0, 1]])
-    R, t = _rot(np.random.default_rng(4)), np.array([5.0, -3.0, 400.0])
+    R, t = random_rotation(np.random.default_rng(4)), np.array([5.0, -3.0, 400.0])
     X = np.random.default_rng(5).uniform(-30, 30, (50, 3))
     cam = X @ R.T + t
     uv = cam @ K.T
@@ -136,7 +131,7 @@ def _render_case(K: np.ndarray, size: tuple[int, int], R: np.ndarray, t: np.ndar
 def test_pnp_from_exact_rendered_coordinates_recovers_the_pose(K: np.ndarray, size: tuple[int, int]) -> None:
     rng = np.random.default_rng(7)
     for _ in range(3):
-        R = _rot(rng)
+        R = random_rotation(rng)
         t = np.array([rng.uniform(-40, 40), rng.uniform(-30, 30), rng.uniform(500, 900)])
         tgt, ok, box = _render_case(K, size, R, t)
         res = solve_pose(tgt, ok.astype(float), box, K, reprojection_px=1.0)

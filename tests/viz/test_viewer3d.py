@@ -12,6 +12,8 @@ import urllib.request
 import numpy as np
 import pytest
 
+from conftest import random_rotation
+
 from deep6dpose.app.viewers import ViewerRegistry
 from deep6dpose.data.bop import Mesh
 from deep6dpose.errors import InputError
@@ -30,13 +32,6 @@ TETRA = Mesh(vertices=np.array([[0, 0, 0], [30, 0, 0], [0, 30, 0], [0, 0, 30]], 
              faces=np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32))
 
 
-def _random_rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def test_rotation_to_wxyz_round_trips_through_viser():
@@ -44,7 +39,7 @@ def test_rotation_to_wxyz_round_trips_through_viser():
 
     rng = np.random.default_rng(0)
     for _ in range(20):
-        R = _random_rotation(rng)
+        R = random_rotation(rng)
         q = rotation_to_wxyz(R)
         assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
         assert np.allclose(tf.SO3(q).as_matrix(), R, atol=1e-9)
@@ -108,7 +103,7 @@ def test_ground_truth_drawn_with_its_own_object_set(viewer, tmp_path):
 
 
 def test_object_poses_are_set_in_metres_under_the_camera(viewer):
-    R = _random_rotation(np.random.default_rng(3))
+    R = random_rotation(np.random.default_rng(3))
     t = np.array([12.0, -34.0, 560.0])
     img = np.zeros((240, 320, 3), np.uint8)
     viewer.show(img, K, [Detection(1, "a", 1.0, np.zeros(4), np.zeros((240, 320), bool), R, t)], meshes={1: TETRA})
