@@ -240,7 +240,9 @@ def test_empty_or_unreadable_background_folders_are_refused_by_name(models, tmp_
     bad = tmp_path / "bad_photos"
     bad.mkdir()
     (bad / "x.jpg").write_bytes(b"garbage")
-    with pytest.warns(UserWarning, match="x.jpg"), pytest.raises(InputError, match="bad_photos: no readable photos"):
+    # each unreadable file is named: the fixture's own broken.jpg and this folder's x.jpg
+    with pytest.warns(UserWarning, match="broken.jpg"), pytest.warns(UserWarning, match="x.jpg"), \
+            pytest.raises(InputError, match="bad_photos: no readable photos"):
         SceneGenerator(models, SynthOptions(backgrounds=(str(photo_dir), str(bad))), seed=0)
     with pytest.raises(InputError, match="SynthOptions.hsv is a probability"):
         SynthOptions(hsv=1.5)
