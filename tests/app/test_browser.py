@@ -62,6 +62,13 @@ def _drop_iframes(page) -> None:
     page.evaluate("document.querySelectorAll('iframe').forEach(f => f.remove())")
 
 
+def _wait_idle(page, timeout_ms: int = 180_000) -> None:
+    """Until the app's script run has finished (Streamlit shows its running icon while a run is in progress): a
+    click during a rerun can land on an element the rerun then replaces, and be lost."""
+    page.wait_for_function("() => !document.querySelector('[data-testid=stStatusWidgetRunningIcon]')",
+                           timeout=timeout_ms)
+
+
 def _answers(url: str) -> bool:
     try:
         with urllib.request.urlopen(url, timeout=3) as r:
@@ -142,9 +149,11 @@ def test_drop_image_overlay_and_viewer(app_url):
             page.get_by_role("link", name="open in a new tab").wait_for(state="detached", timeout=180_000)
             # The model-outline layer: each mesh rendered at its pose (drawn on the overlay, same page).
             # Only the outlines: the other layers off (each click redraws the overlay).
+            _wait_idle(page)
             sidebar.get_by_text("Overlay", exact=True).first.click()  # the expander
             layers = ("Masks", "2D boxes", "3D boxes", "Object axes (x y z = R G B)")
             for label in ("Model outlines (meshes rendered at the poses)", *layers):
+                _wait_idle(page)
                 before = page.get_by_test_id("stImage").first.locator("img").get_attribute("src")
                 page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
                 page.wait_for_function(
