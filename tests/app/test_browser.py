@@ -69,6 +69,16 @@ def _wait_idle(page, timeout_ms: int = 180_000) -> None:
                            timeout=timeout_ms)
 
 
+def _upload_when_ready(page, path: Path, timeout_ms: int = 180_000) -> None:
+    """Hand ``path`` to the Predict page's uploader once the page's run is over (its last line, the size caption,
+    is drawn, and nothing is running): a file given to an uploader that a run is still drawing can be lost."""
+    dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
+    dropzone.wait_for(state="attached", timeout=timeout_ms)
+    page.get_by_text("Images of any size", exact=False).first.wait_for(timeout=timeout_ms)
+    _wait_idle(page, timeout_ms)
+    dropzone.set_input_files(str(path))
+
+
 def _answers(url: str) -> bool:
     try:
         with urllib.request.urlopen(url, timeout=3) as r:
@@ -126,9 +136,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             # Tall viewport: Streamlit scrolls inside its own container, so a full-page shot is the viewport.
             page = browser.new_page(viewport={"width": 1400, "height": 2000})
             page.goto(url, timeout=60_000)
-            dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
-            dropzone.wait_for(state="attached", timeout=90_000)
-            dropzone.set_input_files(str(image))
+            _upload_when_ready(page, image)
             # The overlay is the first image of the result block; the summary line names the detection count.
             page.get_by_text("detection", exact=False).first.wait_for(timeout=180_000)
             page.get_by_test_id("stImage").first.wait_for(timeout=60_000)
@@ -216,7 +224,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             other = browser.new_context(viewport={"width": 1200, "height": 900})
             page2 = other.new_page()
             page2.goto(url, timeout=60_000)
-            page2.get_by_test_id("stFileUploaderDropzoneInput").first.set_input_files(str(image))
+            _upload_when_ready(page2, image)
             link2 = page2.get_by_role("link", name="open in a new tab").first
             link2.wait_for(timeout=300_000)
             other_url = link2.get_attribute("href")
@@ -255,9 +263,7 @@ def test_real_photo_with_the_lmo_checkpoint(app_url):
             sidebar.get_by_test_id("stSelectbox").first.click()
             page.get_by_role("option", name="lmo.safetensors").click()
             sidebar.get_by_text("lmo's calibrated threshold", exact=False).first.wait_for(timeout=120_000)
-            dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
-            dropzone.wait_for(state="attached", timeout=90_000)
-            dropzone.set_input_files(str(photo))
+            _upload_when_ready(page, photo)
             page.get_by_text(re.compile(r"\d+ detections? in \d+ ms")).first.wait_for(timeout=180_000)
             assert not page.get_by_test_id("stException").count()
             side = sidebar.inner_text()
