@@ -1,8 +1,8 @@
 """The shared sidebar: checkpoint, score threshold, object models, refinement, overlay layers, camera K.
 
-The pages (``pages/*.py``) start with these; their values persist across pages (:func:`deep6dpose.app.widgets.persistent`).
-The logic behind them (decoding, parsing, object sets) lives in :mod:`deep6dpose.app.support`, tested without
-Streamlit.
+The pages (``pages/*.py``) start with these; their values persist across pages
+(:func:`deep6dpose.app.widgets.persistent`). The logic behind them (parsing K and camera files, finding object
+models) lives in :mod:`deep6dpose.app.uploads` and :mod:`deep6dpose.app.support`, tested without Streamlit.
 """
 
 from __future__ import annotations

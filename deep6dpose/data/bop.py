@@ -554,7 +554,8 @@ MAX_GT_INSTANCES = 1000
 drove the 3D viewer past 8 GB)."""
 
 
-def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = None, *, content: Any = _READ) -> dict[int, list[dict]]:
+def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = None, *,
+                  content: Any = _READ) -> dict[int, list[dict]]:
     """Load ``scene_gt.json`` and validate every pose.
 
     Args:
