@@ -121,11 +121,15 @@ SLOW_TESTS: dict[str, set[str]] = {
         "test_cli_workers_resume_and_layout",
         "test_same_seed_same_sample",
     },
+    "test_threads": {
+        "test_import_sets_passive_before_torch_unless_the_user_chose",  # five Python subprocesses importing torch
+    },
     "test_train": {
         "test_a_few_steps_write_a_usable_checkpoint_and_history",
         "test_a_signal_to_the_process_group_saves_before_stopping",
         "test_ddp_on_gloo_with_two_processes",
         "test_resume_after_sigkill_reaches_the_same_state",
+        "test_stop_at_saves_a_resumable_state_on_the_full_schedule",
     },
 }
 
