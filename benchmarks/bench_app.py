@@ -148,10 +148,7 @@ def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: 
                     path.write_bytes(_png(rgb))
                     page = browser.new_page(viewport={"width": 1400, "height": 1400})
                     page.goto(url, timeout=timeout * 1000)
-                    drop = page.get_by_test_id("stFileUploaderDropzoneInput").first
-                    drop.wait_for(state="attached", timeout=timeout * 1000)
-                    # the page's first run is over (its last line is drawn) before the file is handed over
-                    page.get_by_text("Images of any size", exact=False).first.wait_for(timeout=timeout * 1000)
+                    drop = common.upload_ready(page, int(timeout * 1000))  # the page's first run is over
                     h, w = rgb.shape[:2]
                     caption = page.get_by_text(f"{path.name}: {w}x{h} px", exact=False).first
                     t = time.perf_counter()

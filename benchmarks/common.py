@@ -298,6 +298,28 @@ def streamlit_server(port: int, env: dict[str, str], flags: Sequence[str] = (), 
             out.close()
 
 
+def wait_idle(page, timeout_ms: int = 180_000) -> None:
+    """Until the app's script run has finished (Streamlit shows its running icon while a run is in progress): a
+    click during a rerun can land on an element the rerun then replaces, and be lost."""
+    page.wait_for_function("() => !document.querySelector('[data-testid=stStatusWidgetRunningIcon]')",
+                           timeout=timeout_ms)
+
+
+def upload_ready(page, timeout_ms: int = 180_000) -> Any:
+    """The Predict page's uploader (a Playwright locator), once the page's run is over: its last line, the size
+    caption, is drawn and nothing is running. A file given to an uploader that a run is still drawing can be lost."""
+    dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
+    dropzone.wait_for(state="attached", timeout=timeout_ms)
+    page.get_by_text("Images of any size", exact=False).first.wait_for(timeout=timeout_ms)
+    wait_idle(page, timeout_ms)
+    return dropzone
+
+
+def upload_when_ready(page, path: Path, timeout_ms: int = 180_000) -> None:
+    """Hand ``path`` to the Predict page's uploader once it is ready (:func:`upload_ready`)."""
+    upload_ready(page, timeout_ms).set_input_files(str(path))
+
+
 # ----------------------------------------------------------------------------------------------- output
 def write_outputs(record: dict[str, Any], md_lines: list[str], out_json: str | os.PathLike, out_md: str | os.PathLike,
                   quiet: bool = False) -> None:

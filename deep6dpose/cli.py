@@ -61,6 +61,18 @@ def parse_options(parser: argparse.ArgumentParser, argv: list[str] | None, optio
     return options(**vars(parser.parse_args(argv)))
 
 
+def option_defaults(options: type) -> dict[str, Any]:
+    """Each field's default of an options dataclass (a factory's value for list fields): what its parser's flags
+    default to, so that a default is written once."""
+    out = {}
+    for f in dataclasses.fields(options):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
 def options_record(options: Any) -> dict[str, Any]:
     """A command's options as the plain dict a checkpoint's summary stores (``summary["options"]``)."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(options).items()}
+    return dataclasses.asdict(options)

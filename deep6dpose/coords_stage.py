@@ -41,7 +41,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, options_record, parse_options, run_cli
+from .cli import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
 from .config import ModelConfig
 from .coords import instance_coordinates, render_depth, sample_on_boxes
 from .data.bop import BOPDataset
@@ -377,17 +377,18 @@ class CoordsStageOptions(CachedStageOptions):
 
 
 def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
+    d = option_defaults(CoordsStageOptions)
     p = stage_parser("python -m deep6dpose.coords_stage", __doc__.split("\n\n")[0], CoordsStageOptions, STATE_FILE)
-    p.add_argument("--pose-source", default="pnp", choices=("regress", "pnp", "auto"),
+    p.add_argument("--pose-source", default=d["pose_source"], choices=("regress", "pnp", "auto"),
                    help="the pose_source written into the output checkpoint")
-    p.add_argument("--coords-from", default=None, metavar="FILE",
+    p.add_argument("--coords-from", default=d["coords_from"], metavar="FILE",
                    help="start the coordinate head from the one of this checkpoint (same classes and head shape), "
                         "e.g. to put a trained head on a detector fine-tuned with a frozen backbone (--epochs 0)")
     p.add_argument("--no-mask-init", action="store_true", help="start a new head from random weights, not the mask "
                                                                 "head's")
-    p.add_argument("--max-images", type=int, default=None, help="use only the first N images of the data")
-    p.add_argument("--time-limit-min", type=float, default=0.0, help="stop training (and save) after this long; 0: "
-                                                                      "no limit")
+    p.add_argument("--max-images", type=int, default=d["max_images"], help="use only the first N images of the data")
+    p.add_argument("--time-limit-min", type=float, default=d["time_limit_min"],
+                   help="stop training (and save) after this long; 0: no limit")
     return parse_options(p, argv, CoordsStageOptions)
 
 

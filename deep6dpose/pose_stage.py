@@ -51,7 +51,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, options_record, parse_options, run_cli
+from .cli import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
 from .config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
 from .data.bop import BOPDataset
 from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
@@ -444,15 +444,16 @@ class PoseStageOptions(CachedStageOptions):
 
 
 def parse_args(argv: list[str] | None = None) -> PoseStageOptions:
+    d = option_defaults(PoseStageOptions)
     p = stage_parser("python -m deep6dpose.pose_stage", __doc__.split("\n\n")[0], PoseStageOptions, STATE_FILE,
                      "seed of the cached sampling and augmentation (and, without --branch-seed, of the training)")
     p.add_argument("--fresh-pose-branch", action="store_true",
                    help="start the pose head and predictor from the network's initialisation, not IN's weights")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+    p.add_argument("--set", action="append", default=d["set"], metavar="KEY=JSON",
                    help="change a pose field of the config, e.g. --set beta=6: with --fresh-pose-branch one of "
                         f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the training-only fields "
                         f"{', '.join(POSE_TRAINING_FIELDS)}")
-    p.add_argument("--branch-seed", type=int, default=None,
+    p.add_argument("--branch-seed", type=int, default=d["branch_seed"],
                    help="seed of the training order and a fresh branch's initialisation only: repeats on one cache")
     return parse_options(p, argv, PoseStageOptions)
 

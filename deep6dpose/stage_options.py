@@ -2,15 +2,15 @@
 to train from and where, the feature cache's sampling, the optimiser and the run's housekeeping.
 
 Each stage's options are a dataclass derived from :class:`CachedStageOptions` (its own flags added, its own
-defaults set); :func:`stage_parser` builds the flags from that dataclass, so a default is written once.
+defaults set); :func:`stage_parser` builds the flags with that dataclass's defaults, so a default is written once.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from dataclasses import dataclass
-from typing import Any
+
+from .cli import option_defaults
 
 
 @dataclass
@@ -43,22 +43,11 @@ class CachedStageOptions:
     no_progress: bool = False
 
 
-def defaults(options: type[CachedStageOptions]) -> dict[str, Any]:
-    """Each field's default (a factory's value for list fields)."""
-    out = {}
-    for f in dataclasses.fields(options):
-        if f.default is not dataclasses.MISSING:
-            out[f.name] = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            out[f.name] = f.default_factory()
-    return out
-
-
 def stage_parser(prog: str, description: str, options: type[CachedStageOptions], state_file: str,
                  seed_help: str = "seed of the cached sampling, the augmentation and the training") \
         -> argparse.ArgumentParser:
     """The shared flags of a stage whose options are ``options``, with its defaults; the stage adds its own."""
-    d = defaults(options)
+    d = option_defaults(options)
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--checkpoint", required=True, help="trained model checkpoint (.safetensors) to start from")
     p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")

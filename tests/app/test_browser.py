@@ -21,7 +21,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import common  # noqa: E402 - benchmarks/common.py: streamlit_server
+import common  # noqa: E402 - benchmarks/common.py: streamlit_server, upload_when_ready, wait_idle
 SHOTS_ENV = "DEEP6DPOSE_SCREENSHOTS"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -60,23 +60,6 @@ def _drop_iframes(page) -> None:
     """Remove embedded viewers before navigating: software WebGL in this headless chromium can keep the page too
     busy to take a click."""
     page.evaluate("document.querySelectorAll('iframe').forEach(f => f.remove())")
-
-
-def _wait_idle(page, timeout_ms: int = 180_000) -> None:
-    """Until the app's script run has finished (Streamlit shows its running icon while a run is in progress): a
-    click during a rerun can land on an element the rerun then replaces, and be lost."""
-    page.wait_for_function("() => !document.querySelector('[data-testid=stStatusWidgetRunningIcon]')",
-                           timeout=timeout_ms)
-
-
-def _upload_when_ready(page, path: Path, timeout_ms: int = 180_000) -> None:
-    """Hand ``path`` to the Predict page's uploader once the page's run is over (its last line, the size caption,
-    is drawn, and nothing is running): a file given to an uploader that a run is still drawing can be lost."""
-    dropzone = page.get_by_test_id("stFileUploaderDropzoneInput").first
-    dropzone.wait_for(state="attached", timeout=timeout_ms)
-    page.get_by_text("Images of any size", exact=False).first.wait_for(timeout=timeout_ms)
-    _wait_idle(page, timeout_ms)
-    dropzone.set_input_files(str(path))
 
 
 def _answers(url: str) -> bool:
@@ -136,7 +119,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             # Tall viewport: Streamlit scrolls inside its own container, so a full-page shot is the viewport.
             page = browser.new_page(viewport={"width": 1400, "height": 2000})
             page.goto(url, timeout=60_000)
-            _upload_when_ready(page, image)
+            common.upload_when_ready(page, image)
             # The overlay is the first image of the result block; the summary line names the detection count.
             page.get_by_text("detection", exact=False).first.wait_for(timeout=180_000)
             page.get_by_test_id("stImage").first.wait_for(timeout=60_000)
@@ -157,11 +140,11 @@ def test_drop_image_overlay_and_viewer(app_url):
             page.get_by_role("link", name="open in a new tab").wait_for(state="detached", timeout=180_000)
             # The model-outline layer: each mesh rendered at its pose (drawn on the overlay, same page).
             # Only the outlines: the other layers off (each click redraws the overlay).
-            _wait_idle(page)
+            common.wait_idle(page)
             sidebar.get_by_text("Overlay", exact=True).first.click()  # the expander
             layers = ("Masks", "2D boxes", "3D boxes", "Object axes (x y z = R G B)")
             for label in ("Model outlines (meshes rendered at the poses)", *layers):
-                _wait_idle(page)
+                common.wait_idle(page)
                 before = page.get_by_test_id("stImage").first.locator("img").get_attribute("src")
                 page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
                 page.wait_for_function(
@@ -224,7 +207,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             other = browser.new_context(viewport={"width": 1200, "height": 900})
             page2 = other.new_page()
             page2.goto(url, timeout=60_000)
-            _upload_when_ready(page2, image)
+            common.upload_when_ready(page2, image)
             link2 = page2.get_by_role("link", name="open in a new tab").first
             link2.wait_for(timeout=300_000)
             other_url = link2.get_attribute("href")
@@ -263,7 +246,7 @@ def test_real_photo_with_the_lmo_checkpoint(app_url):
             sidebar.get_by_test_id("stSelectbox").first.click()
             page.get_by_role("option", name="lmo.safetensors").click()
             sidebar.get_by_text("lmo's calibrated threshold", exact=False).first.wait_for(timeout=120_000)
-            _upload_when_ready(page, photo)
+            common.upload_when_ready(page, photo)
             page.get_by_text(re.compile(r"\d+ detections? in \d+ ms")).first.wait_for(timeout=180_000)
             assert not page.get_by_test_id("stException").count()
             side = sidebar.inner_text()
