@@ -26,6 +26,9 @@ their calls, so drift of the machine hits all of them alike:
     .venv/bin/python benchmarks/bench_inference.py --busy 1 --rounds=2 \
         --checkpoint assets/checkpoints/objects.safetensors \
         --out-json out/bench_inference_busy.json --out-md out/bench_inference_busy.md
+
+``--test-proposals N`` and ``--variant KEY=JSON[,KEY=JSON]`` add rows of the checkpoint with test-time settings
+changed (``--variant max_size=480``: the network sees the image at 480 px on its long side).
 """
 
 from __future__ import annotations
@@ -68,6 +71,19 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
         v = json.loads(val)
         changes[key] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
     return base, changes
+
+
+def variant_overrides(spec: str) -> dict[str, Any]:
+    """``"max_size=480,rpn_post_nms_top_n_test=100"`` -> the test-time config overrides of one ``--variant`` row.
+
+    Only :data:`deep6dpose.config.TEST_TIME_FIELDS` (those of ``deep6dpose-evaluate --set``) are accepted."""
+    from deep6dpose.config import TEST_TIME_FIELDS, parse_overrides
+    from deep6dpose.errors import InputError
+
+    try:
+        return parse_overrides([kv for kv in spec.split(",") if kv], allowed=TEST_TIME_FIELDS)
+    except InputError as e:
+        raise SystemExit(f"--variant {spec}: {e}") from None
 
 
 def random_predictor(preset: str, num_classes: int, device: str, seed: int = 0, optimize: bool = True):
@@ -258,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the reference's resize (torchvision's defaults 800 1333; change only for smoke runs)")
     p.add_argument("--test-proposals", type=int, nargs="*", default=[], metavar="N",
                    help="also time the checkpoint with rpn_post_nms_top_n_test = N (a test-time setting)")
+    p.add_argument("--variant", action="append", default=[], metavar="KEY=JSON[,KEY=JSON]",
+                   help="also time the checkpoint with these test-time config fields (those of deep6dpose-evaluate's "
+                        "--set, e.g. max_size=480); repeatable, one row each")
     p.add_argument("--no-reference", action="store_true", help="skip torchvision's maskrcnn_resnet50_fpn")
     p.add_argument("--profile-out", default=None, help="write a torch.profiler operator table of the checkpoint row "
                    "(else the first row) to this file")
@@ -493,24 +512,25 @@ def main(argv: list[str] | None = None) -> int:
     if a.checkpoint:
         from deep6dpose.inference import Predictor
 
-        variants = [(True, None)] + ([(False, None)] if a.compare_unoptimized else [])
-        variants += [(True, int(k)) for k in a.test_proposals]
-        for optimize, proposals in variants:
-            pr = Predictor.from_checkpoint(a.checkpoint, device=device, optimize=optimize)
+        variants: list[tuple[bool, dict[str, Any]]] = [(True, {})] + ([(False, {})] if a.compare_unoptimized else [])
+        variants += [(True, {"rpn_post_nms_top_n_test": int(k)}) for k in a.test_proposals]
+        variants += [(True, variant_overrides(v)) for v in a.variant]
+        for optimize, overrides in variants:
+            # test-time-only settings (e.g. the RoIs the box head sees, the network's input size); they can change
+            # the outputs, so their accuracy is measured by deep6dpose-evaluate --set, not here
+            pr = Predictor.from_checkpoint(a.checkpoint, device=device, optimize=optimize,
+                                           config_overrides=overrides or None)
             name = (f"fast, trained ({Path(a.checkpoint).name})" if pr.config.name == "fast"
                     else f"{pr.config.name}, trained")
             if not optimize:
                 name += ", optimize=False"
-            if proposals is not None:
-                # a test-time-only setting (the RoIs the box head sees); it can change the outputs
-                pr.model.rpn._post_nms_top_n["testing"] = proposals
-                name += f", rpn_post_nms_top_n_test={proposals}"
+            name += "".join(f", {k}={json.dumps(v)}" for k, v in overrides.items())
             call = predictor_call(pr, rgbs, Ks, a.score_threshold, policy)
             if optimize:
                 calls[name] = call
             row = measure(name, call, pr.model, pr, n, a.warmup, a.iterations, bd, sync)
             row.update(kind="deep6dpose", preset=pr.config.name, weights="trained", optimize=optimize,
-                       rpn_post_nms_top_n_test=pr.model.rpn._post_nms_top_n["testing"],
+                       rpn_post_nms_top_n_test=pr.model.rpn._post_nms_top_n["testing"], overrides=overrides,
                        score_threshold=pr.score_threshold if a.score_threshold is None else a.score_threshold)
             rows.append(row)
             del pr, call

@@ -28,7 +28,7 @@ def _run(script: str, tmp_path: Path, *args: str, timeout: float = 300) -> tuple
     return json.loads(out_json.read_text()), out_md.read_text(), proc
 
 
-@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine"])
+@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine", "probe_int8"])
 def test_scripts_have_help(script):
     proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True, check=False,
                           timeout=120, cwd=ROOT)
@@ -71,6 +71,31 @@ def test_bench_inference_checkpoint_row_and_profile(tmp_path):
     assert row["weights"] == "trained" and "stages_ms" not in row and "speedup_vs_stock" not in row
     assert rec["profile"]["row"] == row["name"] and rec["profile"]["top_ops"]
     assert "Self CPU" in prof.read_text()
+
+
+def test_bench_inference_variant_rows_apply_test_time_settings(tmp_path):
+    from test_checkpoint import make_ckpt
+
+    from deep6dpose.checkpoint import save_checkpoint
+
+    ck = tmp_path / "m.safetensors"
+    save_checkpoint(ck, make_ckpt(seed=2))
+    rec, md, _ = _run("bench_inference", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--num-images", "1",
+                      "--threads", "1", "--warmup", "0", "--iterations", "1", "--presets", "--no-reference",
+                      "--breakdown-iterations", "0", "--checkpoint", str(ck), "--test-proposals", "7",
+                      "--variant", "max_size=64,rpn_post_nms_top_n_test=5")
+    base, proposals, variant = rec["rows"]
+    assert base["overrides"] == {} and proposals["rpn_post_nms_top_n_test"] == 7
+    assert variant["overrides"] == {"max_size": 64, "rpn_post_nms_top_n_test": 5}
+    assert variant["rpn_post_nms_top_n_test"] == 5 and "max_size=64" in variant["name"] and variant["name"] in md
+
+
+def test_bench_inference_variant_refuses_a_training_field(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    import bench_inference
+
+    with pytest.raises(SystemExit, match="--variant fpn_channels=64"):
+        bench_inference.variant_overrides("fpn_channels=64")
 
 
 def test_bench_refine_rows_for_each_pose_source_with_and_without(tmp_path):
