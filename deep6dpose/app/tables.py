@@ -17,7 +17,6 @@ from ..geometry import (
     so3_log,
 )
 from ..structures import Detection, GTInstance
-from .uploads import encode_png
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -105,6 +104,15 @@ def gt_vs_pred_image(image: np.ndarray, detections: Sequence[Detection], gts: Se
 # ----------------------------------------------------------------------------------------------------------------
 # Tables and downloads
 # ----------------------------------------------------------------------------------------------------------------
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB to PNG bytes."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:

@@ -101,15 +101,6 @@ def image_size_of(data: bytes) -> tuple[int, int] | None:
         return None
 
 
-def encode_png(image: np.ndarray) -> bytes:
-    """(H, W, 3) uint8 RGB to PNG bytes."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Intrinsics
 # ----------------------------------------------------------------------------------------------------------------

@@ -124,7 +124,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 scene_id = upload_scene_id if scene_id is None else scene_id
                 im_id = uploads.im_id_from_name(name)
                 im_id = i if im_id is None else im_id  # a photo's place in the batch
-                c2.download_button("Overlay PNG", uploads.encode_png(overlay), f"{stem}_overlay.png", "image/png",
+                c2.download_button("Overlay PNG", tables.encode_png(overlay), f"{stem}_overlay.png", "image/png",
                                    key=f"dl_png_{i}", on_click="ignore")
                 c2.download_button("Detections JSON", tables.detections_json(dets, K, name, (h, w), dt),
                                    f"{stem}_detections.json", "application/json", key=f"dl_json_{i}",
