@@ -71,8 +71,8 @@ def command_line(step: Step) -> str:
 # The recipes
 # ----------------------------------------------------------------------------------------------------------------
 
-# The data sets of the bundled checkpoints were made before the generator bounded its mesh decimation by
-# silhouette IoU; these two flags rebuild them byte for byte.
+# The data sets of steps 1-11 were made before the generator bounded its mesh decimation by silhouette IoU;
+# these two flags rebuild them byte for byte. The sim-to-real sets of steps 12-14 render the full-detail meshes.
 _OLD_MESHES = ("--max-faces", "4000", "--decimation-iou", "0")
 _SIMREAL = ("--backgrounds", "$PHOTOS/mate-backgrounds", "--backgrounds", "$PHOTOS/plasma-workspace-wallpapers",
             "--backgrounds", "$PHOTOS/lomiri-wallpapers-16.04", "--backgrounds", "$PHOTOS/opencv-doc",
@@ -83,9 +83,10 @@ _T = ("--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--we
 _P = ("--threads", "1", "--workers", "1", "--no-progress")
 
 
-def _synth(name: str, models: str, seed: int, n: int, split: str | None = None, extra: tuple[str, ...] = ()) -> Step:
+def _synth(name: str, models: str, seed: int, n: int, split: str | None = None, extra: tuple[str, ...] = (),
+           old_meshes: bool = True) -> Step:
     args = ("--models", models, "--out", f"$DATA/{name}", "--num-images", str(n), "--seed", str(seed),
-            *(("--split", split) if split else ()), "--workers", "2", *extra, *_OLD_MESHES)
+            *(("--split", split) if split else ()), "--workers", "2", *extra, *(_OLD_MESHES if old_meshes else ()))
     return Step(name, "deep6dpose-synth", args, None)
 
 
@@ -105,7 +106,7 @@ def _pose(run: str, checkpoint: str, data: Sequence[str], epochs: int, extra: tu
 
 
 def _recipe(name: str) -> list[Step]:
-    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-13)."""
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-14)."""
     lmo = name == "lmo"
     models = "$LMO/models" if lmo else "assets/objects"
     n = name
@@ -161,29 +162,34 @@ def _recipe(name: str) -> list[Step]:
         final = f"{R}/objects_cs3/model.safetensors"
     else:
         steps += [
-            _synth("lmo_s2r", models, 12, 2500, None, _SIMREAL),
-            _synth("lmo_val_s2r", models, 1002, 200, "val", _SIMREAL),
+            _synth("lmo_s2r", models, 12, 2500, None, _SIMREAL, old_meshes=False),
+            _synth("lmo_s2r2", models, 13, 4000, None, _SIMREAL, old_meshes=False),
+            _synth("lmo_val_s2r", models, 1002, 200, "val", _SIMREAL, old_meshes=False),
             Step("lmo_det", "deep6dpose-train",
                  ("--data", "$DATA/lmo_s2r", "--init", f"{R}/lmo_ps6/calibrated.safetensors", "--out", f"{R}/lmo_det",
                   "--iterations", "1200", "--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--lr",
                   "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup", "50", "--workers", "1",
-                  "--threads", "1", "--time-limit-min", "45", "--freeze", "backbone.", "--freeze", "roi_heads.pose_",
-                  "--seed", "7", "--no-progress"), f"{R}/lmo_det/model.safetensors",
-                 "12. the detector heads fine-tuned on the sim-to-real renders (backbone, FPN, pose branch frozen)"),
+                  "--threads", "1", "--time-limit-min", "45", "--freeze", "roi_heads.pose_", "--seed", "7",
+                  "--no-progress"), f"{R}/lmo_det/model.safetensors",
+                 "12. the detector (backbone, FPN, RPN, box and mask heads) on the sim-to-real renders, pose branch "
+                 "frozen"),
             Step("lmo_det_cal", "deep6dpose-calibrate",
-                 ("--checkpoint", f"{R}/lmo_det/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--out",
-                  f"{R}/lmo_det_cal.safetensors"), f"{R}/lmo_det_cal.safetensors"),
+                 ("--checkpoint", f"{R}/lmo_det/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--split", "val",
+                  "--out", f"{R}/lmo_det_cal.safetensors", "--no-progress"), f"{R}/lmo_det_cal.safetensors"),
+            _pose("lmo_ps7", f"{R}/lmo_det_cal.safetensors", ["lmo_s2r"], 4, ("--lr", "5e-4", *_P),
+                  "13. the pose branch on the new features, then on 4000 more sim-to-real scenes"),
+            _pose("lmo_ps8", f"{R}/lmo_ps7/model.safetensors", ["lmo_s2r2"], 3, ("--lr", "5e-4", *_P)),
             Step("lmo_cs", "deep6dpose-coords-stage",
-                 ("--checkpoint", f"{R}/lmo_det_cal.safetensors", "--data", "$DATA/lmo_s2r", "--max-images", "1500",
+                 ("--checkpoint", f"{R}/lmo_ps8/model.safetensors", "--data", "$DATA/lmo_s2r", "--max-images", "1500",
                   "--out", f"{R}/lmo_cs", "--epochs", "8", "--lr", "1.5e-3", "--threads", "1", "--time-limit-min",
                   "6", "--no-progress"), f"{R}/lmo_cs/model.safetensors",
-                 "13. the coordinate head on the fine-tuned detector's features (its backbone was frozen)"),
+                 "14. the coordinate head on the same features"),
             Step("lmo_cs3", "deep6dpose-coords-stage",
-                 ("--checkpoint", f"{R}/lmo_det_cal.safetensors", "--coords-from", f"{R}/lmo_cs/model.safetensors",
+                 ("--checkpoint", f"{R}/lmo_ps8/model.safetensors", "--coords-from", f"{R}/lmo_cs/model.safetensors",
                   "--data", "$DATA/lmo_s2r", "--max-images", "1500", "--cache", f"{R}/lmo_cs/cache", "--out",
                   f"{R}/lmo_cs3", "--epochs", "7", "--lr", "1.5e-3", "--warmup", "50", "--threads", "1",
                   "--time-limit-min", "28", "--pose-source", "regress", "--no-progress"),
-                 f"{R}/lmo_cs3/model.safetensors", "    with the global context; pose source regress"),
+                 f"{R}/lmo_cs3/model.safetensors", "    with the global context; the pose source chosen on lmo_val_s2r: regress"),
         ]
         final = f"{R}/lmo_cs3/model.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
