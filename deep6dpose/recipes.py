@@ -72,7 +72,7 @@ def command_line(step: Step) -> str:
 # ----------------------------------------------------------------------------------------------------------------
 
 # The data sets of steps 1-11 were made before the generator bounded its mesh decimation by silhouette IoU;
-# these two flags rebuild them byte for byte. The sim-to-real sets of steps 12-14 render the full-detail meshes.
+# these two flags rebuild them byte for byte. The sim-to-real sets of steps 12-15 render the full-detail meshes.
 _OLD_MESHES = ("--max-faces", "4000", "--decimation-iou", "0")
 _SIMREAL = ("--backgrounds", "$PHOTOS/mate-backgrounds", "--backgrounds", "$PHOTOS/plasma-workspace-wallpapers",
             "--backgrounds", "$PHOTOS/lomiri-wallpapers-16.04", "--backgrounds", "$PHOTOS/opencv-doc",
@@ -106,7 +106,7 @@ def _pose(run: str, checkpoint: str, data: Sequence[str], epochs: int, extra: tu
 
 
 def _recipe(name: str) -> list[Step]:
-    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-14)."""
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-15)."""
     lmo = name == "lmo"
     models = "$LMO/models" if lmo else "assets/objects"
     n = name
@@ -190,8 +190,19 @@ def _recipe(name: str) -> list[Step]:
                   f"{R}/lmo_cs3", "--epochs", "7", "--lr", "1.5e-3", "--warmup", "50", "--threads", "1",
                   "--time-limit-min", "28", "--pose-source", "regress", "--no-progress"),
                  f"{R}/lmo_cs3/model.safetensors", "    with the global context; the pose source chosen on lmo_val_s2r: regress"),
+            Step("lmo_heads", "deep6dpose-train",
+                 ("--data", "$DATA/lmo_s2r", "--data", "$DATA/lmo_s2r2", "--init", f"{R}/lmo_cs3/model.safetensors",
+                  "--out", f"{R}/lmo_heads", "--iterations", "900", "--batch-size", "4", "--crop", "240", "320",
+                  "--optimizer", "adamw", "--lr", "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup",
+                  "50", "--workers", "1", "--threads", "1", "--time-limit-min", "55", "--freeze", "backbone.",
+                  "--freeze", "roi_heads.pose_", "--freeze", "roi_heads.coords_", "--seed", "8", "--no-progress"),
+                 f"{R}/lmo_heads/model.safetensors",
+                 "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read frozen)"),
+            Step("lmo_heads_cal", "deep6dpose-calibrate",
+                 ("--checkpoint", f"{R}/lmo_heads/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--split", "val",
+                  "--out", f"{R}/lmo_heads_cal.safetensors", "--no-progress"), f"{R}/lmo_heads_cal.safetensors"),
         ]
-        final = f"{R}/lmo_cs3/model.safetensors"
+        final = f"{R}/lmo_heads_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
                                                       f"{R}/{name}.safetensors"), f"{R}/{name}.safetensors",
                       f"the checkpoint, its summary naming this recipe: assets/checkpoints/{name}.safetensors"))
