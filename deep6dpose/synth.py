@@ -63,9 +63,9 @@ _PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", 
 _PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
 _PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 _PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
-                  "occluders")
+                  "occluders", "cluster")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
-                               "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0}
+                               "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0, "cluster": 0.0}
 _DECIMATION_LEVELS = (1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000)
 _DECIMATION_VIEWS = 16
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
@@ -104,6 +104,14 @@ class SynthOptions:
             ``visib_fract`` and ``bbox_visib`` account for it. Recorded per image in ``scene_synth.json``.
         jpeg_artefacts: probability of a JPEG round trip at quality 25-80 inside the generator (before the
             CLI writes the image at ``jpg_quality``).
+        cluster: probability per image that the targets stand close together, as objects on a table: a plane
+            through a point projecting into the middle half of the frame (at a target distance), tilted 20-70
+            degrees towards the camera, and each
+            target's centre on it, lifted by its bounding radius along the plane's normal, within a disc of
+            1-1.5 times the radius whose area the targets' own discs would fill, ``sqrt(sum(r_i ** 2))`` (the
+            non-interpenetration rule of the other placements holds; a target that finds no room is left out),
+            so that they occlude each other as in LM-O. The plane is not drawn; distractors are placed as
+            without it. Recorded per image in ``scene_synth.json`` (``cluster``).
         max_faces: the most triangles a mesh keeps for rendering (rendering cost on a CPU rasteriser grows with
             triangle count); meshes with more are decimated.
         decimation_iou: with it (> 0), each mesh is decimated to the fewest triangles of 1000, 2000, 4000, ...
@@ -132,6 +140,7 @@ class SynthOptions:
     motion_blur: float = 0.0
     jpeg_artefacts: float = 0.0
     occluders: float = 0.0
+    cluster: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 64000
     decimation_iou: float = 0.99
@@ -681,6 +690,43 @@ class SceneGenerator:
                 return t
         return None
 
+    def _table(self, rng: np.random.Generator, radii: Sequence[float]) -> dict[str, Any]:
+        """The support plane of a clustered image (see ``SynthOptions.cluster``): centre (mm, camera frame), unit
+        normal towards the camera, two in-plane axes and the disc's radius."""
+        o = self.options
+        u, v = rng.uniform(0.25, 0.75) * o.width, rng.uniform(0.25, 0.75) * o.height  # the middle of the frame
+        centre = np.linalg.inv(o.K_matrix) @ np.array([u, v, 1.0]) * rng.uniform(*o.distance)
+        view = -centre / np.linalg.norm(centre)  # towards the camera
+        tilt = math.radians(rng.uniform(20.0, 70.0))  # the angle between the plane and the line of sight
+        a = rng.normal(size=3)
+        side = np.cross(view, a)
+        side /= np.linalg.norm(side)
+        normal = math.sin(tilt) * view + math.cos(tilt) * np.cross(side, view)
+        e1 = np.cross(normal, side)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        footprint = math.sqrt(sum(r * r for r in radii))  # the disc that the objects' own discs would fill
+        return {"centre": centre, "normal": normal, "axes": (e1, e2),
+                "radius": float(rng.uniform(1.0, 1.5) * footprint), "tilt_deg": math.degrees(tilt)}
+
+    def _place_on(self, rng: np.random.Generator, table: dict[str, Any], radius: float,
+                  placed: list[tuple[np.ndarray, float]]) -> np.ndarray | None:
+        """A centre on ``table`` (lifted by ``radius``) in the enlarged frame and apart from ``placed``."""
+        o = self.options
+        K, m = o.K_matrix, o.truncation
+        e1, e2 = table["axes"]
+        for _ in range(30):
+            rho, phi = table["radius"] * math.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+            t = table["centre"] + rho * (math.cos(phi) * e1 + math.sin(phi) * e2) + radius * table["normal"]
+            if t[2] <= 0:
+                continue
+            u, v = (K @ t)[:2] / t[2]
+            if not (-m * o.width <= u <= (1 + m) * o.width and -m * o.height <= v <= (1 + m) * o.height):
+                continue
+            if all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed):
+                return t
+        return None
+
     def generate(self, index: int) -> Sample:
         """The image of global index ``index`` with its ground truth.
 
@@ -703,9 +749,19 @@ class SceneGenerator:
         chosen = [int(x) for x in rng.choice(pool, size=n, replace=False)] if n else []
         placed: list[tuple[np.ndarray, float]] = []
         targets = []
+        meta: dict[str, Any] = {}
+        table = None
+        if o.cluster > 0:  # off: no random draws, so images made without the option stay byte-identical
+            if chosen and rng.random() < o.cluster:
+                table = self._table(rng, [self._radius[i] for i in chosen])
+            meta["cluster"] = None if table is None else {
+                "centre_mm": [round(float(x), 2) for x in table["centre"]],
+                "normal": [round(float(x), 5) for x in table["normal"]],
+                "radius_mm": round(table["radius"], 2), "tilt_deg": round(table["tilt_deg"], 2)}
         s_lo, s_hi = (math.sin(math.radians(e)) for e in o.elevation)
         for obj_id in chosen:
-            t = self._place(rng, self._radius[obj_id], placed, o.distance)
+            t = (self._place(rng, self._radius[obj_id], placed, o.distance) if table is None
+                 else self._place_on(rng, table, self._radius[obj_id], placed))
             elev = math.asin(rng.uniform(s_lo, s_hi))
             R_allo = view_rotation(elev, rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi))
             tint = rng.uniform(0.9, 1.1, 3)  # per-instance albedo jitter: real objects never match their scan
@@ -737,7 +793,6 @@ class SceneGenerator:
                       diffuse=rng.uniform(0.5, 0.95), specular=rng.uniform(0.0, 0.5), shininess=rng.uniform(4, 64))
 
         n_photos = len(self._folder.files) if self._folder is not None else len(self._photos)
-        meta: dict[str, Any] = {}
         if n_photos and rng.random() < o.photo_background:
             if self._folder is not None:  # a folder, then one of its files, uniformly
                 starts, counts = self._folder.starts, self._folder.counts
@@ -1229,6 +1284,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="probability of a JPEG round trip at quality 25-80")
     p.add_argument("--occluders", type=float, default=d.occluders, metavar="P",
                    help="probability, per target instance, of a photo-textured occluder patch over it")
+    p.add_argument("--cluster", type=float, default=d.cluster, metavar="P",
+                   help="probability per image that the targets stand close together on a (not drawn) tilted plane, "
+                        "occluding each other as on a table")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -1256,7 +1314,7 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         max_faces=a.max_faces, decimation_iou=a.decimation_iou, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
-                        jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders)
+                        jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders, cluster=a.cluster)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

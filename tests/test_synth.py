@@ -291,7 +291,7 @@ def test_background_pixels_follow_the_recorded_crop_and_flip(models, photo_dir):
 def test_every_new_option_is_recorded_and_a_seed_reproduces_a_scene_bit_for_bit(models, photo_dir, tmp_path):
     opts = SynthOptions(**{**OPTS.__dict__, "backgrounds": (str(photo_dir), str(photo_dir / "c")),
                            "photo_background": 0.9, "color_temperature": 0.7, "hsv": 0.7, "motion_blur": 0.6,
-                           "jpeg_artefacts": 0.6, "blur": 0.5, "noise": 0.5})
+                           "jpeg_artefacts": 0.6, "blur": 0.5, "noise": 0.5, "cluster": 0.5})
     outs = []
     for name in ("a", "b"):
         with pytest.warns(UserWarning, match="broken.jpg"):
@@ -301,7 +301,7 @@ def test_every_new_option_is_recorded_and_a_seed_reproduces_a_scene_bit_for_bit(
     root = tmp_path / "a"
     cfg = bop.load_json(root / "synth_train_synth.json")["options"]
     for k in ("backgrounds", "photo_background", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
-              "blur", "noise"):
+              "blur", "noise", "cluster"):
         assert cfg[k] == (list(getattr(opts, k)) if k == "backgrounds" else getattr(opts, k)), k
     metas = {}
     for scene_dir in sorted((root / "train_synth").iterdir()):
@@ -329,11 +329,45 @@ def test_every_new_option_is_recorded_and_a_seed_reproduces_a_scene_bit_for_bit(
 
 def test_default_options_leave_the_new_keys_out(models):
     j = SynthOptions().to_json()
-    assert not {"backgrounds", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts"} & set(j)
+    assert not {"backgrounds", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts", "cluster"} & set(j)
     gen = SceneGenerator(models, OPTS, seed=2)
     cam = gen.generate(0).meta["camera"]
     gen.close()
     assert set(cam) == {"gamma", "gain", "bias", "blur_sigma", "noise_sigma"}
+
+
+def test_cluster_stands_the_targets_on_one_tilted_plane_and_records_it(models):
+    opts = SynthOptions(**{**OPTS.__dict__, "cluster": 1.0, "objects_per_image": (3, 4), "distractors": (0, 0)})
+    gen = SceneGenerator(models, opts, seed=3)
+    samples = [gen.generate(i) for i in range(6)]
+    again = SceneGenerator(models, opts, seed=3)
+    assert np.array_equal(again.generate(2).rgb, samples[2].rgb)  # a seed still reproduces the image
+    again.close()
+    radius = dict(gen._radius)
+    gen.close()
+    tables = [s for s in samples if s.meta["cluster"] is not None]
+    assert len(tables) >= 4
+    spreads = []
+    for s in tables:
+        c = s.meta["cluster"]
+        centre, normal = np.array(c["centre_mm"]), np.array(c["normal"])
+        assert abs(np.linalg.norm(normal) - 1) < 1e-4 and 20 <= c["tilt_deg"] <= 70
+        # the plane faces the camera at its tilt: the normal makes 90 - tilt degrees with the line of sight
+        towards = -centre / np.linalg.norm(centre)
+        assert np.degrees(np.arccos(normal @ towards)) == pytest.approx(90 - c["tilt_deg"], abs=0.01)
+        assert len(s.instances) >= 2
+        for inst in s.instances:
+            off = inst.t - centre
+            assert off @ normal == pytest.approx(radius[inst.obj_id], abs=0.05)  # resting on the plane
+            assert np.linalg.norm(off - (off @ normal) * normal) <= c["radius_mm"] + 0.05
+        ts = [inst.t for inst in s.instances]
+        spreads.append(max(np.linalg.norm(a - b) for a in ts for b in ts) - 2 * c["radius_mm"])
+        for inst in s.instances:  # the visibility ground truth stays what the written masks recompute to
+            assert inst.gt_info["px_count_visib"] == int(inst.mask_visib.sum())
+    assert max(spreads) <= max(radius.values()) + 0.1  # across the disc, plus the lifts of unequal radii
+    plain = SceneGenerator(models, OPTS, seed=3)
+    assert "cluster" not in plain.generate(0).meta
+    plain.close()
 
 
 def test_blur_and_noise_options_take_effect(models):
