@@ -22,7 +22,6 @@ import argparse
 import collections
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -87,14 +86,7 @@ def median_ms(fn: Any, xs: list[Any], iterations: int) -> float:
     import torch
 
     with torch.no_grad():
-        for x in xs[:3]:
-            fn(x)
-        ts = []
-        for i in range(iterations):
-            t = time.perf_counter()
-            fn(xs[i % len(xs)])
-            ts.append(time.perf_counter() - t)
-    return 1000 * float(np.median(ts))
+        return common.summarize(common.time_calls(fn, xs, min(3, len(xs)), iterations))["median_ms"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -105,6 +105,25 @@ def _pose(run: str, checkpoint: str, data: Sequence[str], epochs: int, extra: tu
     return Step(run, "deep6dpose-pose-stage", args, f"$RUNS/{run}/model.safetensors", note)
 
 
+def _finetune(run: str, data: Sequence[str], init: str, iterations: int, minutes: int, freeze: Sequence[str],
+              seed: int, note: str) -> Step:
+    """A time-limited fine-tune on the sim-to-real renders (adamw at 1e-4, cosine, one thread), ``freeze`` fixed."""
+    args = (*sum((("--data", f"$DATA/{d}") for d in data), ()), "--init", init, "--out", f"$RUNS/{run}",
+            "--iterations", str(iterations), "--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw",
+            "--lr", "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup", "50", "--workers", "1",
+            "--threads", "1", "--time-limit-min", str(minutes), *sum((("--freeze", f) for f in freeze), ()),
+            "--seed", str(seed), "--no-progress")
+    return Step(run, "deep6dpose-train", args, f"$RUNS/{run}/model.safetensors", note)
+
+
+def _calibrate_s2r(run: str) -> Step:
+    """The score threshold of ``$RUNS/run`` on the sim-to-real validation renders: ``$RUNS/{run}_cal``."""
+    out = f"$RUNS/{run}_cal.safetensors"
+    return Step(f"{run}_cal", "deep6dpose-calibrate", ("--checkpoint", f"$RUNS/{run}/model.safetensors", "--data",
+                                                        "$DATA/lmo_val_s2r", "--split", "val", "--out", out,
+                                                        "--no-progress"), out)
+
+
 def _recipe(name: str) -> list[Step]:
     """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-15)."""
     lmo = name == "lmo"
@@ -165,17 +184,10 @@ def _recipe(name: str) -> list[Step]:
             _synth("lmo_s2r", models, 12, 2500, None, _SIMREAL, old_meshes=False),
             _synth("lmo_s2r2", models, 13, 4000, None, _SIMREAL, old_meshes=False),
             _synth("lmo_val_s2r", models, 1002, 200, "val", _SIMREAL, old_meshes=False),
-            Step("lmo_det", "deep6dpose-train",
-                 ("--data", "$DATA/lmo_s2r", "--init", f"{R}/lmo_ps6/calibrated.safetensors", "--out", f"{R}/lmo_det",
-                  "--iterations", "1200", "--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--lr",
-                  "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup", "50", "--workers", "1",
-                  "--threads", "1", "--time-limit-min", "45", "--freeze", "roi_heads.pose_", "--seed", "7",
-                  "--no-progress"), f"{R}/lmo_det/model.safetensors",
-                 "12. the detector (backbone, FPN, RPN, box and mask heads) on the sim-to-real renders, pose branch "
-                 "frozen"),
-            Step("lmo_det_cal", "deep6dpose-calibrate",
-                 ("--checkpoint", f"{R}/lmo_det/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--split", "val",
-                  "--out", f"{R}/lmo_det_cal.safetensors", "--no-progress"), f"{R}/lmo_det_cal.safetensors"),
+            _finetune("lmo_det", ["lmo_s2r"], f"{R}/lmo_ps6/calibrated.safetensors", 1200, 45, ["roi_heads.pose_"], 7,
+                      "12. the detector (backbone, FPN, RPN, box and mask heads) on the sim-to-real renders, pose "
+                      "branch frozen"),
+            _calibrate_s2r("lmo_det"),
             _pose("lmo_ps7", f"{R}/lmo_det_cal.safetensors", ["lmo_s2r"], 4, ("--lr", "5e-4", *_P),
                   "13. the pose branch on the new features, then on 4000 more sim-to-real scenes"),
             _pose("lmo_ps8", f"{R}/lmo_ps7/model.safetensors", ["lmo_s2r2"], 3, ("--lr", "5e-4", *_P)),
@@ -190,17 +202,11 @@ def _recipe(name: str) -> list[Step]:
                   f"{R}/lmo_cs3", "--epochs", "7", "--lr", "1.5e-3", "--warmup", "50", "--threads", "1",
                   "--time-limit-min", "28", "--pose-source", "regress", "--no-progress"),
                  f"{R}/lmo_cs3/model.safetensors", "    with the global context; the pose source chosen on lmo_val_s2r: regress"),
-            Step("lmo_heads", "deep6dpose-train",
-                 ("--data", "$DATA/lmo_s2r", "--data", "$DATA/lmo_s2r2", "--init", f"{R}/lmo_cs3/model.safetensors",
-                  "--out", f"{R}/lmo_heads", "--iterations", "900", "--batch-size", "4", "--crop", "240", "320",
-                  "--optimizer", "adamw", "--lr", "1e-4", "--weight-decay", "1e-4", "--schedule", "cosine", "--warmup",
-                  "50", "--workers", "1", "--threads", "1", "--time-limit-min", "55", "--freeze", "backbone.",
-                  "--freeze", "roi_heads.pose_", "--freeze", "roi_heads.coords_", "--seed", "8", "--no-progress"),
-                 f"{R}/lmo_heads/model.safetensors",
-                 "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read frozen)"),
-            Step("lmo_heads_cal", "deep6dpose-calibrate",
-                 ("--checkpoint", f"{R}/lmo_heads/model.safetensors", "--data", "$DATA/lmo_val_s2r", "--split", "val",
-                  "--out", f"{R}/lmo_heads_cal.safetensors", "--no-progress"), f"{R}/lmo_heads_cal.safetensors"),
+            _finetune("lmo_heads", ["lmo_s2r", "lmo_s2r2"], f"{R}/lmo_cs3/model.safetensors", 900, 55,
+                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 8,
+                      "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read "
+                      "frozen)"),
+            _calibrate_s2r("lmo_heads"),
         ]
         final = f"{R}/lmo_heads_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",

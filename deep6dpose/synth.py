@@ -106,12 +106,11 @@ class SynthOptions:
             CLI writes the image at ``jpg_quality``).
         cluster: probability per image that the targets stand close together, as objects on a table: a plane
             through a point projecting into the middle half of the frame (at a target distance), tilted 20-70
-            degrees towards the camera, and each
-            target's centre on it, lifted by its bounding radius along the plane's normal, within a disc of
-            1-1.5 times the radius whose area the targets' own discs would fill, ``sqrt(sum(r_i ** 2))`` (the
-            non-interpenetration rule of the other placements holds; a target that finds no room is left out),
-            so that they occlude each other as in LM-O. The plane is not drawn; distractors are placed as
-            without it. Recorded per image in ``scene_synth.json`` (``cluster``).
+            degrees towards the camera, and each target's centre on it, lifted by its bounding radius along the
+            plane's normal, within a disc of 1-1.5 times the radius whose area the targets' own discs would
+            fill, ``sqrt(sum(r_i ** 2))`` (the non-interpenetration rule of the other placements holds; a target
+            that finds no room is left out), so that they occlude each other as in LM-O. The plane is not drawn;
+            distractors are placed as without it. Recorded per image in ``scene_synth.json`` (``cluster``).
         max_faces: the most triangles a mesh keeps for rendering (rendering cost on a CPU rasteriser grows with
             triangle count); meshes with more are decimated.
         decimation_iou: with it (> 0), each mesh is decimated to the fewest triangles of 1000, 2000, 4000, ...
@@ -537,6 +536,12 @@ def _procedural_background(rng: np.random.Generator, h: int, w: int) -> np.ndarr
     return img
 
 
+def _apart(t: np.ndarray, radius: float, placed: Sequence[tuple[np.ndarray, float]]) -> bool:
+    """Whether an object of bounding ``radius`` at ``t`` (mm) keeps clear of the ``placed`` (centre, radius) ones:
+    interpenetrating objects would look impossible; 0.8 x the bounding spheres still allows close contact."""
+    return all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed)
+
+
 def _bbox_xywh(mask_u8: np.ndarray, dx: int = 0, dy: int = 0) -> list[int]:
     """BOP box of a uint8 mask (``w = x_max - x_min + 1``, as ``data/bop.mask_to_bbox_xywh``); -1s when empty."""
     import cv2
@@ -685,8 +690,7 @@ class SceneGenerator:
             v = rng.uniform(-m * o.height, (1 + m) * o.height)
             tz = rng.uniform(*distance)
             t = Kinv @ np.array([u, v, 1.0]) * tz
-            # Interpenetrating objects would look impossible; 0.8 x the bounding spheres still allows close contact.
-            if all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed):
+            if _apart(t, radius, placed):
                 return t
         return None
 
@@ -721,9 +725,8 @@ class SceneGenerator:
             if t[2] <= 0:
                 continue
             u, v = (K @ t)[:2] / t[2]
-            if not (-m * o.width <= u <= (1 + m) * o.width and -m * o.height <= v <= (1 + m) * o.height):
-                continue
-            if all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed):
+            if (-m * o.width <= u <= (1 + m) * o.width and -m * o.height <= v <= (1 + m) * o.height
+                    and _apart(t, radius, placed)):
                 return t
         return None
 
