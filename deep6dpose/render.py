@@ -55,6 +55,8 @@ def _load_triton_before_mesa() -> None:
 
 _MAX_DRAW_BUFFERS = 8  # OpenGL guarantees at least 8 colour attachments; 4 masks each (RGBA) -> 32 per pass
 _DEFAULT_GREY = 180  # vertex colour of meshes that have none
+MAX_LIGHTS = 4  # lights per render
+_SHADOW_MAP_SIZE = 1024  # texels per side of the key light's depth map
 
 
 _CURRENT = threading.local()  # the Renderer whose context is current in this thread
@@ -126,6 +128,7 @@ class _GpuMesh:
     ibo: Any
     vao_shade: Any
     vao_mask: Any
+    vao_shadow: Any
     corners: np.ndarray = field(repr=False)  # (8, 3) float64 corners of the model's bounding box, mm
 
 
@@ -155,9 +158,18 @@ void main() {
 
 _SHADE_FRAGMENT_SHADER = """
 #version 330
-uniform vec3 light_dir;
-uniform vec3 light_color;
-uniform vec4 light_terms;  // ambient, diffuse, specular, shininess
+#define MAX_LIGHTS %d
+#define SHADOW_MAP_SIZE %d
+uniform int n_lights;
+uniform vec3 light_dir[MAX_LIGHTS];
+uniform vec3 light_color[MAX_LIGHTS];
+uniform vec4 light_terms[MAX_LIGHTS];  // ambient, diffuse, specular, shininess
+uniform bool shadowed;                 // light 0 casts shadows through shadow_map
+uniform sampler2DShadow shadow_map;
+uniform mat3 shadow_rot;               // camera frame -> light frame (rows: the light frame's axes)
+uniform vec3 shadow_centre;            // mm, camera frame
+uniform float shadow_inv_radius;       // 1 / half-extent of the light's orthographic box, 1/mm
+uniform float shadow_offset;           // normal offset of the lookup, mm
 uniform float instance_id;  // index + 1 so that 0 means background
 uniform vec3 tint;
 in vec3 v_pos;
@@ -165,18 +177,51 @@ in vec3 v_normal;
 in vec3 v_color;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out vec2 f_depth_instance;
+float light_visibility(vec3 n) {
+    // 3 x 3 percentage-closer filtering of the key light's depth map (each tap is itself bilinear).
+    vec3 q = shadow_rot * (v_pos + shadow_offset * n - shadow_centre) * shadow_inv_radius * 0.5 + 0.5;
+    float v = 0.0;
+    for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx)
+            v += texture(shadow_map, q + vec3(dx, dy, 0) / float(SHADOW_MAP_SIZE));
+    return v / 9.0;
+}
 void main() {
     vec3 n = normalize(v_normal);
     vec3 V = normalize(-v_pos);
     // Two-sided lighting: scanned models have inconsistent or open faces.
     if (dot(n, V) < 0.0) n = -n;
-    vec3 L = normalize(light_dir);
-    float d = max(dot(n, L), 0.0);
-    float s = d > 0.0 ? pow(max(dot(n, normalize(L + V)), 0.0), light_terms.w) : 0.0;
-    vec3 c = v_color * tint * (light_terms.x + light_terms.y * d) * light_color + light_terms.z * s * light_color;
+    vec3 c = vec3(0.0);
+    for (int i = 0; i < n_lights; ++i) {
+        vec3 L = normalize(light_dir[i]);
+        float d = max(dot(n, L), 0.0);
+        float vis = (i == 0 && shadowed && d > 0.0) ? light_visibility(n) : 1.0;
+        float s = d > 0.0 ? pow(max(dot(n, normalize(L + V)), 0.0), light_terms[i].w) : 0.0;
+        c += v_color * tint * (light_terms[i].x + light_terms[i].y * d * vis) * light_color[i]
+             + light_terms[i].z * s * vis * light_color[i];
+    }
     f_color = vec4(clamp(c, 0.0, 1.0), 1.0);
     f_depth_instance = vec2(v_pos.z, instance_id);
 }
+""" % (MAX_LIGHTS, _SHADOW_MAP_SIZE)
+
+# The key light's depth map: the scene in the light's orthographic frame, depth only.
+_SHADOW_VERTEX_SHADER = """
+#version 330
+uniform mat3 R;
+uniform vec3 t;
+uniform mat3 shadow_rot;
+uniform vec3 shadow_centre;
+uniform float shadow_inv_radius;
+in vec3 in_pos;
+void main() {
+    gl_Position = vec4(shadow_rot * (R * in_pos + t - shadow_centre) * shadow_inv_radius, 1.0);
+}
+"""
+
+_SHADOW_FRAGMENT_SHADER = """
+#version 330
+void main() {}
 """
 
 # Full (unoccluded) silhouettes of many objects in one pass: object k sets channel k % 4 of colour attachment
@@ -235,6 +280,11 @@ void main() {
     f_depth_instance = vec2(0.0, 0.0);
 }
 """
+
+
+def _unit(v: Sequence[float]) -> np.ndarray:
+    d = np.asarray(v, dtype=np.float64).reshape(3)
+    return d / max(np.linalg.norm(d), 1e-12)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -302,6 +352,7 @@ class Renderer:
         self._prog_shade = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_SHADE_FRAGMENT_SHADER)
         self._prog_mask = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_MASK_FRAGMENT_SHADER)
         self._prog_quad = ctx.program(vertex_shader=_QUAD_VERTEX_SHADER, fragment_shader=_QUAD_FRAGMENT_SHADER)
+        self._prog_shadow = ctx.program(vertex_shader=_SHADOW_VERTEX_SHADER, fragment_shader=_SHADOW_FRAGMENT_SHADER)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype="f4")
         self._quad_vbo = ctx.buffer(quad.tobytes())
         self._vao_quad = ctx.vertex_array(self._prog_quad, [(self._quad_vbo, "2f", "in_ndc")])
@@ -317,6 +368,7 @@ class Renderer:
         self._meshes: dict[Hashable, _GpuMesh] = {}
         self._textures: dict[Hashable, Any] = {}
         self._frame_texture: Any = None
+        self._shadow: tuple[Any, Any] | None = None  # (depth texture, framebuffer), made on the first shadowed render
 
     # ------------------------------------------------------------------------------------------------------------
     def _check_thread(self) -> None:
@@ -399,10 +451,12 @@ class Renderer:
         # The mask program reads positions only (its unused attributes are optimised away): skip the other bytes.
         vao_mask = ctx.vertex_array(self._prog_mask, [(vbo, "3f 12x 4x", "in_pos")], index_buffer=ibo,
                                     index_element_size=4)
+        vao_shadow = ctx.vertex_array(self._prog_shadow, [(vbo, "3f 12x 4x", "in_pos")], index_buffer=ibo,
+                                      index_element_size=4)
         lo, hi = v.min(0).astype(np.float64), v.max(0).astype(np.float64)
         idx = np.arange(8)
         corners = lo + np.stack([(idx >> 0) & 1, (idx >> 1) & 1, (idx >> 2) & 1], axis=1) * (hi - lo)
-        self._meshes[key] = _GpuMesh(vbo, ibo, vao_shade, vao_mask, corners)
+        self._meshes[key] = _GpuMesh(vbo, ibo, vao_shade, vao_mask, vao_shadow, corners)
 
     def remove_mesh(self, key: Hashable) -> None:
         """Free the mesh uploaded under ``key`` (no error when there is none)."""
@@ -412,7 +466,7 @@ class Renderer:
 
     @staticmethod
     def _release_mesh(m: _GpuMesh) -> None:
-        for o in (m.vao_shade, m.vao_mask, m.vbo, m.ibo):
+        for o in (m.vao_shade, m.vao_mask, m.vao_shadow, m.vbo, m.ibo):
             o.release()
 
     def add_texture(self, key: Hashable, image: np.ndarray) -> None:
@@ -470,7 +524,8 @@ class Renderer:
         objects: Sequence[ObjectPose],
         K: np.ndarray,
         background: np.ndarray | Background | None = None,
-        light: Light | None = None,
+        light: Light | Sequence[Light] | None = None,
+        shadows: bool = False,
     ) -> RenderOutput:
         """Render shaded objects over an optional background, with depth and visible-instance maps.
 
@@ -478,7 +533,12 @@ class Renderer:
             objects: list of (mesh key, R (3, 3) ``cam_R_m2c``, t (3,) ``cam_t_m2c`` mm).
             K: (3, 3) intrinsics in pixels (OpenCV convention) of this renderer's frame size.
             background: None (black), an (h, w, 3) uint8 image stretched to the frame, or a :class:`Background`.
-            light: shading parameters; None: :class:`Light` defaults (head light).
+            light: shading parameters: one :class:`Light` or up to ``MAX_LIGHTS`` of them, whose contributions
+                add up (ambient terms included); None: :class:`Light` defaults (head light).
+            shadows: the first light casts shadows: a 1024 x 1024 depth map of every drawn object seen along the
+                light (orthographic, fitted to the objects' bounding boxes), filtered 3 x 3, darkens the diffuse and
+                specular terms of that light wherever an object hides it, so objects shadow themselves and each
+                other. The background receives no shadow (it has no geometry).
         Returns:
             :class:`RenderOutput` with rgb (H, W, 3) uint8, depth (H, W) float32 mm (0 = empty) and
             instance (H, W) int32 (index into ``objects``, -1 = background).
@@ -486,8 +546,10 @@ class Renderer:
         self._check_thread()
         K = self._check_K(K)
         items = self._check_objects(objects)
-        light = light or Light()
+        lights = self._check_lights(light)
         ctx, mgl = self.ctx, self._moderngl
+        if shadows and items:
+            self._draw_shadow_map(items, lights[0])
         self._fbo.use()
         self._fbo.viewport = (0, 0, self.width, self.height)
         ctx.disable(mgl.BLEND | mgl.CULL_FACE)
@@ -521,11 +583,16 @@ class Renderer:
         ctx.enable(mgl.DEPTH_TEST)
         prog = self._prog_shade
         self._set_camera(prog, K, self.width, self.height)
-        d = np.asarray(light.direction, dtype=np.float64).reshape(3)
-        prog["light_dir"].value = tuple(d / max(np.linalg.norm(d), 1e-12))
-        prog["light_color"].value = tuple(float(c) for c in light.color)
-        prog["light_terms"].value = (float(light.ambient), float(light.diffuse), float(light.specular),
-                                     float(max(light.shininess, 1.0)))
+        pad = [Light()] * (MAX_LIGHTS - len(lights))  # unused slots: n_lights stops the loop before them
+        prog["n_lights"].value = len(lights)
+        prog["light_dir"].value = [tuple(_unit(li.direction)) for li in lights + pad]
+        prog["light_color"].value = [tuple(float(c) for c in li.color) for li in lights + pad]
+        prog["light_terms"].value = [(float(li.ambient), float(li.diffuse), float(li.specular),
+                                      float(max(li.shininess, 1.0))) for li in lights + pad]
+        prog["shadowed"].value = bool(shadows and items)
+        if shadows and items:
+            self._shadow[0].use(1)
+        prog["shadow_map"].value = 1
         for i, (m, R, t, tint) in enumerate(items):
             prog["R"].write(R.T.astype("f4").tobytes())  # GLSL matrices are column-major
             prog["t"].value = tuple(t)
@@ -539,6 +606,52 @@ class Renderer:
         depth = np.ascontiguousarray(di[..., 0])
         instance = di[..., 1].astype(np.int32) - 1
         return RenderOutput(rgb=rgb.copy(), depth=depth, instance=instance)
+
+    @staticmethod
+    def _check_lights(light: Light | Sequence[Light] | None) -> list[Light]:
+        lights = [Light()] if light is None else [light] if isinstance(light, Light) else list(light)
+        if not 1 <= len(lights) <= MAX_LIGHTS or not all(isinstance(li, Light) for li in lights):
+            raise InputError(f"render: light must be a Light or a list of 1 to {MAX_LIGHTS} Lights, got {light!r:.120}")
+        for i, li in enumerate(lights):
+            if np.shape(li.direction) != (3,) or not np.linalg.norm(li.direction) > 0:
+                raise InputError(f"render: light[{i}].direction must be a non-zero (3,) vector, got {li.direction!r}")
+        return lights
+
+    def _draw_shadow_map(self, items: list[tuple[_GpuMesh, np.ndarray, np.ndarray, tuple]], key: Light) -> None:
+        """Draw the objects' depth along ``key`` into the shadow map; set the shade program's light frame."""
+        ctx, mgl = self.ctx, self._moderngl
+        if self._shadow is None:
+            S = _SHADOW_MAP_SIZE
+            tex = ctx.depth_texture((S, S))
+            tex.compare_func = "<="  # sampler2DShadow: 1 where the looked-up point is not behind the stored depth
+            tex.filter = (mgl.LINEAR, mgl.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+            self._shadow = (tex, ctx.framebuffer(depth_attachment=tex))
+        tex, fbo = self._shadow
+        pts = np.concatenate([(R @ m.corners.T).T + t for m, R, t, _ in items])  # (8 n, 3) mm, camera frame
+        centre = 0.5 * (pts.min(0) + pts.max(0))
+        radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), 1e-3)
+        w = -_unit(key.direction)  # the light's viewing direction
+        u = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        rot = np.stack([u, np.cross(w, u), w])  # rows: light frame axes; a right-handed frame
+        texel = 2.0 * radius / _SHADOW_MAP_SIZE
+        for prog in (self._prog_shadow, self._prog_shade):
+            prog["shadow_rot"].write(rot.T.astype("f4").tobytes())  # column-major
+            prog["shadow_centre"].value = tuple(centre)
+            prog["shadow_inv_radius"].value = 1.0 / radius
+        # normal offset of 2 texels against self-shadowing acne; the depth test compares in the same units
+        self._prog_shade["shadow_offset"].value = 2.0 * texel
+        fbo.use()
+        fbo.viewport = (0, 0, _SHADOW_MAP_SIZE, _SHADOW_MAP_SIZE)
+        fbo.clear(depth=1.0)
+        ctx.enable(mgl.DEPTH_TEST)
+        ctx.disable(mgl.BLEND | mgl.CULL_FACE)
+        prog = self._prog_shadow
+        for m, R, t, _ in items:
+            prog["R"].write(R.T.astype("f4").tobytes())
+            prog["t"].value = tuple(t)
+            m.vao_shadow.render()
 
     # ------------------------------------------------------------------------------------------------------------
     def _mask_fbo(self, n_attachments: int) -> Any:

@@ -15,7 +15,8 @@ In memory, for on-the-fly training::
 
 What a scene holds (what the network must survive on real photos): several target objects (several instances of
 one object where allowed), mutual occlusions, objects partly leaving the frame, distractors (coloured primitives
-and random blob meshes that are no target), random directional light + ambient, a photo (random crop, flip and
+and random blob meshes that are no target), a random directional key light + ambient (on request fill lights
+and the key light's shadows), a photo (random crop, flip and
 colour shift of scikit-image's bundled photos, or of the user's photos with ``--backgrounds DIR``, e.g. a COCO
 folder or what ``scripts/backgrounds.sh`` collects) or procedural background (noise, gradients, random shapes),
 then colour jitter, blur, sensor noise and JPEG compression (and, on request, colour temperature, hue and
@@ -53,7 +54,7 @@ import numpy as np
 from .cli import run_cli
 from .errors import InputError
 from .geometry import allocentric_to_egocentric
-from .render import Background, Light, Renderer
+from .render import MAX_LIGHTS, Background, Light, Renderer
 
 LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / LINEMOD (640 x 480)
 
@@ -63,9 +64,10 @@ _PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", 
 _PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
 _PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 _PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
-                  "occluders", "cluster")
+                  "occluders", "cluster", "shadows")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
-                               "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0, "cluster": 0.0}
+                               "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0, "cluster": 0.0,
+                               "lights": 1, "shadows": 0.0}
 _DECIMATION_LEVELS = (1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000)
 _DECIMATION_VIEWS = 16
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
@@ -111,6 +113,15 @@ class SynthOptions:
             fill, ``sqrt(sum(r_i ** 2))`` (the non-interpenetration rule of the other placements holds; a target
             that finds no room is left out), so that they occlude each other as in LM-O. The plane is not drawn;
             distractors are placed as without it. Recorded per image in ``scene_synth.json`` (``cluster``).
+        lights: the most lights per image (1 to ``render.MAX_LIGHTS``). Every image has the key light: a random
+            direction on the camera's side, colour 0.85-1.15 per channel, ambient 0.15-0.5, diffuse 0.5-0.95,
+            specular 0-0.5, shininess 4-64. With ``lights`` > 1 an image draws 1 to ``lights`` lights in all; each
+            fill light has its own direction (camera's side), colour 0.8-1.2, no ambient, diffuse 0.15-0.5,
+            specular 0-0.5 (more highlights) and shininess 4-64.
+        shadows: probability per image that the key light casts shadows: the objects (targets and distractors)
+            shadow themselves and each other (``Renderer.render(shadows=True)``); the background receives none.
+            With ``lights`` > 1 or ``shadows`` > 0 each image's lights and shadow flag are recorded in
+            ``scene_synth.json`` (``lights``, ``shadows``).
         max_faces: the most triangles a mesh keeps for rendering (rendering cost on a CPU rasteriser grows with
             triangle count); meshes with more are decimated.
         decimation_iou: with it (> 0), each mesh is decimated to the fewest triangles of 1000, 2000, 4000, ...
@@ -140,6 +151,8 @@ class SynthOptions:
     jpeg_artefacts: float = 0.0
     occluders: float = 0.0
     cluster: float = 0.0
+    lights: int = 1
+    shadows: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 64000
     decimation_iou: float = 0.99
@@ -169,6 +182,9 @@ class SynthOptions:
             raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
         if not 0.0 <= self.decimation_iou < 1.0:
             raise InputError(f"SynthOptions.decimation_iou must be in [0, 1), got {self.decimation_iou}")
+        if not 1 <= int(self.lights) <= MAX_LIGHTS:
+            raise InputError(f"SynthOptions.lights must be in [1, {MAX_LIGHTS}], got {self.lights}")
+        self.lights = int(self.lights)
         if self.images_per_scene < 1:
             raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
         for name in _PROBABILITIES:
@@ -792,8 +808,22 @@ class SceneGenerator:
 
         d = rng.normal(size=3)
         d[2] = -abs(d[2]) - 0.3  # light on the camera's side of the scene
-        light = Light(direction=d, color=rng.uniform(0.85, 1.15, 3), ambient=rng.uniform(0.15, 0.5),
-                      diffuse=rng.uniform(0.5, 0.95), specular=rng.uniform(0.0, 0.5), shininess=rng.uniform(4, 64))
+        lights = [Light(direction=d, color=rng.uniform(0.85, 1.15, 3), ambient=rng.uniform(0.15, 0.5),
+                        diffuse=rng.uniform(0.5, 0.95), specular=rng.uniform(0.0, 0.5), shininess=rng.uniform(4, 64))]
+        # off (one light, no shadows): no random draws, so images made without the options stay byte-identical
+        for _ in range(int(rng.integers(0, o.lights)) if o.lights > 1 else 0):
+            d = rng.normal(size=3)
+            d[2] = -abs(d[2]) - 0.3
+            lights.append(Light(direction=d, color=rng.uniform(0.8, 1.2, 3), ambient=0.0,
+                                diffuse=rng.uniform(0.15, 0.5), specular=rng.uniform(0.0, 0.5),
+                                shininess=rng.uniform(4, 64)))
+        shadows = bool(rng.random() < o.shadows) if o.shadows > 0 else False
+        if o.lights > 1 or o.shadows > 0:
+            meta["lights"] = [{"direction": [round(float(x), 5) for x in np.asarray(li.direction) / np.linalg.norm(li.direction)],
+                               "color": [round(float(c), 4) for c in li.color], "ambient": round(float(li.ambient), 4),
+                               "diffuse": round(float(li.diffuse), 4), "specular": round(float(li.specular), 4),
+                               "shininess": round(float(li.shininess), 2)} for li in lights]
+            meta["shadows"] = shadows
 
         n_photos = len(self._folder.files) if self._folder is not None else len(self._photos)
         if n_photos and rng.random() < o.photo_background:
@@ -835,7 +865,7 @@ class SceneGenerator:
             meta["background"] = {"type": "procedural"}
 
         objects = targets + distractors
-        out = r.render(objects, K, background=bg, light=light)
+        out = r.render(objects, K, background=bg, light=lights, shadows=shadows)
         full = r.render_masks_full([tg[:3] for tg in targets], K) if targets else np.zeros((0, H, W), bool)
         occluded = None
         if o.occluders > 0:  # off: no random draws, so images made without the option stay byte-identical
@@ -1290,6 +1320,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cluster", type=float, default=d.cluster, metavar="P",
                    help="probability per image that the targets stand close together on a (not drawn) tilted plane, "
                         "occluding each other as on a table")
+    p.add_argument("--lights", type=int, default=d.lights, metavar="N",
+                   help=f"most lights per image (1-{MAX_LIGHTS}): the key light plus up to N-1 fill lights")
+    p.add_argument("--shadows", type=float, default=d.shadows, metavar="P",
+                   help="probability per image that the key light casts shadows (objects on themselves and each other)")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -1317,7 +1351,8 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         max_faces=a.max_faces, decimation_iou=a.decimation_iou, images_per_scene=a.images_per_scene, backgrounds=tuple(a.backgrounds),
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
-                        jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders, cluster=a.cluster)
+                        jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders, cluster=a.cluster,
+                        lights=a.lights, shadows=a.shadows)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

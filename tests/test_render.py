@@ -10,7 +10,7 @@ import pytest
 from deep6dpose.data.bop import Mesh
 from deep6dpose.errors import InputError
 from deep6dpose.geometry import project_points
-from deep6dpose.render import Background, Renderer, RendererThreadError
+from deep6dpose.render import MAX_LIGHTS, Background, Light, Renderer, RendererThreadError
 
 W, H = 160, 120
 # Off-centre principal point and fx != fy: a half-pixel or axis mix-up would show.
@@ -143,6 +143,48 @@ def test_normals_computed_and_shading_varies(renderer):
     assert len(colors) >= 2  # at least two faces, lit differently
 
 
+def test_several_lights_add_up_and_one_light_in_a_list_is_that_light(renderer):
+    scene = [("plate", np.eye(3), np.array([0.0, 0.0, 600.0])), ("box", rot(0.6, 0.7, 0.0), np.array([0.0, 0.0, 450.0]))]
+    key = Light(direction=(0.3, -0.4, -1.0), ambient=0.2, diffuse=0.3, specular=0.1)
+    fill = Light(direction=(-0.7, 0.2, -0.5), color=(0.9, 1.0, 1.1), ambient=0.05, diffuse=0.25, specular=0.15)
+    a, b = renderer.render(scene, K, light=key), renderer.render(scene, K, light=fill)
+    both = renderer.render(scene, K, light=[key, fill])
+    assert np.array_equal(renderer.render(scene, K, light=[key]).rgb, a.rgb)
+    assert np.array_equal(both.instance, a.instance)
+    lit = both.instance >= 0
+    total = a.rgb.astype(int) + b.rgb.astype(int)  # dim lights: no channel saturates
+    assert total[lit].max() < 250
+    assert np.abs(both.rgb.astype(int) - total)[lit].max() <= 1  # each image rounds to 8 bits once
+
+
+def test_key_light_shadow_falls_where_the_box_hides_the_plate(renderer):
+    """A box 150 mm in front of a plate, lit from +x: its shadow is the plate region whose ray towards the light
+    meets the box (the hull of the box corners projected along the light onto the plate)."""
+    L = np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0)  # towards the light
+    key = Light(direction=L, ambient=0.25, diffuse=0.6, specular=0.2)
+    box_t = np.array([0.0, 0.0, 450.0])
+    wall = Mesh(vertices=np.array([[-250, -200, 0], [250, -200, 0], [250, 200, 0], [-250, 200, 0]], np.float32),
+                faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32))
+    renderer.add_mesh("wall", wall)  # small enough for fine shadow texels (the map fits all drawn objects)
+    scene = [("wall", np.eye(3), np.array([0.0, 0.0, 600.0])), ("box", np.eye(3), box_t)]
+    plain = renderer.render(scene, K, light=key)
+    shadowed = renderer.render(scene, K, light=key, shadows=True)
+    ambient = renderer.render(scene, K, light=Light(direction=L, ambient=0.25, diffuse=0.0, specular=0.0))
+    assert np.array_equal(shadowed.instance, plain.instance) and np.array_equal(shadowed.depth, plain.depth)
+    corners = np.array([[x, y, z] for x in (-30, 30) for y in (-20, 20) for z in (-15, 15)], float) + box_t
+    on_plate = corners + ((600.0 - corners[:, 2]) / L[2])[:, None] * L  # along -L until z = 600
+    _, dist = hull_coverage(project_points(on_plate, np.eye(3), np.zeros(3), K), 0, 0, W, H)
+    plate = plain.instance == 0
+    inside, outside = plate & (dist > 1.5), plate & (dist < -1.5)
+    assert inside.sum() >= 100 and outside.sum() >= 1000
+    assert np.abs(shadowed.rgb.astype(int) - ambient.rgb.astype(int))[inside].max() <= 1  # only the ambient term
+    assert np.array_equal(shadowed.rgb[outside], plain.rgb[outside])  # no acne on the lit plate
+    box = plain.instance == 1
+    same = np.all(np.abs(shadowed.rgb.astype(int) - plain.rgb.astype(int)) <= 1, axis=2)
+    assert same[box].mean() >= 0.98  # the box's lit faces do not shadow themselves
+    assert not np.array_equal(shadowed.rgb, plain.rgb)
+
+
 def test_other_thread_raises(renderer):
     errors = []
 
@@ -163,6 +205,10 @@ def test_bad_inputs(renderer):
         renderer.render([("nope", np.eye(3), np.zeros(3))], K)
     with pytest.raises(InputError, match="K must"):
         renderer.render([], np.zeros((3, 3)))
+    with pytest.raises(InputError, match="list of 1 to"):
+        renderer.render([], K, light=[Light()] * (MAX_LIGHTS + 1))
+    with pytest.raises(InputError, match=r"light\[1\]\.direction"):
+        renderer.render([], K, light=[Light(), Light(direction=(0, 0, 0))])
     with pytest.raises(InputError, match="face indices"):
         renderer.add_mesh("bad", Mesh(vertices=np.zeros((3, 3), np.float32), faces=np.array([[0, 1, 5]], np.int32)))
 

@@ -370,6 +370,39 @@ def test_cluster_stands_the_targets_on_one_tilted_plane_and_records_it(models):
     plain.close()
 
 
+def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
+    lit = SynthOptions(**{**OPTS.__dict__, "lights": 3, "shadows": 1.0, "blur": 0.0, "noise": 0.0})
+    gen = SceneGenerator(models, lit, seed=4)
+    samples = [gen.generate(i) for i in range(6)]
+    again = SceneGenerator(models, lit, seed=4)
+    assert np.array_equal(again.generate(3).rgb, samples[3].rgb)  # a seed still reproduces the image
+    again.close()
+    gen.close()
+    counts = [len(s.meta["lights"]) for s in samples]
+    assert all(1 <= n <= 3 for n in counts) and max(counts) > 1
+    for s in samples:
+        assert s.meta["shadows"] is True
+        key, *fills = s.meta["lights"]
+        assert key["ambient"] >= 0.15 and all(f["ambient"] == 0.0 for f in fills)
+        assert all(f["direction"][2] < 0 and abs(np.linalg.norm(f["direction"]) - 1) < 1e-4 for f in s.meta["lights"])
+    # the same draws with (almost) no chance of shadows: the same scene, unshadowed, with the same ground truth
+    unshadowed = SceneGenerator(models, SynthOptions(**{**lit.__dict__, "shadows": 1e-12}), seed=4)
+    darker = 0
+    for i, s in enumerate(samples):
+        u = unshadowed.generate(i)
+        assert u.meta["shadows"] is False and u.meta["lights"] == s.meta["lights"]
+        assert [x.mask_visib.tobytes() for x in u.instances] == [x.mask_visib.tobytes() for x in s.instances]
+        objects = np.any([x.mask_visib for x in s.instances], axis=0) if s.instances else np.zeros(s.rgb.shape[:2], bool)
+        darker += int(s.rgb[objects].astype(int).sum() < u.rgb[objects].astype(int).sum())
+    unshadowed.close()
+    assert darker >= 4  # shadows only take light away (where objects shadow each other or themselves)
+    plain = SceneGenerator(models, OPTS, seed=4)
+    assert "lights" not in plain.generate(0).meta and "shadows" not in plain.generate(0).meta
+    plain.close()
+    with pytest.raises(InputError, match="lights must be in"):
+        SynthOptions(lights=0)
+
+
 def test_blur_and_noise_options_take_effect(models):
     """SynthOptions.blur / noise are read: 0 never applies them, 1 always does (seen in the pixels)."""
     def sharpness(opts: SynthOptions) -> tuple[list[float], list[dict]]:
