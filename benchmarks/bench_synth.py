@@ -11,6 +11,9 @@ before the silhouette-bounded decimation (``max_faces=4000, decimation_iou=0``),
 turns image by image so that both see the same machine load, and prints the ratio of their medians::
 
     OMP_NUM_THREADS=1 nice -n 15 .venv/bin/python benchmarks/bench_synth.py --models assets/objects --ratio-only 40
+
+``--against JSON`` replaces the second generator's options (``SynthOptions`` fields), e.g. the cost of the key
+light's shadows and fill lights: ``--against '{"lights": 3, "shadows": 1.0}'``.
 """
 
 from __future__ import annotations
@@ -47,16 +50,19 @@ def bench_generator(models: str, n: int) -> dict:
             "renderer": renderer}
 
 
-def bench_ratio(models: str, n: int) -> dict:
-    """Median ``generate()`` time of the default options against the fixed 4000-triangle decimation, interleaved.
+def bench_ratio(models: str, n: int, against: dict | None = None) -> dict:
+    """Median ``generate()`` time of the default options against other options, interleaved image by image.
 
+    Args:
+        against: ``SynthOptions`` fields of the second generator; None: the fixed 4000-triangle decimation.
     Setup (context, model upload, decimation) is timed apart: it happens once per process.
     """
     import numpy as np
 
     from deep6dpose.synth import SceneGenerator, SynthOptions
 
-    variants = {"default": SynthOptions(), "max_faces=4000, decimation_iou=0": SynthOptions(max_faces=4000, decimation_iou=0.0)}
+    against = {"max_faces": 4000, "decimation_iou": 0.0} if against is None else against
+    variants = {"default": SynthOptions(), ", ".join(f"{k}={v}" for k, v in against.items()): SynthOptions(**against)}
     gens, setup_s = {}, {}
     for name, opts in variants.items():
         gens[name] = SceneGenerator(models, opts, seed=0)
@@ -74,7 +80,7 @@ def bench_ratio(models: str, n: int) -> dict:
     for g in gens.values():
         g.close()
     names = list(variants)
-    out["speed_ratio_default_vs_old"] = out[names[1]]["median_ms"] / out[names[0]]["median_ms"]
+    out["speed_ratio_default_vs_other"] = out[names[1]]["median_ms"] / out[names[0]]["median_ms"]
     out["images"] = n
     return out
 
@@ -110,10 +116,12 @@ def main() -> int:
     p.add_argument("--out-md", default="out/bench_synth.md")
     p.add_argument("--ratio-only", type=int, default=0, metavar="N",
                    help="only the interleaved default-vs-old-decimation generator ratio over N images")
+    p.add_argument("--against", type=json.loads, default=None, metavar="JSON",
+                   help="with --ratio-only: the other generator's SynthOptions fields (default: the old decimation)")
     a = p.parse_args()
     if a.ratio_only:
         load_before = os.getloadavg()
-        rec = bench_ratio(a.models, a.ratio_only)
+        rec = bench_ratio(a.models, a.ratio_only, a.against)
         rec["conditions"] = {"cpus": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
         print(json.dumps(rec, indent=2))
         return 0

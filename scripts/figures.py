@@ -7,6 +7,8 @@
     python scripts/figures.py coords --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --out docs/coords_objects.png
     python scripts/figures.py scenes --data $DATA/lmo_s2r --out docs/synth_s2r_examples.png
+    python scripts/figures.py lights --models $LMO/models --backgrounds $PHOTOS/opencv-doc \
+        --out docs/synth_lights_examples.png
     python scripts/figures.py refine --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --n 8 --out docs/refine_objects.png
 
@@ -18,7 +20,9 @@
 ``synth``: six generated scenes with their GT 3D boxes (green). ``coords``: the first images of a BOP split, each
 beside the network's predicted object-coordinate maps (NOCS colours; a checkpoint with a coordinate head).
 ``refine``: the first detections of a BOP split that the refinement changed, each as two crops: the network's pose
-(red), then the refined one (red), against the ground truth (green), as 3D boxes and the models' outlines. ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
+(red), then the refined one (red), against the ground truth (green), as 3D boxes and the models' outlines. ``lights``: the three
+of the first twelve generated scenes (targets clustered, up to three lights) that shadows change most, drawn twice, without and with the key light's shadows
+(the same random draws, so the same scene). ``scenes``: the first six images of a generated dataset with their written GT visible masks (``mask_visib``). ``predictions``: the first six images of a BOP
 split with the network's 3D boxes (red) beside the ground truth (green), as in the paper's figures. ``simreal``:
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
@@ -65,6 +69,21 @@ def synth_figure(models: str, out: str, seed: int) -> None:
         gts = [GTInstance(obj_id=g.obj_id, R=g.R, t=g.t, box=np.zeros(4)) for g in s.instances]
         tiles.append(draw_gt_vs_pred(s.rgb, [], gts, s.K, infos, show_labels=False))
     save_png(out, grid(tiles))
+
+
+def lights_figure(models: str, out: str, seed: int, backgrounds: list[str]) -> None:
+    from deep6dpose.synth import SceneGenerator, SynthOptions
+
+    opts = dict(cluster=1.0, lights=3, blur=0.0, noise=0.0, distractors=(0, 1), backgrounds=tuple(backgrounds))
+    # Any shadow probability > 0 draws the same random numbers; one this small never casts: the same scene unshadowed.
+    rows = []
+    for shadows in (1e-12, 1.0):
+        gen = SceneGenerator(models, SynthOptions(**opts, shadows=shadows), seed=seed)
+        rows.append([gen.generate(i).rgb for i in range(12)])
+        gen.close()
+    changed = [int(np.any(a != b, axis=2).sum()) for a, b in zip(*rows)]
+    pick = sorted(np.argsort(changed)[::-1][:3])  # the three of the first twelve that the shadows change most
+    save_png(out, grid([rows[0][i] for i in pick] + [rows[1][i] for i in pick], cols=3))
 
 
 def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, n: int, coords: bool = False) -> None:
@@ -243,6 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     rf.add_argument("--split", default=None)
     rf.add_argument("--out", required=True)
     rf.add_argument("--n", type=int, default=6, help="detections shown")
+    li = sub.add_parser("lights")
+    li.add_argument("--models", required=True)
+    li.add_argument("--out", required=True)
+    li.add_argument("--seed", type=int, default=5)
+    li.add_argument("--backgrounds", action="append", default=[], metavar="DIR")
     sc = sub.add_parser("scenes")
     sc.add_argument("--data", required=True)
     sc.add_argument("--split", default=None)
@@ -260,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         predictions_figure(a.checkpoint, a.data, a.split, a.out, a.n, coords=True)
     elif a.what == "refine":
         refine_figure(a.checkpoint, a.data, a.split, a.out, a.n)
+    elif a.what == "lights":
+        lights_figure(a.models, a.out, a.seed, a.backgrounds)
     elif a.what == "scenes":
         scenes_figure(a.data, a.split, a.out)
     elif a.what == "simreal":

@@ -120,6 +120,27 @@ def test_bench_train_one_step(tmp_path):
     assert "| fast |" in md
 
 
+def test_bench_synth_ratio_against_other_options(tmp_path):
+    import numpy as np
+
+    from deep6dpose.data import bop
+
+    v = np.array([[x, y, z] for x in (-40, 40) for y in (-30, 30) for z in (-20, 20)], float)  # two boxes, mm
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    for obj_id in (1, 2):
+        bop.save_ply(tmp_path / f"obj_{obj_id:06d}.ply", v * obj_id, f)
+    bop.save_models_info(tmp_path / "models_info.json", {i: bop.model_info_from_vertices(v * i) for i in (1, 2)})
+    proc = subprocess.run([sys.executable, str(BENCH / "bench_synth.py"), "--models", str(tmp_path),
+                           "--ratio-only", "2", "--against", '{"lights": 3, "shadows": 1.0}'], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT, check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rec = json.loads(proc.stdout)
+    assert set(rec) >= {"default", "lights=3, shadows=1.0", "speed_ratio_default_vs_other", "conditions"}
+    ratio = rec["lights=3, shadows=1.0"]["median_ms"] / rec["default"]["median_ms"]
+    assert rec["speed_ratio_default_vs_other"] == pytest.approx(ratio) and rec["images"] == 2
+
+
 def test_bench_app_one_upload(tmp_path):
     rec, md, _ = _run("bench_app", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--warmup", "0",
                       "--iterations", "1", "--threads", "1")
