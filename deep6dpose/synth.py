@@ -64,10 +64,10 @@ _PHOTOS_RGB = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", 
 _PHOTOS_GRAY = ("camera", "brick", "grass", "gravel", "moon", "coins", "cell", "clock")
 _PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 _PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
-                  "occluders", "cluster", "shadows")
+                  "occluders", "cluster", "shadows", "confusers")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
                                "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0, "cluster": 0.0,
-                               "lights": 1, "shadows": 0.0}
+                               "lights": 1, "shadows": 0.0, "confusers": 0.0}
 _DECIMATION_LEVELS = (1000, 2000, 4000, 8000, 16000, 32000, 64000, 128000)
 _DECIMATION_VIEWS = 16
 _DISTRACTOR_SEED = 20180917  # the distractor mesh bank is the same for every image seed
@@ -118,6 +118,11 @@ class SynthOptions:
             specular 0-0.5, shininess 4-64. With ``lights`` > 1 an image draws 1 to ``lights`` lights in all; each
             fill light has its own direction (camera's side), colour 0.8-1.2, no ambient, diffuse 0.15-0.5,
             specular 0-0.5 (more highlights) and shininess 4-64.
+        confusers: probability, per primitive or blob distractor, that it wears the colours of a random target
+            object: each bank mesh is painted, for each target, with the colour of the target's vertex nearest to
+            it once both are scaled to a unit box, so that the detector cannot tell a target by its colours alone
+            (real scenes hold other objects of a target's colours). Recorded per image in ``scene_synth.json``
+            (``confusers``: the obj_id each one copies).
         shadows: probability per image that the key light casts shadows: the objects (targets and distractors)
             shadow themselves and each other (``Renderer.render(shadows=True)``); the background receives none.
             With ``lights`` > 1 or ``shadows`` > 0 each image's lights and shadow flag are recorded in
@@ -153,6 +158,7 @@ class SynthOptions:
     cluster: float = 0.0
     lights: int = 1
     shadows: float = 0.0
+    confusers: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 64000
     decimation_iou: float = 0.99
@@ -368,6 +374,31 @@ def _distractor_bank(n: int) -> list[_Mesh]:
         w = (np.sin(v @ rng.normal(size=3) * rng.uniform(3, 15)) > 0)[:, None]
         colors = np.where(w, c1, c2).astype(np.uint8) if rng.random() < 0.6 else np.tile(c1.astype(np.uint8), (len(v), 1))
         out.append(_Mesh(v.astype(np.float32), np.asarray(m.faces, np.int32), colors))
+    return out
+
+
+def _confusers(model: Any, bank: list[_Mesh]) -> list[_Mesh]:
+    """The bank's meshes painted with ``model``'s colours (see ``SynthOptions.confusers``).
+
+    Args:
+        model: a target mesh (``vertices`` (N, 3) mm, optional ``colors`` (N, 3) uint8).
+        bank: unit-size distractor meshes (:func:`_distractor_bank`).
+    Returns:
+        one mesh per bank mesh: its geometry, each vertex coloured as the model's vertex nearest to it after both
+        are centred and scaled to a unit box.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(model.vertices, np.float64)
+    colors = getattr(model, "colors", None)
+    colors = np.full((len(v), 3), 180, np.uint8) if colors is None else np.asarray(colors)[:, :3].astype(np.uint8)
+    unit = (v - (v.max(0) + v.min(0)) / 2) / np.maximum(v.max(0) - v.min(0), 1e-9)
+    tree = cKDTree(unit)
+    out = []
+    for m in bank:
+        w = np.asarray(m.vertices, np.float64)
+        _, nearest = tree.query((w - (w.max(0) + w.min(0)) / 2) / np.maximum(w.max(0) - w.min(0), 1e-9))
+        out.append(_Mesh(m.vertices, m.faces, colors[nearest]))
     return out
 
 
@@ -662,13 +693,16 @@ class SceneGenerator:
 
         o = self.options
         r = Renderer(o.width, o.height, near=10.0, far=max(10000.0, 4 * o.distance[1]))
+        self._distractors = _distractor_bank(_N_DISTRACTOR_MESHES)
         for obj_id, path in self.model_paths.items():
             mesh = load_ply(path)
             v = np.asarray(mesh.vertices, np.float64)
             self._radius[obj_id] = float(np.linalg.norm(v - (v.max(0) + v.min(0)) / 2, axis=1).max())
             r.add_mesh(obj_id, self._fit_decimation(r, mesh))
             self.render_faces[obj_id] = self._last_faces
-        self._distractors = _distractor_bank(_N_DISTRACTOR_MESHES)
+            if o.confusers > 0:
+                for i, m in enumerate(_confusers(mesh, self._distractors)):
+                    r.add_mesh(("confuser", obj_id, i), m)
         for i, m in enumerate(self._distractors):
             r.add_mesh(("distractor", i), m)
             self._radius[("distractor", i)] = float(np.linalg.norm(m.vertices, axis=1).max())
@@ -790,6 +824,7 @@ class SceneGenerator:
             targets.append((obj_id, allocentric_to_egocentric(R_allo, t), t, tint))
 
         distractors = []
+        confusers: list[int] = []
         for _ in range(int(rng.integers(o.distractors[0], o.distractors[1] + 1))):
             if self._model_distractors and rng.random() < 0.5:  # a real object's mesh at its own size, in mm
                 key = self._model_distractors[int(rng.integers(len(self._model_distractors)))]
@@ -798,6 +833,10 @@ class SceneGenerator:
                 key = ("distractor", int(rng.integers(len(self._distractors))))
                 scale = rng.uniform(40.0, 220.0)
                 radius, tint_range = 0.6 * scale, (0.6, 1.2)
+                # off: no random draws, so images made without the option stay byte-identical
+                if o.confusers > 0 and rng.random() < o.confusers:
+                    copied = self.obj_ids[int(rng.integers(len(self.obj_ids)))]
+                    key, tint_range = ("confuser", copied, key[1]), (0.9, 1.1)
             t = self._place(rng, radius, placed, (o.distance[0], o.distance[1] * 1.2))
             R = _random_rotation(rng) * scale
             tint = rng.uniform(*tint_range, 3)
@@ -805,6 +844,10 @@ class SceneGenerator:
                 continue
             placed.append((t, radius))
             distractors.append((key, R, t, tint))
+            if key[0] == "confuser":
+                confusers.append(int(key[1]))
+        if o.confusers > 0:
+            meta["confusers"] = confusers
 
         d = rng.normal(size=3)
         d[2] = -abs(d[2]) - 0.3  # light on the camera's side of the scene
@@ -1324,6 +1367,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"most lights per image (1-{MAX_LIGHTS}): the key light plus up to N-1 fill lights")
     p.add_argument("--shadows", type=float, default=d.shadows, metavar="P",
                    help="probability per image that the key light casts shadows (objects on themselves and each other)")
+    p.add_argument("--confusers", type=float, default=d.confusers, metavar="P",
+                   help="probability per primitive distractor that it wears the colours of a random target object")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
     p.add_argument("--images-per-scene", type=int, default=d.images_per_scene)
     p.add_argument("--jpg-quality", type=int, default=d.jpg_quality)
@@ -1352,7 +1397,7 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
                         jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders, cluster=a.cluster,
-                        lights=a.lights, shadows=a.shadows)
+                        lights=a.lights, shadows=a.shadows, confusers=a.confusers)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -403,6 +403,35 @@ def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
         SynthOptions(lights=0)
 
 
+def test_confusers_wear_a_target_s_colours_and_are_recorded(models):
+    from deep6dpose.synth import _confusers, _distractor_bank
+
+    bank = _distractor_bank(4)
+    model = bop.load_ply(models / "obj_000002.ply")  # its 8 vertices: one colour, (140, 200, 90)
+    painted = _confusers(model, bank)
+    assert [m.vertices.shape for m in painted] == [m.vertices.shape for m in bank]
+    assert all(np.array_equal(m.faces, b.faces) for m, b in zip(painted, bank))
+    assert all((m.colors == model.colors[0]).all() for m in painted)
+    v, f = box(80.0, 40.0, 20.0)
+    halves = bop.Mesh(vertices=v, faces=f, colors=np.where(v[:, :1] < 0, [255, 0, 0], [0, 0, 255]).astype(np.uint8))
+    for m in _confusers(halves, bank):  # its nearest box corner lies on the same side: red left, blue right
+        x = m.vertices[:, 0]
+        assert (m.colors[x < -1e-6] == [255, 0, 0]).all() and (m.colors[x > 1e-6] == [0, 0, 255]).all()
+
+    opts = SynthOptions(**{**OPTS.__dict__, "confusers": 1.0, "distractors": (2, 3)})
+    gen = SceneGenerator(models, opts, seed=6)
+    samples = [gen.generate(i) for i in range(4)]
+    again = SceneGenerator(models, opts, seed=6)
+    assert np.array_equal(again.generate(1).rgb, samples[1].rgb)  # a seed still reproduces the image
+    again.close()
+    gen.close()
+    assert sum(len(s.meta["confusers"]) for s in samples) >= 4
+    assert all(set(s.meta["confusers"]) <= set(EXTENTS) for s in samples)
+    plain = SceneGenerator(models, OPTS, seed=6)
+    assert "confusers" not in plain.generate(0).meta
+    plain.close()
+
+
 def test_blur_and_noise_options_take_effect(models):
     """SynthOptions.blur / noise are read: 0 never applies them, 1 always does (seen in the pixels)."""
     def sharpness(opts: SynthOptions) -> tuple[list[float], list[dict]]:
