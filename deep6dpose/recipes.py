@@ -125,7 +125,7 @@ def _calibrate_s2r(run: str) -> Step:
 
 
 def _recipe(name: str) -> list[Step]:
-    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-15)."""
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-16)."""
     lmo = name == "lmo"
     models = "$LMO/models" if lmo else "assets/objects"
     n = name
@@ -207,8 +207,16 @@ def _recipe(name: str) -> list[Step]:
                       "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read "
                       "frozen)"),
             _calibrate_s2r("lmo_heads"),
+            _synth("lmo_s2r_cluster", models, 12, 2500, None, (*_SIMREAL, "--cluster", "0.5"), old_meshes=False),
+            _synth("lmo_val_cluster", models, 1003, 200, "val", (*_SIMREAL, "--cluster", "0.5"), old_meshes=False),
+            _synth("lmo_val_all", models, 1004, 200, "val", (*_SIMREAL, "--cluster", "0.5", "--lights", "3",
+                                                             "--shadows", "0.5"), old_meshes=False),
+            _finetune("lmo_heads2", ["lmo_s2r_cluster"], f"{R}/lmo_heads_cal.safetensors", 900, 40,
+                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 9,
+                      "16. the detector heads on 2500 scenes with their targets clustered (chosen on lmo_val_all)"),
+            _calibrate_s2r("lmo_heads2"),
         ]
-        final = f"{R}/lmo_heads_cal.safetensors"
+        final = f"{R}/lmo_heads2_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
                                                       f"{R}/{name}.safetensors"), f"{R}/{name}.safetensors",
                       f"the checkpoint, its summary naming this recipe: assets/checkpoints/{name}.safetensors"))
