@@ -188,8 +188,8 @@ class SynthOptions:
             raise InputError(f"SynthOptions.jpg_quality must be in [1, 100], got {self.jpg_quality}")
         if not 0.0 <= self.decimation_iou < 1.0:
             raise InputError(f"SynthOptions.decimation_iou must be in [0, 1), got {self.decimation_iou}")
-        if not 1 <= int(self.lights) <= MAX_LIGHTS:
-            raise InputError(f"SynthOptions.lights must be in [1, {MAX_LIGHTS}], got {self.lights}")
+        if not isinstance(self.lights, (int, np.integer)) or not 1 <= self.lights <= MAX_LIGHTS:
+            raise InputError(f"SynthOptions.lights must be an integer in [1, {MAX_LIGHTS}], got {self.lights!r}")
         self.lights = int(self.lights)
         if self.images_per_scene < 1:
             raise InputError(f"SynthOptions.images_per_scene must be >= 1, got {self.images_per_scene}")
@@ -862,7 +862,7 @@ class SceneGenerator:
                                 shininess=rng.uniform(4, 64)))
         shadows = bool(rng.random() < o.shadows) if o.shadows > 0 else False
         if o.lights > 1 or o.shadows > 0:
-            meta["lights"] = [{"direction": [round(float(x), 5) for x in np.asarray(li.direction) / np.linalg.norm(li.direction)],
+            meta["lights"] = [{"direction": [round(float(x), 5) for x in li.direction / np.linalg.norm(li.direction)],
                                "color": [round(float(c), 4) for c in li.color], "ambient": round(float(li.ambient), 4),
                                "diffuse": round(float(li.diffuse), 4), "specular": round(float(li.specular), 4),
                                "shininess": round(float(li.shininess), 2)} for li in lights]

@@ -399,7 +399,7 @@ def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
     plain = SceneGenerator(models, OPTS, seed=4)
     assert "lights" not in plain.generate(0).meta and "shadows" not in plain.generate(0).meta
     plain.close()
-    with pytest.raises(InputError, match="lights must be in"):
+    with pytest.raises(InputError, match="lights must be an integer in"):
         SynthOptions(lights=0)
 
 
