@@ -370,14 +370,20 @@ def test_cluster_stands_the_targets_on_one_tilted_plane_and_records_it(models):
     plain.close()
 
 
+def reproducible_samples(models: Path, opts: SynthOptions, seed: int, n: int, k: int) -> list:
+    """The first ``n`` images of a generator, after a second generator of the same seed redrew image ``k``."""
+    gen = SceneGenerator(models, opts, seed=seed)
+    samples = [gen.generate(i) for i in range(n)]
+    gen.close()
+    again = SceneGenerator(models, opts, seed=seed)
+    assert np.array_equal(again.generate(k).rgb, samples[k].rgb)  # a seed still reproduces the image
+    again.close()
+    return samples
+
+
 def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
     lit = SynthOptions(**{**OPTS.__dict__, "lights": 3, "shadows": 1.0, "blur": 0.0, "noise": 0.0})
-    gen = SceneGenerator(models, lit, seed=4)
-    samples = [gen.generate(i) for i in range(6)]
-    again = SceneGenerator(models, lit, seed=4)
-    assert np.array_equal(again.generate(3).rgb, samples[3].rgb)  # a seed still reproduces the image
-    again.close()
-    gen.close()
+    samples = reproducible_samples(models, lit, seed=4, n=6, k=3)
     counts = [len(s.meta["lights"]) for s in samples]
     assert all(1 <= n <= 3 for n in counts) and max(counts) > 1
     for s in samples:
@@ -419,12 +425,7 @@ def test_confusers_wear_a_target_s_colours_and_are_recorded(models):
         assert (m.colors[x < -1e-6] == [255, 0, 0]).all() and (m.colors[x > 1e-6] == [0, 0, 255]).all()
 
     opts = SynthOptions(**{**OPTS.__dict__, "confusers": 1.0, "distractors": (2, 3)})
-    gen = SceneGenerator(models, opts, seed=6)
-    samples = [gen.generate(i) for i in range(4)]
-    again = SceneGenerator(models, opts, seed=6)
-    assert np.array_equal(again.generate(1).rgb, samples[1].rgb)  # a seed still reproduces the image
-    again.close()
-    gen.close()
+    samples = reproducible_samples(models, opts, seed=6, n=4, k=1)
     assert sum(len(s.meta["confusers"]) for s in samples) >= 4
     assert all(set(s.meta["confusers"]) <= set(EXTENTS) for s in samples)
     plain = SceneGenerator(models, OPTS, seed=6)
