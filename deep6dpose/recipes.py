@@ -125,7 +125,7 @@ def _calibrate_s2r(run: str) -> Step:
 
 
 def _recipe(name: str) -> list[Step]:
-    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-16)."""
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-17)."""
     lmo = name == "lmo"
     models = "$LMO/models" if lmo else "assets/objects"
     n = name
@@ -215,8 +215,14 @@ def _recipe(name: str) -> list[Step]:
                       ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 9,
                       "16. the detector heads on 2500 scenes with their targets clustered (chosen on lmo_val_all)"),
             _calibrate_s2r("lmo_heads2"),
+            _synth("lmo_s2r_conf", models, 12, 2500, None, (*_SIMREAL, "--confusers", "0.5"), old_meshes=False),
+            _finetune("lmo_heads3", ["lmo_s2r_conf"], f"{R}/lmo_heads2_cal.safetensors", 900, 28,
+                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 10,
+                      "17. the detector heads on 2500 scenes with distractors painted in the targets' colours "
+                      "(chosen on lmo_val_all)"),
+            _calibrate_s2r("lmo_heads3"),
         ]
-        final = f"{R}/lmo_heads2_cal.safetensors"
+        final = f"{R}/lmo_heads3_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
                                                       f"{R}/{name}.safetensors"), f"{R}/{name}.safetensors",
                       f"the checkpoint, its summary naming this recipe: assets/checkpoints/{name}.safetensors"))
