@@ -3,7 +3,7 @@
 Usage::
 
     python -m deep6dpose.evaluate --checkpoint model.safetensors --data /path/to/lmo --split test \\
-        [--models DIR] [--out DIR] [--max-images N] [--score-threshold X] [--score-sweep] [--min-visib-fract F]
+        [--models DIR] [--out DIR] [--max-images N] [--targets FILE] [--score-threshold X] [--score-sweep] [--min-visib-fract F]
 
 Writes into ``--out`` (atomically): ``report.md`` (the table, one row per object plus "average"),
 ``report.json`` (the same numbers, every GT row and false positive) and ``results.csv`` (every estimate in
@@ -31,6 +31,7 @@ import numpy as np
 
 from .cli import check_model_and_data, run_cli
 from .data.bop_results import save_bop_results
+from .data.bop_targets import keep_targets, load_test_targets
 from .errors import InputError
 from .fileio import atomic_write_text
 from .metrics import DatasetReport, evaluate_image
@@ -98,6 +99,7 @@ def evaluate_dataset(
     max_images: int | None = None,
     iou_threshold: float = 0.5,
     best_per_object: bool = False,
+    targets: Mapping[tuple[int, int], Mapping[int, int]] | None = None,
     gt_masks: Callable[[int, list[GTInstance]], list[np.ndarray | None]] | None = None,
     progress: bool = True,
 ) -> DatasetReport:
@@ -118,6 +120,9 @@ def evaluate_dataset(
         max_images: evaluate only the first N images.
         iou_threshold: box IoU for a detection to count as a GT instance's estimate.
         best_per_object: keep only the best detection of each object per image (single-instance LINEMOD).
+        targets: BOP's 6D localisation task, ``{(scene_id, im_id): {obj_id: inst_count}}``
+            (:func:`deep6dpose.data.bop_targets.load_test_targets`): only the listed images are evaluated, and in
+            each only the ``inst_count`` best detections of each listed object are kept.
         gt_masks: optional ``(i, gts) -> masks`` supplying visible masks when the dataset has none.
         progress: show a tqdm bar on stderr.
     Returns:
@@ -136,10 +141,13 @@ def evaluate_dataset(
             table[int(k)] = str(v)
     table.update({int(k): str(v) for k, v in (names or {}).items()})
 
-    n = len(dataset.images) if max_images is None else min(int(max_images), len(dataset.images))
+    order = [i for i, key in enumerate(dataset.images) if targets is None or (int(key[0]), int(key[1])) in targets]
+    if targets is not None and not order:
+        raise InputError("evaluate_dataset: no image of the dataset is listed in the targets")
+    n = len(order) if max_images is None else min(int(max_images), len(order))
     points: dict[int, np.ndarray] = {int(k): np.asarray(v, np.float64) for k, v in (model_points or {}).items()}
     report = DatasetReport(names=table)
-    for i in tqdm(range(n), desc="evaluate", unit="img", disable=not progress, file=sys.stderr):
+    for i in tqdm(order[:n], desc="evaluate", unit="img", disable=not progress, file=sys.stderr):
         scene_id, im_id = dataset.images[i]
         image, K, gts = dataset.rgb(i), np.asarray(dataset.K(i), np.float64), list(dataset.gt(i))
         if gt_masks is not None and gts and any(g.mask_visib is None for g in gts):
@@ -150,6 +158,8 @@ def evaluate_dataset(
         elapsed = time.perf_counter() - t0
         if best_per_object:
             dets = keep_best_per_object(dets)
+        if targets is not None:
+            dets = keep_targets(dets, targets[int(scene_id), int(im_id)])
         missing = sorted({g.obj_id for g in gts} - set(points))
         if missing:
             points.update(dataset_model_points(dataset, missing))
@@ -266,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-visib-fract", type=float, default=0.1, help="ignore GT instances less visible than this (default 0.1, as BOP19)")
     p.add_argument("--iou-threshold", type=float, default=0.5, help="box IoU matching a detection to a GT instance for the pose metrics")
     p.add_argument("--best-per-object", action="store_true", help="keep only the best detection per object and image (single-instance LINEMOD)")
+    p.add_argument("--targets", default=None, metavar="FILE",
+                   help="BOP's 6D localisation task: a targets file (e.g. <data>/test_targets_bop19.json); only its "
+                        "images are evaluated, keeping per image the inst_count best detections of each listed object")
     p.add_argument("--class-agnostic-nms", type=_nms_option, default=None, metavar="IOU|off",
                    help="NMS across classes at this box IoU, or off (default: the checkpoint's setting)")
     p.add_argument("--pose-source", default=None, choices=("regress", "pnp", "auto"),
@@ -297,6 +310,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_model_and_data(args.checkpoint, args.data, args.max_images)
         if not 0.0 <= args.min_visib_fract <= 1.0:
             raise InputError(f"--min-visib-fract must be in [0, 1], got {args.min_visib_fract}")
+        if args.targets is not None and args.best_per_object:
+            raise InputError("--targets and --best-per-object are two protocols; give one of them")
+        targets = load_test_targets(args.targets) if args.targets is not None else None
         dataset = _load_dataset(args.data, args.split, args.models)
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
@@ -314,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             predictor, dataset, model_points=points, score_threshold=args.score_threshold,
             min_visib_fract=args.min_visib_fract,
             max_images=args.max_images, iou_threshold=args.iou_threshold, best_per_object=args.best_per_object,
-            gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
+            targets=targets, gt_masks=_RenderedMasks(dataset) if args.render_masks else None, progress=not args.no_progress,
         )
         if args.score_sweep:
             run_thr = args.score_threshold if args.score_threshold is not None else predictor.score_threshold

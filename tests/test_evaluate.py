@@ -21,6 +21,8 @@ from deep6dpose import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.geometry import so3_exp
 from deep6dpose.data.bop_results import load_bop_results
+from deep6dpose.data.bop_targets import keep_targets, load_test_targets
+from deep6dpose.errors import BOPFormatError, InputError
 from deep6dpose.metrics import box_iou
 from deep6dpose.structures import Detection
 from bop_writer import SceneWriter
@@ -156,6 +158,57 @@ def test_max_images_and_best_per_object(tiny_bop):
     assert report.object_rows()[0]["n_matched"] == 1 and report.object_rows()[0]["n_gt"] == 2
 
 
+def _write_targets(path: Path, entries: list[tuple[int, int, int, int]]) -> Path:
+    path.write_text(json.dumps([{"scene_id": s, "im_id": i, "obj_id": o, "inst_count": c} for s, i, o, c in entries]))
+    return path
+
+
+def test_targets_evaluate_only_their_images_and_keep_the_counted_best(tiny_bop, tmp_path):
+    ds = bop.BOPDataset(tiny_bop, split="test")
+    # image 0: one of its two bricks and no can are asked for; image 1 is not listed; image 2: its brick
+    targets = load_test_targets(_write_targets(tmp_path / "t.json", [(3, 0, 1, 1), (3, 2, 1, 1), (3, 9, 2, 1)]))
+    assert targets == {(3, 0): {1: 1}, (3, 2): {1: 1}, (3, 9): {2: 1}}
+    report = E.evaluate_dataset(Oracle(ds), ds, targets=targets, progress=False)
+    assert [(r.scene_id, r.im_id) for r in report.results] == [(3, 0), (3, 2)]
+    brick, can = report.object_rows()
+    # the GT stays the GT: 3 bricks (the 5 %-visible one ignored), 1 can; the oracle's second brick of image 0
+    # (score 0.99) and its can are dropped, its best brick (score 1.0, gt_id 0) kept
+    assert (brick["n_gt"], brick["n_matched"], can["n_gt"], can["n_matched"]) == (3, 2, 1, 0)
+    kept = [r for r in report.results[0].rows if r.matched]
+    assert [r.gt_id for r in kept] == [0]
+    assert E.evaluate_dataset(Oracle(ds), ds, targets=targets, max_images=1, progress=False).results[0].im_id == 0
+    with pytest.raises(InputError, match="no image of the dataset is listed in the targets"):
+        E.evaluate_dataset(Oracle(ds), ds, targets={(1, 0): {1: 1}}, progress=False)
+
+
+def test_keep_targets_takes_the_highest_scores_in_the_given_order():
+    box = np.array([0.0, 0.0, 1.0, 1.0])
+    dets = [Detection(o, "x", s, box, None, np.eye(3), np.zeros(3)) for o, s in [(1, 0.2), (2, 0.9), (1, 0.8), (1, 0.5)]]
+    assert [(d.obj_id, d.score) for d in keep_targets(dets, {1: 2})] == [(1, 0.8), (1, 0.5)]
+    assert [(d.obj_id, d.score) for d in keep_targets(dets, {1: 1, 2: 3, 5: 1})] == [(2, 0.9), (1, 0.8)]
+    assert keep_targets(dets, {}) == []
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"im_id": 1}', "expected a JSON list of targets, got dict"),
+    ('[{"scene_id": 1, "im_id": 2, "obj_id": 3}]', "entry 0: missing key 'inst_count'"),
+    ('[{"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 1}, {"scene_id": 1, "im_id": "2", "obj_id": 3, '
+     '"inst_count": 1}]', "entry 1: im_id must be an integer, got '2'"),
+    ('[{"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 0}]', "entry 0: inst_count must be at least 1, got 0"),
+    ('[{"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 1}, {"scene_id": 1, "im_id": 2, "obj_id": 3, '
+     '"inst_count": 2}]', "entry 1: scene_id 1, im_id 2, obj_id 3 is listed twice"),
+    ("[1]", "entry 0: expected an object, got int"),
+])
+def test_bad_targets_files_are_refused_naming_the_entry_and_field(tmp_path, content, message):
+    path = tmp_path / "targets.json"
+    path.write_text(content)
+    with pytest.raises(BOPFormatError) as e:
+        load_test_targets(path)
+    assert str(path) in str(e.value) and message in str(e.value)
+    with pytest.raises(BOPFormatError, match="file not found"):
+        load_test_targets(tmp_path / "none.json")
+
+
 @pytest.fixture
 def oracle_cli(tiny_bop, tmp_path, monkeypatch):
     """``evaluate.main`` with the predictor loader replaced by the oracle: (dataset, checkpoint placeholder, list
@@ -226,6 +279,18 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           cwd=Path(__file__).resolve().parents[1], timeout=120)
 
 
+def test_cli_targets_evaluate_the_listed_images_and_refuse_a_second_protocol(tiny_bop, tmp_path, oracle_cli, capsys):
+    _, ckpt, _ = oracle_cli
+    targets = _write_targets(tmp_path / "t.json", [(3, 1, 2, 1)])
+    base = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--no-progress", "--targets", str(targets)]
+    assert E.main([*base, "--out", str(tmp_path / "eval")]) == 0
+    d = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert d["num_images"] == 1 and {(r["scene_id"], r["im_id"]) for r in d["gt_rows"]} == {(3, 1)}
+    capsys.readouterr()
+    assert E.main([*base, "--best-per-object"]) == 2
+    assert "--targets and --best-per-object are two protocols" in capsys.readouterr().err
+
+
 def test_cli_errors_exit_nonzero_with_one_line(tmp_path):
     r = _cli("--checkpoint", str(tmp_path / "missing.safetensors"), "--data", str(tmp_path))
     assert r.returncode == 2
@@ -252,6 +317,18 @@ def test_oracle_on_real_lmo_images():
     assert "eggbox (10) *" in md or "glue (11) *" in md  # LM-O's symmetric objects are evaluated with ADD-S
     assert "n/a" in md
     assert "| ape (1) |" in md  # the dataset names its objects; the predictor's "brick" only fills placeholders
+
+
+@pytest.mark.skipif(not LMO.is_dir(), reason="needs ../shared/data/lmo")
+def test_lmo_targets_list_every_test_image():
+    targets = load_test_targets(LMO / "test_targets_bop19.json")
+    ds = bop.BOPDataset(LMO, split="test")
+    assert set(targets) == {(int(s), int(i)) for s, i in ds.images}
+    # every instance BOP asks for is a GT instance of that image
+    for i in range(0, len(ds.images), 40):
+        s, im = ds.images[i]
+        gt_objs = [g.obj_id for g in ds.gt(i)]
+        assert all(gt_objs.count(o) >= c for o, c in targets[int(s), int(im)].items())
 
 
 @pytest.mark.skipif(not LMO.is_dir(), reason="needs ../shared/data/lmo")
