@@ -87,6 +87,11 @@ def keep_best_per_object(dets: list[Detection]) -> list[Detection]:
     return [d for d in dets if best[d.obj_id] is d]
 
 
+def listed_images(images: Sequence[tuple[int, int]], targets: Mapping[tuple[int, int], Any]) -> list[int]:
+    """Indices of ``images`` (``(scene_id, im_id)`` pairs) that ``targets`` lists, in order."""
+    return [i for i, (s, im) in enumerate(images) if (int(s), int(im)) in targets]
+
+
 def evaluate_dataset(
     predictor: PredictorLike,
     dataset: DatasetLike,
@@ -141,7 +146,7 @@ def evaluate_dataset(
             table[int(k)] = str(v)
     table.update({int(k): str(v) for k, v in (names or {}).items()})
 
-    order = [i for i, key in enumerate(dataset.images) if targets is None or (int(key[0]), int(key[1])) in targets]
+    order = list(range(len(dataset.images))) if targets is None else listed_images(dataset.images, targets)
     if targets is not None and not order:
         raise InputError("evaluate_dataset: no image of the dataset is listed in the targets")
     n = len(order) if max_images is None else min(int(max_images), len(order))

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import Deep6DPoseError
+from ..errors import Deep6DPoseError, InputError
 from .tables import fmt
 
 
@@ -64,13 +64,13 @@ class EvaluationStore:
         self._max = int(max_entries)
 
     @staticmethod
-    def key(checkpoint: str | os.PathLike | None, folder: str, split: str, max_images: int, best_per_object: bool,
+    def key(checkpoint: str | os.PathLike | None, folder: str, split: str, max_images: int, protocol: str,
             threshold: float) -> tuple:
         """The identity of one evaluation; the checkpoint's modification time is part of it."""
         ck = Path(checkpoint) if checkpoint else None
         stamp = ck.stat().st_mtime_ns if ck is not None and ck.is_file() else None
         return (str(ck) if ck else None, stamp, str(folder).strip(), str(split).strip(), int(max_images),
-                bool(best_per_object), round(float(threshold), 4))
+                str(protocol), round(float(threshold), 4))
 
     def put(self, key: tuple, value: Any) -> None:
         with self._lock:
@@ -122,6 +122,28 @@ def evaluation_points(source: Any, obj_ids: Iterable[int]) -> tuple[dict[int, np
     return out, missing
 
 
+PROTOCOLS = ("all detections", "the best per object", "BOP targets")
+"""The Evaluate page's choice of what is scored (:func:`deep6dpose.evaluate.evaluate_dataset`: all detections,
+``best_per_object``, or ``targets``)."""
+
+
+def dataset_targets(dataset: Any) -> dict[tuple[int, int], dict[int, int]]:
+    """The BOP targets of a dataset: ``<root>/test_targets_bop19.json``
+    (:func:`deep6dpose.data.bop_targets.load_test_targets`).
+
+    Raises:
+        InputError: the dataset's root has no such file (the message names where it was looked for).
+        BOPFormatError: the file is malformed.
+    """
+    from ..data.bop_targets import load_test_targets
+
+    path = Path(dataset.root) / "test_targets_bop19.json"
+    if not path.is_file():
+        raise InputError(f"{path}: not found; BOP targets need the dataset's test_targets_bop19.json (BOP datasets "
+                         "ship one beside their test split)")
+    return load_test_targets(path)
+
+
 class ProgressDataset:
     """Wrap a dataset so that reading image ``i`` reports progress: ``callback(done, total)``.
 
@@ -133,9 +155,12 @@ class ProgressDataset:
         self._dataset = dataset
         self._callback = callback
         self._total = total if total is not None else len(dataset.images)
+        self._done = 0
 
     def rgb(self, i: int) -> np.ndarray:
-        self._callback(i, self._total)
+        """Image ``i``; reports how many images were read before it (not ``i``: targets skip images)."""
+        self._callback(self._done, self._total)
+        self._done += 1
         return self._dataset.rgb(i)
 
     def __getattr__(self, name: str) -> Any:  # everything else is the wrapped dataset's

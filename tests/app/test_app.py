@@ -385,6 +385,30 @@ def test_evaluate_page_runs_and_offers_report(fake, sample_dataset):
     assert labels == ["cube (1)", "block (2)"], data.head()
 
 
+def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake, sample_dataset):
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.radio(key="eval_protocol").set_value("BOP targets").run()
+    at.button(key="eval_run").click().run()
+    (err,) = _texts(at.error)
+    assert str(sample_dataset / "test_targets_bop19.json") in err and "not found" in err
+    assert fake.calls == 0
+    # image 0 asks for the cube; image 1 only for the block, so the cube the fake finds there is not scored
+    (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
+        [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1},
+         {"scene_id": 0, "im_id": 1, "obj_id": 2, "inst_count": 1}]))
+    at.button(key="eval_run").click().run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert fake.calls == 2
+    cube = next(line for line in "\n".join(_texts(at.markdown)).splitlines() if line.startswith("| cube (1) |"))
+    assert cube.endswith("| 2 | 1 | 0 |"), cube  # GT, matched, false positives
+    # with only image 1 listed, only image 1 is read
+    (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
+        [{"scene_id": 0, "im_id": 1, "obj_id": 1, "inst_count": 1}]))
+    at.button(key="eval_run").click().run()
+    assert fake.calls == 3 and "1 images." in "\n".join(_texts(at.markdown))
+
+
 def test_model_page_bad_checkpoint_message(fake):
     at = _app()
     at.switch_page("pages/model.py").run()

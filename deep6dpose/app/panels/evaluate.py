@@ -29,7 +29,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     result of the same inputs is shown again after a rerun or a reload of the page.
 
     ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
-    from ...evaluate import evaluate_dataset
+    from ...evaluate import evaluate_dataset, listed_images
 
     objects = objects or sup.ObjectModels(None, "boxes", "")
     samples = sup.sample_datasets()
@@ -37,10 +37,14 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     path = c1.text_input("BOP dataset folder", **persistent("eval_path", str(samples[0]) if samples else ""))
     split = c2.text_input("Split (optional)", **persistent("eval_split", ""))
     max_images = int(c3.number_input("Max images", min_value=1, step=1, **persistent("eval_max", 20)))
-    best = st.checkbox("Keep only the best detection per object (single-instance datasets such as LINEMOD)",
-                       **persistent("eval_best", False))
+    protocol = st.radio("Detections scored", evaluation.PROTOCOLS, horizontal=True,
+                        **persistent("eval_protocol", evaluation.PROTOCOLS[0], valid=evaluation.PROTOCOLS.__contains__),
+                        help="all of them; only each object's best per image (single-instance datasets such as "
+                             "LINEMOD and LM-O: deep6dpose-evaluate --best-per-object); or BOP's 6D localisation "
+                             "task, where the folder's test_targets_bop19.json names the images and the objects to "
+                             "find in each, and how many (--targets)")
     store = evaluation_store()
-    key = store.key(checkpoint_path, path, split, max_images, best, threshold)
+    key = store.key(checkpoint_path, path, split, max_images, protocol, threshold)
     ss = st.session_state
     b1, b2 = st.columns([1, 5])
     run = b1.button("Run evaluation", type="primary", key="eval_run")
@@ -52,12 +56,13 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     if run:
         try:
             ds = open_dataset(path.strip(), predictor, objects, split.strip() or None)
+            targets = evaluation.dataset_targets(ds) if protocol == evaluation.PROTOCOLS[2] else None
             problems = sup.object_set_problems(predictor.names, predictor.models_info, ds.models_info,
                                                object_names(predictor, ds), obj_ids=ds.obj_ids, where="the dataset")
             if problems:
                 st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
                            + "; ".join(problems))
-            n = min(max_images, len(ds.images))
+            n = min(max_images, len(ds.images) if targets is None else len(listed_images(ds.images, targets)))
             b2.button("Cancel", key="eval_cancel", help="Stops the evaluation after the image in progress")
             bar = st.progress(0.0, text=evaluation.eta_text(0, n, 0.0))
             t0 = time.perf_counter()
@@ -69,7 +74,8 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
             ss["_eval_running"] = (0, n)
             wrapped = evaluation.ProgressDataset(ds, tick, total=n)
             report, dt = timed(evaluate_dataset, predictor, wrapped, score_threshold=threshold, max_images=n,
-                               best_per_object=best, progress=False)
+                               best_per_object=protocol == evaluation.PROTOCOLS[1], targets=targets,
+                               progress=False)
             ss.pop("_eval_running", None)
             bar.progress(1.0, text=f"{n} / {n} images in {dt:.1f} s")
             result = (report, str(path), n, dt, str(split).strip() or None)
