@@ -126,8 +126,9 @@ def evaluate_dataset(
         iou_threshold: box IoU for a detection to count as a GT instance's estimate.
         best_per_object: keep only the best detection of each object per image (single-instance LINEMOD).
         targets: BOP's 6D localisation task, ``{(scene_id, im_id): {obj_id: inst_count}}``
-            (:func:`deep6dpose.data.bop_targets.load_test_targets`): only the listed images are evaluated, and in
-            each only the ``inst_count`` best detections of each listed object are kept.
+            (:func:`deep6dpose.data.bop_targets.load_test_targets`): only the listed images are evaluated, in
+            each only the ``inst_count`` best detections of each listed object are kept, and the GT instances of
+            objects it does not list are ignored.
         gt_masks: optional ``(i, gts) -> masks`` supplying visible masks when the dataset has none.
         progress: show a tqdm bar on stderr.
     Returns:
@@ -163,13 +164,15 @@ def evaluate_dataset(
         elapsed = time.perf_counter() - t0
         if best_per_object:
             dets = keep_best_per_object(dets)
-        if targets is not None:
-            dets = keep_targets(dets, targets[int(scene_id), int(im_id)])
+        counts = targets[int(scene_id), int(im_id)] if targets is not None else None
+        if counts is not None:
+            dets = keep_targets(dets, counts)
         missing = sorted({g.obj_id for g in gts} - set(points))
         if missing:
             points.update(dataset_model_points(dataset, missing))
         res = evaluate_image(
             dets, gts, K, models_info, points, iou_threshold=iou_threshold, min_visib_fract=min_visib_fract,
+            ignore_obj_ids=() if counts is None else {g.obj_id for g in gts} - set(counts),
             scene_id=int(scene_id), im_id=int(im_id),
         )
         res.time = elapsed

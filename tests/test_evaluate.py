@@ -170,10 +170,11 @@ def test_targets_evaluate_only_their_images_and_keep_the_counted_best(tiny_bop, 
     assert targets == {(3, 0): {1: 1}, (3, 2): {1: 1}, (3, 9): {2: 1}}
     report = E.evaluate_dataset(Oracle(ds), ds, targets=targets, progress=False)
     assert [(r.scene_id, r.im_id) for r in report.results] == [(3, 0), (3, 2)]
-    brick, can = report.object_rows()
-    # the GT stays the GT: 3 bricks (the 5 %-visible one ignored), 1 can; the oracle's second brick of image 0
-    # (score 0.99) and its can are dropped, its best brick (score 1.0, gt_id 0) kept
-    assert (brick["n_gt"], brick["n_matched"], can["n_gt"], can["n_matched"]) == (3, 2, 1, 0)
+    rows = {r["obj_id"]: r for r in report.object_rows()}
+    # 3 bricks (the 5 %-visible one ignored); the can of image 0 is not a target, so neither its GT nor the
+    # oracle's detection of it counts; of the oracle's two bricks in image 0 the best (score 1.0, gt_id 0) is kept
+    assert (rows[1]["n_gt"], rows[1]["n_matched"], rows[1]["n_fp"]) == (3, 2, 0)
+    assert rows.get(2, {"n_gt": 0})["n_gt"] == 0 and report.results[0].num_ignored == 1
     kept = [r for r in report.results[0].rows if r.matched]
     assert [r.gt_id for r in kept] == [0]
     assert E.evaluate_dataset(Oracle(ds), ds, targets=targets, max_images=1, progress=False).results[0].im_id == 0

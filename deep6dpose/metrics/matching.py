@@ -244,6 +244,7 @@ def evaluate_image(
     *,
     iou_threshold: float = 0.5,
     min_visib_fract: float = 0.0,
+    ignore_obj_ids: Iterable[int] = (),
     scene_id: int = 0,
     im_id: int = 0,
 ) -> ImageResult:
@@ -261,12 +262,14 @@ def evaluate_image(
         symmetric_ids: obj_ids evaluated with ADD-S; default: those whose models_info declares symmetries.
         iou_threshold: box IoU for a detection to count as the estimate of a GT instance.
         min_visib_fract: GT instances less visible than this are ignored (neither misses nor matches).
+        ignore_obj_ids: GT instances of these objects are ignored too (BOP targets that do not list them).
         scene_id, im_id: identifiers copied into the rows.
     Returns:
         The :class:`ImageResult`.
     """
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    ignore = [_gt_ignored(g, min_visib_fract) for g in gts]
+    skip = {int(o) for o in ignore_obj_ids}
+    ignore = [_gt_ignored(g, min_visib_fract) or int(g.obj_id) in skip for g in gts]
     if symmetric_ids is None:
         sym = {g.obj_id for g in gts if is_symmetric(_info(models_info, g.obj_id))}
     else:

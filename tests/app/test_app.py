@@ -393,7 +393,8 @@ def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake
     (err,) = _texts(at.error)
     assert str(sample_dataset / "test_targets_bop19.json") in err and "not found" in err
     assert fake.calls == 0
-    # image 0 asks for the cube; image 1 only for the block, so the cube the fake finds there is not scored
+    # image 0 asks for the cube; image 1 only for the block, so neither the cube the fake finds there nor that
+    # image's cube counts
     (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
         [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1},
          {"scene_id": 0, "im_id": 1, "obj_id": 2, "inst_count": 1}]))
@@ -401,7 +402,7 @@ def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake
     assert not at.exception and not at.error, _texts(at.error)
     assert fake.calls == 2
     cube = next(line for line in "\n".join(_texts(at.markdown)).splitlines() if line.startswith("| cube (1) |"))
-    assert cube.endswith("| 2 | 1 | 0 |"), cube  # GT, matched, false positives
+    assert cube.endswith("| 1 | 1 | 0 |"), cube  # GT, matched, false positives (without targets: 2, 2, 0)
     # with only image 1 listed, only image 1 is read
     (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
         [{"scene_id": 0, "im_id": 1, "obj_id": 1, "inst_count": 1}]))
