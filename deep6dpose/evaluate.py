@@ -324,6 +324,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = _load_dataset(args.data, args.split, args.models)
         if not dataset.images:
             raise InputError(f"--data {args.data}: the split has no images")
+        if targets is not None and not listed_images(dataset.images, targets):
+            raise InputError(f"--targets {args.targets}: lists none of the {len(dataset.images)} images of --data "
+                             f"{args.data} (scene_id, im_id)")
         predictor = _load_predictor(args.checkpoint, args.device, args.class_agnostic_nms, args.pose_source, args.set)
         points = None
         if args.refine:

@@ -290,6 +290,9 @@ def test_cli_targets_evaluate_the_listed_images_and_refuse_a_second_protocol(tin
     capsys.readouterr()
     assert E.main([*base, "--best-per-object"]) == 2
     assert "--targets and --best-per-object are two protocols" in capsys.readouterr().err
+    elsewhere = _write_targets(tmp_path / "other.json", [(7, 1, 2, 1)])
+    assert E.main([*base[:-1], str(elsewhere)]) == 2
+    assert f"--targets {elsewhere}: lists none of the 3 images of --data {tiny_bop}" in capsys.readouterr().err
 
 
 def test_cli_errors_exit_nonzero_with_one_line(tmp_path):

@@ -132,16 +132,22 @@ def dataset_targets(dataset: Any) -> dict[tuple[int, int], dict[int, int]]:
     (:func:`deep6dpose.data.bop_targets.load_test_targets`).
 
     Raises:
-        InputError: the dataset's root has no such file (the message names where it was looked for).
+        InputError: the dataset's root has no such file (the message names where it was looked for), or the file
+            lists none of the dataset's images.
         BOPFormatError: the file is malformed.
     """
     from ..data.bop_targets import load_test_targets
+    from ..evaluate import listed_images
 
     path = Path(dataset.root) / "test_targets_bop19.json"
     if not path.is_file():
         raise InputError(f"{path}: not found; BOP targets need the dataset's test_targets_bop19.json (BOP datasets "
                          "ship one beside their test split)")
-    return load_test_targets(path)
+    targets = load_test_targets(path)
+    if not listed_images(dataset.images, targets):
+        raise InputError(f"{path}: lists none of the {len(dataset.images)} images of {dataset.split_dir} "
+                         "(scene_id, im_id)")
+    return targets
 
 
 class ProgressDataset:

@@ -392,6 +392,11 @@ def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake
     at.button(key="eval_run").click().run()
     (err,) = _texts(at.error)
     assert str(sample_dataset / "test_targets_bop19.json") in err and "not found" in err
+    (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
+        [{"scene_id": 5, "im_id": 0, "obj_id": 1, "inst_count": 1}]))
+    at.button(key="eval_run").click().run()
+    (err,) = _texts(at.error)
+    assert "test_targets_bop19.json: lists none of the 2 images" in err
     assert fake.calls == 0
     # image 0 asks for the cube; image 1 only for the block, so neither the cube the fake finds there nor that
     # image's cube counts
