@@ -38,6 +38,7 @@ from conftest import write_untrained_checkpoint
 from deep6dpose.app import support as sup
 from deep6dpose.app import uploads
 from deep6dpose.checkpoint import load_checkpoint
+from deep6dpose.data.bop_targets import load_test_targets
 from deep6dpose.data import bop
 from deep6dpose.errors import BOPFormatError, CheckpointError, InputError
 from deep6dpose.geometry import FOCAL_MAX_PX, FOCAL_MIN_PX, box3d_corners, check_intrinsics, project_points
@@ -675,6 +676,7 @@ _PARSERS = {
     "scene_gt_info": bop.load_scene_gt_info,
     "models_info": bop.load_models_info,
     "camera": bop.load_camera,
+    "test_targets": load_test_targets,
 }
 
 
