@@ -125,7 +125,7 @@ def _calibrate_s2r(run: str) -> Step:
 
 
 def _recipe(name: str) -> list[Step]:
-    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-18)."""
+    """The bundled checkpoint ``name``'s recipe (``docs/training.md``, steps 1-19)."""
     lmo = name == "lmo"
     models = "$LMO/models" if lmo else "assets/objects"
     n = name
@@ -228,8 +228,14 @@ def _recipe(name: str) -> list[Step]:
                       "18. the detector heads on 2500 scenes with every lever: clustered targets, fill lights, "
                       "shadows, colour-matched distractors (chosen on lmo_val_all)"),
             _calibrate_s2r("lmo_heads4"),
+            _synth("lmo_s2r_mix2", models, 15, 2500, None, (*_SIMREAL, "--cluster", "0.5", "--lights", "3",
+                                                           "--shadows", "0.5", "--confusers", "0.5"), old_meshes=False),
+            _finetune("lmo_heads5", ["lmo_s2r_mix2"], f"{R}/lmo_heads4_cal.safetensors", 900, 40,
+                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 12,
+                      "19. the detector heads once more, on 2500 new renders with every lever (chosen on lmo_val_all)"),
+            _calibrate_s2r("lmo_heads5"),
         ]
-        final = f"{R}/lmo_heads4_cal.safetensors"
+        final = f"{R}/lmo_heads5_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
                                                       f"{R}/{name}.safetensors"), f"{R}/{name}.safetensors",
                       f"the checkpoint, its summary naming this recipe: assets/checkpoints/{name}.safetensors"))
