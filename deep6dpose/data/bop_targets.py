@@ -1,4 +1,4 @@
-"""BOP test targets, in and out: ``test_targets_bop19.json``, the images and object instances a BOP benchmark
+"""BOP test targets: ``test_targets_bop19.json``, the images and object instances a BOP benchmark
 scores (bop_toolkit's ``inout.load_json`` of that file, used by its ``eval_bop19_pose.py``).
 
 The file is a JSON list of ``{"scene_id", "im_id", "obj_id", "inst_count"}``: in image ``(scene_id, im_id)``,
