@@ -78,6 +78,10 @@ _SIMREAL = ("--backgrounds", "$PHOTOS/mate-backgrounds", "--backgrounds", "$PHOT
             "--backgrounds", "$PHOTOS/lomiri-wallpapers-16.04", "--backgrounds", "$PHOTOS/opencv-doc",
             "--backgrounds", "$PHOTOS/openarena-081-textures", "--photo-background=0.8", "--color-temperature", "0.5",
             "--hsv", "0.5", "--motion-blur", "0.2", "--jpeg-artefacts", "0.3", "--occluders", "0.3")
+# every generator lever of the later sim-to-real sets at once
+_EVERY_LEVER = (*_SIMREAL, "--cluster", "0.5", "--lights", "3", "--shadows", "0.5", "--confusers", "0.5")
+# what a pass of the detector heads alone keeps fixed
+_HEADS_ONLY = ("backbone.", "roi_heads.pose_", "roi_heads.coords_")
 _T = ("--batch-size", "4", "--crop", "240", "320", "--optimizer", "adamw", "--weight-decay", "1e-4", "--workers",
       "1", "--threads", "1", "--checkpoint-every-min", "10", "--no-progress")
 _P = ("--threads", "1", "--workers", "1", "--no-progress")
@@ -122,6 +126,12 @@ def _calibrate_s2r(run: str) -> Step:
     return Step(f"{run}_cal", "deep6dpose-calibrate", ("--checkpoint", f"$RUNS/{run}/model.safetensors", "--data",
                                                         "$DATA/lmo_val_s2r", "--split", "val", "--out", out,
                                                         "--no-progress"), out)
+
+
+def _heads_pass(run: str, data: Sequence[str], init: str, minutes: int, seed: int, note: str) -> list[Step]:
+    """The detector heads alone (RPN, box and mask heads: what the pose and coordinate branches read frozen) for
+    up to 900 iterations or ``minutes``, then their score threshold (:func:`_calibrate_s2r`)."""
+    return [_finetune(run, data, init, 900, minutes, _HEADS_ONLY, seed, note), _calibrate_s2r(run)]
 
 
 def _recipe(name: str) -> list[Step]:
@@ -202,38 +212,27 @@ def _recipe(name: str) -> list[Step]:
                   f"{R}/lmo_cs3", "--epochs", "7", "--lr", "1.5e-3", "--warmup", "50", "--threads", "1",
                   "--time-limit-min", "28", "--pose-source", "regress", "--no-progress"),
                  f"{R}/lmo_cs3/model.safetensors", "    with the global context; the pose source chosen on lmo_val_s2r: regress"),
-            _finetune("lmo_heads", ["lmo_s2r", "lmo_s2r2"], f"{R}/lmo_cs3/model.safetensors", 900, 55,
-                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 8,
-                      "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read "
-                      "frozen)"),
-            _calibrate_s2r("lmo_heads"),
+            *_heads_pass("lmo_heads", ["lmo_s2r", "lmo_s2r2"], f"{R}/lmo_cs3/model.safetensors", 55, 8,
+                         "15. the detector heads on all 6500 sim-to-real scenes (what the pose and coordinates read "
+                         "frozen)"),
             _synth("lmo_s2r_cluster", models, 12, 2500, None, (*_SIMREAL, "--cluster", "0.5"), old_meshes=False),
             _synth("lmo_val_cluster", models, 1003, 200, "val", (*_SIMREAL, "--cluster", "0.5"), old_meshes=False),
             _synth("lmo_val_all", models, 1004, 200, "val", (*_SIMREAL, "--cluster", "0.5", "--lights", "3",
                                                              "--shadows", "0.5"), old_meshes=False),
-            _finetune("lmo_heads2", ["lmo_s2r_cluster"], f"{R}/lmo_heads_cal.safetensors", 900, 40,
-                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 9,
-                      "16. the detector heads on 2500 scenes with their targets clustered (chosen on lmo_val_all)"),
-            _calibrate_s2r("lmo_heads2"),
+            *_heads_pass("lmo_heads2", ["lmo_s2r_cluster"], f"{R}/lmo_heads_cal.safetensors", 40, 9,
+                         "16. the detector heads on 2500 scenes with their targets clustered (chosen on lmo_val_all)"),
             _synth("lmo_s2r_conf", models, 12, 2500, None, (*_SIMREAL, "--confusers", "0.5"), old_meshes=False),
-            _finetune("lmo_heads3", ["lmo_s2r_conf"], f"{R}/lmo_heads2_cal.safetensors", 900, 28,
-                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 10,
-                      "17. the detector heads on 2500 scenes with distractors painted in the targets' colours "
-                      "(chosen on lmo_val_all)"),
-            _calibrate_s2r("lmo_heads3"),
-            _synth("lmo_s2r_mix", models, 14, 2500, None, (*_SIMREAL, "--cluster", "0.5", "--lights", "3",
-                                                          "--shadows", "0.5", "--confusers", "0.5"), old_meshes=False),
-            _finetune("lmo_heads4", ["lmo_s2r_mix"], f"{R}/lmo_heads3_cal.safetensors", 900, 40,
-                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 11,
-                      "18. the detector heads on 2500 scenes with every lever: clustered targets, fill lights, "
-                      "shadows, colour-matched distractors (chosen on lmo_val_all)"),
-            _calibrate_s2r("lmo_heads4"),
-            _synth("lmo_s2r_mix2", models, 15, 2500, None, (*_SIMREAL, "--cluster", "0.5", "--lights", "3",
-                                                           "--shadows", "0.5", "--confusers", "0.5"), old_meshes=False),
-            _finetune("lmo_heads5", ["lmo_s2r_mix2"], f"{R}/lmo_heads4_cal.safetensors", 900, 40,
-                      ["backbone.", "roi_heads.pose_", "roi_heads.coords_"], 12,
-                      "19. the detector heads once more, on 2500 new renders with every lever (chosen on lmo_val_all)"),
-            _calibrate_s2r("lmo_heads5"),
+            *_heads_pass("lmo_heads3", ["lmo_s2r_conf"], f"{R}/lmo_heads2_cal.safetensors", 28, 10,
+                         "17. the detector heads on 2500 scenes with distractors painted in the targets' colours "
+                         "(chosen on lmo_val_all)"),
+            _synth("lmo_s2r_mix", models, 14, 2500, None, _EVERY_LEVER, old_meshes=False),
+            *_heads_pass("lmo_heads4", ["lmo_s2r_mix"], f"{R}/lmo_heads3_cal.safetensors", 40, 11,
+                         "18. the detector heads on 2500 scenes with every lever: clustered targets, fill lights, "
+                         "shadows, colour-matched distractors (chosen on lmo_val_all)"),
+            _synth("lmo_s2r_mix2", models, 15, 2500, None, _EVERY_LEVER, old_meshes=False),
+            *_heads_pass("lmo_heads5", ["lmo_s2r_mix2"], f"{R}/lmo_heads4_cal.safetensors", 40, 12,
+                         "19. the detector heads once more, on 2500 new renders with every lever (chosen on "
+                         "lmo_val_all)"),
         ]
         final = f"{R}/lmo_heads5_cal.safetensors"
     steps.append(Step(name, "deep6dpose-recipe-mark", ("--checkpoint", final, "--recipe", name, "--out",
