@@ -59,7 +59,7 @@ def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
     # no checkpoint given: a randomly initialised fast network (times the app, not a trained model's head load)
     from bench_inference import random_predictor
 
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.model.checkpoint import Checkpoint, save_checkpoint
 
     pr = random_predictor("fast", 8, "cpu", optimize=False)  # the weights as trained (unfused), to save
     ck = Checkpoint(state_dict=pr.model.state_dict(), config=pr.config, classes=pr.classes,
@@ -71,7 +71,7 @@ def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
 def direct_calls(checkpoint: Path, images: list[np.ndarray], warmup: int) -> dict[str, Any]:
     """The same images through ``Predictor.from_checkpoint(checkpoint)`` directly (the app's predictor, its own
     threshold), timed as the page times its call: milliseconds of each call after ``warmup`` untimed ones."""
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     predictor = Predictor.from_checkpoint(checkpoint)
     ts = common.time_calls(predictor, images[warmup:], warmup=min(warmup, len(images)), iterations=len(images) - warmup)

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT / "tests" / "data" / "bad"
 
 # One case: (label, setup code making ``target`` (may use ``tmp``), the call on ``target``).
-_CKPT = "from deep6dpose.checkpoint import load_checkpoint as call"
+_CKPT = "from deep6dpose.model.checkpoint import load_checkpoint as call"
 _CASES: list[tuple[str, str, str]] = [
     *[(f"checkpoints/{n}", f"target = {str(BAD / 'checkpoints' / n)!r}", _CKPT) for n in (
         "detections_1e6.safetensors", "mask_roi_1024.safetensors", "pose_roi_1024.safetensors",

@@ -2,7 +2,7 @@
 
 Plain script, not a test: writes a JSON record and a Markdown table. All models run in one process on the same
 images (held-out synthetic test renders by default, resized to 640x480), one image per call, after a warm-up.
-Deep-6DPose rows time :class:`deep6dpose.inference.Predictor` end to end (uint8 image in, ``Detection`` list
+Deep-6DPose rows time :class:`deep6dpose.inference.predictor.Predictor` end to end (uint8 image in, ``Detection`` list
 out); the reference row times ``torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None,
 weights_backbone=None)`` in eval mode with its default settings (it resizes 640x480 to 1066x800 itself) on the
 same uint8 images converted to float. A second pass with wrappers around the submodules gives a stage
@@ -59,7 +59,7 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     import dataclasses
     import json
 
-    from deep6dpose.config import ModelConfig
+    from deep6dpose.model.config import ModelConfig
 
     base, *sets = spec.split("+")
     fields = {f.name for f in dataclasses.fields(ModelConfig)}
@@ -76,8 +76,8 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
 def variant_overrides(spec: str) -> dict[str, Any]:
     """``"max_size=480,rpn_post_nms_top_n_test=100"`` -> the test-time config overrides of one ``--variant`` row.
 
-    Only :data:`deep6dpose.config.TEST_TIME_FIELDS` (those of ``deep6dpose-evaluate --set``) are accepted."""
-    from deep6dpose.config import TEST_TIME_FIELDS, parse_overrides
+    Only :data:`deep6dpose.model.config.TEST_TIME_FIELDS` (those of ``deep6dpose-evaluate --set``) are accepted."""
+    from deep6dpose.model.config import TEST_TIME_FIELDS, parse_overrides
     from deep6dpose.errors import InputError
 
     try:
@@ -91,10 +91,10 @@ def random_predictor(preset: str, num_classes: int, device: str, seed: int = 0, 
     config changes (an architecture variant), see :func:`parse_variant`."""
     import torch
 
-    from deep6dpose.checkpoint import Checkpoint
-    from deep6dpose.config import get_config
-    from deep6dpose.inference import Predictor
-    from deep6dpose.model import build_model
+    from deep6dpose.model.checkpoint import Checkpoint
+    from deep6dpose.model.config import get_config
+    from deep6dpose.inference.predictor import Predictor
+    from deep6dpose.model.network import build_model
 
     torch.manual_seed(seed)
     base, changes = parse_variant(preset)
@@ -122,7 +122,7 @@ def stock_maskrcnn(device: str, min_size: int = 800, max_size: int = 1333):
 
 def stages_of(model: Any, predictor: Any | None) -> dict[str, list[tuple[Any, str]]]:
     """The stage -> callables map of a torchvision Mask R-CNN (plus the pose branch and Predictor when present)."""
-    import deep6dpose.model as d6m
+    import deep6dpose.model.network as d6m
 
     rh = model.roi_heads
     st: dict[str, list[tuple[Any, str]]] = {
@@ -379,7 +379,7 @@ def busy_worker(a: argparse.Namespace) -> int:
     device = "cuda" if a.device == "auto" and torch.cuda.is_available() else ("cpu" if a.device == "auto" else a.device)
     rgbs, Ks, source = bench_images(a)
     if a.checkpoint:
-        from deep6dpose.inference import Predictor
+        from deep6dpose.inference.predictor import Predictor
 
         pr = Predictor.from_checkpoint(a.checkpoint, device=device)
         name, thr = f"{pr.config.name}, trained ({Path(a.checkpoint).name})", a.score_threshold
@@ -510,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     calls: dict[str, Callable[[int], int]] = {}
     if a.checkpoint:
-        from deep6dpose.inference import Predictor
+        from deep6dpose.inference.predictor import Predictor
 
         variants: list[tuple[bool, dict[str, Any]]] = [(True, {})] + ([(False, {})] if a.compare_unoptimized else [])
         variants += [(True, {"rpn_post_nms_top_n_test": int(k)}) for k in a.test_proposals]

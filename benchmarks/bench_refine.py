@@ -1,4 +1,4 @@
-"""What the silhouette refinement (``deep6dpose.refine``) costs per image, beside the plain prediction.
+"""What the silhouette refinement (``deep6dpose.inference.refine``) costs per image, beside the plain prediction.
 
 Plain script, not a test: writes a JSON record and a Markdown table. For each pose source of the checkpoint
 (``regress``, and ``pnp`` when it has a coordinate head) it times the Predictor on the same images with the
@@ -44,8 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     from deep6dpose.app import evaluation
-    from deep6dpose.checkpoint import load_checkpoint
-    from deep6dpose.inference import Predictor
+    from deep6dpose.model.checkpoint import load_checkpoint
+    from deep6dpose.inference.predictor import Predictor
 
     rgbs, Ks, source = common.load_images(a.images, a.num_images, tuple(a.size), a.split)
     ckpt = load_checkpoint(a.checkpoint)  # read once; one Predictor per pose source is built from it

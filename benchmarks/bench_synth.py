@@ -1,4 +1,4 @@
-"""Throughput of the synthetic data generator (``python -m deep6dpose.synth``) and of the renderer alone.
+"""Throughput of the synthetic data generator (``python -m deep6dpose.synth.generator``) and of the renderer alone.
 
 Plain script, not a test: writes a JSON record and a Markdown table. The machine is shared, so the record holds
 the conditions (CPU count, load average before and after, renderer string) next to the numbers.
@@ -35,7 +35,7 @@ def bench_generator(models: str, n: int) -> dict:
     """In-process ``SceneGenerator.generate`` (render + masks + post-processing, no file writing)."""
     import numpy as np
 
-    from deep6dpose.synth import SceneGenerator, SynthOptions
+    from deep6dpose.synth.generator import SceneGenerator, SynthOptions
 
     gen = SceneGenerator(models, SynthOptions(), seed=0)
     gen.generate(0)  # context creation, model upload, JIT of the shaders
@@ -59,7 +59,7 @@ def bench_ratio(models: str, n: int, against: dict | None = None) -> dict:
     """
     import numpy as np
 
-    from deep6dpose.synth import SceneGenerator, SynthOptions
+    from deep6dpose.synth.generator import SceneGenerator, SynthOptions
 
     against = {"max_faces": 4000, "decimation_iou": 0.0} if against is None else against
     variants = {"default": SynthOptions(), ", ".join(f"{k}={v}" for k, v in against.items()): SynthOptions(**against)}
@@ -87,7 +87,7 @@ def bench_ratio(models: str, n: int, against: dict | None = None) -> dict:
 
 def bench_cli(models: str, n: int, workers: int) -> dict:
     """The CLI end to end (spawned workers, JPEG + PNG masks + JSON); rate measured after the first 10% images."""
-    from deep6dpose.synth import generate_dataset
+    from deep6dpose.synth.generator import generate_dataset
 
     out = Path(tempfile.mkdtemp(prefix="bench_synth_"))
     try:

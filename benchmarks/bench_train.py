@@ -1,7 +1,7 @@
 """Training throughput (images/s) of the Deep-6DPose presets on this machine.
 
 Plain script, not a test: writes a JSON record and a Markdown table. One in-process training step is what
-``python -m deep6dpose.train`` does per iteration (forward with losses, the weighted loss, backward, gradient
+``python -m deep6dpose.training.train`` does per iteration (forward with losses, the weighted loss, backward, gradient
 clipping, optimizer step); the batches are read and cropped beforehand, so data loading is not timed (the CLI
 overlaps it in a DataLoader worker). Networks start from random weights (the backbone's frozen blocks stay
 frozen as in the preset), so the time does not depend on the offline ImageNet wheel.
@@ -35,7 +35,7 @@ def load_batches(data: str | None, split: str | None, n_batches: int, batch_size
         PoseDetectionDataset,
         collate_fn,
     )
-    from deep6dpose.train import classes_and_models
+    from deep6dpose.training.train import classes_and_models
 
     root = Path(data) if data else next((p for p in DEFAULT_DATA if p.is_dir()), None)
     if root is None or not root.is_dir():
@@ -58,9 +58,9 @@ def bench_preset(preset: str, batches: list, classes: list, models_info: dict, w
     """Median seconds of one training step of ``preset`` over ``steps`` batches after ``warmup`` steps."""
     import torch
 
-    from deep6dpose.config import get_config
-    from deep6dpose.model import build_model, count_parameters, weighted_loss
-    from deep6dpose.train import symmetry_rotations
+    from deep6dpose.model.config import get_config
+    from deep6dpose.model.network import build_model, count_parameters, weighted_loss
+    from deep6dpose.training.train import symmetry_rotations
 
     torch.manual_seed(0)
     cfg = get_config(preset).replace(backbone_weights=None)

@@ -107,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    import deep6dpose.evaluate as evaluate
-    from deep6dpose.inference import Predictor
+    import deep6dpose.evaluation.evaluate as evaluate
+    from deep6dpose.inference.predictor import Predictor
 
     torch.set_num_threads(a.threads)
     predictor = Predictor.from_checkpoint(a.checkpoint, device="cpu")

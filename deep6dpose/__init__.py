@@ -8,7 +8,7 @@ Importing the package sets ``OMP_WAIT_POLICY=PASSIVE`` unless the user set it (o
 so this must come before any ``import torch``. See :mod:`deep6dpose.threads`.
 """
 
-from .threads import apply_wait_policy as _apply_wait_policy
+from deep6dpose.threads import apply_wait_policy as _apply_wait_policy
 
 _apply_wait_policy()
 

@@ -22,7 +22,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import Deep6DPoseError, InputError
+from deep6dpose.errors import Deep6DPoseError, InputError
 
 PathLike = str | os.PathLike
 

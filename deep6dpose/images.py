@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from .errors import InputError
+from deep6dpose.errors import InputError
 
 MAX_PIXELS = 50_000_000  # ~8660 x 5770; larger images are refused before they are decoded
 MIN_SIDE = 32  # smaller images cannot hold an object the network can see

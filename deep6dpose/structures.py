@@ -24,12 +24,12 @@ class Detection:
         R: (3, 3) float rotation, model to camera.
         t: (3,) float translation, mm.
         pose_source: which part of the network gave ``R`` and ``t``: ``"regress"`` (the pose head) or ``"pnp"``
-            (PnP-RANSAC on the predicted object coordinates, :mod:`deep6dpose.pnp`).
+            (PnP-RANSAC on the predicted object coordinates, :mod:`deep6dpose.inference.pnp`).
         inliers: PnP's RANSAC inliers (0 when PnP did not run; with fewer than the config's ``pnp_min_inliers``
             the pose is the regressed one and ``pose_source`` says so).
         coords: (S, S, 3) float predicted model coordinates (mm) on the S x S grid of cells over ``box``, or None
             without a coordinate head; coords_mask: (S, S) mask probabilities on the same cells, or None.
-        refined: whether the pose was refined against the mask (:mod:`deep6dpose.refine`; False also where the fit
+        refined: whether the pose was refined against the mask (:mod:`deep6dpose.inference.refine`; False also where the fit
             was not good enough to be accepted); silhouette_cost: the refined fit's silhouette cost in pixels (mean
             spill plus mean shortfall of reach), None when refinement did not run.
     """

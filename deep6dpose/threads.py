@@ -16,7 +16,7 @@ The ``adaptive`` policy (the default):
 2. **Maximum thread count**, the first that is set of: ``DEEP6DPOSE_THREADS``; the ``num_threads`` argument;
    ``OMP_NUM_THREADS``; the cores this process may run on (``os.sched_getaffinity``, capped by a cgroup v2
    CPU quota when there is one).
-3. **Per call** (:meth:`ThreadPolicy.call`, which :class:`~deep6dpose.inference.Predictor` wraps around each
+3. **Per call** (:meth:`ThreadPolicy.call`, which :class:`~deep6dpose.inference.predictor.Predictor` wraps around each
    network pass; it restores the thread's previous count afterwards): the maximum minus the cores other
    processes kept busy since the previous call, never below 1, applied with ``torch.set_num_threads``.
    "Busy" comes from the per-CPU counters of ``/proc/stat`` (the CPUs of the affinity set only) minus this
@@ -60,7 +60,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from deep6dpose.errors import InputError
 
 __all__ = ["ThreadPolicy", "LoadProbe", "configure_threads", "ensure_configured", "current_policy",
            "apply_wait_policy", "usable_cores", "ENV_THREADS", "ENV_POLICY", "ENV_WAIT"]

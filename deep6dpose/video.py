@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .images import read_image
+from deep6dpose.errors import InputError
+from deep6dpose.images import read_image
 
 MAX_FRAMES = 300  # 10 s at 30 fps; every frame runs the network
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".webm", ".mkv")

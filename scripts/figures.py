@@ -27,7 +27,7 @@ split with the network's 3D boxes (red) beside the ground truth (green), as in t
 each object of one real image beside its model rendered at the ground-truth pose with the synthetic data's
 default (white head) light: what the renders teach against what the camera saw. It holds LM-O pixels, so it is
 not committed (nothing of the LM-O data, ``$LMO``, goes into the project). ``compare``: the average rows of
-``deep6dpose.evaluate`` reports side by side (success rates in %, median rotation and depth errors), one bar per
+``deep6dpose.evaluation.evaluate`` reports side by side (success rates in %, median rotation and depth errors), one bar per
 report.
 """
 
@@ -59,7 +59,7 @@ def save_png(path: str, rgb: np.ndarray) -> None:
 
 
 def synth_figure(models: str, out: str, seed: int) -> None:
-    from deep6dpose.synth import SceneGenerator, SynthOptions
+    from deep6dpose.synth.generator import SceneGenerator, SynthOptions
 
     infos = load_models_info(f"{models}/models_info.json")
     gen = SceneGenerator(models, SynthOptions(), seed=seed)
@@ -72,7 +72,7 @@ def synth_figure(models: str, out: str, seed: int) -> None:
 
 
 def lights_figure(models: str, out: str, seed: int, backgrounds: list[str]) -> None:
-    from deep6dpose.synth import SceneGenerator, SynthOptions
+    from deep6dpose.synth.generator import SceneGenerator, SynthOptions
 
     opts = dict(cluster=1.0, lights=3, blur=0.0, noise=0.0, distractors=(0, 1), backgrounds=tuple(backgrounds))
     # Any shadow probability > 0 draws the same random numbers; one this small never casts: the same scene unshadowed.
@@ -88,7 +88,7 @@ def lights_figure(models: str, out: str, seed: int, backgrounds: list[str]) -> N
 
 def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, n: int, coords: bool = False) -> None:
     """``coords``: each image is followed by its predicted coordinate maps (PnP pose source, so they are computed)."""
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     predictor = Predictor.from_checkpoint(checkpoint, pose_source="pnp" if coords else None)
     ds = BOPDataset(data, split=split)
@@ -105,8 +105,8 @@ def predictions_figure(checkpoint: str, data: str, split: str | None, out: str, 
 
 def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: int) -> None:
     """Crops of the first ``n`` refined detections (in image order): the network's pose, then the refined one."""
-    from deep6dpose.evaluate import dataset_model_points
-    from deep6dpose.inference import Predictor
+    from deep6dpose.evaluation.evaluate import dataset_model_points
+    from deep6dpose.inference.predictor import Predictor
     from deep6dpose.metrics import box_iou
     from deep6dpose.viz.mesh_overlay import draw_model_outlines
     from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR, draw_box3d
@@ -162,7 +162,7 @@ def scenes_figure(data: str, split: str | None, out: str, n: int = 6) -> None:
 
 
 def sim_vs_real_figure(data: str, split: str | None, out: str, image: int | None) -> None:
-    from deep6dpose.render import Renderer
+    from deep6dpose.render.renderer import Renderer
 
     ds = BOPDataset(data, split=split)
     if image is None:  # the image where the most objects are at least 70% visible

@@ -900,7 +900,7 @@ def render_preview(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, 
 
 
 def _gl_views(mesh: "bop.Mesh", diameter: float, views: Sequence[tuple[float, float]], size: int) -> list[np.ndarray] | None:
-    """The views rendered with :mod:`deep6dpose.render` (OpenGL on EGL), or None where no context can be made."""
+    """The views rendered with :mod:`deep6dpose.render.renderer` (OpenGL on EGL), or None where no context can be made."""
     try:
         from ..render import Light, Renderer
 
@@ -926,7 +926,7 @@ def save_preview(models_dir: str | Path, png_path: str | Path, size: int = 260, 
         models_dir: folder with ``models_info.json`` and ``obj_*.ply``.
         png_path: output PNG.
         size: side of one view, pixels.
-        backend: ``"gl"`` (:mod:`deep6dpose.render`), ``"software"`` (:func:`render_preview`) or ``"auto"``
+        backend: ``"gl"`` (:mod:`deep6dpose.render.renderer`), ``"software"`` (:func:`render_preview`) or ``"auto"``
             (OpenGL when an EGL context can be created, else software).
     Returns:
         the backend used.
@@ -969,7 +969,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--out", required=True, help="output folder (BOP models layout)")
     ap.add_argument("--preview", default=None, help="also write a PNG grid preview of the objects here")
     ap.add_argument("--preview-backend", choices=("auto", "gl", "software"), default="auto",
-                    help="preview renderer: OpenGL (deep6dpose.render) or the software painter")
+                    help="preview renderer: OpenGL (deep6dpose.render.renderer) or the software painter")
     ap.add_argument("--ids", type=int, nargs="*", default=None, help="only these obj_ids (default: all)")
     args = ap.parse_args(argv)
     infos = write_objects(args.out, args.ids)

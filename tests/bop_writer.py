@@ -1,4 +1,4 @@
-"""A writer of BOP scenes image by image, for the tests' small data sets (the generator, ``deep6dpose.synth``,
+"""A writer of BOP scenes image by image, for the tests' small data sets (the generator, ``deep6dpose.synth.generator``,
 writes its own)."""
 
 from __future__ import annotations

@@ -260,9 +260,9 @@ def write_untrained_checkpoint(path: Path, classes: list[tuple[int, str]], model
     """
     import torch
 
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
+    from deep6dpose.model.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.model.config import fast_config
+    from deep6dpose.model.network import build_model
 
     torch.manual_seed(seed)
     cfg = fast_config() if imagenet else fast_config().replace(backbone_weights=None)

@@ -310,8 +310,8 @@ def _class_head_shapes(num_classes: int) -> dict[str, tuple[int, ...]]:
     """Names and shapes of the tensors whose shape depends on the number of classes (fast preset)."""
     import torch
 
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
+    from deep6dpose.model.config import fast_config
+    from deep6dpose.model.network import build_model
 
     torch.manual_seed(0)
     cfg = fast_config().replace(backbone_weights=None)
@@ -337,8 +337,8 @@ _CONFIG_FIELDS = (
 def _metadata(num_classes: int, config: dict | None = None, **changes) -> dict[str, str]:
     """The ``deep6dpose`` metadata of a checkpoint for ``num_classes`` classes (fast preset); ``config`` changes
     config fields, ``changes`` top-level fields."""
-    from deep6dpose.checkpoint import FORMAT, FORMAT_VERSION, _META_KEY
-    from deep6dpose.config import fast_config
+    from deep6dpose.model.checkpoint import FORMAT, FORMAT_VERSION, _META_KEY
+    from deep6dpose.model.config import fast_config
 
     info = {"diameter": 100.0, "min_x": -30.0, "min_y": -30.0, "min_z": -40.0, "size_x": 60.0, "size_y": 60.0,
             "size_z": 80.0}
@@ -372,7 +372,7 @@ def checkpoints() -> dict[str, bytes]:
              "backbone.body.0.0.weight": rng.standard_normal((32, 3, 3, 3)).astype(np.float16)}
     full = _safetensors(small, _metadata(2))
     payload = pickle.dumps(_OpenMarker(), protocol=2)
-    from deep6dpose.checkpoint import _META_KEY
+    from deep6dpose.model.checkpoint import _META_KEY
 
     def cfg(**config) -> bytes:
         return _safetensors(small, _metadata(2, config=config))

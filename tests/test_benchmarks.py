@@ -59,7 +59,7 @@ def test_bench_inference_one_iteration(tmp_path):
 def test_bench_inference_checkpoint_row_and_profile(tmp_path):
     from test_checkpoint import make_ckpt
 
-    from deep6dpose.checkpoint import save_checkpoint
+    from deep6dpose.model.checkpoint import save_checkpoint
 
     ck = tmp_path / "m.safetensors"
     save_checkpoint(ck, make_ckpt(seed=2))
@@ -76,7 +76,7 @@ def test_bench_inference_checkpoint_row_and_profile(tmp_path):
 def test_bench_inference_variant_rows_apply_test_time_settings(tmp_path):
     from test_checkpoint import make_ckpt
 
-    from deep6dpose.checkpoint import save_checkpoint
+    from deep6dpose.model.checkpoint import save_checkpoint
 
     ck = tmp_path / "m.safetensors"
     save_checkpoint(ck, make_ckpt(seed=2))

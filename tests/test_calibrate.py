@@ -14,13 +14,13 @@ import pytest
 import torch
 
 from conftest import K_TINY, H, W, make_tiny_bop, write_untrained_checkpoint
-from deep6dpose import calibrate as C
-from deep6dpose.checkpoint import load_checkpoint
+from deep6dpose.training import calibrate as C
+from deep6dpose.model.checkpoint import load_checkpoint
 from deep6dpose.data.bop import BOPDataset
 from deep6dpose.errors import InputError
-from deep6dpose.evaluate import evaluate_dataset, sweep_thresholds
+from deep6dpose.evaluation.evaluate import evaluate_dataset, sweep_thresholds
 from deep6dpose.geometry import so3_exp
-from deep6dpose.inference import Predictor
+from deep6dpose.inference.predictor import Predictor
 from deep6dpose.structures import Detection
 
 
@@ -115,7 +115,7 @@ def test_calibrate_runs_the_real_network_end_to_end(tiny, tmp_path):
     ds = BOPDataset(tiny.root)
     src = write_untrained_checkpoint(tmp_path / "in.safetensors", [(o, f"cube{o}") for o in ds.obj_ids],
                                      ds.models_info, K_TINY, (H, W))
-    r = subprocess.run([sys.executable, "-m", "deep6dpose.calibrate", "--checkpoint", str(src), "--data",
+    r = subprocess.run([sys.executable, "-m", "deep6dpose.training.calibrate", "--checkpoint", str(src), "--data",
                         str(tiny.root), "--out", str(tmp_path / "out.safetensors"), "--no-progress"],
                        capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
     assert r.returncode == 0, r.stderr

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from deep6dpose.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, read_metadata, save_checkpoint
-from deep6dpose.config import fast_config
+from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, read_metadata, save_checkpoint
+from deep6dpose.model.config import fast_config
 from deep6dpose.errors import CheckpointError
-from deep6dpose.model import build_model
+from deep6dpose.model.network import build_model
 
 torch.set_num_threads(2)
 
@@ -144,8 +144,8 @@ import json  # noqa: E402
 import struct  # noqa: E402
 import typing  # noqa: E402
 
-from deep6dpose import checkpoint as C  # noqa: E402
-from deep6dpose.config import ModelConfig, paper_config  # noqa: E402
+from deep6dpose.model import checkpoint as C  # noqa: E402
+from deep6dpose.model.config import ModelConfig, paper_config  # noqa: E402
 from deep6dpose.errors import InputError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -256,7 +256,7 @@ def test_every_declared_field_is_type_checked():
         return h in (int, float) or any(numeric(a) for a in typing.get_args(h) if a is not Ellipsis)
     known = {f for f in hints if numeric(hints[f])}
     missing = sorted(known - set(C.CONFIG_LIMITS))
-    assert not missing, f"add a range for {missing} to deep6dpose.checkpoint.CONFIG_LIMITS (a generic one applies now)"
+    assert not missing, f"add a range for {missing} to deep6dpose.model.checkpoint.CONFIG_LIMITS (a generic one applies now)"
 
 
 def test_a_field_without_a_range_gets_the_generic_one(monkeypatch):

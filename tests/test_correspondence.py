@@ -11,10 +11,10 @@ import torch
 
 from conftest import random_rotation
 
-from deep6dpose.coords import cell_centres, instance_coordinates, model_coordinates, sample_on_boxes
+from deep6dpose.data.coords import cell_centres, instance_coordinates, model_coordinates, sample_on_boxes
 from deep6dpose.data.bop import load_ply
-from deep6dpose.pnp import solve_pose
-from deep6dpose.symmetry import axis_rotation, canonical_pose
+from deep6dpose.inference.pnp import solve_pose
+from deep6dpose.geometry.symmetry import axis_rotation, canonical_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJECTS = ROOT / "assets" / "objects"
@@ -109,7 +109,7 @@ def test_sample_on_boxes_reads_the_pixel_of_each_cell_centre() -> None:
 # ----------------------------------------------------------------------------------------------- PnP
 def _render_case(K: np.ndarray, size: tuple[int, int], R: np.ndarray, t: np.ndarray, obj: int = 1, S: int = 28):
     pytest.importorskip("moderngl")
-    from deep6dpose.render import Renderer
+    from deep6dpose.render.renderer import Renderer
 
     mesh = load_ply(OBJECTS / f"obj_{obj:06d}.ply")
     H, W = size
@@ -156,8 +156,8 @@ BUNDLED = ROOT / "assets" / "checkpoints" / "objects.safetensors"
 
 def _old_checkpoint():
     """The bundled objects checkpoint as it was before it had a coordinate head (its other weights and config)."""
-    from deep6dpose.checkpoint import load_checkpoint
-    from deep6dpose.coords_stage import COORDS_PREFIXES
+    from deep6dpose.model.checkpoint import load_checkpoint
+    from deep6dpose.training.coords_stage import COORDS_PREFIXES
 
     base = load_checkpoint(BUNDLED)
     return dataclasses.replace(
@@ -167,8 +167,8 @@ def _old_checkpoint():
 
 def _coords_checkpoint(min_inliers: int | None = None):
     """The bundled objects checkpoint with a new coordinate head added as coords_stage starts it (untrained)."""
-    from deep6dpose.checkpoint import Checkpoint
-    from deep6dpose.coords_stage import COORDS_PREFIXES, coords_network
+    from deep6dpose.model.checkpoint import Checkpoint
+    from deep6dpose.training.coords_stage import COORDS_PREFIXES, coords_network
 
     base = _old_checkpoint()
     cfg = base.config.replace(coords_head=True, coords_layers=tuple(base.config.mask_layers),
@@ -183,7 +183,7 @@ def _coords_checkpoint(min_inliers: int | None = None):
 
 
 def test_coords_head_output_shapes() -> None:
-    from deep6dpose.model import build_model
+    from deep6dpose.model.network import build_model
 
     cfg = _coords_checkpoint().config.replace(backbone_weights=None)
     model = build_model(cfg, num_classes=8).eval()
@@ -198,7 +198,7 @@ def test_coords_head_output_shapes() -> None:
 
 
 def test_the_global_context_starts_as_no_change() -> None:
-    from deep6dpose.model import CoordsPredictor
+    from deep6dpose.model.network import CoordsPredictor
 
     torch.manual_seed(0)
     plain = CoordsPredictor(128, 128, 9, 2, True, context=False)
@@ -213,8 +213,8 @@ def test_the_global_context_starts_as_no_change() -> None:
 
 
 def test_checkpoint_round_trip_with_the_coords_head(tmp_path: Path) -> None:
-    from deep6dpose.checkpoint import load_checkpoint, save_checkpoint
-    from deep6dpose.inference import Predictor
+    from deep6dpose.model.checkpoint import load_checkpoint, save_checkpoint
+    from deep6dpose.inference.predictor import Predictor
 
     ckpt = _coords_checkpoint()
     save_checkpoint(tmp_path / "c.safetensors", ckpt)
@@ -231,15 +231,15 @@ def test_checkpoint_round_trip_with_the_coords_head(tmp_path: Path) -> None:
 
 
 def test_old_checkpoint_without_the_head_loads_and_regresses(tmp_path: Path) -> None:
-    from deep6dpose.checkpoint import save_checkpoint
-    from deep6dpose.inference import Predictor
+    from deep6dpose.model.checkpoint import save_checkpoint
+    from deep6dpose.inference.predictor import Predictor
 
     old = _old_checkpoint()
     cfg = old.config.to_dict()
     for f in ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_context",
               "coords_weight", "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px"):
         cfg.pop(f)  # a file written before these fields existed
-    from deep6dpose.config import ModelConfig
+    from deep6dpose.model.config import ModelConfig
 
     old = dataclasses.replace(old, config=ModelConfig.from_dict(cfg))
     save_checkpoint(tmp_path / "old.safetensors", old)
@@ -258,7 +258,7 @@ def test_old_checkpoint_without_the_head_loads_and_regresses(tmp_path: Path) -> 
 
 
 def test_too_few_inliers_fall_back_to_the_regressed_pose() -> None:
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     regress = Predictor(_old_checkpoint())(SAMPLE)
     # an untrained head predicts every object's centre everywhere: no pose has enough inliers
@@ -272,7 +272,7 @@ def test_too_few_inliers_fall_back_to_the_regressed_pose() -> None:
 
 def test_pnp_poses_when_the_head_is_right(monkeypatch: pytest.MonkeyPatch) -> None:
     """With the coordinate output replaced by exact coordinates of a known pose, the Predictor reports that pose."""
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     p = Predictor(_coords_checkpoint())
     R_true = axis_rotation(np.array([1.0, 0.2, 0.0]), 0.7)
@@ -303,7 +303,7 @@ def test_pnp_poses_when_the_head_is_right(monkeypatch: pytest.MonkeyPatch) -> No
 
 def test_an_odd_first_image_does_not_change_later_detections() -> None:
     """RoI pooler scales are fixed when the model is built, not inferred from the first image."""
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     fresh = Predictor.from_checkpoint(BUNDLED)(SAMPLE)
     p = Predictor.from_checkpoint(BUNDLED)

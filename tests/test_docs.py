@@ -52,25 +52,25 @@ def test_the_recipe_and_the_readme_are_covered():
 def test_documented_command_parses(argv: list[str]) -> None:
     tool, args = argv[0].rsplit("/", 1)[1], argv[1:]
     if tool == "deep6dpose-train":
-        from deep6dpose.train import parse_args
+        from deep6dpose.training.train import parse_args
     elif tool == "deep6dpose-pose-stage":
-        from deep6dpose.pose_stage import parse_args
+        from deep6dpose.training.pose_stage import parse_args
     elif tool == "deep6dpose-coords-stage":
-        from deep6dpose.coords_stage import parse_args
+        from deep6dpose.training.coords_stage import parse_args
     elif tool == "deep6dpose-synth":
-        from deep6dpose.synth import build_parser
+        from deep6dpose.synth.generator import build_parser
         parse_args = build_parser().parse_args
     elif tool == "deep6dpose-calibrate":
-        from deep6dpose.calibrate import build_parser
+        from deep6dpose.training.calibrate import build_parser
         parse_args = build_parser().parse_args
     elif tool == "deep6dpose-evaluate":
-        from deep6dpose.evaluate import build_parser
+        from deep6dpose.evaluation.evaluate import build_parser
         parse_args = build_parser().parse_args
     elif tool == "deep6dpose-recipe":
-        from deep6dpose.recipes import _parser
+        from deep6dpose.training.recipes import _parser
         parse_args = _parser().parse_args
     elif tool == "deep6dpose-error-budget":
-        from deep6dpose.error_budget import main
+        from deep6dpose.evaluation.error_budget import main
         assert main(args) == 2  # parsed, then refused: the --eval folder does not exist
         return
     else:

@@ -1,4 +1,4 @@
-"""deep6dpose.error_budget: swapping the ground truth into one pose component gives the known recalls.
+"""deep6dpose.evaluation.error_budget: swapping the ground truth into one pose component gives the known recalls.
 
 A predictor with one known error per instance (depth along the ray, a rotation, a symmetry rotation, a miss) is
 evaluated on test_evaluate's tiny BOP dataset with the real ``evaluate`` CLI; the budget is read back from its files.
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from conftest import rot
-from deep6dpose import error_budget as B
-from deep6dpose import evaluate as E
+from deep6dpose.evaluation import error_budget as B
+from deep6dpose.evaluation import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.structures import Detection
 import test_evaluate

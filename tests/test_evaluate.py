@@ -1,4 +1,4 @@
-"""deep6dpose.evaluate: an oracle predictor built from GT scores 100 % everywhere, a perturbed one gives the
+"""deep6dpose.evaluation.evaluate: an oracle predictor built from GT scores 100 % everywhere, a perturbed one gives the
 known ADD / te, and the CLI writes its three files or fails with one clear line.
 
 The tiny BOP dataset is written in tmp with deep6dpose.data.bop's writers; the LM-O smoke test reads
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deep6dpose import evaluate as E
+from deep6dpose.evaluation import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.geometry import so3_exp
 from deep6dpose.data.bop_results import load_bop_results
@@ -276,7 +276,7 @@ def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deep6dpose.evaluate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "deep6dpose.evaluation.evaluate", *args], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parents[1], timeout=120)
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from deep6dpose.checkpoint import save_checkpoint
+from deep6dpose.model.checkpoint import save_checkpoint
 from deep6dpose.errors import InputError
-from deep6dpose.inference import Detection, Predictor
+from deep6dpose.inference.predictor import Detection, Predictor
 from test_checkpoint import K, make_ckpt
 
 

@@ -1,6 +1,6 @@
 """Killed processes leave consistent files: the synthetic generator and the evaluation report.
 
-* ``deep6dpose.synth``'s writer killed with SIGKILL halfway (no ``finally``, no flush) leaves a dataset that
+* ``deep6dpose.synth.generator``'s writer killed with SIGKILL halfway (no ``finally``, no flush) leaves a dataset that
   :class:`~deep6dpose.data.bop.BOPDataset` reads consistently: every listed image has its image and mask files
   and decodes; a re-run completes it, and the result equals an uninterrupted run's ground truth.
 * The evaluation report is written atomically: after a SIGKILL at any moment, ``report.json`` is either the
@@ -29,7 +29,7 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
 N_IMAGES = 24
 SYNTH = """
 import sys
-from deep6dpose.synth import SynthOptions, generate_dataset
+from deep6dpose.synth.generator import SynthOptions, generate_dataset
 opts = SynthOptions(width=96, height=72, K=(90.0, 90.0, 47.5, 35.5), objects_per_image=(1, 2),
                     distance=(250.0, 400.0), distractors=(0, 1), images_per_scene=5)
 generate_dataset(sys.argv[1], sys.argv[2], int(sys.argv[3]), seed=3, options=opts, workers=1, progress=False,
@@ -103,7 +103,7 @@ def test_synth_killed_halfway_is_consistent_and_resumes(tiny_bop, tmp_path):
 
 WRITER = """
 import sys, json
-from deep6dpose.evaluate import write_report
+from deep6dpose.evaluation.evaluate import write_report
 
 class Report:  # what write_report needs of a DatasetReport, with a large JSON body
     def __init__(self, version):
@@ -147,9 +147,9 @@ def test_evaluate_killed_keeps_the_previous_report(tiny_bop, tmp_path):
     """The real CLI killed before it finishes: the report of the previous run is untouched."""
     import torch
 
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
+    from deep6dpose.model.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.model.config import fast_config
+    from deep6dpose.model.network import build_model
 
     torch.manual_seed(0)
     cfg = fast_config().replace(backbone_weights=None)
@@ -160,7 +160,7 @@ def test_evaluate_killed_keeps_the_previous_report(tiny_bop, tmp_path):
     out.mkdir()
     previous = json.dumps({"previous": True}, indent=1)
     (out / "report.json").write_text(previous)
-    proc = subprocess.Popen([PY, "-m", "deep6dpose.evaluate", "--checkpoint", str(ckpt), "--data",
+    proc = subprocess.Popen([PY, "-m", "deep6dpose.evaluation.evaluate", "--checkpoint", str(ckpt), "--data",
                              str(tiny_bop.root), "--out", str(out), "--no-progress"], env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.5)  # importing torch and loading the checkpoint: well before the report is written
@@ -168,7 +168,7 @@ def test_evaluate_killed_keeps_the_previous_report(tiny_bop, tmp_path):
     proc.wait()
     assert (out / "report.json").read_text() == previous
     # and an uninterrupted run replaces it with a complete report
-    r = subprocess.run([PY, "-m", "deep6dpose.evaluate", "--checkpoint", str(ckpt), "--data", str(tiny_bop.root),
+    r = subprocess.run([PY, "-m", "deep6dpose.evaluation.evaluate", "--checkpoint", str(ckpt), "--data", str(tiny_bop.root),
                         "--out", str(out), "--no-progress"], env=ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "previous" not in json.loads((out / "report.json").read_text())

@@ -10,9 +10,9 @@ import torch
 from torch import nn
 
 from deep6dpose import geometry as G
-from deep6dpose.config import ModelConfig, fast_config, get_config, paper_config, with_overrides
+from deep6dpose.model.config import ModelConfig, fast_config, get_config, paper_config, with_overrides
 from deep6dpose.errors import InputError
-from deep6dpose.model import PoseHead, build_model, decode_poses, encode_pose_targets, pose_loss, weighted_loss
+from deep6dpose.model.network import PoseHead, build_model, decode_poses, encode_pose_targets, pose_loss, weighted_loss
 
 torch.set_num_threads(2)
 
@@ -100,7 +100,7 @@ def test_offline_imagenet_weights_are_loaded():
     a = build_model("fast", 2).backbone.body["0"][0].weight
     b = build_model(small_fast(), 2).backbone.body["0"][0].weight
     assert not torch.allclose(a, b)  # weights came from the wheel, not the random init
-    from deep6dpose.model import _offline_weights
+    from deep6dpose.model.network import _offline_weights
     ref = torch.load(_offline_weights("mobilenet_v2"), weights_only=True)["features.0.0.weight"]
     assert torch.equal(a, ref)
 
@@ -239,9 +239,9 @@ def test_class_agnostic_nms_keeps_one_label_per_box(iou, expect):
 
 
 def test_predictor_overrides_class_agnostic_nms_and_rejects_bad_values(tmp_path):
-    from deep6dpose.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+    from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
     from deep6dpose.errors import InputError
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     cfg = small_fast()
     model = build_model(cfg, num_classes=1)

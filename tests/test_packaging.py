@@ -47,7 +47,7 @@ def test_the_core_imports_without_streamlit_and_only_the_app_package_imports_it(
         if "app" not in p.relative_to(ROOT / "deep6dpose").parts[:1] and p.name != "__main__.py"
     )
     modules = [m[: -len(".__init__")] if m.endswith(".__init__") else m for m in modules]
-    assert "deep6dpose.viz.viewer3d" in modules and "deep6dpose.inference" in modules
+    assert "deep6dpose.viz.viewer3d" in modules and "deep6dpose.inference.predictor" in modules
     code = (
         "import importlib, sys\n"
         "class Block:\n"

@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from conftest import K_TINY, H, W, make_tiny_bop, rot, write_untrained_checkpoint
-from deep6dpose import pose_stage
-from deep6dpose.checkpoint import load_checkpoint, model_from_checkpoint
+from deep6dpose.training import pose_stage
+from deep6dpose.model.checkpoint import load_checkpoint, model_from_checkpoint
 from deep6dpose.data.bop import BOPDataset
 
 POSE_PREFIXES = pose_stage.POSE_PREFIXES

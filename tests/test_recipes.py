@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from deep6dpose import recipes
-from deep6dpose.checkpoint import read_metadata
+from deep6dpose.training import recipes
+from deep6dpose.model.checkpoint import read_metadata
 from deep6dpose.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,19 +20,19 @@ ENV = {"DATA": "/nonexistent/data", "RUNS": "/nonexistent/runs", "LMO": "/nonexi
 
 def _parser(tool: str):
     if tool == "deep6dpose-train":
-        from deep6dpose.train import parse_args
+        from deep6dpose.training.train import parse_args
         return parse_args
     if tool == "deep6dpose-pose-stage":
-        from deep6dpose.pose_stage import parse_args
+        from deep6dpose.training.pose_stage import parse_args
         return parse_args
     if tool == "deep6dpose-coords-stage":
-        from deep6dpose.coords_stage import parse_args
+        from deep6dpose.training.coords_stage import parse_args
         return parse_args
     if tool == "deep6dpose-synth":
-        from deep6dpose.synth import build_parser
+        from deep6dpose.synth.generator import build_parser
         return build_parser().parse_args
     if tool == "deep6dpose-calibrate":
-        from deep6dpose.calibrate import build_parser
+        from deep6dpose.training.calibrate import build_parser
         return build_parser().parse_args
     if tool == "deep6dpose-recipe-mark":
         return recipes._mark_parser().parse_args
@@ -112,7 +112,7 @@ def test_mark_stores_the_recipe_and_keeps_the_weights(tmp_path):
 
     import numpy as np
 
-    from deep6dpose.checkpoint import load_checkpoint
+    from deep6dpose.model.checkpoint import load_checkpoint
 
     src = write_untrained_checkpoint(tmp_path / "a.safetensors", [(1, "a")], {1: {"diameter": 50.0, "min_x": -10.0,
                                      "min_y": -10.0, "min_z": -10.0, "size_x": 20.0, "size_y": 20.0,

@@ -1,4 +1,4 @@
-"""Silhouette refinement (deep6dpose.refine): it fits the projected model to a mask, rejects fits that stay poor,
+"""Silhouette refinement (deep6dpose.inference.refine): it fits the projected model to a mask, rejects fits that stay poor,
 picks the best of several starts, and the Predictor and the evaluation CLI run it on request."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 
 from deep6dpose.data.bop import load_ply
 from deep6dpose.metrics import add
-from deep6dpose.refine import refine_pose, refine_poses, silhouette_cost, surface_points
-from deep6dpose.symmetry import axis_rotation
+from deep6dpose.inference.refine import refine_pose, refine_poses, silhouette_cost, surface_points
+from deep6dpose.geometry.symmetry import axis_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJECTS = ROOT / "assets" / "objects"
@@ -23,7 +23,7 @@ K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 def _rendered_mask(obj: int, R: np.ndarray, t: np.ndarray, size: tuple[int, int] = (480, 640)) -> np.ndarray:
     """The object's silhouette drawn by the project's OpenGL renderer."""
     pytest.importorskip("moderngl")
-    from deep6dpose.render import Renderer
+    from deep6dpose.render.renderer import Renderer
 
     H, W = size
     with Renderer(W, H) as r:
@@ -119,7 +119,7 @@ def test_surface_points_are_a_fixed_subset_and_bad_vertices_are_refused():
 # ----------------------------------------------------------------------------------------------- Predictor
 @pytest.fixture(scope="module")
 def predictor():
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     return Predictor.from_checkpoint(BUNDLED)
 
@@ -167,7 +167,7 @@ def test_object_points_for_an_unknown_object_or_of_a_bad_shape_are_refused_by_ob
 
 
 def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
-    from deep6dpose import evaluate
+    from deep6dpose.evaluation import evaluate
 
     data = ROOT / "assets" / "samples"
     out_plain, out_ref = tmp_path / "plain", tmp_path / "refine"

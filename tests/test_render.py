@@ -10,7 +10,7 @@ import pytest
 from deep6dpose.data.bop import Mesh
 from deep6dpose.errors import InputError
 from deep6dpose.geometry import project_points
-from deep6dpose.render import MAX_LIGHTS, Background, Light, Renderer, RendererThreadError
+from deep6dpose.render.renderer import MAX_LIGHTS, Background, Light, Renderer, RendererThreadError
 
 W, H = 160, 120
 # Off-centre principal point and fx != fy: a half-pixel or axis mix-up would show.
@@ -219,7 +219,7 @@ def test_torchvision_can_be_imported_after_a_renderer_exists():
     import sys
     from pathlib import Path
 
-    code = ("from deep6dpose.render import Renderer\n"
+    code = ("from deep6dpose.render.renderer import Renderer\n"
             "r = Renderer(32, 24)\n"
             "import torchvision.ops\n"
             "print('imported')\n")

@@ -12,7 +12,7 @@ from deep6dpose.data import bop
 from deep6dpose.errors import InputError
 from deep6dpose.geometry import project_points
 from deep6dpose.geometry import ray_rotation
-from deep6dpose.synth import SceneGenerator, SynthOptions, generate_dataset, main
+from deep6dpose.synth.generator import SceneGenerator, SynthOptions, generate_dataset, main
 
 EXTENTS = {1: (60.0, 40.0, 30.0), 2: (30.0, 30.0, 70.0), 3: (50.0, 50.0, 50.0)}
 OPTS = SynthOptions(width=160, height=120, K=(150.0, 148.0, 81.2, 58.9), objects_per_image=(3, 5),
@@ -410,7 +410,7 @@ def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
 
 
 def test_confusers_wear_a_target_s_colours_and_are_recorded(models):
-    from deep6dpose.synth import _confusers, _distractor_bank
+    from deep6dpose.synth.generator import _confusers, _distractor_bank
 
     bank = _distractor_bank(4)
     model = bop.load_ply(models / "obj_000002.ply")  # its 8 vertices: one colour, (140, 200, 90)
@@ -451,7 +451,7 @@ def test_blur_and_noise_options_take_effect(models):
 
 
 def test_white_balance_gains():
-    from deep6dpose.synth import _white_balance_gains
+    from deep6dpose.synth.generator import _white_balance_gains
 
     assert np.allclose(_white_balance_gains(6500.0), 1.0)
     warm, cold = _white_balance_gains(3000.0), _white_balance_gains(10000.0)

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from deep6dpose import threads
-from deep6dpose.cli import run_cli
+from deep6dpose.cli.common import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 CLEAN = {k: v for k, v in os.environ.items()

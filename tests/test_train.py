@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from conftest import make_tiny_bop
-from deep6dpose.inference import Predictor
-from deep6dpose.cli import options_record
-from deep6dpose.train import EpochSampler, main, parse_args
-from deep6dpose.training_loop import lr_factor
+from deep6dpose.inference.predictor import Predictor
+from deep6dpose.cli.common import options_record
+from deep6dpose.training.train import EpochSampler, main, parse_args
+from deep6dpose.training.engine import lr_factor
 
 COMMON = ["--iterations", "{n}", "--batch-size", "1", "--workers", "0", "--threads", "1", "--log-every", "1",
           "--no-progress", "--min-visib-fract", "0", "--warmup", "2", "--seed", "3",
@@ -64,7 +64,7 @@ def _state(out: Path) -> dict:
 def test_resume_after_sigkill_reaches_the_same_state(data: Path, tmp_path: Path):
     n = 12
     a, b = tmp_path / "a", tmp_path / "b"
-    cmd = [sys.executable, "-m", "deep6dpose.train"]
+    cmd = [sys.executable, "-m", "deep6dpose.training.train"]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     subprocess.run(cmd + args(data, a, n, "--checkpoint-every-iters", "3"), check=True, env=env, timeout=300)
     proc = subprocess.Popen(cmd + args(data, b, n, "--checkpoint-every-iters", "3"), env=env)
@@ -89,7 +89,7 @@ def test_ddp_on_gloo_with_two_processes(data: Path, tmp_path: Path):
     assert torchrun, "torchrun comes with torch"
     out = tmp_path / "ddp"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.train"] + args(data, out, 3),
+    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.training.train"] + args(data, out, 3),
                        env=env, timeout=300, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     st = _state(out)
@@ -121,7 +121,7 @@ def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_pat
     and exit 0."""
     out = tmp_path / "int"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    cmd = [sys.executable, "-m", "deep6dpose.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
+    cmd = [sys.executable, "-m", "deep6dpose.training.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
     cmd[cmd.index("--workers") + 1] = "1"
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
     deadline = time.time() + 240
@@ -134,10 +134,10 @@ def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_pat
 
 
 def test_freeze_parameters_keeps_the_named_parameters_fixed() -> None:
-    from deep6dpose.config import get_config
+    from deep6dpose.model.config import get_config
     from deep6dpose.errors import InputError
-    from deep6dpose.model import build_model
-    from deep6dpose.train import freeze_parameters
+    from deep6dpose.model.network import build_model
+    from deep6dpose.training.train import freeze_parameters
 
     model = build_model(get_config("fast").replace(backbone_weights=None), num_classes=2)
     trainable_before = {n for n, p in model.named_parameters() if p.requires_grad}
@@ -170,7 +170,7 @@ def test_stop_at_saves_a_resumable_state_on_the_full_schedule(data: Path, tmp_pa
     assert [float(r["lr"]) for r in a] == [float(r["lr"]) for r in b]
 
 
-@pytest.mark.parametrize("module", ["deep6dpose.train", "deep6dpose.pose_stage", "deep6dpose.coords_stage"])
+@pytest.mark.parametrize("module", ["deep6dpose.training.train", "deep6dpose.training.pose_stage", "deep6dpose.training.coords_stage"])
 def test_each_training_cli_parses_into_its_typed_options(module: str):
     """Every flag is a field of the command's options dataclass and back (parse_options refuses a drift)."""
     import argparse

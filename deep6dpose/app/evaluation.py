@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import Deep6DPoseError, InputError
-from .tables import fmt
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.app.tables import fmt
 
 
 def image_rows(report: Any) -> list[dict[str, Any]]:
@@ -85,7 +85,7 @@ class EvaluationStore:
 
 
 class _ModelsFolder:
-    """A BOP models folder seen as :func:`deep6dpose.evaluate.dataset_model_points` sees a dataset: its ``root`` is
+    """A BOP models folder seen as :func:`deep6dpose.evaluation.evaluate.dataset_model_points` sees a dataset: its ``root`` is
     the folder's parent (where ``models_eval`` would be) and ``model(obj_id)`` reads ``obj_{obj_id:06d}.ply``."""
 
     def __init__(self, folder: Path) -> None:
@@ -93,23 +93,23 @@ class _ModelsFolder:
         self.root = self.folder.parent
 
     def model(self, obj_id: int) -> Any:
-        from ..data.bop import load_ply
+        from deep6dpose.data.bop import load_ply
 
         return load_ply(self.folder / f"obj_{int(obj_id):06d}.ply")
 
 
 def evaluation_points(source: Any, obj_ids: Iterable[int]) -> tuple[dict[int, np.ndarray], list[int]]:
-    """Model points (mm) for the ADD metrics, exactly as :mod:`deep6dpose.evaluate` takes them.
+    """Model points (mm) for the ADD metrics, exactly as :mod:`deep6dpose.evaluation.evaluate` takes them.
 
     Args:
         source: a :class:`deep6dpose.data.bop.BOPDataset` (its ``<root>/models_eval`` when present, else its
-            models' vertices, all of them: :func:`deep6dpose.evaluate.dataset_model_points`), or a BOP models folder
+            models' vertices, all of them: :func:`deep6dpose.evaluation.evaluate.dataset_model_points`), or a BOP models folder
             (the same rule with the folder's parent as the root).
         obj_ids: the objects needed.
     Returns:
         ({obj_id: (N, 3) float64 mm}, the obj_ids for which no model file was found).
     """
-    from ..evaluate import dataset_model_points
+    from deep6dpose.evaluation.evaluate import dataset_model_points
 
     src = _ModelsFolder(Path(source)) if isinstance(source, (str, os.PathLike)) else source
     out: dict[int, np.ndarray] = {}
@@ -123,7 +123,7 @@ def evaluation_points(source: Any, obj_ids: Iterable[int]) -> tuple[dict[int, np
 
 
 PROTOCOLS = ("all detections", "the best per object", "BOP targets")
-"""The Evaluate page's choice of what is scored (:func:`deep6dpose.evaluate.evaluate_dataset`: all detections,
+"""The Evaluate page's choice of what is scored (:func:`deep6dpose.evaluation.evaluate.evaluate_dataset`: all detections,
 ``best_per_object``, or ``targets``)."""
 
 
@@ -136,8 +136,8 @@ def dataset_targets(dataset: Any) -> dict[tuple[int, int], dict[int, int]]:
             lists none of the dataset's images.
         BOPFormatError: the file is malformed.
     """
-    from ..data.bop_targets import load_test_targets
-    from ..evaluate import listed_images
+    from deep6dpose.data.bop_targets import load_test_targets
+    from deep6dpose.evaluation.evaluate import listed_images
 
     path = Path(dataset.root) / "test_targets_bop19.json"
     if not path.is_file():
@@ -153,7 +153,7 @@ def dataset_targets(dataset: Any) -> dict[tuple[int, int], dict[int, int]]:
 class ProgressDataset:
     """Wrap a dataset so that reading image ``i`` reports progress: ``callback(done, total)``.
 
-    :func:`deep6dpose.evaluate.evaluate_dataset` reads every image once, in order, so this drives a progress bar
+    :func:`deep6dpose.evaluation.evaluate.evaluate_dataset` reads every image once, in order, so this drives a progress bar
     without changing the evaluation code.
     """
 
@@ -178,6 +178,6 @@ class ProgressDataset:
 
 def report_csv(report: Any) -> str:
     """A :class:`deep6dpose.metrics.DatasetReport`'s estimates as BOP results CSV text."""
-    from ..data.bop_results import bop_results_text
+    from deep6dpose.data.bop_results import bop_results_text
 
     return bop_results_text(report.bop_rows())

@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from . import support as sup
-from . import evaluation, uploads
-from ..errors import Deep6DPoseError, InputError
-from ..geometry import Camera
-from .widgets import kept, named, persistent, set_kept
+from deep6dpose.app import support as sup
+from deep6dpose.app import evaluation, uploads
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.geometry import Camera
+from deep6dpose.app.widgets import kept, named, persistent, set_kept
 
 
 CHECKPOINTS_ENV = "DEEP6DPOSE_CHECKPOINTS"  # folder of bundled checkpoints (default assets/checkpoints)
@@ -41,9 +41,9 @@ def checkpoints_dir() -> Path:
 
 @st.cache_resource(show_spinner="Loading the checkpoint ...", max_entries=4)
 def load_predictor(path: str, mtime_ns: int, pose_source: str | None = None) -> Any:
-    """One :class:`deep6dpose.inference.Predictor` per checkpoint file version and pose source, shared by all
+    """One :class:`deep6dpose.inference.predictor.Predictor` per checkpoint file version and pose source, shared by all
     sessions (it is thread-safe and read-only). ``pose_source`` None: the checkpoint's own."""
-    from ..inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     return Predictor.from_checkpoint(path, pose_source=pose_source)
 
@@ -130,7 +130,7 @@ def checkpoint_label() -> str | None:
 
 def calibrated_threshold(predictor: Any) -> float:
     """The checkpoint's own score threshold (``Predictor.score_threshold``: its config's ``box_score_thresh``,
-    which ``deep6dpose.calibrate`` sets), as the slider shows it."""
+    which ``deep6dpose.training.calibrate`` sets), as the slider shows it."""
     return round(float(np.clip(predictor.score_threshold, 0.05, 1.0)), 2)
 
 
@@ -198,7 +198,7 @@ def _model_vertices(folder: str, obj_ids: tuple[int, ...]) -> dict[int, np.ndarr
 
 
 def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> dict[int, np.ndarray] | None:
-    """The sidebar switch of the silhouette refinement (:mod:`deep6dpose.refine`), kept across pages.
+    """The sidebar switch of the silhouette refinement (:mod:`deep6dpose.inference.refine`), kept across pages.
 
     Returns:
         the object models' vertices the refinement fits when it is on, else None. It needs the meshes, so it is
@@ -261,8 +261,8 @@ def overlay_meshes(on: bool, folder: Path | None, obj_ids: Sequence[int]) -> dic
     folder, no OpenGL: said in the sidebar)."""
     if not on:
         return None
-    from ..viz.mesh_overlay import renderer_available
-    from ..viz.viewer3d import load_meshes
+    from deep6dpose.viz.mesh_overlay import renderer_available
+    from deep6dpose.viz.viewer3d import load_meshes
 
     if folder is None:
         st.sidebar.caption("Model outlines need the object models (see Object models).")

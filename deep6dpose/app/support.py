@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import BOPFormatError, Deep6DPoseError, InputError
-from ..fileio import user_path
-from .tables import fmt
-from .uploads import check_upload_size
+from deep6dpose.errors import BOPFormatError, Deep6DPoseError, InputError
+from deep6dpose.fileio import user_path
+from deep6dpose.app.tables import fmt
+from deep6dpose.app.uploads import check_upload_size
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -80,8 +80,8 @@ def training_rounds(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     """The training history of a checkpoint, oldest first, one row per stage, for display.
 
     A checkpoint trained from another (``--init``) keeps that one's summary under ``init``, and that one its own
-    ``init``, and so on; ``deep6dpose.pose_stage`` adds ``pose_stage`` (an earlier one moves under its
-    ``previous``) and ``deep6dpose.calibrate`` adds ``score_threshold`` to the summary they copy. This walks both
+    ``init``, and so on; ``deep6dpose.training.pose_stage`` adds ``pose_stage`` (an earlier one moves under its
+    ``previous``) and ``deep6dpose.training.calibrate`` adds ``score_threshold`` to the summary they copy. This walks both
     chains.
 
     Args:
@@ -196,7 +196,7 @@ def folder_objects(folder: str | os.PathLike) -> tuple[dict[int, dict], dict[int
     Raises:
         BOPFormatError: no or a malformed ``models_info.json``.
     """
-    from ..data.bop import known_object_names, load_models_info
+    from deep6dpose.data.bop import known_object_names, load_models_info
 
     folder = Path(folder)
     info_path = folder / "models_info.json"

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import (
+from deep6dpose.geometry import (
     so3_log,
 )
-from ..structures import Detection, GTInstance
+from deep6dpose.structures import Detection, GTInstance
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -80,7 +80,7 @@ def gt_vs_pred_image(image: np.ndarray, detections: Sequence[Detection], gts: Se
     Returns:
         (H, W, 3) uint8 RGB, a new array.
     """
-    from ..viz.overlay import draw_gt_vs_pred, draw_label
+    from deep6dpose.viz.overlay import draw_gt_vs_pred, draw_label
 
     out = draw_gt_vs_pred(image, [], gts, K, gt_models_info, show_labels=False)
     out = draw_gt_vs_pred(out, detections, [], K, models_info, show_labels=False)
@@ -182,7 +182,7 @@ def bop_results_csv(detections: Sequence[Detection], scene_id: int = 0, im_id: i
 
 def bop_results_csv_many(images: Sequence[tuple[Sequence[Detection], int, int, float | None]]) -> str:
     """:func:`bop_results_csv` of several images in one file: ``(detections, scene_id, im_id, time_s)`` each."""
-    from ..data.bop_results import bop_results_text
+    from deep6dpose.data.bop_results import bop_results_text
 
     return bop_results_text({"scene_id": sid, "im_id": iid, "obj_id": d.obj_id, "score": d.score, "R": d.R, "t": d.t,
                              "time": -1.0 if t is None else t} for dets, sid, iid, t in images for d in dets)

@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import BOPFormatError, InputError
-from ..fileio import parse_json
-from ..geometry import (
+from deep6dpose.errors import BOPFormatError, InputError
+from deep6dpose.fileio import parse_json
+from deep6dpose.geometry import (
     Camera,
     check_intrinsics,
 )
-from ..structures import GTInstance
+from deep6dpose.structures import GTInstance
 
 
 # Bytes allowed per uploaded file, by kind (Streamlit's server.maxUploadSize, 200 MB, bounds them all). A kind's
@@ -62,7 +62,7 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     """
     from PIL import Image
 
-    from ..images import read_image
+    from deep6dpose.images import read_image
 
     check_upload_size(data, name, "image")
 
@@ -141,7 +141,7 @@ def parse_camera_file(data: bytes, name: str, im_id: int | None = None,
     Raises:
         BOPFormatError / InputError: unparsable JSON, missing fields, invalid K.
     """
-    from ..data.bop import load_camera, load_scene_camera
+    from deep6dpose.data.bop import load_camera, load_scene_camera
 
     content = _upload_json(data, name)
     if isinstance(content, dict) and "fx" in content:
@@ -185,7 +185,7 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
         BOPFormatError: unparsable JSON, malformed poses, unknown objects, a missing im_id (in either file), or a
             ``scene_gt_info.json`` whose entries do not match the instances.
     """
-    from ..data.bop import gt_instances, load_scene_gt, load_scene_gt_info
+    from deep6dpose.data.bop import gt_instances, load_scene_gt, load_scene_gt_info
 
     known = {int(k): v for k, v in models_info.items()}
     gt = load_scene_gt(name, known, content=_upload_json(data, name))

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from ..errors import Deep6DPoseError
-from ..structures import Detection, GTInstance
-from .widgets import persistent, show_error
+from deep6dpose.errors import Deep6DPoseError
+from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.app.widgets import persistent, show_error
 
 
 VIEWER_ENV = "DEEP6DPOSE_VIEWER"  # "0" switches the 3D viewer off by default
@@ -54,8 +54,8 @@ def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detectio
             detections. gt_models_dir / gt_models_info: the ground truth's (its dataset's), default the
             checkpoint's. names: obj_id -> name for the ground-truth labels.
     """
-    from ..viz.viewer3d import ViewerStopped
-    from .viewers import registry
+    from deep6dpose.viz.viewer3d import ViewerStopped
+    from deep6dpose.app.viewers import registry
 
     try:
         sid, token = _viewer_session()

@@ -14,7 +14,7 @@ import weakref
 from collections.abc import Callable
 from typing import Any
 
-from ..viz.viewer3d import ViewerServer, ViewerStopped
+from deep6dpose.viz.viewer3d import ViewerServer, ViewerStopped
 
 log = logging.getLogger(__name__)
 

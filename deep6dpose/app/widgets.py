@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from ..errors import Deep6DPoseError
+from deep6dpose.errors import Deep6DPoseError
 
 
 KEEP = "_keep_"  # prefix of the session-state copies of widget values that outlive a page switch
@@ -171,6 +171,6 @@ def with_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.n
                    meshes: Mapping[int, Any] | None, colors: Sequence[tuple[int, int, int]]) -> np.ndarray:
     if not meshes:
         return image
-    from ..viz.mesh_overlay import draw_model_outlines
+    from deep6dpose.viz.mesh_overlay import draw_model_outlines
 
     return draw_model_outlines(image, poses, K, meshes, colors)

@@ -29,10 +29,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..fileio import atomic_write_bytes, check_path_name, json_value, parse_json, user_path
-from ..errors import BOPFormatError, InputError
-from ..geometry import MAX_IMAGE_SIDE, check_intrinsics
-from ..structures import GTInstance
+from deep6dpose.fileio import atomic_write_bytes, check_path_name, json_value, parse_json, user_path
+from deep6dpose.errors import BOPFormatError, InputError
+from deep6dpose.geometry import MAX_IMAGE_SIDE, check_intrinsics
+from deep6dpose.structures import GTInstance
 
 PathLike = str | os.PathLike
 
@@ -850,7 +850,7 @@ def _check_image_bytes(path: Path, data: bytes) -> None:
 
     from PIL import Image
 
-    from ..images import MAX_PIXELS
+    from deep6dpose.images import MAX_PIXELS
 
     if not data:
         raise BOPFormatError(f"{path}: the image file is empty")
@@ -880,7 +880,7 @@ def load_image(path: PathLike) -> np.ndarray:
     """
     import cv2
 
-    from ..images import to_uint8
+    from deep6dpose.images import to_uint8
 
     path = Path(path)
     if not path.is_file():

@@ -12,8 +12,8 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from ..errors import BOPFormatError
-from ..fileio import atomic_write_text
+from deep6dpose.errors import BOPFormatError
+from deep6dpose.fileio import atomic_write_text
 
 BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 

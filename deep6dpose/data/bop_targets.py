@@ -11,10 +11,10 @@ from __future__ import annotations
 import os
 from typing import Mapping, Sequence
 
-from ..errors import BOPFormatError
-from ..fileio import check_path_name
-from ..structures import Detection
-from .bop import load_json
+from deep6dpose.errors import BOPFormatError
+from deep6dpose.fileio import check_path_name
+from deep6dpose.structures import Detection
+from deep6dpose.data.bop import load_json
 
 Targets = dict[tuple[int, int], dict[int, int]]
 """``{(scene_id, im_id): {obj_id: inst_count}}``."""

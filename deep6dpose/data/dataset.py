@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import BOPFormatError, InputError
-from ..geometry import Camera
-from .bop import BOPDataset
+from deep6dpose.errors import BOPFormatError, InputError
+from deep6dpose.geometry import Camera
+from deep6dpose.data.bop import BOPDataset
 
 
 class PhotometricAugment:

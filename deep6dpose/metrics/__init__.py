@@ -20,9 +20,9 @@ evaluated; an instance without a matched detection counts as a failure of every 
 
 from __future__ import annotations
 
-from .formatting import misses_markdown, sweep_markdown, visibility_markdown
-from .matching import FPRow, GTRow, ImageResult, Matching, evaluate_image, match_detections
-from .pose_error import (
+from deep6dpose.metrics.formatting import misses_markdown, sweep_markdown, visibility_markdown
+from deep6dpose.metrics.matching import FPRow, GTRow, ImageResult, Matching, evaluate_image, match_detections
+from deep6dpose.metrics.pose_error import (
     ADD_FRACTION,
     CM_THRESHOLD,
     DEG_THRESHOLD,
@@ -45,7 +45,7 @@ from .pose_error import (
     te,
     transform_pts,
 )
-from .report import DatasetReport, f1_score
+from deep6dpose.metrics.report import DatasetReport, f1_score
 
 __all__ = [
     "add", "adi", "add_or_adi", "re", "te", "proj_error", "projected_box", "pose_2d_iou", "box_iou", "mask_iou",

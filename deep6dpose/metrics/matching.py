@@ -8,9 +8,9 @@ from typing import Any, Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..structures import Detection, GTInstance
-from .pose_error import (ADD_FRACTION, F1_IOU_THRESHOLDS, POSE2D_IOU_THRESHOLD, PROJ_THRESHOLD_PX, add,
+from deep6dpose.errors import InputError
+from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.metrics.pose_error import (ADD_FRACTION, F1_IOU_THRESHOLDS, POSE2D_IOU_THRESHOLD, PROJ_THRESHOLD_PX, add,
                          add_correct, adi, box_iou, cm_deg_correct, is_symmetric, mask_iou, pose_2d_iou, proj_error,
                          re, te)
 

@@ -9,8 +9,8 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from ..geometry import project_points
+from deep6dpose.errors import InputError
+from deep6dpose.geometry import project_points
 
 # Thresholds of the paper's metrics (Deep-6DPose, Sec. 4.2), in the units of each metric.
 POSE2D_IOU_THRESHOLD = 0.5  # IoU of the projected-model boxes, 2D-pose metric

@@ -10,11 +10,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..fileio import json_value
-from .formatting import _num, misses_markdown, sweep_markdown, visibility_markdown
-from .matching import GTRow, ImageResult
-from .pose_error import (ADD_FRACTION, CM_THRESHOLD, DEG_THRESHOLD, F1_IOU_THRESHOLDS, POSE2D_IOU_THRESHOLD,
+from deep6dpose.errors import InputError
+from deep6dpose.fileio import json_value
+from deep6dpose.metrics.formatting import _num, misses_markdown, sweep_markdown, visibility_markdown
+from deep6dpose.metrics.matching import GTRow, ImageResult
+from deep6dpose.metrics.pose_error import (ADD_FRACTION, CM_THRESHOLD, DEG_THRESHOLD, F1_IOU_THRESHOLDS, POSE2D_IOU_THRESHOLD,
                          PROJ_THRESHOLD_PX, VISIB_BINS)
 
 

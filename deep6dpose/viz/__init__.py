@@ -4,6 +4,6 @@
 Only the overlay functions are re-exported here, so ``import deep6dpose.viz`` needs neither viser nor Streamlit.
 """
 
-from .overlay import draw_detections, draw_gt_vs_pred, instance_color
+from deep6dpose.viz.overlay import draw_detections, draw_gt_vs_pred, instance_color
 
 __all__ = ["draw_detections", "draw_gt_vs_pred", "instance_color"]

@@ -14,8 +14,8 @@ from typing import Any, Mapping, Sequence
 import cv2
 import numpy as np
 
-from ..geometry import check_intrinsics
-from .overlay import _thickness, as_rgb_uint8
+from deep6dpose.geometry import check_intrinsics
+from deep6dpose.viz.overlay import _thickness, as_rgb_uint8
 
 __all__ = ["model_silhouettes", "draw_model_outlines", "renderer_available"]
 
@@ -25,7 +25,7 @@ def renderer_available() -> bool:
     """Whether the OpenGL renderer can be used here (moderngl installed and a headless context creatable); tried
     once per process."""
     try:
-        from ..render import Renderer
+        from deep6dpose.render.renderer import Renderer
 
         with Renderer(8, 8):
             return True
@@ -43,7 +43,7 @@ def model_silhouettes(poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np
     Returns:
         (N, H, W) bool, in the order of ``poses``; an object without a mesh, or behind the camera, gets an empty mask.
     """
-    from ..render import Renderer
+    from deep6dpose.render.renderer import Renderer
 
     H, W = image_size
     K = check_intrinsics(K, (H, W))

@@ -13,9 +13,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import InputError
-from ..geometry import BOX3D_EDGES, box3d_corners, check_intrinsics, project_points
-from ..structures import Detection, GTInstance
+from deep6dpose.errors import InputError
+from deep6dpose.geometry import BOX3D_EDGES, box3d_corners, check_intrinsics, project_points
+from deep6dpose.structures import Detection, GTInstance
 
 # One colour per instance (RGB), a qualitative palette (Tableau 10) so neighbouring instances stay distinct.
 PALETTE: tuple[tuple[int, int, int], ...] = (

@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..geometry import check_intrinsics
-from ..structures import Detection, GTInstance
-from .overlay import GT_COLOR, as_rgb_uint8, instance_color, model_info
+from deep6dpose.errors import InputError
+from deep6dpose.geometry import check_intrinsics
+from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.viz.overlay import GT_COLOR, as_rgb_uint8, instance_color, model_info
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ _mesh_cache_lock = threading.Lock()
 
 def _load_ply_cached(path: str, mtime_ns: int) -> Any:
     """Meshes are read once per file version: every rerun of the app re-shows the scene."""
-    from ..data.bop import load_ply
+    from deep6dpose.data.bop import load_ply
 
     key = (path, mtime_ns)
     with _mesh_cache_lock:

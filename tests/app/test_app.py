@@ -35,7 +35,7 @@ T2 = np.array([150.0, 50.0, 700.0])  # a second GT object it misses
 
 
 class FakePredictor:
-    """Stands in for :class:`deep6dpose.inference.Predictor`: finds object 1 at pose (I, T1) in any image."""
+    """Stands in for :class:`deep6dpose.inference.predictor.Predictor`: finds object 1 at pose (I, T1) in any image."""
 
     def __init__(self, classes=None, models_info=None, score_threshold=0.5, R=None):
         self.classes = list(classes or [(1, "cube"), (2, "block")])
@@ -880,9 +880,9 @@ def _gt_table_add(at) -> float:
 
 def test_lmo_metrics_use_lmo_models_eval_as_evaluate_does(lmo_data, ply_reads):
     """On every ground-truth route, ADD(-S) of the lmo checkpoint is computed on LM-O's models_eval points, as
-    ``deep6dpose.evaluate`` takes them, never on the bundled objects' meshes that share the ids."""
+    ``deep6dpose.evaluation.evaluate`` takes them, never on the bundled objects' meshes that share the ids."""
     from deep6dpose.data.bop import BOPDataset
-    from deep6dpose.evaluate import evaluate_dataset
+    from deep6dpose.evaluation.evaluate import evaluate_dataset
 
     expected = evaluate_dataset(two_lmo := FakePredictor(LMO_CLASSES, LMO_INFO, 0.75), BOPDataset(lmo_data),
                                 progress=False).results[0].rows[0].add_s
@@ -922,7 +922,7 @@ def test_ground_truth_page_scores_as_evaluate_does(monkeypatch, tmp_path):
     """The page's ADD(-S) of a bundled sample equals ``evaluate_dataset``'s on the same image and poses (the same
     model points, all of them), for poses off by 10 degrees."""
     from deep6dpose.data.bop import BOPDataset
-    from deep6dpose.evaluate import evaluate_dataset
+    from deep6dpose.evaluation.evaluate import evaluate_dataset
 
     ds = BOPDataset(BUNDLED_SAMPLES)
     c, s_ = np.cos(np.radians(10)), np.sin(np.radians(10))

@@ -42,9 +42,9 @@ def _checkpoint_dir(tmp: Path) -> Path | None:
         return None
     import torch
 
-    from deep6dpose.checkpoint import Checkpoint, save_checkpoint
-    from deep6dpose.config import fast_config
-    from deep6dpose.model import build_model
+    from deep6dpose.model.checkpoint import Checkpoint, save_checkpoint
+    from deep6dpose.model.config import fast_config
+    from deep6dpose.model.network import build_model
 
     torch.manual_seed(0)
     cfg = fast_config()

@@ -2,7 +2,7 @@
 
 Eight Streamlit sessions (``AppTest`` instances, one per thread) upload eight different images at the same time
 to the Predict page of one process. The checkpoint is loaded once (``st.cache_resource``) and the single
-:class:`deep6dpose.inference.Predictor` is shared; its lock serialises the network. Checked: no session errors,
+:class:`deep6dpose.inference.predictor.Predictor` is shared; its lock serialises the network. Checked: no session errors,
 each session's detections table equals a single-threaded run of the same predictor on the same image, the
 sessions' tables differ from one another (no cross-talk), and every session has its own viser server (distinct
 port and URL, each answering). The per-session latency under this load is printed (p50 / p95); the test asserts
@@ -84,7 +84,7 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
     import torch
     from streamlit.testing.v1 import AppTest
 
-    from deep6dpose.inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
     from deep6dpose.app import sidebar, viewer_panel
     from deep6dpose.app.viewers import registry
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from deep6dpose.data.bop import load_ply
-from deep6dpose.symmetry import axis_rotation
+from deep6dpose.geometry.symmetry import axis_rotation
 
 pytest.importorskip("moderngl")
 
@@ -29,7 +29,7 @@ def _poses():
 
 
 def test_silhouettes_match_the_renderers_masks_of_each_object_alone():
-    from deep6dpose.render import Renderer
+    from deep6dpose.render.renderer import Renderer
     from deep6dpose.viz.mesh_overlay import model_silhouettes
 
     meshes = _meshes()

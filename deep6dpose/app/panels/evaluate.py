@@ -9,11 +9,11 @@ from typing import Any
 
 import streamlit as st
 
-from .. import support as sup
-from .. import evaluation
-from ...errors import Deep6DPoseError
-from .ground_truth import object_names, open_dataset
-from ..widgets import persistent, set_kept, show_error, show_table, timed
+from deep6dpose.app import support as sup
+from deep6dpose.app import evaluation
+from deep6dpose.errors import Deep6DPoseError
+from deep6dpose.app.panels.ground_truth import object_names, open_dataset
+from deep6dpose.app.widgets import persistent, set_kept, show_error, show_table, timed
 
 
 @st.cache_resource
@@ -29,7 +29,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     result of the same inputs is shown again after a rerun or a reload of the page.
 
     ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
-    from ...evaluate import evaluate_dataset, listed_images
+    from deep6dpose.evaluation.evaluate import evaluate_dataset, listed_images
 
     objects = objects or sup.ObjectModels(None, "boxes", "")
     samples = sup.sample_datasets()

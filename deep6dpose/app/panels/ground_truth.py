@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from .. import support as sup
-from .. import evaluation, tables, uploads
-from ...errors import Deep6DPoseError, InputError
-from ...fileio import user_path
-from ...structures import Detection, GTInstance
-from .predict import run_predictor
-from ..widgets import METRICS_COLUMNS, METRICS_ORDER, persistent, set_kept, show_error, show_table, with_outlines
+from deep6dpose.app import support as sup
+from deep6dpose.app import evaluation, tables, uploads
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.fileio import user_path
+from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.app.panels.predict import run_predictor
+from deep6dpose.app.widgets import METRICS_COLUMNS, METRICS_ORDER, persistent, set_kept, show_error, show_table, with_outlines
 
 
 @dataclass
@@ -49,7 +49,7 @@ def load_dataset(path: str, split: str | None, models: str | None, stamp: float,
                  _models_info: dict | None = None) -> Any:
     """A :class:`deep6dpose.data.bop.BOPDataset` (read-only), cached per folder, modification time and the
     objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``)."""
-    from ...data.bop import BOPDataset
+    from deep6dpose.data.bop import BOPDataset
 
     return BOPDataset(path, split=split or None, models=models or _models_info or None)
 
@@ -174,9 +174,9 @@ def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
 
 
 def _points_for(case: GTCase, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
-    """Model points (mm) for the ADD metrics, those :mod:`deep6dpose.evaluate` uses (the dataset's
+    """Model points (mm) for the ADD metrics, those :mod:`deep6dpose.evaluation.evaluate` uses (the dataset's
     ``models_eval``, else its models); the 3D-box corners (a coarse stand-in, said so) where there is no model."""
-    from ...geometry import box3d_corners
+    from deep6dpose.geometry import box3d_corners
 
     pts: dict[int, np.ndarray] = {}
     missing = list(obj_ids)
@@ -203,8 +203,8 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table.
     ``refine_points``: see :func:`run_predictor`; ``meshes``, ``gt_meshes``: the model-outline layer's meshes of
     the checkpoint's and of the ground truth's objects (:func:`overlay_meshes`), or None."""
-    from ...metrics import evaluate_image
-    from ...viz.overlay import draw_detections
+    from deep6dpose.metrics import evaluate_image
+    from deep6dpose.viz.overlay import draw_detections
 
     problems = object_mismatch(predictor, case)
     if problems:
@@ -226,7 +226,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     both = tables.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
                                 case.names)
     if meshes or gt_meshes:
-        from ...viz.overlay import GT_COLOR, PRED_COLOR
+        from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR
 
         both = with_outlines(both, [(g.obj_id, g.R, g.t) for g in case.gts], case.K, gt_meshes,
                               [GT_COLOR] * len(case.gts))

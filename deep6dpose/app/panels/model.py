@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import streamlit as st
 
-from .. import support as sup
-from ...errors import Deep6DPoseError
-from ..sidebar import checkpoint_label
-from ..widgets import named
+from deep6dpose.app import support as sup
+from deep6dpose.errors import Deep6DPoseError
+from deep6dpose.app.sidebar import checkpoint_label
+from deep6dpose.app.widgets import named
 
 
 def model_panel(checkpoint_path: Path | None) -> None:
@@ -18,7 +18,7 @@ def model_panel(checkpoint_path: Path | None) -> None:
     configuration, default camera."""
     import pandas as pd
 
-    from ...checkpoint import read_metadata
+    from deep6dpose.model.checkpoint import read_metadata
 
     if checkpoint_path is None:
         st.info("Choose or upload a checkpoint in the sidebar.")

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from .. import evaluation, tables, uploads
-from ...errors import Deep6DPoseError
-from ...structures import Detection
-from ..sidebar import IntrinsicsChoice, OverlayOptions
-from ..widgets import DETECTION_COLUMNS, selected_row, show_error, show_table, timed, unexpected_error, with_outlines
+from deep6dpose.app import evaluation, tables, uploads
+from deep6dpose.errors import Deep6DPoseError
+from deep6dpose.structures import Detection
+from deep6dpose.app.sidebar import IntrinsicsChoice, OverlayOptions
+from deep6dpose.app.widgets import DETECTION_COLUMNS, selected_row, show_error, show_table, timed, unexpected_error, with_outlines
 
 
 @dataclass
@@ -35,7 +35,7 @@ def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: f
     """Predict with a per-session cache, so changing an overlay toggle does not run the network again.
     ``refine_points``: the object models' vertices when the poses are refined on the masks (:func:`sidebar_refine`).
     With the "One detection per object" switch on, only each object's best detection is returned."""
-    from ...evaluate import keep_best_per_object
+    from deep6dpose.evaluation.evaluate import keep_best_per_object
 
     dets, dt = _predict_cached(predictor, image, K, threshold, (key, refine_points is not None), refine_points)
     if st.session_state.get("one_per_object"):
@@ -74,7 +74,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
 
-    from ...viz.overlay import draw_detections, instance_color
+    from deep6dpose.viz.overlay import draw_detections, instance_color
 
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
@@ -109,7 +109,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 c1.image(overlay, width="stretch", caption=f"{name}: {w}x{h} px" + (
                     "" if picked is None else f"; detection #{picked} highlighted (select its row again to clear)"))
                 if options.show_coords and any(d.coords is not None for d in dets):
-                    from ...viz.overlay import draw_coords
+                    from deep6dpose.viz.overlay import draw_coords
 
                     c1.image(draw_coords((image * 0.35).astype(np.uint8), dets, predictor.models_info),
                              caption="Predicted object coordinates (x, y, z of the model = R, G, B)",
@@ -170,10 +170,10 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     network again. Returns it, or None after an error message."""
     import hashlib
 
-    from ...video import read_video, write_webm
-    from ...viz.overlay import draw_detections, instance_color
+    from deep6dpose.video import read_video, write_webm
+    from deep6dpose.viz.overlay import draw_detections, instance_color
 
-    from ...evaluate import keep_best_per_object
+    from deep6dpose.evaluation.evaluate import keep_best_per_object
 
     cache = st.session_state.setdefault("_video_cache", {})
     one_per_object = bool(st.session_state.get("one_per_object"))

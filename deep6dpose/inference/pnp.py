@@ -2,7 +2,7 @@
 
 The coordinate head predicts, on an S x S grid of cells over each box, the model coordinates (mm) of the surface
 seen in each cell, and the mask head says which cells show the object. Each such cell is one correspondence: its
-pixel in the image (the pixel that contains the cell centre, :func:`deep6dpose.coords.cell_centres`) and its
+pixel in the image (the pixel that contains the cell centre, :func:`deep6dpose.data.coords.cell_centres`) and its
 predicted 3D point. :func:`solve_pose` runs OpenCV's ``solvePnPRansac`` (EPnP hypotheses) on them, then
 ``solvePnPRefineLM`` on the inliers. Depth comes out of the geometry (the spread of known 3D points in the image),
 and the visible cells of an occluded object still carry correct coordinates, so a cut-off box does not read as a
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .coords import cell_centres
+from deep6dpose.data.coords import cell_centres
 
 __all__ = ["PnPResult", "solve_pose", "correspondences"]
 
@@ -52,7 +52,7 @@ def correspondences(coords: np.ndarray, mask_prob: np.ndarray, box: np.ndarray, 
     """
     S = coords.shape[0]
     x, y = cell_centres(np.asarray(box, np.float64)[None], S)
-    # the head was trained on the pixel that contains each cell centre (deep6dpose.coords.sample_on_boxes): that
+    # the head was trained on the pixel that contains each cell centre (deep6dpose.data.coords.sample_on_boxes): that
     # pixel's centre, in OpenCV's convention its integer index, is the 2D point of the cell
     xx, yy = np.meshgrid(np.floor(x[0]), np.floor(y[0]))  # (S, S): column j, row i
     sel = np.asarray(mask_prob) >= mask_thresh
@@ -77,7 +77,7 @@ def solve_pose(coords: np.ndarray, mask_prob: np.ndarray, box: np.ndarray, K: np
 
     Example (a plane 600 mm in front of the camera, seen in a box; its exact coordinates give back its pose):
         >>> import numpy as np
-        >>> from deep6dpose.coords import cell_centres
+        >>> from deep6dpose.data.coords import cell_centres
         >>> K = np.array([[572.0, 0, 320], [0, 573, 240], [0, 0, 1]])
         >>> box = np.array([280.0, 200.0, 360.0, 280.0])
         >>> x, y = cell_centres(box[None], 28)

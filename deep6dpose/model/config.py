@@ -19,7 +19,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from .errors import CheckpointError, InputError
+from deep6dpose.errors import CheckpointError, InputError
 
 Rotation = Literal["so3", "6d"]
 RotationFrame = Literal["egocentric", "allocentric"]
@@ -109,7 +109,7 @@ class ModelConfig:
     # Object-coordinate head (not in the paper): a sibling of the mask head on the mask branch's RoI features
     # (``mask_roi_pool``) that predicts, for each of (S * coords_upsample)^2 cells of a box, the model coordinates
     # (x, y, z, mm, normalised by the object's extent) of the surface seen there; the pose is then solved by
-    # PnP-RANSAC on the cells of the predicted mask (:mod:`deep6dpose.pnp`). Off in the paper preset.
+    # PnP-RANSAC on the cells of the predicted mask (:mod:`deep6dpose.inference.pnp`). Off in the paper preset.
     coords_head: bool = False
     coords_layers: tuple[int, ...] = (128, 128, 128, 128)
     coords_upsample: int = 2
@@ -168,7 +168,7 @@ POSE_BRANCH_FIELDS = ("pose_convs", "pose_fc", "pose_dropout", "pose_class_speci
 # them, so a pose stage that keeps the trained branch may change them (``f_ref`` is not one: it is in the decoding
 # of t_z).
 POSE_TRAINING_FIELDS = ("symmetry", "beta", "offset_weight", "pose_dropout")
-# The fields of the coordinate head and of solving the pose from it (read by ``deep6dpose.coords_stage``).
+# The fields of the coordinate head and of solving the pose from it (read by ``deep6dpose.training.coords_stage``).
 COORDS_FIELDS = ("coords_head", "coords_layers", "coords_upsample", "coords_class_specific", "coords_context",
                  "coords_weight",
                  "pose_source", "pnp_min_inliers", "pnp_min_inlier_ratio", "pnp_reprojection_px")

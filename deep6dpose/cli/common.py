@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, TypeVar
 
-from .errors import Deep6DPoseError, InputError
-from .threads import ensure_configured
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.threads import ensure_configured
 
 O = TypeVar("O")
 USER_ERRORS: tuple[type[BaseException], ...] = (Deep6DPoseError, FileNotFoundError)

@@ -18,7 +18,7 @@ from typing import Any, Callable, Mapping, TypeVar
 import numpy as np
 import torch
 
-from .errors import InputError
+from deep6dpose.errors import InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
 

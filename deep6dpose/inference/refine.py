@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import torch
 
-from .geometry import project_points, so3_exp
+from deep6dpose.geometry import project_points, so3_exp
 
 __all__ = ["RefineResult", "refine_pose", "refine_poses", "surface_points", "silhouette_cost"]
 

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python -m deep6dpose.evaluate --checkpoint model.safetensors --data /path/to/lmo --split test \\
+    python -m deep6dpose.evaluation.evaluate --checkpoint model.safetensors --data /path/to/lmo --split test \\
         [--models DIR] [--out DIR] [--max-images N] [--targets FILE] [--score-threshold X] [--score-sweep] [--min-visib-fract F]
 
 Writes into ``--out`` (atomically): ``report.md`` (the table, one row per object plus "average"),
@@ -15,7 +15,7 @@ well as on a network.
 
 Segmentation: when the dataset has no GT visible masks (LM-O), segmentation F1 is reported as n/a. With
 ``--render-masks`` the visible masks are rendered instead from the GT poses of the annotated objects with
-:mod:`deep6dpose.render`; occlusion by objects without a model (LM-O's unannotated clutter) is then missing,
+:mod:`deep6dpose.render.renderer`; occlusion by objects without a model (LM-O's unannotated clutter) is then missing,
 so these numbers are approximate.
 """
 
@@ -29,17 +29,17 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from .cli import check_model_and_data, run_cli
-from .data.bop_results import save_bop_results
-from .data.bop_targets import keep_targets, load_test_targets
-from .errors import InputError
-from .fileio import atomic_write_text
-from .metrics import DatasetReport, evaluate_image
-from .structures import Detection, GTInstance
+from deep6dpose.cli.common import check_model_and_data, run_cli
+from deep6dpose.data.bop_results import save_bop_results
+from deep6dpose.data.bop_targets import keep_targets, load_test_targets
+from deep6dpose.errors import InputError
+from deep6dpose.fileio import atomic_write_text
+from deep6dpose.metrics import DatasetReport, evaluate_image
+from deep6dpose.structures import Detection, GTInstance
 
 
 class PredictorLike(Protocol):
-    """What :func:`evaluate_dataset` needs of a predictor (``deep6dpose.inference.Predictor`` is one)."""
+    """What :func:`evaluate_dataset` needs of a predictor (``deep6dpose.inference.predictor.Predictor`` is one)."""
 
     def __call__(self, image: np.ndarray, K: np.ndarray | None = None, score_threshold: float | None = None) -> list[Detection]: ...
 
@@ -63,7 +63,7 @@ def load_model_points(models_dir: str | Path, obj_ids: Sequence[int]) -> dict[in
     Raises:
         BOPFormatError: a model file is missing or malformed (from :func:`deep6dpose.data.bop.load_ply`).
     """
-    from .data.bop import load_ply
+    from deep6dpose.data.bop import load_ply
 
     return {int(o): np.asarray(load_ply(Path(models_dir) / f"obj_{int(o):06d}.ply").vertices, np.float64) for o in obj_ids}
 
@@ -194,7 +194,7 @@ class _RenderedMasks:
     """Visible GT masks rendered from the GT poses (``--render-masks``); one renderer, in this thread."""
 
     def __init__(self, dataset: Any) -> None:
-        from .render import Renderer
+        from deep6dpose.render.renderer import Renderer
 
         self.dataset = dataset
         self.renderer: Any = None
@@ -214,9 +214,9 @@ class _RenderedMasks:
 def _load_predictor(path: str, device: str, class_agnostic_nms: float | bool | None = None,
                     pose_source: str | None = None, overrides: Sequence[str] = ()) -> Any:
     """The checkpoint's Predictor; ``overrides``: ``KEY=JSON`` values of its test-time config fields
-    (:data:`deep6dpose.config.TEST_TIME_FIELDS`, ``--set``)."""
-    from .config import TEST_TIME_FIELDS, parse_overrides
-    from .inference import Predictor
+    (:data:`deep6dpose.model.config.TEST_TIME_FIELDS`, ``--set``)."""
+    from deep6dpose.model.config import TEST_TIME_FIELDS, parse_overrides
+    from deep6dpose.inference.predictor import Predictor
 
     changes = parse_overrides(list(overrides), allowed=TEST_TIME_FIELDS)
     return Predictor.from_checkpoint(path, device=device, class_agnostic_nms=class_agnostic_nms,
@@ -240,10 +240,10 @@ SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.
 
 
 def _refine_option(value: str) -> tuple[str, float]:
-    """``--refine-option NAME=VALUE``: a numeric keyword argument of :func:`deep6dpose.refine.refine_poses`."""
+    """``--refine-option NAME=VALUE``: a numeric keyword argument of :func:`deep6dpose.inference.refine.refine_poses`."""
     import inspect
 
-    from .refine import refine_poses
+    from deep6dpose.inference.refine import refine_poses
 
     names = [n for n, prm in inspect.signature(refine_poses).parameters.items() if prm.default is not prm.empty]
     name, sep, raw = value.partition("=")
@@ -262,18 +262,18 @@ def sweep_thresholds(run_threshold: float) -> tuple[float, ...]:
 
 
 def _load_dataset(data: str, split: str | None, models: str | None) -> Any:
-    from .data.bop import BOPDataset
+    from deep6dpose.data.bop import BOPDataset
 
     return BOPDataset(data, split=split, models=models)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m deep6dpose.evaluate",
+        prog="python -m deep6dpose.evaluation.evaluate",
         description="Evaluate a Deep-6DPose checkpoint on a BOP dataset: detection / segmentation F1, 2D-pose, "
         "5cm5deg, ADD(-S). Writes report.md, report.json and results.csv (BOP format) into --out.",
     )
-    p.add_argument("--checkpoint", required=True, help="checkpoint file (.safetensors) written by deep6dpose.train")
+    p.add_argument("--checkpoint", required=True, help="checkpoint file (.safetensors) written by deep6dpose.training.train")
     p.add_argument("--data", required=True, help="BOP dataset root (e.g. lmo/) or a split folder (lmo/test)")
     p.add_argument("--split", default=None, help="split folder under --data (default: the only one)")
     p.add_argument("--models", default=None, help="models folder with models_info.json (default: <data>/models); "
@@ -294,11 +294,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "head's regression, or PnP on the coordinate head's output")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="a test-time config field for this run, e.g. --set rpn_post_nms_top_n_test=100 (repeatable; "
-                        "fields: deep6dpose.config.TEST_TIME_FIELDS)")
+                        "fields: deep6dpose.model.config.TEST_TIME_FIELDS)")
     p.add_argument("--refine", action="store_true",
-                   help="refine each pose against its predicted mask (deep6dpose.refine) with the dataset's models")
+                   help="refine each pose against its predicted mask (deep6dpose.inference.refine) with the dataset's models")
     p.add_argument("--refine-option", action="append", default=[], type=_refine_option, metavar="NAME=VALUE",
-                   help="an option of deep6dpose.refine.refine_poses for --refine (repeatable), e.g. accept_cost=1.0")
+                   help="an option of deep6dpose.inference.refine.refine_poses for --refine (repeatable), e.g. accept_cost=1.0")
     p.add_argument("--refine-points", type=int, default=1000, metavar="N",
                    help="model vertices the refinement fits per object (default 1000)")
     p.add_argument("--score-sweep", action="store_true",

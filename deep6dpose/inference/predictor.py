@@ -9,7 +9,7 @@ The CPU fast path (``optimize=True``, the default; measured in ``benchmarks/benc
 the RoI heads' score threshold is the caller's, so the mask and pose branches and the mask pasting only run on
 boxes that will be returned (a box below the threshold can only suppress lower-scoring boxes in the per-class
 NMS, so the boxes above it are the same); the backbone's frozen batch norms are folded into its
-convolutions (:func:`deep6dpose.model.fuse_frozen_batchnorm`, equal to float rounding); on the CPU the
+convolutions (:func:`deep6dpose.model.network.fuse_frozen_batchnorm`, equal to float rounding); on the CPU the
 convolution weights are stored channels-last (NHWC), the layout oneDNN is fastest with.
 """
 
@@ -26,15 +26,15 @@ import cv2
 import numpy as np
 import torch
 
-from . import geometry
-from . import threads as _threads
-from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
-from .errors import InputError
-from .images import read_image
-from .model import fuse_frozen_batchnorm
-from .pnp import solve_pose
-from .refine import refine_poses, surface_points
-from .structures import Detection
+from deep6dpose import geometry
+from deep6dpose import threads as _threads
+from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint
+from deep6dpose.errors import InputError
+from deep6dpose.images import read_image
+from deep6dpose.model.network import fuse_frozen_batchnorm
+from deep6dpose.inference.pnp import solve_pose
+from deep6dpose.inference.refine import refine_poses, surface_points
+from deep6dpose.structures import Detection
 
 __all__ = ["Predictor", "Detection"]
 
@@ -49,11 +49,11 @@ def _test_time_config(cfg: Any, overrides: Mapping[str, Any]) -> Any:
     """``cfg`` with other values of its test-time fields, checked as a checkpoint's config is.
 
     Raises:
-        InputError: a field outside :data:`deep6dpose.config.TEST_TIME_FIELDS`, or a value out of its range.
+        InputError: a field outside :data:`deep6dpose.model.config.TEST_TIME_FIELDS`, or a value out of its range.
     """
-    from .checkpoint import validate_config
-    from .config import TEST_TIME_FIELDS
-    from .errors import CheckpointError
+    from deep6dpose.model.checkpoint import validate_config
+    from deep6dpose.model.config import TEST_TIME_FIELDS
+    from deep6dpose.errors import CheckpointError
 
     bad = sorted(set(overrides) - set(TEST_TIME_FIELDS))
     if bad:
@@ -72,14 +72,14 @@ class Predictor:
         classes: ``[(obj_id, name), ...]`` of the checkpoint.
         models_info: obj_id -> BOP models_info entry (mm).
         default_K: (3, 3) intrinsics the checkpoint was trained with; image_size: their (height, width).
-        config: the :class:`~deep6dpose.config.ModelConfig`; summary: the training summary.
+        config: the :class:`~deep6dpose.model.config.ModelConfig`; summary: the training summary.
         score_threshold: detections below it are dropped (default: the config's ``box_score_thresh``).
         last_timing: seconds spent in the last call (``total``, ``network``, ``refine``).
         optimize: whether the fast path of the module docstring is on (False: the network as trained, with its
             heads run down to a score of 0.05; kept for measuring the fast path against it).
-        refine: whether each pose is refined against its mask (:mod:`deep6dpose.refine`; needs the objects'
+        refine: whether each pose is refined against its mask (:mod:`deep6dpose.inference.refine`; needs the objects'
             points, :meth:`set_object_points`); refine_options: keyword arguments of
-            :func:`deep6dpose.refine.refine_pose` (iterations, step sizes, ...).
+            :func:`deep6dpose.inference.refine.refine_pose` (iterations, step sizes, ...).
         object_points: obj_id -> (N, 3) model surface points (mm) the refinement fits.
     """
 
@@ -93,7 +93,7 @@ class Predictor:
         override it (``"pnp"`` needs a checkpoint with a coordinate head).
         refine, object_points: see the class attributes; objects without points are not refined.
         config_overrides: other values of the checkpoint's test-time config fields
-        (:data:`deep6dpose.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``."""
+        (:data:`deep6dpose.model.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``."""
         self.device = _pick_device(device)
         if config_overrides:
             ckpt = dataclasses.replace(ckpt, config=_test_time_config(ckpt.config, config_overrides))

@@ -1,14 +1,14 @@
 """Dense object-coordinate targets: for each visible pixel of an instance, where that pixel lies on the model.
 
-The targets of the coordinate head (:class:`deep6dpose.model.CoordsPredictor`) come from the model and the ground
+The targets of the coordinate head (:class:`deep6dpose.model.network.CoordsPredictor`) come from the model and the ground
 truth pose alone, so any BOP dataset with poses and models trains the head (the generator's output and real BOP
 training sets alike):
 
 1. :func:`render_depth` renders the image's annotated objects at their GT poses with the project's OpenGL renderer
-   (:class:`deep6dpose.render.Renderer`, full-resolution meshes): the camera-frame depth of the front surface and
+   (:class:`deep6dpose.render.renderer.Renderer`, full-resolution meshes): the camera-frame depth of the front surface and
    which instance it belongs to.
 2. :func:`model_coordinates` back-projects each pixel of an instance (``K^-1 (u, v, 1) * z``) and maps it into the
-   model frame of the instance's canonical pose (:func:`deep6dpose.symmetry.canonical_pose`):
+   model frame of the instance's canonical pose (:func:`deep6dpose.geometry.symmetry.canonical_pose`):
    ``x_model = R^T (x_cam - t)`` mm. Pixels outside the instance's visible mask (``mask_visib``, which also knows
    the occluders that are not annotated) get no target.
 3. :func:`sample_on_boxes` reads those maps on the S x S grid of cells of a box, the grid the head predicts on: cell
@@ -25,7 +25,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .symmetry import canonical_pose
+from deep6dpose.geometry.symmetry import canonical_pose
 
 __all__ = ["render_depth", "model_coordinates", "sample_on_boxes", "cell_centres", "instance_coordinates"]
 
@@ -35,7 +35,7 @@ def render_depth(renderer: Any, objects: Sequence[tuple[Any, np.ndarray, np.ndar
     """Depth (H, W) float32 mm (0 = empty) and instance index (H, W) int32 (-1 = none) of ``objects``.
 
     Args:
-        renderer: a :class:`deep6dpose.render.Renderer` of the image's size with the meshes added by key;
+        renderer: a :class:`deep6dpose.render.renderer.Renderer` of the image's size with the meshes added by key;
         objects: ``(mesh key, R (3, 3), t (3,) mm)`` per instance; K: (3, 3).
     """
     out = renderer.render(list(objects), K)

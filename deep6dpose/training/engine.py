@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .fileio import atomic_output, atomic_write_text
+from deep6dpose.fileio import atomic_output, atomic_write_text
 
 # ----------------------------------------------------------------------------------------------- schedules
 def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: str) -> float:

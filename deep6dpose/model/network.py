@@ -36,9 +36,9 @@ from torchvision.ops.poolers import initLevelMapper
 from torchvision.ops import misc as misc_nn_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from . import geometry
-from .config import ModelConfig, get_config
-from .errors import InputError
+from deep6dpose import geometry
+from deep6dpose.model.config import ModelConfig, get_config
+from deep6dpose.errors import InputError
 
 _DEPTH_BOX_REF_MM = 100.0  # reference size of the "box" depth code: log(t_z * s / (f * 100 mm))
 
@@ -121,7 +121,7 @@ class NativeResolutionTransform(GeneralizedRCNNTransform):
     """Normalises and batches images without resizing them.
 
     The network works in the pixels of the image it is given, so the camera ``K`` of that image is the camera of
-    the network; :class:`deep6dpose.inference.Predictor` resizes large images (and scales ``K``) beforehand.
+    the network; :class:`deep6dpose.inference.predictor.Predictor` resizes large images (and scales ``K``) beforehand.
     """
 
     def resize(self, image: Tensor, target: dict[str, Tensor] | None = None):  # type: ignore[override]
@@ -539,7 +539,7 @@ class Deep6DPose(MaskRCNN):
             ``masks`` (N, 1, H, W) probabilities, ``R`` (N, 3, 3), ``t`` (N, 3) mm (the regressed pose); with a
             coordinate head and ``cfg.pose_source`` resolving to ``"pnp"`` also ``coords`` (N, S, S, 3) model
             coordinates (mm) and ``coords_mask`` (N, S, S) mask probabilities on an S x S grid of cells over
-            each box (see :mod:`deep6dpose.pnp`).
+            each box (see :mod:`deep6dpose.inference.pnp`).
         """
         out = self.forward(images)
         for r, K in zip(out, Ks):

@@ -1,8 +1,8 @@
 """Which part of the pose limits ADD(-S)? The recall with the ground truth put into one pose component at a time.
 
-``python -m deep6dpose.error_budget --eval DIR --data DIR [--split S] [--models DIR] [--out FILE.json]``
+``python -m deep6dpose.evaluation.error_budget --eval DIR --data DIR [--split S] [--models DIR] [--out FILE.json]``
 
-``DIR`` is the output folder of ``python -m deep6dpose.evaluate`` (``report.json`` and ``results.csv``); the dataset
+``DIR`` is the output folder of ``python -m deep6dpose.evaluation.evaluate`` (``report.json`` and ``results.csv``); the dataset
 is the one it evaluated. For every evaluated ground-truth instance the matched estimate ``(R, t)`` is scored again
 with ADD(-S) after swapping in the ground truth of one component:
 
@@ -29,13 +29,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .cli import run_cli
-from .data.bop import BOPDataset
-from .errors import InputError
-from .evaluate import dataset_model_points
-from .fileio import atomic_write_text
-from .data.bop_results import load_bop_results
-from .metrics import add_or_adi
+from deep6dpose.cli.common import run_cli
+from deep6dpose.data.bop import BOPDataset
+from deep6dpose.errors import InputError
+from deep6dpose.evaluation.evaluate import dataset_model_points
+from deep6dpose.fileio import atomic_write_text
+from deep6dpose.data.bop_results import load_bop_results
+from deep6dpose.metrics import add_or_adi
 
 SWAPS = ("predicted", "gt_rotation", "gt_translation", "gt_depth", "gt_rotation_and_depth")
 
@@ -138,7 +138,7 @@ def read_report(eval_dir: str | Path) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
     if "gt_rows" not in report:
-        raise InputError(f"{path}: no gt_rows: not a report of python -m deep6dpose.evaluate")
+        raise InputError(f"{path}: no gt_rows: not a report of python -m deep6dpose.evaluation.evaluate")
     return report
 
 
@@ -169,8 +169,8 @@ def budget_for_run(eval_dir: str | Path, dataset: BOPDataset, report: Mapping[st
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (0 ok, 2 user error)."""
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.error_budget", description=__doc__.split("\n")[0])
-    p.add_argument("--eval", required=True, help="output folder of python -m deep6dpose.evaluate")
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.evaluation.error_budget", description=__doc__.split("\n")[0])
+    p.add_argument("--eval", required=True, help="output folder of python -m deep6dpose.evaluation.evaluate")
     p.add_argument("--data", required=True, help="the BOP dataset it evaluated (root or split folder)")
     p.add_argument("--split", default=None, help="split folder under --data")
     p.add_argument("--models", default=None, help="models folder (default: <data>/models)")

@@ -1,12 +1,12 @@
-"""Training CLI: ``python -m deep6dpose.train --data DIR [--data DIR ...] --config fast|paper --out DIR``.
+"""Training CLI: ``python -m deep6dpose.training.train --data DIR [--data DIR ...] --config fast|paper --out DIR``.
 
-Trains on BOP-format data (``deep6dpose.synth`` output or a real BOP dataset). Resumable: ``--resume`` continues
+Trains on BOP-format data (``deep6dpose.synth.generator`` output or a real BOP dataset). Resumable: ``--resume`` continues
 from ``OUT/train_state.pt`` with the optimiser, the schedule and the RNG state; the data order is a pure function
 of (seed, epoch), so a resumed run sees the same images as an uninterrupted one. State is written atomically
 (temporary file + rename) every ``--checkpoint-every-min`` minutes and at the end, so a kill loses at most that
 interval. Beside it: ``model.safetensors`` (the usable checkpoint), ``history.csv`` and ``loss_curves.png``.
 
-Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.train ...`` (DistributedDataParallel, one process per
+Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.training.train ...`` (DistributedDataParallel, one process per
 device; gloo on CPU, nccl on CUDA). Each rank draws a disjoint share of every epoch; rank 0 writes the files.
 """
 
@@ -28,15 +28,15 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
-from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from .cli import option_defaults, options_record, parse_options, run_cli
-from .config import ModelConfig, get_config, with_overrides
-from .data.bop import BOPDataset, symmetry_transformations
-from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
-from .errors import Deep6DPoseError, InputError
-from .fileio import atomic_output
-from .model import build_model, count_parameters, weighted_loss
-from .training_loop import (SaveClock, StopSignals, lr_factor, optimizer_step, set_lr, subsample_history,
+from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from deep6dpose.cli.common import option_defaults, options_record, parse_options, run_cli
+from deep6dpose.model.config import ModelConfig, get_config, with_overrides
+from deep6dpose.data.bop import BOPDataset, symmetry_transformations
+from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.fileio import atomic_output
+from deep6dpose.model.network import build_model, count_parameters, weighted_loss
+from deep6dpose.training.engine import (SaveClock, StopSignals, lr_factor, optimizer_step, set_lr, subsample_history,
                             write_history)
 
 STATE_FILE = "train_state.pt"
@@ -116,7 +116,7 @@ class TrainOptions:
 
 def parse_args(argv: list[str] | None = None) -> TrainOptions:
     d = option_defaults(TrainOptions)
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.train", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.training.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
     p.add_argument("--split", default=d["split"], help="split folder under each --data root (default: the only one)")
     p.add_argument("--config", default=d["config"], help="preset: fast | paper")

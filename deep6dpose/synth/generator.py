@@ -2,7 +2,7 @@
 
 CLI (writes a complete, self-contained BOP dataset root; resumable)::
 
-    python -m deep6dpose.synth --models assets/objects --out out/synth --num-images 20000 --seed 0
+    python -m deep6dpose.synth.generator --models assets/objects --out out/synth --num-images 20000 --seed 0
 
 writes ``OUT/camera.json``, ``OUT/models/`` (a copy of ``--models``), ``OUT/<split>/<scene_id:06d>/`` with
 ``rgb/*.jpg``, ``mask/``, ``mask_visib/``, ``scene_gt.json``, ``scene_camera.json``, ``scene_gt_info.json`` and
@@ -51,10 +51,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .cli import run_cli
-from .errors import InputError
-from .geometry import allocentric_to_egocentric
-from .render import MAX_LIGHTS, Background, Light, Renderer
+from deep6dpose.cli.common import run_cli
+from deep6dpose.errors import InputError
+from deep6dpose.geometry import allocentric_to_egocentric
+from deep6dpose.render.renderer import MAX_LIGHTS, Background, Light, Renderer
 
 LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / LINEMOD (640 x 480)
 
@@ -689,7 +689,7 @@ class SceneGenerator:
         return chosen
 
     def _setup(self) -> Renderer:
-        from .data.bop import load_ply
+        from deep6dpose.data.bop import load_ply
 
         o = self.options
         r = Renderer(o.width, o.height, near=10.0, far=max(10000.0, 4 * o.distance[1]))
@@ -1130,7 +1130,7 @@ def _white_balance_gains(kelvin: float) -> np.ndarray:
 
 def _write_files(split_dir: Path, sample: Sample, options: SynthOptions) -> tuple[int, int, dict]:
     """Write the image and masks of a sample (atomically, each file); return (scene_id, im_id, JSON entries)."""
-    from .data import bop
+    from deep6dpose.data import bop
 
     scene_id, im_id = divmod(sample.index, options.images_per_scene)
     scene_dir = split_dir / f"{scene_id:06d}"
@@ -1156,7 +1156,7 @@ class _SceneJSON:
     """
 
     def __init__(self, scene_dir: Path) -> None:
-        from .data import bop
+        from deep6dpose.data import bop
 
         self.dir = scene_dir
         self.camera, self.gt, self.gt_info, self.synth = {}, {}, {}, {}
@@ -1179,7 +1179,7 @@ class _SceneJSON:
         self.dirty = True
 
     def flush(self) -> None:
-        from .data import bop
+        from deep6dpose.data import bop
 
         if not self.dirty:
             return
@@ -1226,7 +1226,7 @@ def _copy_models(src: Path, dst: Path, symlink: bool = False) -> None:
             tmp = dst / f".{p.name}.tmp"
             shutil.copyfile(p, tmp)
             os.replace(tmp, q)
-    from .data import bop
+    from deep6dpose.data import bop
 
     # models_info.json gains the object names of a known source dataset (e.g. LM-O's "ape", "can", ...) so
     # that checkpoints trained on the copy can name their classes
@@ -1262,7 +1262,7 @@ def generate_dataset(models_dir: str | os.PathLike, out_dir: str | os.PathLike, 
     Raises:
         InputError: the output folder was made with a different seed or options, or bad arguments.
     """
-    from .data import bop
+    from deep6dpose.data import bop
 
     options = options or SynthOptions()
     models_dir, out_dir = Path(models_dir), Path(out_dir)
@@ -1327,7 +1327,7 @@ def generate_dataset(models_dir: str | os.PathLike, out_dir: str | os.PathLike, 
 
 def build_parser() -> argparse.ArgumentParser:
     d = SynthOptions()
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.synth", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.synth.generator", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply + models_info.json)")
     p.add_argument("--out", required=True, help="dataset root to write (or to complete: the run resumes)")

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python -m deep6dpose.calibrate --checkpoint model.safetensors --data /path/to/validation_bop \\
+    python -m deep6dpose.training.calibrate --checkpoint model.safetensors --data /path/to/validation_bop \\
         --out calibrated.safetensors [--split S] [--max-images N] [--objective det_f1|add_s]
 
 The score threshold is the operating point of the detector: F1 trades precision for recall along it. The paper
@@ -23,10 +23,10 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from .checkpoint import load_checkpoint, save_checkpoint
-from .cli import check_model_and_data, run_cli
-from .errors import InputError
-from .metrics import sweep_markdown
+from deep6dpose.model.checkpoint import load_checkpoint, save_checkpoint
+from deep6dpose.cli.common import check_model_and_data, run_cli
+from deep6dpose.errors import InputError
+from deep6dpose.metrics import sweep_markdown
 
 LOW = 0.05  # the run's threshold; the RoI heads of the Predictor already run down to it
 OBJECTIVES = ("det_f1", "add_s")
@@ -55,7 +55,7 @@ def choose_threshold(sweep: Sequence[dict[str, Any]], objective: str = "det_f1")
 
 
 def _predictor(ckpt: Any, device: str) -> Any:
-    from .inference import Predictor
+    from deep6dpose.inference.predictor import Predictor
 
     return Predictor(ckpt, device=device)
 
@@ -69,8 +69,8 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, spli
         the record stored as ``summary["score_threshold"]``: ``value``, ``objective``, ``previous``, ``data``,
         ``split``, ``num_images`` and ``sweep`` (every row).
     """
-    from .data.bop import BOPDataset
-    from .evaluate import evaluate_dataset, sweep_thresholds
+    from deep6dpose.data.bop import BOPDataset
+    from deep6dpose.evaluation.evaluate import evaluate_dataset, sweep_thresholds
 
     _check_objective(objective)
     ckpt = load_checkpoint(checkpoint)
@@ -92,7 +92,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path, *, spli
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.calibrate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m deep6dpose.training.calibrate", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="checkpoint to calibrate (.safetensors)")
     p.add_argument("--data", required=True, help="validation data: a BOP dataset root (or split folder)")
     p.add_argument("--out", required=True, help="where to write the calibrated checkpoint (may equal --checkpoint)")

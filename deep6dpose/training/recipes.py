@@ -27,16 +27,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from .errors import InputError
+from deep6dpose.errors import InputError
 
 # The console scripts a step may run, and their modules (run as ``python -m`` so the active interpreter is used).
 TOOLS = {
-    "deep6dpose-synth": "deep6dpose.synth",
-    "deep6dpose-train": "deep6dpose.train",
-    "deep6dpose-pose-stage": "deep6dpose.pose_stage",
-    "deep6dpose-coords-stage": "deep6dpose.coords_stage",
-    "deep6dpose-calibrate": "deep6dpose.calibrate",
-    "deep6dpose-recipe-mark": "deep6dpose.recipes",  # run in-process: mark_main
+    "deep6dpose-synth": "deep6dpose.synth.generator",
+    "deep6dpose-train": "deep6dpose.training.train",
+    "deep6dpose-pose-stage": "deep6dpose.training.pose_stage",
+    "deep6dpose-coords-stage": "deep6dpose.training.coords_stage",
+    "deep6dpose-calibrate": "deep6dpose.training.calibrate",
+    "deep6dpose-recipe-mark": "deep6dpose.training.recipes",  # run in-process: mark_main
 }
 # Resumable tools: a step whose run folder holds this state file continues with --resume.
 RESUME_STATE = {"deep6dpose-train": "train_state.pt", "deep6dpose-pose-stage": "pose_stage_state.pt",
@@ -291,7 +291,7 @@ def plan(name: str, env: dict[str, str]) -> list[tuple[Step, list[str], str]]:
 def mark(checkpoint: str | os.PathLike, recipe: str, out: str | os.PathLike) -> Path:
     """Copy ``checkpoint`` to ``out`` with ``summary["recipe"]`` = the recipe's name and commands (weights
     unchanged)."""
-    from .checkpoint import load_checkpoint, save_checkpoint
+    from deep6dpose.model.checkpoint import load_checkpoint, save_checkpoint
 
     ck = load_checkpoint(checkpoint)
     ck.summary = {**(ck.summary or {}), "recipe": {"name": recipe,
@@ -321,7 +321,7 @@ def _mark_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``deep6dpose-recipe NAME --data DIR --runs DIR [--lmo DIR] [--photos DIR] [--dry-run]``."""
-    from .cli import run_cli
+    from deep6dpose.cli.common import run_cli
 
     args = _parser().parse_args(argv)
     failed: list[int] = []
@@ -349,7 +349,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def mark_main(argv: Sequence[str] | None = None) -> int:
     """``deep6dpose-recipe-mark --checkpoint F --recipe NAME --out F2``."""
-    from .cli import run_cli
+    from deep6dpose.cli.common import run_cli
 
     args = _mark_parser().parse_args(argv)
     return run_cli(lambda: f"wrote {mark(args.checkpoint, args.recipe, args.out)}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from .cli import option_defaults
+from deep6dpose.cli.common import option_defaults
 
 
 @dataclass

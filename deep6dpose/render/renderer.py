@@ -1,6 +1,6 @@
 """Headless OpenGL renderer (moderngl on EGL): RGB, depth and instance masks of BOP models seen through ``K``.
 
-This is the rasterizer behind the synthetic training data (:mod:`deep6dpose.synth`) and anything else that needs
+This is the rasterizer behind the synthetic training data (:mod:`deep6dpose.synth.generator`) and anything else that needs
 model silhouettes. Conventions are BOP's: a model point ``X`` (mm) maps to the camera frame as ``R @ X + t``
 (``t`` in mm, camera looking along +z, y down) and to pixels with ``K`` in the OpenCV convention (the centre of
 pixel (0, 0) is at coordinate (0, 0)).
@@ -32,7 +32,7 @@ from typing import Any, Hashable, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from deep6dpose.errors import InputError
 
 ObjectPose = tuple  # (key, R, t) or (key, R, t, tint)
 """One object to draw: (mesh key given to :meth:`Renderer.add_mesh`, R (3, 3), t (3,) mm[, tint (3,)]).
@@ -512,7 +512,7 @@ class Renderer:
 
     @staticmethod
     def _check_K(K: Any) -> np.ndarray:
-        from .geometry import check_intrinsics  # lazily: geometry imports torch, which rendering does not need
+        from deep6dpose.geometry import check_intrinsics  # lazily: geometry imports torch, which rendering does not need
 
         K = check_intrinsics(K)
         if abs(K[0, 1]) > 1e-9:

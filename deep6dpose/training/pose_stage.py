@@ -1,6 +1,6 @@
 """Second training stage: the pose branch alone, on cached RoI features of the frozen detector.
 
-``python -m deep6dpose.pose_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+``python -m deep6dpose.training.pose_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
 
 Why: end to end, every step runs the backbone, the RPN and the box and mask heads for a few pose samples, so on a
 CPU the pose branch sees a few hundred RoIs a minute and its rotation output stays at the mean (see
@@ -15,7 +15,7 @@ features of a box) is then a fixed function of the image and the box and can be 
    ``--shard-images`` images, each file written atomically; a rerun skips finished shards. Training reads the
    features memory-mapped, so a cache larger than the free memory is read from disk rather than killed for memory.
 2. trains ``roi_heads.pose_head`` and ``roi_heads.pose_predictor`` on them with the same loss as end-to-end
-   training (:func:`deep6dpose.model.pose_loss`, symmetry-aware when the config says so), AdamW with warm-up and
+   training (:func:`deep6dpose.model.network.pose_loss`, symmetry-aware when the config says so), AdamW with warm-up and
    a cosine schedule. The last ``--val-shards`` shards are held out: each epoch logs their loss and median
    rotation error (deg, symmetry-aware). State goes to ``OUT/pose_stage_state.pt`` every
    ``--checkpoint-every-min`` minutes and after every epoch; ``--resume`` continues exactly.
@@ -23,16 +23,16 @@ features of a box) is then a fixed function of the image and the box and can be 
    ``pose_stage``. ``history.csv`` and ``loss_curves.png`` go beside it.
 
 The network, its inference and its outputs are unchanged: the result is still one end-to-end model, and
-``python -m deep6dpose.train --init OUT/model.safetensors`` fine-tunes all of it again.
+``python -m deep6dpose.training.train --init OUT/model.safetensors`` fine-tunes all of it again.
 
 Comparing pose heads on one detector: ``--fresh-pose-branch`` starts the pose branch from the network's
 initialisation (seeded by ``--branch-seed``, else ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
-fields of the config (:data:`deep6dpose.config.POSE_BRANCH_FIELDS`: rotation representation and frame, centre,
+fields of the config (:data:`deep6dpose.model.config.POSE_BRANCH_FIELDS`: rotation representation and frame, centre,
 depth code, class-specific outputs, symmetry loss, head widths). ``--cache DIR`` lets such runs share one feature
 cache, since the features depend on the backbone weights (and the sampling options and ``--seed``) only;
 ``--branch-seed`` repeats a run with another initialisation and training order on the same cache.
 Without ``--fresh-pose-branch``, ``--set`` may change the training-only fields
-(:data:`deep6dpose.config.POSE_TRAINING_FIELDS`, e.g. ``--set beta=6`` to weigh depth more, ``--set pose_dropout=0.3``),
+(:data:`deep6dpose.model.config.POSE_TRAINING_FIELDS`, e.g. ``--set beta=6`` to weigh depth more, ``--set pose_dropout=0.3``),
 which the trained weights fit whatever their value.
 """
 
@@ -50,17 +50,17 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
-from .config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
-from .data.bop import BOPDataset
-from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
-from .errors import Deep6DPoseError, InputError
-from .fileio import atomic_output
-from .model import Deep6DPose, build_model, decode_poses, pose_loss
-from .stage_options import CachedStageOptions, stage_parser
-from .train import symmetry_rotations
-from .training_loop import train_epochs, warmup_then_cosine, write_history
+from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
+from deep6dpose.cli.common import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
+from deep6dpose.model.config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
+from deep6dpose.data.bop import BOPDataset
+from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.fileio import atomic_output
+from deep6dpose.model.network import Deep6DPose, build_model, decode_poses, pose_loss
+from deep6dpose.training.stage_options import CachedStageOptions, stage_parser
+from deep6dpose.training.train import symmetry_rotations
+from deep6dpose.training.engine import train_epochs, warmup_then_cosine, write_history
 
 STATE_FILE = "pose_stage_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -78,8 +78,8 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
     Args:
         fresh: build ``roi_heads.pose_head`` and ``pose_predictor`` from the network's initialisation
             (``torch.manual_seed(seed)`` first) instead of loading ``base``'s pose weights.
-        overrides: ``KEY=JSON`` changes of :data:`deep6dpose.config.POSE_BRANCH_FIELDS`. Without ``fresh`` only
-            the training-only fields (:data:`deep6dpose.config.POSE_TRAINING_FIELDS`) may change, as ``base``'s
+        overrides: ``KEY=JSON`` changes of :data:`deep6dpose.model.config.POSE_BRANCH_FIELDS`. Without ``fresh`` only
+            the training-only fields (:data:`deep6dpose.model.config.POSE_TRAINING_FIELDS`) may change, as ``base``'s
             pose weights do not fit other outputs.
     Raises:
         InputError: an override of another field (named in the message), or of an output field without ``fresh``.
@@ -445,7 +445,7 @@ class PoseStageOptions(CachedStageOptions):
 
 def parse_args(argv: list[str] | None = None) -> PoseStageOptions:
     d = option_defaults(PoseStageOptions)
-    p = stage_parser("python -m deep6dpose.pose_stage", __doc__.split("\n\n")[0], PoseStageOptions, STATE_FILE,
+    p = stage_parser("python -m deep6dpose.training.pose_stage", __doc__.split("\n\n")[0], PoseStageOptions, STATE_FILE,
                      "seed of the cached sampling and augmentation (and, without --branch-seed, of the training)")
     p.add_argument("--fresh-pose-branch", action="store_true",
                    help="start the pose head and predictor from the network's initialisation, not IN's weights")

@@ -1,20 +1,20 @@
 """Model checkpoints: one safetensors file with the weights and everything needed to use them.
 
 The file holds the weights (fp16 or fp32) and, in the safetensors metadata, one JSON document with: the format
-name and version, the :class:`~deep6dpose.config.ModelConfig`, the class list (``obj_id``, ``name``), the
+name and version, the :class:`~deep6dpose.model.config.ModelConfig`, the class list (``obj_id``, ``name``), the
 ``models_info`` of every object (diameter, extents, symmetries; mm), the default intrinsics ``K`` and image size,
 and the training summary. Loading never executes code from the file: safetensors holds only tensors and strings,
 and pickle files (``torch.save``) are refused with a message, not unpickled.
 
 A checkpoint may come from anyone (the app takes uploads), so loading validates everything before a network is
 built: the safetensors header's structure, the metadata's types (nesting depth included), every
-:class:`~deep6dpose.config.ModelConfig` field against its type and a range real models use
+:class:`~deep6dpose.model.config.ModelConfig` field against its type and a range real models use
 (:data:`CONFIG_LIMITS`), the image size and ``K`` (:func:`deep6dpose.geometry.check_intrinsics`), and an estimate
 of the memory the heads need at inference against :data:`HEAD_MEMORY_BUDGET_MB` (environment variable
 ``DEEP6DPOSE_HEAD_MEMORY_MB``). Anything else is a :class:`~deep6dpose.errors.CheckpointError` naming the file and
 the field.
 
-Resumable *training state* (optimiser, schedule, RNG) lives elsewhere: see :mod:`deep6dpose.train`.
+Resumable *training state* (optimiser, schedule, RNG) lives elsewhere: see :mod:`deep6dpose.training.train`.
 """
 
 from __future__ import annotations
@@ -33,10 +33,10 @@ from typing import Any, Literal, Mapping
 import numpy as np
 import torch
 
-from .config import ModelConfig
-from .errors import CheckpointError, InputError
-from .fileio import atomic_output, check_path_name, json_value, parse_json
-from .geometry import check_image_size, check_intrinsics
+from deep6dpose.model.config import ModelConfig
+from deep6dpose.errors import CheckpointError, InputError
+from deep6dpose.fileio import atomic_output, check_path_name, json_value, parse_json
+from deep6dpose.geometry import check_image_size, check_intrinsics
 
 FORMAT = "deep6dpose-checkpoint"
 FORMAT_VERSION = 1
@@ -256,7 +256,7 @@ def _check_value(where: str, field_name: str, value: Any, hint: Any) -> None:
 
 
 def _feature_maps(cfg: ModelConfig) -> list[int]:
-    """Strides of the feature maps the backbone gives the heads (see :func:`deep6dpose.model.build_backbone`)."""
+    """Strides of the feature maps the backbone gives the heads (see :func:`deep6dpose.model.network.build_backbone`)."""
     return [8, 16, 32, 64] if cfg.fpn else [16]
 
 
@@ -331,7 +331,7 @@ def validate_config(cfg: ModelConfig | Mapping[str, Any], num_classes: int = 1) 
     then :func:`estimate_head_memory` against :func:`head_memory_budget_bytes`.
 
     Args:
-        cfg: a config, or its :meth:`~deep6dpose.config.ModelConfig.to_dict` form as stored in a checkpoint
+        cfg: a config, or its :meth:`~deep6dpose.model.config.ModelConfig.to_dict` form as stored in a checkpoint
             (fields it lacks take their defaults). num_classes: object classes of the network.
     Raises:
         InputError: the first field at fault, by name, with what was expected and what was found.
@@ -470,7 +470,7 @@ def _sniff(path: Path) -> dict[str, Any]:
         if not looks_safetensors and (head[:2] == b"PK" or head[:1] == b"\x80"):
             raise CheckpointError(
                 f"{path}: this is a PyTorch pickle file (torch.save). Pickles can run code when loaded, so "
-                "deep6dpose only loads .safetensors checkpoints written by deep6dpose.checkpoint.save_checkpoint"
+                "deep6dpose only loads .safetensors checkpoints written by deep6dpose.model.checkpoint.save_checkpoint"
             )
         (n,) = struct.unpack("<Q", head[:8])
         f.seek(8)
@@ -564,7 +564,7 @@ def model_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:
             missing, unexpected or of another shape than the configured network's, the message counting each
             kind and naming the first of each.
     """
-    from .model import build_model
+    from deep6dpose.model.network import build_model
 
     try:
         validate_config(ckpt.config, num_classes=len(ckpt.classes))

@@ -1,21 +1,21 @@
 """Train the object-coordinate head on cached RoI features of the frozen detector.
 
-``python -m deep6dpose.coords_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+``python -m deep6dpose.training.coords_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
 
-The coordinate head (:class:`deep6dpose.model.CoordsPredictor`, a sibling of the mask head) predicts for every cell
+The coordinate head (:class:`deep6dpose.model.network.CoordsPredictor`, a sibling of the mask head) predicts for every cell
 of a box the model coordinates of the surface seen there, and the pose is solved from them by PnP
-(:mod:`deep6dpose.pnp`). Its input is the mask branch's pooled RoI features (``roi_heads.mask_roi_pool``), a fixed
-function of the image and the box once the detector is frozen, so, as ``deep6dpose.pose_stage`` does for the pose
+(:mod:`deep6dpose.inference.pnp`). Its input is the mask branch's pooled RoI features (``roi_heads.mask_roi_pool``), a fixed
+function of the image and the box once the detector is frozen, so, as ``deep6dpose.training.pose_stage`` does for the pose
 head, this stage
 
 1. runs the frozen network of ``IN`` over every training image (photometric augmentation, full frames) and pools
    the features of ``--jitter`` perturbed boxes per visible ground-truth instance; renders the annotated objects at
-   their ground-truth poses (:mod:`deep6dpose.coords`: model coordinates of each visible pixel, of the pose's
-   canonical symmetric equivalent, :mod:`deep6dpose.symmetry`) and samples them on each box's grid of cells. Shards
+   their ground-truth poses (:mod:`deep6dpose.data.coords`: model coordinates of each visible pixel, of the pose's
+   canonical symmetric equivalent, :mod:`deep6dpose.geometry.symmetry`) and samples them on each box's grid of cells. Shards
    of ``--shard-images`` images go to ``OUT/cache/shard_*.npz`` (targets) beside ``shard_*.feats.npy`` (float16
    features), each written atomically; a rerun skips finished shards with the same key.
 2. trains ``roi_heads.coords_head`` and ``roi_heads.coords_predictor`` (warm-started from the mask head's weights,
-   which already know the object's outline) with L1 on the visible cells (:func:`deep6dpose.model.coords_loss`),
+   which already know the object's outline) with L1 on the visible cells (:func:`deep6dpose.model.network.coords_loss`),
    AdamW with warm-up and cosine decay. The last ``--val-shards`` shards are held out: each epoch logs their loss
    and the median translation and rotation errors of PnP on the predicted coordinates (on the ground-truth visible
    cells). State goes to ``OUT/coords_stage_state.pt`` every ``--checkpoint-every-min`` minutes and after every
@@ -40,20 +40,20 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from .cli import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
-from .config import ModelConfig
-from .coords import instance_coordinates, render_depth, sample_on_boxes
-from .data.bop import BOPDataset
-from .data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
-from .errors import Deep6DPoseError, InputError
-from .fileio import atomic_output
-from .model import Deep6DPose, build_model, coords_loss
-from .pnp import solve_pose
-from .pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
-from .stage_options import CachedStageOptions, stage_parser
-from .symmetry import canonical_pose
-from .training_loop import lr_factor, train_epochs, write_history
+from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from deep6dpose.cli.common import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
+from deep6dpose.model.config import ModelConfig
+from deep6dpose.data.coords import instance_coordinates, render_depth, sample_on_boxes
+from deep6dpose.data.bop import BOPDataset
+from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
+from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.fileio import atomic_output
+from deep6dpose.model.network import Deep6DPose, build_model, coords_loss
+from deep6dpose.inference.pnp import solve_pose
+from deep6dpose.training.pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
+from deep6dpose.training.stage_options import CachedStageOptions, stage_parser
+from deep6dpose.geometry.symmetry import canonical_pose
+from deep6dpose.training.engine import lr_factor, train_epochs, write_history
 
 STATE_FILE = "coords_stage_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -125,7 +125,7 @@ class _MeshRenderer:
 
     def depth(self, dataset: BOPDataset, ds_index: int, obj_ids: list[int], R: np.ndarray, t: np.ndarray,
               K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        from .render import Renderer
+        from deep6dpose.render.renderer import Renderer
 
         if self._size != size:
             if self._r is not None:
@@ -242,7 +242,7 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, models_info: d
 
 
 def load_shards(paths: list[Path]) -> dict[str, Any]:
-    """Features memory-mapped (:class:`deep6dpose.pose_stage.MappedRows`), the targets in memory."""
+    """Features memory-mapped (:class:`deep6dpose.training.pose_stage.MappedRows`), the targets in memory."""
     if not paths:
         return {}
     small, feats = [], []
@@ -378,7 +378,7 @@ class CoordsStageOptions(CachedStageOptions):
 
 def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
     d = option_defaults(CoordsStageOptions)
-    p = stage_parser("python -m deep6dpose.coords_stage", __doc__.split("\n\n")[0], CoordsStageOptions, STATE_FILE)
+    p = stage_parser("python -m deep6dpose.training.coords_stage", __doc__.split("\n\n")[0], CoordsStageOptions, STATE_FILE)
     p.add_argument("--pose-source", default=d["pose_source"], choices=("regress", "pnp", "auto"),
                    help="the pose_source written into the output checkpoint")
     p.add_argument("--coords-from", default=d["coords_from"], metavar="FILE",

@@ -1,0 +1,1 @@
+"""Headless OpenGL rendering (moderngl on EGL): :class:`deep6dpose.render.renderer.Renderer`."""
