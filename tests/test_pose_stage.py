@@ -17,6 +17,7 @@ import torch
 from conftest import K_TINY, H, W, make_tiny_bop, rot, write_untrained_checkpoint
 from deep6dpose.training import pose_stage
 from deep6dpose.model.checkpoint import load_checkpoint, model_from_checkpoint
+from deep6dpose.model.provenance import portable_path
 from deep6dpose.data.bop import BOPDataset
 
 POSE_PREFIXES = pose_stage.POSE_PREFIXES
@@ -94,7 +95,7 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     assert new.classes == base.classes and new.summary["iterations"] == 7
     ps = new.summary["pose_stage"]
     assert ps["finished"] and ps["epochs"] == 2 and ps["train_samples"] > 0 and ps["val_samples"] > 0
-    assert ps["options"]["epochs"] == 2 and ps["options"]["checkpoint"] == str(ckpt)  # the typed options, stored
+    assert ps["options"]["epochs"] == 2 and ps["options"]["checkpoint"] == portable_path(str(ckpt))  # the typed options, stored
     assert math.isfinite(ps["val_median_re_deg"])
     rows = list(csv.DictReader(open(out / "history.csv")))
     assert int(rows[-1]["iteration"]) == ps["steps"] and {"loss_pose", "pose_rot", "pose_depth"} <= set(rows[0])
@@ -108,7 +109,7 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     assert pose_stage.main(cli(data, out / "model.safetensors", again, "--set", "beta=4")) == 0
     chained_ckpt = load_checkpoint(again / "model.safetensors")
     chained = chained_ckpt.summary["pose_stage"]
-    assert chained["from"] == str(out / "model.safetensors") and chained["previous"]["steps"] == ps["steps"]
+    assert chained["from"] == portable_path(str(out / "model.safetensors")) and chained["previous"]["steps"] == ps["steps"]
     # a warm start may change a loss weight: it is recorded, and stored in the config
     assert chained["set"] == ["beta=4"] and chained_ckpt.config.beta == 4 and "set" not in ps
 

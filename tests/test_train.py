@@ -17,6 +17,7 @@ import torch
 from conftest import make_tiny_bop
 from deep6dpose.inference.predictor import Predictor
 from deep6dpose.cli.common import options_record
+from deep6dpose.model.provenance import portable_path, portable_summary
 from deep6dpose.training.train import EpochSampler, main, parse_args
 from deep6dpose.training.engine import lr_factor
 
@@ -48,13 +49,13 @@ def test_a_few_steps_write_a_usable_checkpoint_and_history(data: Path, tmp_path:
     assert [o for o, _ in p.classes] == [1, 2, 3]
     assert p.summary["iterations"] == 4 and len(p.summary["loss_history"]["loss"]) == 4
     # the typed options are stored as parsed (the recipe of a checkpoint can be read back from it)
-    assert p.summary["options"] == options_record(parse_args(args(data, out, 4)))
+    assert p.summary["options"] == portable_summary(options_record(parse_args(args(data, out, 4))))
     assert p.summary["options"]["set"][-1] == "box_head_dim=64" and p.summary["options"]["iterations"] == 4
     assert main(args(data, tmp_path / "other", 4, "--resume")) == 2  # nothing to resume: one clear error
     # fine-tuning from it keeps what the starting checkpoint had been trained with
     assert main(args(data, tmp_path / "tuned", 2, "--init", str(out / "model.safetensors"))) == 0
     init = Predictor.from_checkpoint(tmp_path / "tuned" / "model.safetensors", device="cpu").summary["init"]
-    assert init["from"] == str(out / "model.safetensors") and init["iterations"] == 4 and "loss_history" not in init
+    assert init["from"] == portable_path(str(out / "model.safetensors")) and init["iterations"] == 4 and "loss_history" not in init
 
 
 def _state(out: Path) -> dict:

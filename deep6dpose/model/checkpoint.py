@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from deep6dpose.model.config import ModelConfig
+from deep6dpose.model.provenance import portable_summary
 from deep6dpose.errors import CheckpointError, InputError
 from deep6dpose.fileio import atomic_output, check_path_name, json_value, parse_json
 from deep6dpose.geometry import check_image_size, check_intrinsics
@@ -54,7 +55,9 @@ class Checkpoint:
         models_info: obj_id -> BOP ``models_info.json`` entry (``diameter``, ``min_x`` ..., ``size_x`` ...,
             optional ``symmetries_discrete`` (list of 16 floats), ``symmetries_continuous``), mm.
         K: (3, 3) default intrinsics; image_size: (height, width) they belong to.
-        summary: free-form training summary (iterations, images seen, data, timings, ``loss_history`` ...).
+        summary: free-form training summary (iterations, images seen, data, timings, ``loss_history`` ...);
+            stored with its paths made portable (``$DATA/...``, ``$RUNS/...`` or names: see
+            :mod:`deep6dpose.model.provenance`).
     """
 
     state_dict: dict[str, torch.Tensor]
@@ -66,7 +69,8 @@ class Checkpoint:
     summary: dict[str, Any] = field(default_factory=dict)
 
     def metadata(self) -> dict[str, Any]:
-        """The JSON document stored beside the weights."""
+        """The JSON document stored beside the weights (the summary's absolute paths rewritten by
+        :func:`~deep6dpose.model.provenance.portable_summary`)."""
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -75,7 +79,7 @@ class Checkpoint:
             "models_info": {str(k): json_value(v) for k, v in self.models_info.items()},
             "K": np.asarray(self.K, dtype=float).reshape(3, 3).tolist(),
             "image_size": [int(self.image_size[0]), int(self.image_size[1])],
-            "summary": json_value(self.summary),
+            "summary": portable_summary(json_value(self.summary)),
         }
 
 
