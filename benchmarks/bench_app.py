@@ -8,7 +8,7 @@ overlay image is on the page. Every upload is a different image (the page caches
 so the network runs each time. The first page load, which loads the checkpoint, is reported separately.
 Browser transfer and rendering are not included (AppTest has no browser).
 
-    .venv/bin/python benchmarks/bench_app.py --checkpoint /tmp/objects.safetensors --threads 2 \
+    .venv/bin/python benchmarks/bench_app.py --checkpoint assets/checkpoints/objects.safetensors --threads 2 \
         --out-json out/bench_app.json --out-md out/bench_app.md
 """
 

@@ -9,7 +9,7 @@ same uint8 images converted to float. A second pass with wrappers around the sub
 breakdown. Random weights detect little at the default thresholds, so the detection count of every row is
 recorded: the RoI heads' cost grows with it.
 
-    .venv/bin/python benchmarks/bench_inference.py --threads 2 --checkpoint /tmp/objects.safetensors \
+    .venv/bin/python benchmarks/bench_inference.py --threads 2 --checkpoint assets/checkpoints/objects.safetensors \
         --out-json out/bench_inference.json --out-md out/bench_inference.md
 
 Threads follow :mod:`deep6dpose.threads` (``--threads`` is its maximum, ``--thread-policy`` its policy; the flags

@@ -12,7 +12,7 @@
     python scripts/figures.py refine --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --n 8 --out docs/refine_objects.png
 
-    python scripts/figures.py simreal --data $LMO --split test --out /tmp/sim_vs_real_lmo.png
+    python scripts/figures.py simreal --data $LMO --split test --out out/sim_vs_real_lmo.png
 
     python scripts/figures.py compare --report "ours=eval/a/report.json" --report "paper=eval/b/report.json" \
         --title "objects, held-out renders" --out docs/pose_heads.png
