@@ -60,7 +60,7 @@ def bench_preset(preset: str, batches: list, classes: list, models_info: dict, w
 
     from deep6dpose.model.config import get_config
     from deep6dpose.model.network import build_model, count_parameters, weighted_loss
-    from deep6dpose.training.train import symmetry_rotations
+    from deep6dpose.geometry.symmetry import symmetry_rotations
 
     torch.manual_seed(0)
     cfg = get_config(preset).replace(backbone_weights=None)

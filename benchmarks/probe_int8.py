@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    import deep6dpose.evaluation.evaluate as evaluate
+    import deep6dpose.cli.evaluate as evaluate
     from deep6dpose.inference.predictor import Predictor
 
     torch.set_num_threads(a.threads)

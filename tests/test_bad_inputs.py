@@ -307,7 +307,7 @@ def test_malicious_pickles_are_live_but_never_run(name, tmp_path):
     subprocess.run([PY, "-c", f"import sys, pickle, torch\n{loader}\n", str(path)], cwd=unsafe,
                    capture_output=True, timeout=120)
     assert (unsafe / mbi.PICKLE_MARKER).exists()
-    r = subprocess.run([PY, "-m", "deep6dpose.evaluation.evaluate", "--checkpoint", str(path), "--data", str(REPO / "assets" / "samples")],
+    r = subprocess.run([PY, "-m", "deep6dpose.cli.evaluate", "--checkpoint", str(path), "--data", str(REPO / "assets" / "samples")],
                        cwd=safe, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 2 and not (safe / mbi.PICKLE_MARKER).exists()
 
@@ -338,7 +338,7 @@ def good_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
 def test_evaluate_cli_refuses_bad_checkpoints(name, tiny_bop, tmp_path, capsys, monkeypatch):
-    from deep6dpose.evaluation.evaluate import main
+    from deep6dpose.cli.evaluate import main
 
     monkeypatch.chdir(tmp_path)
     path = BAD / "checkpoints" / name
@@ -352,7 +352,7 @@ def test_evaluate_cli_refuses_bad_checkpoints(name, tiny_bop, tmp_path, capsys, 
                          + [("intrinsics", n) for n in sorted(BAD_INTRINSICS) if n.startswith("K_")]
                          + [("images", n) for n in ("empty.png", "truncated.png", "random_bytes.png")])
 def test_evaluate_cli_refuses_bad_dataset_files(kind, name, tiny_bop, good_checkpoint, tmp_path, capsys):
-    from deep6dpose.evaluation.evaluate import main
+    from deep6dpose.cli.evaluate import main
 
     scene = tiny_bop.split_dir / "000000"
     target = {"gt": scene / "scene_gt.json", "intrinsics": scene / "scene_camera.json",
@@ -371,15 +371,15 @@ def test_cli_processes_exit_2_with_one_line(tmp_path, tiny_bop):
     shutil.copytree(tiny_bop.root, broken)
     shutil.copyfile(BAD / "gt" / "not_rotation.json", broken / "train" / "000000" / "scene_gt.json")
     cases = [
-        (["deep6dpose.synth.generator", "--models", "/nonexistent", "--out", str(tmp_path / "s"), "--num-images", "2"],
+        (["deep6dpose.cli.synth", "--models", "/nonexistent", "--out", str(tmp_path / "s"), "--num-images", "2"],
          "/nonexistent"),
-        (["deep6dpose.synth.generator", "--models", str(BAD / "gt"), "--out", str(tmp_path / "s"), "--num-images", "2"],
+        (["deep6dpose.cli.synth", "--models", str(BAD / "gt"), "--out", str(tmp_path / "s"), "--num-images", "2"],
          "no BOP models"),
-        (["deep6dpose.evaluation.evaluate", "--checkpoint", str(BAD / "checkpoints/truncated.safetensors"), "--data",
+        (["deep6dpose.cli.evaluate", "--checkpoint", str(BAD / "checkpoints/truncated.safetensors"), "--data",
           str(tiny_bop.root)], "truncated"),
-        (["deep6dpose.evaluation.evaluate", "--checkpoint", str(BAD / "checkpoints/random_bytes.safetensors"), "--data",
+        (["deep6dpose.cli.evaluate", "--checkpoint", str(BAD / "checkpoints/random_bytes.safetensors"), "--data",
           str(broken)], "not a rotation matrix"),  # the dataset is read first
-        (["deep6dpose.evaluation.evaluate", "--checkpoint", "/nonexistent.safetensors", "--data", str(tiny_bop.root)],
+        (["deep6dpose.cli.evaluate", "--checkpoint", "/nonexistent.safetensors", "--data", str(tiny_bop.root)],
          "file not found"),
     ]
     for args, text in cases:

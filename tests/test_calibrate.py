@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from conftest import K_TINY, H, W, make_tiny_bop, write_untrained_checkpoint
+from deep6dpose.cli import calibrate as CC
 from deep6dpose.training import calibrate as C
 from deep6dpose.model.checkpoint import load_checkpoint
 from deep6dpose.data.bop import BOPDataset
@@ -115,7 +116,7 @@ def test_calibrate_runs_the_real_network_end_to_end(tiny, tmp_path):
     ds = BOPDataset(tiny.root)
     src = write_untrained_checkpoint(tmp_path / "in.safetensors", [(o, f"cube{o}") for o in ds.obj_ids],
                                      ds.models_info, K_TINY, (H, W))
-    r = subprocess.run([sys.executable, "-m", "deep6dpose.training.calibrate", "--checkpoint", str(src), "--data",
+    r = subprocess.run([sys.executable, "-m", "deep6dpose.cli.calibrate", "--checkpoint", str(src), "--data",
                         str(tiny.root), "--out", str(tmp_path / "out.safetensors"), "--no-progress"],
                        capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
     assert r.returncode == 0, r.stderr
@@ -127,11 +128,11 @@ def test_calibrate_runs_the_real_network_end_to_end(tiny, tmp_path):
 
 
 def test_cli_errors_name_the_argument(tmp_path, capsys):
-    assert C.main(["--checkpoint", str(tmp_path / "none.safetensors"), "--data", str(tmp_path), "--out", "x"]) == 2
+    assert CC.main(["--checkpoint", str(tmp_path / "none.safetensors"), "--data", str(tmp_path), "--out", "x"]) == 2
     assert "none.safetensors" in capsys.readouterr().err
     (tmp_path / "c.safetensors").write_bytes(b"x")
-    assert C.main(["--checkpoint", str(tmp_path / "c.safetensors"), "--data", str(tmp_path / "nodir"), "--out", "x"]) == 2
+    assert CC.main(["--checkpoint", str(tmp_path / "c.safetensors"), "--data", str(tmp_path / "nodir"), "--out", "x"]) == 2
     assert "--data" in capsys.readouterr().err
-    assert C.main(["--checkpoint", str(tmp_path / "c.safetensors"), "--data", str(tmp_path), "--out", "x",
+    assert CC.main(["--checkpoint", str(tmp_path / "c.safetensors"), "--data", str(tmp_path), "--out", "x",
                    "--max-images", "0"]) == 2
     assert "--max-images" in capsys.readouterr().err

@@ -2,14 +2,16 @@
 
 A renamed or removed option would otherwise leave the recipe of the bundled checkpoints silently wrong. Shell
 variables set inside a block (``T="..."``) are expanded, ``$DATA``-style placeholders become dummy paths; the
-arguments are only parsed, nothing runs (error_budget has no separate parser: its main must fail on the missing
-folder with a user error, exit status 2, not with an argparse usage error).
+arguments are only parsed, nothing runs (with each console script's own parser; error_budget's main must also fail on the
+missing folder with a user error, exit status 2, not with an argparse usage error).
 """
 
 from __future__ import annotations
 
+import importlib
 import re
 import shlex
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -51,30 +53,14 @@ def test_the_recipe_and_the_readme_are_covered():
 @pytest.mark.parametrize("argv", [argv for _, argv in COMMANDS], ids=[label for label, _ in COMMANDS])
 def test_documented_command_parses(argv: list[str]) -> None:
     tool, args = argv[0].rsplit("/", 1)[1], argv[1:]
-    if tool == "deep6dpose-train":
-        from deep6dpose.training.train import parse_args
-    elif tool == "deep6dpose-pose-stage":
-        from deep6dpose.training.pose_stage import parse_args
-    elif tool == "deep6dpose-coords-stage":
-        from deep6dpose.training.coords_stage import parse_args
-    elif tool == "deep6dpose-synth":
-        from deep6dpose.synth.generator import build_parser
-        parse_args = build_parser().parse_args
-    elif tool == "deep6dpose-calibrate":
-        from deep6dpose.training.calibrate import build_parser
-        parse_args = build_parser().parse_args
-    elif tool == "deep6dpose-evaluate":
-        from deep6dpose.evaluation.evaluate import build_parser
-        parse_args = build_parser().parse_args
-    elif tool == "deep6dpose-recipe":
-        from deep6dpose.training.recipes import _parser
-        parse_args = _parser().parse_args
-    elif tool == "deep6dpose-error-budget":
-        from deep6dpose.evaluation.error_budget import main
-        assert main(args) == 2  # parsed, then refused: the --eval folder does not exist
-        return
-    else:
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    if tool not in scripts:
         pytest.fail(f"unknown tool {tool}")
+    cli = importlib.import_module(scripts[tool].split(":")[0])
+    if tool == "deep6dpose-error-budget":
+        assert cli.main(args) == 2  # parsed, then refused: the --eval folder does not exist
+        return
+    parse_args = getattr(cli, "parse_args", None) or cli.build_parser().parse_args
     try:
         parse_args(args)
     except SystemExit as e:  # argparse: unknown option, bad value

@@ -13,7 +13,8 @@ import pytest
 
 from conftest import rot
 from deep6dpose.evaluation import error_budget as B
-from deep6dpose.evaluation import evaluate as E
+from deep6dpose.cli import error_budget as BC
+from deep6dpose.cli import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.structures import Detection
 import test_evaluate
@@ -63,7 +64,7 @@ def run_eval(tiny_bop, tmp_path, monkeypatch):
 def test_each_swap_repairs_exactly_its_own_error(tiny_bop, tmp_path, monkeypatch, capsys):
     out = run_eval(tiny_bop, tmp_path, monkeypatch)
     capsys.readouterr()
-    assert B.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test", "--out", str(tmp_path / "b.json")]) == 0
+    assert BC.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test", "--out", str(tmp_path / "b.json")]) == 0
     printed = capsys.readouterr().out
     budget = json.loads((tmp_path / "b.json").read_text())
     assert budget["n_gt"] == 5 and budget["n_matched"] == 4  # the 5 %-visible brick is ignored, the can missed
@@ -87,10 +88,10 @@ def test_a_report_of_another_run_or_dataset_is_refused_by_name(tiny_bop, tmp_pat
     row = next(r for r in report["gt_rows"] if r["det_index"] is not None)
     row["add_s"] += 5.0
     (out / "report.json").write_text(json.dumps(report))
-    assert B.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test"]) == 2
+    assert BC.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test"]) == 2
     assert "in the report: --data is not the evaluated dataset" in capsys.readouterr().err
     (out / "report.json").unlink()
-    assert B.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test"]) == 2
+    assert BC.main(["--eval", str(out), "--data", str(tiny_bop), "--split", "test"]) == 2
     assert f"--eval {out}: cannot read report.json" in capsys.readouterr().err
 
 

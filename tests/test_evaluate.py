@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deep6dpose.cli import evaluate as EC
 from deep6dpose.evaluation import evaluate as E
 from deep6dpose.data import bop
 from deep6dpose.geometry import so3_exp
@@ -212,20 +213,20 @@ def test_bad_targets_files_are_refused_naming_the_entry_and_field(tmp_path, cont
 
 @pytest.fixture
 def oracle_cli(tiny_bop, tmp_path, monkeypatch):
-    """``evaluate.main`` with the predictor loader replaced by the oracle: (dataset, checkpoint placeholder, list
+    """``deep6dpose.cli.evaluate.main`` with the predictor loader replaced by the oracle: (dataset, checkpoint placeholder, list
     of the ``class_agnostic_nms`` values the loader was called with)."""
     ds = bop.BOPDataset(tiny_bop, split="test")
     ckpt = tmp_path / "model.safetensors"
     ckpt.write_bytes(b"not read: the predictor loader is replaced")
     seen: list = []
-    monkeypatch.setattr(E, "_load_predictor", lambda path, device, nms=None, pose_source=None, overrides=(): seen.append(nms) or Oracle(ds))
+    monkeypatch.setattr(EC, "_load_predictor", lambda path, device, nms=None, pose_source=None, overrides=(): seen.append(nms) or Oracle(ds))
     return ds, ckpt, seen
 
 
 def test_cli_writes_report_json_and_bop_csv(tiny_bop, tmp_path, oracle_cli, capsys):
     ds, ckpt, _ = oracle_cli
     out = tmp_path / "eval"
-    rc = E.main(["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress"])
+    rc = EC.main(["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress"])
     assert rc == 0
     printed = capsys.readouterr().out
     md = (out / "report.md").read_text()
@@ -248,14 +249,14 @@ def test_cli_class_agnostic_nms_reaches_the_predictor(tiny_bop, tmp_path, oracle
     extra = [] if flag is None else ["--class-agnostic-nms", flag]
     argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(tmp_path / "e"),
             "--max-images", "1", "--no-progress", *extra]
-    assert E.main(argv) == 0
+    assert EC.main(argv) == 0
     assert seen == [expect] and type(seen[0]) is type(expect)
 
 
 @pytest.mark.parametrize("bad", ["0", "-0.2", "1.5", "abc", ""])
 def test_cli_class_agnostic_nms_refuses_values_outside_0_1(bad, capsys):
     with pytest.raises(SystemExit) as e:
-        E.build_parser().parse_args(["--checkpoint", "c", "--data", "d", "--class-agnostic-nms", bad])
+        EC.build_parser().parse_args(["--checkpoint", "c", "--data", "d", "--class-agnostic-nms", bad])
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--class-agnostic-nms" in err and "expected 'off' or an IoU in (0, 1]" in err
@@ -266,7 +267,7 @@ def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_
     out = tmp_path / "eval"
     argv = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--out", str(out), "--no-progress",
             "--score-threshold", "0.6", "--score-sweep"]
-    assert E.main(argv) == 0
+    assert EC.main(argv) == 0
     md = capsys.readouterr().out
     assert "By score threshold" in md and "| 0.60 |" in md and "| 0.50 |" not in md
     sweep = json.loads((out / "report.json").read_text())["score_sweep"]
@@ -276,7 +277,7 @@ def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deep6dpose.evaluation.evaluate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "deep6dpose.cli.evaluate", *args], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parents[1], timeout=120)
 
 
@@ -284,14 +285,14 @@ def test_cli_targets_evaluate_the_listed_images_and_refuse_a_second_protocol(tin
     _, ckpt, _ = oracle_cli
     targets = _write_targets(tmp_path / "t.json", [(3, 1, 2, 1)])
     base = ["--checkpoint", str(ckpt), "--data", str(tiny_bop), "--split", "test", "--no-progress", "--targets", str(targets)]
-    assert E.main([*base, "--out", str(tmp_path / "eval")]) == 0
+    assert EC.main([*base, "--out", str(tmp_path / "eval")]) == 0
     d = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert d["num_images"] == 1 and {(r["scene_id"], r["im_id"]) for r in d["gt_rows"]} == {(3, 1)}
     capsys.readouterr()
-    assert E.main([*base, "--best-per-object"]) == 2
+    assert EC.main([*base, "--best-per-object"]) == 2
     assert "--targets and --best-per-object are two protocols" in capsys.readouterr().err
     elsewhere = _write_targets(tmp_path / "other.json", [(7, 1, 2, 1)])
-    assert E.main([*base[:-1], str(elsewhere)]) == 2
+    assert EC.main([*base[:-1], str(elsewhere)]) == 2
     assert f"--targets {elsewhere}: lists none of the 3 images of --data {tiny_bop}" in capsys.readouterr().err
 
 
@@ -338,7 +339,7 @@ def test_lmo_targets_list_every_test_image():
 @pytest.mark.skipif(not LMO.is_dir(), reason="needs ../shared/data/lmo")
 def test_rendered_gt_masks_agree_with_bbox_visib_on_lmo():
     try:
-        masks = E._RenderedMasks(bop.BOPDataset(LMO, split="test"))
+        masks = E.RenderedMasks(bop.BOPDataset(LMO, split="test"))
         ds = masks.dataset
         gts = ds.gt(1)
         rendered = masks(1, gts)
@@ -363,13 +364,13 @@ def test_set_changes_test_time_fields_only_and_checks_their_values(tmp_path, cap
     root = Path(__file__).resolve().parents[1]
     common = ["--checkpoint", str(root / "assets" / "checkpoints" / "objects.safetensors"), "--data",
               str(root / "assets" / "samples"), "--split", "test", "--max-images", "2", "--no-progress"]
-    assert E.main([*common, "--out", str(tmp_path / "a")]) == 0
-    assert E.main([*common, "--out", str(tmp_path / "b"), "--set", "rpn_post_nms_top_n_test=1",
+    assert EC.main([*common, "--out", str(tmp_path / "a")]) == 0
+    assert EC.main([*common, "--out", str(tmp_path / "b"), "--set", "rpn_post_nms_top_n_test=1",
                    "--set", "box_detections_per_img=1"]) == 0
     n_all = len((tmp_path / "a" / "results.csv").read_text().splitlines())
     n_one = len((tmp_path / "b" / "results.csv").read_text().splitlines())
     assert n_all > 3 and n_one <= 3  # the header and at most one detection per image
-    assert E.main([*common, "--out", str(tmp_path / "c"), "--set", "pose_fc=[8]"]) == 2  # the weights depend on it
+    assert EC.main([*common, "--out", str(tmp_path / "c"), "--set", "pose_fc=[8]"]) == 2  # the weights depend on it
     assert "'pose_fc=[8]': expected KEY=JSON with KEY one of rpn_pre_nms_top_n_test" in capsys.readouterr().err
-    assert E.main([*common, "--out", str(tmp_path / "c"), "--set", "box_detections_per_img=1000000"]) == 2
+    assert EC.main([*common, "--out", str(tmp_path / "c"), "--set", "box_detections_per_img=1000000"]) == 2
     assert "box_detections_per_img' must be between 1 and 1000" in capsys.readouterr().err

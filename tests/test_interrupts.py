@@ -160,7 +160,7 @@ def test_evaluate_killed_keeps_the_previous_report(tiny_bop, tmp_path):
     out.mkdir()
     previous = json.dumps({"previous": True}, indent=1)
     (out / "report.json").write_text(previous)
-    proc = subprocess.Popen([PY, "-m", "deep6dpose.evaluation.evaluate", "--checkpoint", str(ckpt), "--data",
+    proc = subprocess.Popen([PY, "-m", "deep6dpose.cli.evaluate", "--checkpoint", str(ckpt), "--data",
                              str(tiny_bop.root), "--out", str(out), "--no-progress"], env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.5)  # importing torch and loading the checkpoint: well before the report is written
@@ -168,7 +168,7 @@ def test_evaluate_killed_keeps_the_previous_report(tiny_bop, tmp_path):
     proc.wait()
     assert (out / "report.json").read_text() == previous
     # and an uninterrupted run replaces it with a complete report
-    r = subprocess.run([PY, "-m", "deep6dpose.evaluation.evaluate", "--checkpoint", str(ckpt), "--data", str(tiny_bop.root),
+    r = subprocess.run([PY, "-m", "deep6dpose.cli.evaluate", "--checkpoint", str(ckpt), "--data", str(tiny_bop.root),
                         "--out", str(out), "--no-progress"], env=ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "previous" not in json.loads((out / "report.json").read_text())

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from conftest import K_TINY, H, W, make_tiny_bop, rot, write_untrained_checkpoint
-from deep6dpose.training import pose_stage
+from deep6dpose.cli import pose_stage as pose_stage_cli
+from deep6dpose.training import feature_cache, pose_stage
 from deep6dpose.model.checkpoint import load_checkpoint, model_from_checkpoint
 from deep6dpose.data.bop import BOPDataset
 
@@ -84,7 +85,7 @@ def test_rotation_error_knows_angles_and_symmetries():
 def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_path):
     data, ckpt = setup
     out = tmp_path / "run"
-    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out)) == 0
     shards = sorted((out / "cache").glob("shard_*.npz"))
     assert len(shards) == 3  # one per image (3 images), the last held out
     base, new = load_checkpoint(ckpt), load_checkpoint(out / "model.safetensors")
@@ -101,11 +102,11 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
     assert (out / "loss_curves.png").is_file()
     # a second run reuses the finished shards instead of recomputing them
     mtimes = [s.stat().st_mtime_ns for s in shards]
-    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out)) == 0
     assert [s.stat().st_mtime_ns for s in shards] == mtimes
     # a stage started from a pose-stage checkpoint keeps the earlier stage's record
     again = tmp_path / "again"
-    assert pose_stage.main(cli(data, out / "model.safetensors", again, "--set", "beta=4")) == 0
+    assert pose_stage_cli.main(cli(data, out / "model.safetensors", again, "--set", "beta=4")) == 0
     chained_ckpt = load_checkpoint(again / "model.safetensors")
     chained = chained_ckpt.summary["pose_stage"]
     assert chained["from"] == str(out / "model.safetensors") and chained["previous"]["steps"] == ps["steps"]
@@ -115,7 +116,7 @@ def test_only_the_pose_branch_is_trained_and_written_with_a_summary(setup, tmp_p
 
 def test_a_stopped_run_resumes_to_the_same_weights(setup, tmp_path, monkeypatch):
     data, ckpt = setup
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "straight")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "straight")) == 0
 
     calls = {"n": 0}
     real_loss = pose_stage.pose_loss
@@ -129,12 +130,12 @@ def test_a_stopped_run_resumes_to_the_same_weights(setup, tmp_path, monkeypatch)
     handler = signal.getsignal(signal.SIGTERM)
     monkeypatch.setattr(pose_stage, "pose_loss", loss_then_signal)
     out = tmp_path / "stopped"
-    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out)) == 0
     assert signal.getsignal(signal.SIGTERM) is handler  # the stage's handler is removed again
     partial = load_checkpoint(out / "model.safetensors").summary["pose_stage"]
     assert not partial["finished"] and partial["steps"] == 3
     monkeypatch.setattr(pose_stage, "pose_loss", real_loss)
-    assert pose_stage.main(cli(data, ckpt, out, "--resume")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out, "--resume")) == 0
     a = load_checkpoint(tmp_path / "straight" / "model.safetensors").state_dict
     b = load_checkpoint(out / "model.safetensors").state_dict
     for k in a:
@@ -147,25 +148,25 @@ def test_unknown_objects_and_a_missing_state_are_refused_by_name(setup, tmp_path
     ds = BOPDataset(data)
     two = write_untrained_checkpoint(tmp_path / "two.safetensors", [(1, "a"), (2, "b")], ds.models_info, K_TINY,
                                      (H, W))
-    assert pose_stage.main(cli(data, two, tmp_path / "run")) == 2
+    assert pose_stage_cli.main(cli(data, two, tmp_path / "run")) == 2
     assert "obj_ids [3]" in capsys.readouterr().err
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "none", "--resume")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "none", "--resume")) == 2
     assert "pose_stage_state.pt does not exist" in capsys.readouterr().err
 
 
 def test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them(setup, tmp_path):
     data, ckpt = setup
     out = tmp_path / "run"
-    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out, "--epochs", "1")) == 0
     shards = sorted((out / "cache").glob("shard_*.npz"))
     mtimes = [s.stat().st_mtime_ns for s in shards]
     ds = BOPDataset(data)
     other = write_untrained_checkpoint(tmp_path / "other.safetensors", [(o, f"cube{o}") for o in ds.obj_ids],
                                        ds.models_info, K_TINY, (H, W), seed=1)
-    assert pose_stage.main(cli(data, other, out, "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, other, out, "--epochs", "1")) == 0
     assert all(s.stat().st_mtime_ns != m for s, m in zip(shards, mtimes))  # other weights: every shard rebuilt
     mtimes = [s.stat().st_mtime_ns for s in shards]
-    assert pose_stage.main(cli(data, other, out, "--epochs", "1", "--data", str(data))) == 0  # data twice
+    assert pose_stage_cli.main(cli(data, other, out, "--epochs", "1", "--data", str(data))) == 0  # data twice
     assert len(list((out / "cache").glob("shard_*.npz"))) == 6
     assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the first three images' shards are kept
 
@@ -174,12 +175,12 @@ def test_a_cache_larger_than_the_free_memory_is_noted_and_still_trains(setup, tm
     data, ckpt = setup
     out = tmp_path / "run"
     monkeypatch.setattr(pose_stage, "available_memory_bytes", lambda: 1024)  # 1 kB free
-    assert pose_stage.main(cli(data, ckpt, out)) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out)) == 0
     err = capsys.readouterr().err
     assert "note: the feature cache (3 shards in" in err and "read from disk (memory-mapped)" in err
     assert load_checkpoint(out / "model.safetensors").summary["pose_stage"]["finished"]
     shards = sorted((out / "cache").glob("shard_*.npz"))
-    need = sum(p.stat().st_size + pose_stage.feats_path(p).stat().st_size for p in shards)
+    need = sum(p.stat().st_size + feature_cache.feats_path(p).stat().st_size for p in shards)
     assert pose_stage.memory_note(shards, None) is None  # unknown free memory: no note
     assert pose_stage.memory_note(shards, 2 * need) is None
     assert "GiB of memory are available" in pose_stage.memory_note(shards, need)
@@ -190,13 +191,13 @@ def test_a_cache_larger_than_the_free_memory_is_noted_and_still_trains(setup, tm
 def test_features_are_memory_mapped_and_gathered_in_index_order(setup, tmp_path):
     data, ckpt = setup
     out = tmp_path / "run"
-    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out, "--epochs", "1")) == 0
     shards = sorted((out / "cache").glob("shard_*.npz"))
     loaded = pose_stage.load_shards(shards)
     rows = loaded["feats"]
     assert isinstance(rows, pose_stage.MappedRows)
     assert all(isinstance(a, np.memmap) for a in rows.arrays)
-    whole = np.concatenate([np.load(pose_stage.feats_path(p)) for p in shards])
+    whole = np.concatenate([np.load(feature_cache.feats_path(p)) for p in shards])
     assert rows.shape == whole.shape and len(rows) == len(loaded["labels"]) == len(whole)
     idx = torch.randperm(len(whole), generator=torch.Generator().manual_seed(0))  # across shard borders
     got = rows[idx]
@@ -210,36 +211,36 @@ def test_features_are_memory_mapped_and_gathered_in_index_order(setup, tmp_path)
 def test_shards_without_their_features_file_are_rebuilt(setup, tmp_path, capsys):
     data, ckpt = setup
     out = tmp_path / "run"
-    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out, "--epochs", "1")) == 0
     shards = sorted((out / "cache").glob("shard_*.npz"))
     # an older version kept the features inside the .npz; a lost or truncated features file is the same case
     with np.load(shards[0]) as z:
         old = {k: z[k] for k in z.files}
-    np.savez(shards[0], feats=np.load(pose_stage.feats_path(shards[0])), **old)
-    pose_stage.feats_path(shards[0]).unlink()
-    np.save(pose_stage.feats_path(shards[1]), np.load(pose_stage.feats_path(shards[1]))[:1])
+    np.savez(shards[0], feats=np.load(feature_cache.feats_path(shards[0])), **old)
+    feature_cache.feats_path(shards[0]).unlink()
+    np.save(feature_cache.feats_path(shards[1]), np.load(feature_cache.feats_path(shards[1]))[:1])
     mtime = shards[2].stat().st_mtime_ns
     capsys.readouterr()
-    assert pose_stage.main(cli(data, ckpt, out, "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, out, "--epochs", "1")) == 0
     assert capsys.readouterr().err.count("rebuilding it") == 2
     assert shards[2].stat().st_mtime_ns == mtime
     for p in shards:
         with np.load(p) as z:
             assert "feats" not in z.files
-            assert len(np.load(pose_stage.feats_path(p), mmap_mode="r")) == len(z["labels"])
+            assert len(np.load(feature_cache.feats_path(p), mmap_mode="r")) == len(z["labels"])
 
 
 def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_detector(setup, tmp_path, capsys):
     data, ckpt = setup
     cache = tmp_path / "cache"
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "ours", "--cache", str(cache), "--epochs", "1")) == 0
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "ours", "--cache", str(cache), "--epochs", "1")) == 0
     assert not (tmp_path / "ours" / "cache").exists()
     shards = sorted(cache.glob("shard_*.npz"))
     mtimes = [s.stat().st_mtime_ns for s in shards]
     paper_head = ["--set", 'rotation="so3"', "--set", "rotation_frame=egocentric", "--set", "centre=box_centre",
                   "--set", "depth=focal", "--set", "pose_class_specific=false", "--set", "symmetry=none"]
     out = tmp_path / "paper_head"
-    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", out, "--cache", str(cache),
+    assert pose_stage_cli.main(cli(data, tmp_path / "ours" / "model.safetensors", out, "--cache", str(cache),
                                "--fresh-pose-branch", *paper_head)) == 0
     assert [s.stat().st_mtime_ns for s in shards] == mtimes  # the same features: nothing recomputed
     base, new = load_checkpoint(ckpt), load_checkpoint(out / "model.safetensors")
@@ -257,7 +258,7 @@ def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_d
     assert "previous" not in ps  # none of the earlier stage's pose weights remain
     # a repeat with another branch seed: the same cache, another initialisation and order
     again = tmp_path / "paper_head_seed1"
-    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+    assert pose_stage_cli.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
                                "--fresh-pose-branch", "--branch-seed", "1", *paper_head)) == 0
     assert [s.stat().st_mtime_ns for s in shards] == mtimes
     repeat = load_checkpoint(again / "model.safetensors")
@@ -265,10 +266,10 @@ def test_a_fresh_pose_branch_with_other_outputs_shares_the_cache_and_keeps_the_d
     assert not all(torch.equal(repeat.state_dict[k], new.state_dict[k]) for k in new.state_dict
                    if k.startswith(POSE_PREFIXES))
     # resuming needs the same branch options: the saved state records them
-    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+    assert pose_stage_cli.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
                                "--resume")) == 2
     assert "resume with the same" in capsys.readouterr().err
-    assert pose_stage.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
+    assert pose_stage_cli.main(cli(data, tmp_path / "ours" / "model.safetensors", again, "--cache", str(cache),
                                "--fresh-pose-branch", "--branch-seed", "1", "--resume", *paper_head)) == 0
 
 
@@ -280,19 +281,19 @@ def test_a_fresh_pose_branch_is_seeded_and_set_is_checked_by_name(setup, tmp_pat
     assert pose_keys and all(torch.equal(a[k], b[k]) for k in pose_keys)
     assert not all(torch.equal(a[k], c[k]) for k in pose_keys)
     assert not all(torch.equal(a[k], base.state_dict[k].float()) for k in pose_keys)
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "beta=6", "--set", "rotation=so3")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "r", "--set", "beta=6", "--set", "rotation=so3")) == 2
     assert "'rotation=so3'" in (err := capsys.readouterr().err) and "needs --fresh-pose-branch" in err
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "fpn_channels=64")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "r", "--set", "fpn_channels=64")) == 2
     assert "KEY one of pose_convs" in capsys.readouterr().err  # not a pose field at all: named as such
     warm = pose_stage.pose_stage_network(base, overrides=["beta=6", "symmetry=none", "pose_dropout=0.3"])
     assert (warm.cfg.beta, warm.cfg.symmetry, warm.roi_heads.cfg.beta) == (6, "none", 6)
     assert warm.roi_heads.pose_head.dropout == 0.3 and warm.cfg.pose_dropout == 0.3  # built into the head
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--set", "pose_dropout=1.5")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "r", "--set", "pose_dropout=1.5")) == 2
     assert re.search(r"pose_dropout'? must be (in \[0, 1\)|between 0 and 0\.99), got 1\.5", capsys.readouterr().err)
     assert all(torch.equal(warm.state_dict()[k], base.state_dict[k].float()) for k in pose_keys)
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "fpn_channels=64")) == 2
     assert "'fpn_channels=64'" in (err := capsys.readouterr().err) and "rotation_frame" in err
-    assert pose_stage.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "depth=metric")) == 2
+    assert pose_stage_cli.main(cli(data, ckpt, tmp_path / "r", "--fresh-pose-branch", "--set", "depth=metric")) == 2
     assert "depth must be one of 'focal', 'box'" in capsys.readouterr().err
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from deep6dpose.cli import recipe as recipe_cli
+from deep6dpose.cli import recipe_mark
 from deep6dpose.training import recipes
 from deep6dpose.model.checkpoint import read_metadata
 from deep6dpose.errors import InputError
@@ -19,24 +21,14 @@ ENV = {"DATA": "/nonexistent/data", "RUNS": "/nonexistent/runs", "LMO": "/nonexi
 
 
 def _parser(tool: str):
-    if tool == "deep6dpose-train":
-        from deep6dpose.training.train import parse_args
-        return parse_args
-    if tool == "deep6dpose-pose-stage":
-        from deep6dpose.training.pose_stage import parse_args
-        return parse_args
-    if tool == "deep6dpose-coords-stage":
-        from deep6dpose.training.coords_stage import parse_args
-        return parse_args
-    if tool == "deep6dpose-synth":
-        from deep6dpose.synth.generator import build_parser
-        return build_parser().parse_args
-    if tool == "deep6dpose-calibrate":
-        from deep6dpose.training.calibrate import build_parser
-        return build_parser().parse_args
-    if tool == "deep6dpose-recipe-mark":
-        return recipes._mark_parser().parse_args
-    raise AssertionError(tool)
+    """The parser of a recipe step's tool: that of the console script's module (``deep6dpose.cli.*``)."""
+    import importlib
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    cli = importlib.import_module(scripts[tool].split(":")[0])
+    assert cli.__name__ == recipes.TOOLS[tool]  # the runner's python -m module is the console script's
+    return getattr(cli, "parse_args", None) or cli.build_parser().parse_args
 
 
 @pytest.mark.parametrize("name", sorted(recipes.RECIPES))
@@ -84,7 +76,7 @@ def test_unknown_recipe_and_missing_folders_are_refused():
         recipes.plan("nope", ENV)
     with pytest.raises(InputError, match=r"this recipe needs --lmo"):
         recipes.plan("lmo", {**ENV, "LMO": ""})
-    assert recipes.main(["lmo", "--data", "/d", "--runs", "/r", "--dry-run"]) == 2
+    assert recipe_cli.main(["lmo", "--data", "/d", "--runs", "/r", "--dry-run"]) == 2
 
 
 def test_runner_runs_steps_in_order_and_stops_at_a_failure(tmp_path, monkeypatch, capsys):
@@ -102,7 +94,7 @@ def test_runner_runs_steps_in_order_and_stops_at_a_failure(tmp_path, monkeypatch
         return real([sys.executable, *cmd[3:]])  # python -m "" <args> -> python <args>
 
     monkeypatch.setattr(recipes.subprocess, "call", call)
-    assert recipes.main(["objects", "--runs", str(tmp_path)]) == 3
+    assert recipe_cli.main(["objects", "--runs", str(tmp_path)]) == 3
     assert made.read_text() == "1" and len(calls) == 2
     assert "step two failed (exit 3)" in capsys.readouterr().out
 
@@ -118,7 +110,7 @@ def test_mark_stores_the_recipe_and_keeps_the_weights(tmp_path):
                                      "min_y": -10.0, "min_z": -10.0, "size_x": 20.0, "size_y": 20.0,
                                      "size_z": 20.0}}, np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]]),
                                      (480, 640))
-    assert recipes.mark_main(["--checkpoint", str(src), "--recipe", "objects", "--out", str(tmp_path / "b.safetensors")]) == 0
+    assert recipe_mark.main(["--checkpoint", str(src), "--recipe", "objects", "--out", str(tmp_path / "b.safetensors")]) == 0
     summary = read_metadata(tmp_path / "b.safetensors")["summary"]
     assert summary["recipe"]["name"] == "objects"
     assert summary["recipe"]["commands"][0].startswith("deep6dpose-synth --models assets/objects")

@@ -12,7 +12,8 @@ from deep6dpose.data import bop
 from deep6dpose.errors import InputError
 from deep6dpose.geometry import project_points
 from deep6dpose.geometry import ray_rotation
-from deep6dpose.synth.generator import SceneGenerator, SynthOptions, generate_dataset, main
+from deep6dpose.cli.synth import main
+from deep6dpose.synth.generator import SceneGenerator, SynthOptions, generate_dataset
 
 EXTENTS = {1: (60.0, 40.0, 30.0), 2: (30.0, 30.0, 70.0), 3: (50.0, 50.0, 50.0)}
 OPTS = SynthOptions(width=160, height=120, K=(150.0, 148.0, 81.2, 58.9), objects_per_image=(3, 5),

@@ -17,7 +17,8 @@ import torch
 from conftest import make_tiny_bop
 from deep6dpose.inference.predictor import Predictor
 from deep6dpose.cli.common import options_record
-from deep6dpose.training.train import EpochSampler, main, parse_args
+from deep6dpose.cli.train import main, parse_args
+from deep6dpose.training.train import EpochSampler
 from deep6dpose.training.engine import lr_factor
 
 COMMON = ["--iterations", "{n}", "--batch-size", "1", "--workers", "0", "--threads", "1", "--log-every", "1",
@@ -64,7 +65,7 @@ def _state(out: Path) -> dict:
 def test_resume_after_sigkill_reaches_the_same_state(data: Path, tmp_path: Path):
     n = 12
     a, b = tmp_path / "a", tmp_path / "b"
-    cmd = [sys.executable, "-m", "deep6dpose.training.train"]
+    cmd = [sys.executable, "-m", "deep6dpose.cli.train"]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     subprocess.run(cmd + args(data, a, n, "--checkpoint-every-iters", "3"), check=True, env=env, timeout=300)
     proc = subprocess.Popen(cmd + args(data, b, n, "--checkpoint-every-iters", "3"), env=env)
@@ -89,7 +90,7 @@ def test_ddp_on_gloo_with_two_processes(data: Path, tmp_path: Path):
     assert torchrun, "torchrun comes with torch"
     out = tmp_path / "ddp"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.training.train"] + args(data, out, 3),
+    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.cli.train"] + args(data, out, 3),
                        env=env, timeout=300, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     st = _state(out)
@@ -121,7 +122,7 @@ def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_pat
     and exit 0."""
     out = tmp_path / "int"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    cmd = [sys.executable, "-m", "deep6dpose.training.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
+    cmd = [sys.executable, "-m", "deep6dpose.cli.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
     cmd[cmd.index("--workers") + 1] = "1"
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
     deadline = time.time() + 240
@@ -170,7 +171,7 @@ def test_stop_at_saves_a_resumable_state_on_the_full_schedule(data: Path, tmp_pa
     assert [float(r["lr"]) for r in a] == [float(r["lr"]) for r in b]
 
 
-@pytest.mark.parametrize("module", ["deep6dpose.training.train", "deep6dpose.training.pose_stage", "deep6dpose.training.coords_stage"])
+@pytest.mark.parametrize("module", ["deep6dpose.cli.train", "deep6dpose.cli.pose_stage", "deep6dpose.cli.coords_stage"])
 def test_each_training_cli_parses_into_its_typed_options(module: str):
     """Every flag is a field of the command's options dataclass and back (parse_options refuses a drift)."""
     import argparse

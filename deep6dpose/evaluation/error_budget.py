@@ -1,8 +1,8 @@
 """Which part of the pose limits ADD(-S)? The recall with the ground truth put into one pose component at a time.
 
-``python -m deep6dpose.evaluation.error_budget --eval DIR --data DIR [--split S] [--models DIR] [--out FILE.json]``
+``python -m deep6dpose.cli.error_budget --eval DIR --data DIR [--split S] [--models DIR] [--out FILE.json]``
 
-``DIR`` is the output folder of ``python -m deep6dpose.evaluation.evaluate`` (``report.json`` and ``results.csv``); the dataset
+``DIR`` is the output folder of ``deep6dpose-evaluate`` (``report.json`` and ``results.csv``); the dataset
 is the one it evaluated. For every evaluated ground-truth instance the matched estimate ``(R, t)`` is scored again
 with ADD(-S) after swapping in the ground truth of one component:
 
@@ -20,20 +20,16 @@ instance are the report's (``add_threshold``, ``add_s_metric``). Units: mm throu
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from deep6dpose.cli.common import run_cli
 from deep6dpose.data.bop import BOPDataset
 from deep6dpose.errors import InputError
 from deep6dpose.evaluation.evaluate import dataset_model_points
-from deep6dpose.fileio import atomic_write_text
 from deep6dpose.data.bop_results import load_bop_results
 from deep6dpose.metrics import add_or_adi
 
@@ -138,7 +134,7 @@ def read_report(eval_dir: str | Path) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
     if "gt_rows" not in report:
-        raise InputError(f"{path}: no gt_rows: not a report of python -m deep6dpose.evaluation.evaluate")
+        raise InputError(f"{path}: no gt_rows: not a report of deep6dpose-evaluate")
     return report
 
 
@@ -165,27 +161,3 @@ def budget_for_run(eval_dir: str | Path, dataset: BOPDataset, report: Mapping[st
             gt_poses[(*key, g.gt_id)] = (g.R, g.t)
     obj_ids = sorted({int(r["obj_id"]) for r in report["gt_rows"]})
     return error_budget(report["gt_rows"], estimates, gt_poses, dataset_model_points(dataset, obj_ids))
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status (0 ok, 2 user error)."""
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.evaluation.error_budget", description=__doc__.split("\n")[0])
-    p.add_argument("--eval", required=True, help="output folder of python -m deep6dpose.evaluation.evaluate")
-    p.add_argument("--data", required=True, help="the BOP dataset it evaluated (root or split folder)")
-    p.add_argument("--split", default=None, help="split folder under --data")
-    p.add_argument("--models", default=None, help="models folder (default: <data>/models)")
-    p.add_argument("--out", default=None, help="also write the budget as JSON here")
-    args = p.parse_args(argv)
-
-    def work() -> None:
-        report = read_report(args.eval)
-        budget = budget_for_run(args.eval, BOPDataset(args.data, split=args.split, models=args.models), report)
-        print(budget_markdown(budget, names=report_names(report)), end="")
-        if args.out:
-            atomic_write_text(args.out, json.dumps(budget, indent=2))
-
-    return run_cli(work)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

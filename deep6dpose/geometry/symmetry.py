@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["canonical_pose", "axis_rotation"]
+__all__ = ["canonical_pose", "axis_rotation", "symmetry_rotations"]
 
 
 def axis_rotation(axis: np.ndarray, theta: float) -> np.ndarray:
@@ -83,3 +83,26 @@ def canonical_pose(R: np.ndarray, t: np.ndarray, info: Mapping[str, Any] | None)
             best = (score, R_eq, t + R @ t_s)
     assert best is not None
     return best[1], best[2]
+
+
+def symmetry_rotations(classes: list[tuple[int, str]], models_info: Mapping[int, Mapping[str, Any]]
+                       ) -> dict[int, list[np.ndarray]]:
+    """Per class label (1-based, in the order of ``classes``), the rotation parts of the object's symmetry
+    transformations; a continuous symmetry is sampled every ~10 deg. Objects without symmetries get no entry.
+
+    Args:
+        classes: ``(obj_id, name)`` per class, label ``i + 1`` for entry ``i``.
+        models_info: BOP ``models_info`` per obj_id (``symmetries_discrete``, ``symmetries_continuous``).
+    Returns:
+        label -> list of (3, 3) float32 rotations, the identity first.
+    """
+    from deep6dpose.data.bop import symmetry_transformations  # BOP's definition of the set; read lazily
+
+    rots: dict[int, list[np.ndarray]] = {}
+    for i, (obj_id, _) in enumerate(classes):
+        info = models_info.get(obj_id, {})
+        if info.get("symmetries_discrete") or info.get("symmetries_continuous"):
+            step = 2 * math.sin(math.radians(5)) / 2  # ~10 deg between samples of a continuous symmetry
+            trs = symmetry_transformations(info, max_sym_disc_step=step)
+            rots[i + 1] = [np.asarray(R, dtype=np.float32) for R, _ in trs]
+    return rots

@@ -1,6 +1,6 @@
 """Train the object-coordinate head on cached RoI features of the frozen detector.
 
-``python -m deep6dpose.training.coords_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+``python -m deep6dpose.cli.coords_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
 
 The coordinate head (:class:`deep6dpose.model.network.CoordsPredictor`, a sibling of the mask head) predicts for every cell
 of a box the model coordinates of the surface seen there, and the pose is solved from them by PnP
@@ -29,7 +29,6 @@ Every other weight of ``IN`` is unchanged, so detections, masks and the regresse
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import sys
 from dataclasses import dataclass
@@ -41,7 +40,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from deep6dpose.cli.common import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
+from deep6dpose.cli.common import options_record
 from deep6dpose.model.config import ModelConfig
 from deep6dpose.data.coords import instance_coordinates, render_depth, sample_on_boxes
 from deep6dpose.data.bop import BOPDataset
@@ -50,8 +49,10 @@ from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import Deep6DPose, build_model, coords_loss
 from deep6dpose.inference.pnp import solve_pose
-from deep6dpose.training.pose_stage import MappedRows, available_memory_bytes, feats_path, jitter_boxes, network_fingerprint
-from deep6dpose.training.stage_options import CachedStageOptions, stage_parser
+from deep6dpose.training import feature_cache
+from deep6dpose.training.feature_cache import (augment_name, available_memory_bytes, build_shards, images_digest,
+                                              jitter_boxes, memory_note, network_fingerprint)
+from deep6dpose.training.stage_options import CachedStageOptions
 from deep6dpose.geometry.symmetry import canonical_pose
 from deep6dpose.training.engine import lr_factor, train_epochs, write_history
 
@@ -146,26 +147,9 @@ class _MeshRenderer:
 def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], args: CoordsStageOptions,
               out_size: int) -> str:
     """What a shard depends on: network, images, sampling options, seed, target grid and layout version."""
-    h = hashlib.sha256()
-    for i in indices:
-        b, j = dataset._index[i]
-        ds = dataset.bops[b]
-        h.update(f"{ds.split_dir.resolve()}:{ds.images[j][0]}:{ds.images[j][1]}:{i};".encode())
-    aug = type(dataset.augment).__name__ if dataset.augment is not None else "none"
-    return (f"v{_VERSION} net={fingerprint[:16]} images={h.hexdigest()[:16]} jitter={args.jitter} "
-            f"sigma={args.sigma_centre},{args.sigma_scale} seed={args.seed} augment={aug} grid={out_size} "
-            f"min_visib={dataset.min_visib_fract}")
-
-
-def _stored_key(path: Path) -> str | None:
-    try:
-        with np.load(path) as z:
-            key, rows = str(z["key"]), len(z["labels"])
-        if len(np.load(feats_path(path), mmap_mode="r")) != rows:
-            return None
-    except (OSError, ValueError, KeyError):
-        return None
-    return key
+    return (f"v{_VERSION} net={fingerprint[:16]} images={images_digest(dataset, indices)} jitter={args.jitter} "
+            f"sigma={args.sigma_centre},{args.sigma_scale} seed={args.seed} augment={augment_name(dataset)} "
+            f"grid={out_size} min_visib={dataset.min_visib_fract}")
 
 
 @torch.no_grad()
@@ -176,86 +160,63 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, models_info: d
     assert model.roi_heads.coords_predictor is not None
     cfg = model.cfg
     out_size = cfg.mask_roi_size * cfg.coords_upsample
-    n_shards = math.ceil(len(dataset) / args.shard_images)
-    paths = [cache_dir / f"shard_{k:05d}.npz" for k in range(n_shards)]
-    cache_dir.mkdir(parents=True, exist_ok=True)
     fingerprint = network_fingerprint(model)
     renderer = _MeshRenderer()
-    try:
-        for k, path in enumerate(paths):
-            idx = list(range(k * args.shard_images, min(len(dataset), (k + 1) * args.shard_images)))
-            key = shard_key(fingerprint, dataset, idx, args, out_size)
-            if path.is_file() and _stored_key(path) == key:
-                if progress:
-                    progress(k + 1, n_shards)
+
+    def make(idx: list[int]) -> dict[str, np.ndarray]:
+        loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=args.workers,
+                            collate_fn=collate_fn)
+        parts: dict[str, list[np.ndarray]] = {f: [] for f in ("feats",) + _SMALL}
+        for pos, ((image, ), (tgt, )) in enumerate(loader):
+            m = len(tgt["boxes"])
+            if m == 0:
                 continue
-            loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=args.workers,
-                                collate_fn=collate_fn)
-            parts: dict[str, list[np.ndarray]] = {f: [] for f in ("feats",) + _SMALL}
-            for pos, ((image, ), (tgt, )) in enumerate(loader):
-                m = len(tgt["boxes"])
-                if m == 0:
-                    continue
-                b, _ = dataset._index[idx[pos]]
-                H, W = image.shape[-2:]
-                obj_ids = [int(o) for o in tgt["obj_ids"]]
-                R, t, K = tgt["R"].numpy(), tgt["t"].numpy(), tgt["K"].numpy().astype(np.float64)
-                depth, inst = renderer.depth(dataset.bops[b], b, obj_ids, R, t, K, (H, W))
-                infos = [models_info.get(o) for o in obj_ids]
-                per = instance_coordinates(depth, inst, K, list(zip(R, t)), list(tgt["masks"].numpy().astype(bool)),
-                                           infos)
-                rng = np.random.default_rng([args.seed, int(tgt["image_id"])])
-                boxes = jitter_boxes(tgt["boxes"].numpy(), args.jitter, rng, args.sigma_centre, args.sigma_scale,
-                                     (H, W))
-                image_list, _ = model.transform([image])
-                feats = model.roi_heads.mask_roi_pool(model.backbone(image_list.tensors), [torch.from_numpy(boxes)],
-                                                      image_list.image_sizes)
-                for i, (coords, valid) in enumerate(per):
-                    sel = boxes[i * args.jitter:(i + 1) * args.jitter]
-                    tg, ok = sample_on_boxes(coords, valid, sel, out_size)
-                    Rc, tc = canonical_pose(R[i], t[i], infos[i])
-                    parts["coords"].append(tg.astype(np.float16))
-                    parts["valid"].append(ok)
-                    parts["R"].append(np.repeat(Rc[None].astype(np.float32), args.jitter, 0))
-                    parts["t"].append(np.repeat(tc[None].astype(np.float32), args.jitter, 0))
-                parts["feats"].append(feats.numpy().astype(np.float16))
-                parts["boxes"].append(boxes)
-                parts["labels"].append(np.repeat(tgt["labels"].numpy(), args.jitter))
-                parts["K"].append(np.repeat(K[None].astype(np.float32), m * args.jitter, 0))
-            if parts["feats"]:
-                arrays = {f: np.concatenate(v) for f, v in parts.items()}
-            else:
-                c, s = model.backbone.out_channels, cfg.mask_roi_size
-                arrays = {"feats": np.zeros((0, c, s, s), np.float16), "boxes": np.zeros((0, 4), np.float32),
-                          "labels": np.zeros(0, np.int64), "coords": np.zeros((0, out_size, out_size, 3), np.float16),
-                          "valid": np.zeros((0, out_size, out_size), bool), "R": np.zeros((0, 3, 3), np.float32),
-                          "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
-            with atomic_output(feats_path(path), suffix=".npy") as tmp:  # first: the .npz with its key marks it done
-                np.save(tmp, arrays.pop("feats"))
-            with atomic_output(path, suffix=".npz") as tmp:
-                np.savez(tmp, key=np.array(key), **arrays)
-            if progress:
-                progress(k + 1, n_shards)
+            b, _ = dataset._index[idx[pos]]
+            H, W = image.shape[-2:]
+            obj_ids = [int(o) for o in tgt["obj_ids"]]
+            R, t, K = tgt["R"].numpy(), tgt["t"].numpy(), tgt["K"].numpy().astype(np.float64)
+            depth, inst = renderer.depth(dataset.bops[b], b, obj_ids, R, t, K, (H, W))
+            infos = [models_info.get(o) for o in obj_ids]
+            per = instance_coordinates(depth, inst, K, list(zip(R, t)), list(tgt["masks"].numpy().astype(bool)),
+                                       infos)
+            rng = np.random.default_rng([args.seed, int(tgt["image_id"])])
+            boxes = jitter_boxes(tgt["boxes"].numpy(), args.jitter, rng, args.sigma_centre, args.sigma_scale,
+                                 (H, W))
+            image_list, _ = model.transform([image])
+            feats = model.roi_heads.mask_roi_pool(model.backbone(image_list.tensors), [torch.from_numpy(boxes)],
+                                                  image_list.image_sizes)
+            for i, (coords, valid) in enumerate(per):
+                sel = boxes[i * args.jitter:(i + 1) * args.jitter]
+                tg, ok = sample_on_boxes(coords, valid, sel, out_size)
+                Rc, tc = canonical_pose(R[i], t[i], infos[i])
+                parts["coords"].append(tg.astype(np.float16))
+                parts["valid"].append(ok)
+                parts["R"].append(np.repeat(Rc[None].astype(np.float32), args.jitter, 0))
+                parts["t"].append(np.repeat(tc[None].astype(np.float32), args.jitter, 0))
+            parts["feats"].append(feats.numpy().astype(np.float16))
+            parts["boxes"].append(boxes)
+            parts["labels"].append(np.repeat(tgt["labels"].numpy(), args.jitter))
+            parts["K"].append(np.repeat(K[None].astype(np.float32), m * args.jitter, 0))
+        if parts["feats"]:
+            arrays = {f: np.concatenate(v) for f, v in parts.items()}
+        else:
+            c, s = model.backbone.out_channels, cfg.mask_roi_size
+            arrays = {"feats": np.zeros((0, c, s, s), np.float16), "boxes": np.zeros((0, 4), np.float32),
+                      "labels": np.zeros(0, np.int64), "coords": np.zeros((0, out_size, out_size, 3), np.float16),
+                      "valid": np.zeros((0, out_size, out_size), bool), "R": np.zeros((0, 3, 3), np.float32),
+                      "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
+        return arrays
+
+    try:
+        return build_shards(len(dataset), args.shard_images, cache_dir,
+                            lambda idx: shard_key(fingerprint, dataset, idx, args, out_size), make, progress)
     finally:
         renderer.close()
-    return paths
 
 
 def load_shards(paths: list[Path]) -> dict[str, Any]:
-    """Features memory-mapped (:class:`deep6dpose.training.pose_stage.MappedRows`), the targets in memory."""
-    if not paths:
-        return {}
-    small, feats = [], []
-    for p in paths:
-        try:
-            with np.load(p) as z:
-                small.append({f: z[f] for f in _SMALL})
-            feats.append(np.load(feats_path(p), mmap_mode="r"))
-        except (OSError, ValueError, KeyError) as e:
-            raise Deep6DPoseError(f"{p}: not a readable coordinate shard ({e}); delete it and rerun") from e
-    out: dict[str, Any] = {f: torch.from_numpy(np.concatenate([s[f] for s in small])) for f in _SMALL}
-    out["feats"] = MappedRows(feats)
-    return out
+    """Features memory-mapped (:class:`deep6dpose.training.feature_cache.MappedRows`), the targets in memory."""
+    return feature_cache.load_shards(paths, _SMALL, "coordinate")
 
 
 # ----------------------------------------------------------------------------------------------- training
@@ -363,7 +324,7 @@ def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], 
             **last_val}
 
 
-# ----------------------------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------------------------- the stage
 @dataclass
 class CoordsStageOptions(CachedStageOptions):
     """The options of ``deep6dpose-coords-stage``; stored in the output checkpoint's
@@ -374,22 +335,6 @@ class CoordsStageOptions(CachedStageOptions):
     no_mask_init: bool = False
     max_images: int | None = None
     time_limit_min: float = 0.0
-
-
-def parse_args(argv: list[str] | None = None) -> CoordsStageOptions:
-    d = option_defaults(CoordsStageOptions)
-    p = stage_parser("python -m deep6dpose.training.coords_stage", __doc__.split("\n\n")[0], CoordsStageOptions, STATE_FILE)
-    p.add_argument("--pose-source", default=d["pose_source"], choices=("regress", "pnp", "auto"),
-                   help="the pose_source written into the output checkpoint")
-    p.add_argument("--coords-from", default=d["coords_from"], metavar="FILE",
-                   help="start the coordinate head from the one of this checkpoint (same classes and head shape), "
-                        "e.g. to put a trained head on a detector fine-tuned with a frozen backbone (--epochs 0)")
-    p.add_argument("--no-mask-init", action="store_true", help="start a new head from random weights, not the mask "
-                                                                "head's")
-    p.add_argument("--max-images", type=int, default=d["max_images"], help="use only the first N images of the data")
-    p.add_argument("--time-limit-min", type=float, default=d["time_limit_min"],
-                   help="stop training (and save) after this long; 0: no limit")
-    return parse_options(p, argv, CoordsStageOptions)
 
 
 def run(args: CoordsStageOptions) -> Path:
@@ -447,11 +392,8 @@ def run(args: CoordsStageOptions) -> Path:
     if bar:
         bar.close()
     n_val = min(args.val_shards, max(0, len(paths) - 1))
-    avail = available_memory_bytes()
-    need = sum(p.stat().st_size + feats_path(p).stat().st_size for p in paths)
-    if avail is not None and need > 0.9 * avail:
-        print(f"note: the cache is ~{need / 2**30:.1f} GiB and {avail / 2**30:.1f} GiB are free: features are read "
-              f"from disk", file=sys.stderr, flush=True)
+    if (note := memory_note(paths, available_memory_bytes())) is not None:
+        print(note, file=sys.stderr, flush=True)
     train_data = load_shards(paths[: len(paths) - n_val])
     val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
     print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",
@@ -470,12 +412,3 @@ def run(args: CoordsStageOptions) -> Path:
                       summary={**base.summary, "coords_stage": record})
     save_checkpoint(out / MODEL_FILE, ckpt)
     return out / MODEL_FILE
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    return run_cli(lambda: f"wrote {run(args)}", errors=USER_ERRORS + (ValueError,))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Second training stage: the pose branch alone, on cached RoI features of the frozen detector.
 
-``python -m deep6dpose.training.pose_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
+``python -m deep6dpose.cli.pose_stage --checkpoint IN.safetensors --data DIR [--data DIR ...] --out DIR``
 
 Why: end to end, every step runs the backbone, the RPN and the box and mask heads for a few pose samples, so on a
 CPU the pose branch sees a few hundred RoIs a minute and its rotation output stays at the mean (see
@@ -23,7 +23,7 @@ features of a box) is then a fixed function of the image and the box and can be 
    ``pose_stage``. ``history.csv`` and ``loss_curves.png`` go beside it.
 
 The network, its inference and its outputs are unchanged: the result is still one end-to-end model, and
-``python -m deep6dpose.training.train --init OUT/model.safetensors`` fine-tunes all of it again.
+``deep6dpose-train --init OUT/model.safetensors`` fine-tunes all of it again.
 
 Comparing pose heads on one detector: ``--fresh-pose-branch`` starts the pose branch from the network's
 initialisation (seeded by ``--branch-seed``, else ``--seed``) instead of ``IN``'s weights, and ``--set KEY=JSON`` (with it) changes the pose
@@ -39,7 +39,6 @@ which the trained weights fit whatever their value.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import sys
 from dataclasses import dataclass, field
@@ -51,15 +50,19 @@ import torch
 from torch.utils.data import DataLoader
 
 from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
-from deep6dpose.cli.common import USER_ERRORS, option_defaults, options_record, parse_options, run_cli
+from deep6dpose.cli.common import options_record
 from deep6dpose.model.config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
 from deep6dpose.data.bop import BOPDataset
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import Deep6DPose, build_model, decode_poses, pose_loss
-from deep6dpose.training.stage_options import CachedStageOptions, stage_parser
-from deep6dpose.training.train import symmetry_rotations
+from deep6dpose.geometry.symmetry import symmetry_rotations
+from deep6dpose.training import feature_cache
+from deep6dpose.training.feature_cache import (MappedRows, available_memory_bytes, build_shards, augment_name,
+                                              feats_path, images_digest, jitter_boxes, memory_note,
+                                              network_fingerprint)
+from deep6dpose.training.stage_options import CachedStageOptions
 from deep6dpose.training.engine import train_epochs, warmup_then_cosine, write_history
 
 STATE_FILE = "pose_stage_state.pt"
@@ -104,29 +107,6 @@ def pose_stage_network(base: Checkpoint, fresh: bool = False, overrides: list[st
 
 
 # ----------------------------------------------------------------------------------------------- features
-def jitter_boxes(boxes: np.ndarray, n: int, rng: np.random.Generator, sigma_centre: float, sigma_scale: float,
-                 image_size: tuple[int, int]) -> np.ndarray:
-    """``n`` perturbed copies of each box, like the boxes a detector returns around an object.
-
-    Args:
-        boxes: (M, 4) x1, y1, x2, y2 px; n: copies per box; sigma_centre: std of the centre shift as a fraction
-            of the box width/height; sigma_scale: std of the log width/height factor; image_size: (H, W) to clip to.
-    Returns:
-        (M * n, 4) float32, the copies of box ``i`` at rows ``i * n .. i * n + n - 1``; every box keeps at least
-        2 px per side.
-    """
-    b = np.repeat(np.asarray(boxes, np.float64).reshape(-1, 4), n, axis=0)
-    wh = b[:, 2:] - b[:, :2]
-    c = 0.5 * (b[:, :2] + b[:, 2:]) + rng.normal(0.0, sigma_centre, wh.shape) * wh
-    wh = wh * np.exp(rng.normal(0.0, sigma_scale, wh.shape))
-    out = np.concatenate([c - wh / 2, c + wh / 2], axis=1)
-    H, W = image_size
-    out[:, [0, 2]] = out[:, [0, 2]].clip(0, W)
-    out[:, [1, 3]] = out[:, [1, 3]].clip(0, H)
-    out[:, 2:] = np.maximum(out[:, 2:], out[:, :2] + 2)
-    return out.astype(np.float32)
-
-
 @torch.no_grad()
 def pooled_pose_features(model: Deep6DPose, images: list[torch.Tensor], boxes: list[torch.Tensor]) -> torch.Tensor:
     """The pose branch's input for given boxes: the backbone + FPN features pooled by ``pose_roi_pool``.
@@ -141,71 +121,28 @@ def pooled_pose_features(model: Deep6DPose, images: list[torch.Tensor], boxes: l
     return model.roi_heads.pose_roi_pool(features, boxes, image_list.image_sizes)
 
 
-def network_fingerprint(model: Deep6DPose) -> str:
-    """sha256 (hex) of the backbone + FPN weights: the cached features are a function of these only."""
-    h = hashlib.sha256()
-    for k, v in sorted(model.backbone.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
 def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], jitter: int, sigma_centre: float,
               sigma_scale: float, seed: int) -> str:
     """What a shard's content depends on, as one string: network, images (split, scene, im_id), sampling, seed."""
-    h = hashlib.sha256()
-    for i in indices:
-        b, j = dataset._index[i]
-        ds = dataset.bops[b]
-        h.update(f"{ds.split_dir.resolve()}:{ds.images[j][0]}:{ds.images[j][1]}:{i};".encode())
-    aug = type(dataset.augment).__name__ if dataset.augment is not None else "none"
-    return (f"net={fingerprint[:16]} images={h.hexdigest()[:16]} jitter={jitter} sigma={sigma_centre},{sigma_scale} "
-            f"seed={seed}/{dataset.seed} augment={aug} min_visib={dataset.min_visib_fract},{dataset.min_px_visib}")
-
-
-def feats_path(shard: Path) -> Path:
-    """The features file of a shard: ``shard_00000.npz`` -> ``shard_00000.feats.npy``."""
-    return shard.with_suffix(".feats.npy")
-
-
-def _stored_key(path: Path) -> str | None:
-    """The key a finished shard was built with; None when it or its features file is missing or unreadable."""
-    try:
-        with np.load(path) as z:
-            if "key" not in z.files:
-                return None
-            key, rows = str(z["key"]), len(z["labels"])
-        if len(np.load(feats_path(path), mmap_mode="r")) != rows:
-            return None
-    except (OSError, ValueError, KeyError):
-        return None
-    return key
+    return (f"net={fingerprint[:16]} images={images_digest(dataset, indices)} jitter={jitter} "
+            f"sigma={sigma_centre},{sigma_scale} seed={seed}/{dataset.seed} augment={augment_name(dataset)} "
+            f"min_visib={dataset.min_visib_fract},{dataset.min_px_visib}")
 
 
 def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Path, shard_images: int, jitter: int,
                 sigma_centre: float, sigma_scale: float, seed: int, workers: int = 1,
                 progress: Callable[[int, int], None] | None = None) -> list[Path]:
-    """Write the feature shards (see the module docstring).
+    """Write the feature shards (see the module docstring and :mod:`deep6dpose.training.feature_cache`).
 
     Shard ``k`` holds images ``k * shard_images ..`` and is a function of the backbone weights, those images and the
     sampling options only; each stores that :func:`shard_key`. A shard already on disk with the same key is kept
     (an interrupted run, or a data list that extends an earlier one); one with another key (other weights, data or
     options) or unreadable is rebuilt. Returns the shard paths in order.
     """
-    n_shards = math.ceil(len(dataset) / shard_images)
-    paths = [cache_dir / f"shard_{k:05d}.npz" for k in range(n_shards)]
     model.eval()
     fingerprint = network_fingerprint(model)
-    for k, path in enumerate(paths):
-        idx = list(range(k * shard_images, min(len(dataset), (k + 1) * shard_images)))
-        key = shard_key(fingerprint, dataset, idx, jitter, sigma_centre, sigma_scale, seed)
-        if path.is_file():
-            if _stored_key(path) == key:
-                if progress:
-                    progress(k + 1, n_shards)
-                continue
-            print(f"{path}: built from other weights, data or options, or by an older version; rebuilding it",
-                  file=sys.stderr, flush=True)
+
+    def make(idx: list[int]) -> dict[str, np.ndarray]:
         loader = DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=1, num_workers=workers,
                             collate_fn=collate_fn)
         parts: dict[str, list[np.ndarray]] = {f: [] for f in _FIELDS}
@@ -223,14 +160,11 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, cache_dir: Pat
             parts["R"].append(rep(tgt["R"]))
             parts["t"].append(rep(tgt["t"]))
             parts["K"].append(np.repeat(tgt["K"].numpy()[None], m * jitter, axis=0))
-        arrays = {f: np.concatenate(v) for f, v in parts.items()} if parts["feats"] else _empty_shard(model)
-        with atomic_output(feats_path(path), suffix=".npy") as tmp:  # first: the .npz with its key marks it done
-            np.save(tmp, arrays.pop("feats"))
-        with atomic_output(path, suffix=".npz") as tmp:
-            np.savez(tmp, key=np.array(key), **arrays)
-        if progress:
-            progress(k + 1, n_shards)
-    return paths
+        return {f: np.concatenate(v) for f, v in parts.items()} if parts["feats"] else _empty_shard(model)
+
+    return build_shards(len(dataset), shard_images, cache_dir,
+                        lambda idx: shard_key(fingerprint, dataset, idx, jitter, sigma_centre, sigma_scale, seed),
+                        make, progress)
 
 
 def _empty_shard(model: Deep6DPose) -> dict[str, np.ndarray]:
@@ -241,88 +175,10 @@ def _empty_shard(model: Deep6DPose) -> dict[str, np.ndarray]:
             "t": np.zeros((0, 3), np.float32), "K": np.zeros((0, 3, 3), np.float32)}
 
 
-class MappedRows:
-    """The rows of several (N_i, ...) arrays (memory-mapped files) read as one (sum N_i, ...) array.
-
-    ``rows[idx]`` with a 1-D integer index (tensor or array) returns those rows as a tensor in the index's order;
-    each array is read in increasing row order, so a shuffled batch touches each file sequentially.
-    """
-
-    def __init__(self, arrays: list[np.ndarray]) -> None:
-        if not arrays:
-            raise ValueError("MappedRows needs at least one array")
-        self.arrays = arrays
-        self.starts = np.cumsum([0] + [len(a) for a in arrays])
-        self.shape = (int(self.starts[-1]), *arrays[0].shape[1:])
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, idx: torch.Tensor | np.ndarray) -> torch.Tensor:
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
-            raise IndexError(f"row index out of range for {len(self)} rows")
-        which = np.searchsorted(self.starts, idx, side="right") - 1
-        out = np.empty((len(idx), *self.shape[1:]), dtype=self.arrays[0].dtype)
-        for k in np.unique(which):
-            at = np.flatnonzero(which == k)
-            local = idx[at] - self.starts[k]
-            order = np.argsort(local, kind="stable")
-            out[at[order]] = self.arrays[k][local[order]]
-        return torch.from_numpy(out)
-
-
 def load_shards(paths: list[Path]) -> dict[str, torch.Tensor | MappedRows]:
     """The samples of feature shards: ``feats`` memory-mapped (:class:`MappedRows`, float16, ~50 kB per sample at
-    128 x 14 x 14), the small fields (``boxes``, ``labels``, ``R``, ``t``, ``K``) concatenated in memory.
-
-    The operating system keeps as much of the features in its page cache as memory allows and reads the rest from
-    disk, so two large jobs can share a machine (slower) instead of one being killed.
-    """
-    if not paths:
-        return {}
-
-    def read(p: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        try:
-            with np.load(p) as z:
-                small = {f: z[f] for f in _SMALL_FIELDS}
-            feats = np.load(feats_path(p), mmap_mode="r")
-        except (OSError, ValueError, KeyError) as e:
-            raise Deep6DPoseError(f"{p}: not a readable feature shard ({e}); delete it and rerun to rebuild it") from e
-        return small, feats
-
-    parts = [read(p) for p in paths]
-    out: dict[str, torch.Tensor | MappedRows] = {
-        f: torch.from_numpy(np.concatenate([small[f] for small, _ in parts])) for f in _SMALL_FIELDS}
-    out["feats"] = MappedRows([feats for _, feats in parts])
-    return out
-
-
-def available_memory_bytes() -> int | None:
-    """``MemAvailable`` of ``/proc/meminfo`` in bytes (what can be allocated without swapping), None elsewhere."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def memory_note(paths: list[Path], available: int | None) -> str | None:
-    """A note when the cached features will not fit in the page cache, else None.
-
-    The features are memory-mapped (:func:`load_shards`): a cache larger than the free memory is not killed but
-    read from disk again every epoch, which is slower. Two 12,000-scene caches (~11 GB each) side by side on a
-    24 GB machine are such a case.
-    """
-    need = sum(p.stat().st_size + feats_path(p).stat().st_size for p in paths)
-    if available is None or need <= 0.9 * available:
-        return None
-    return (f"note: the feature cache ({len(paths)} shards in {paths[0].parent}) is ~{need / 2**30:.1f} GiB, "
-            f"{available / 2**30:.1f} GiB of memory are available: its features are read from disk (memory-mapped), "
-            f"so epochs will be slower than with a cache that fits.")
+    128 x 14 x 14), the small fields (``boxes``, ``labels``, ``R``, ``t``, ``K``) concatenated in memory."""
+    return feature_cache.load_shards(paths, _SMALL_FIELDS, "feature")
 
 
 # ----------------------------------------------------------------------------------------------- training
@@ -428,7 +284,7 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
             "sigma_scale": args.sigma_scale, "data": [str(d) for d in args.data], **last_val}
 
 
-# ----------------------------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------------------------- the stage
 @dataclass
 class PoseStageOptions(CachedStageOptions):
     """The options of ``deep6dpose-pose-stage``; stored in the output checkpoint's
@@ -441,21 +297,6 @@ class PoseStageOptions(CachedStageOptions):
     batch_size: int = 256
     lr: float = 1e-3
     jitter: int = 4
-
-
-def parse_args(argv: list[str] | None = None) -> PoseStageOptions:
-    d = option_defaults(PoseStageOptions)
-    p = stage_parser("python -m deep6dpose.training.pose_stage", __doc__.split("\n\n")[0], PoseStageOptions, STATE_FILE,
-                     "seed of the cached sampling and augmentation (and, without --branch-seed, of the training)")
-    p.add_argument("--fresh-pose-branch", action="store_true",
-                   help="start the pose head and predictor from the network's initialisation, not IN's weights")
-    p.add_argument("--set", action="append", default=d["set"], metavar="KEY=JSON",
-                   help="change a pose field of the config, e.g. --set beta=6: with --fresh-pose-branch one of "
-                        f"{', '.join(POSE_BRANCH_FIELDS)}; without it (a warm start) the training-only fields "
-                        f"{', '.join(POSE_TRAINING_FIELDS)}")
-    p.add_argument("--branch-seed", type=int, default=d["branch_seed"],
-                   help="seed of the training order and a fresh branch's initialisation only: repeats on one cache")
-    return parse_options(p, argv, PoseStageOptions)
 
 
 def _branch_seed(args: PoseStageOptions) -> int:
@@ -530,12 +371,3 @@ def _stage_record(base_summary: dict[str, Any], source: str, summary: dict[str, 
     if "pose_stage" in base_summary and not summary.get("fresh_pose_branch"):
         record["previous"] = base_summary["pose_stage"]
     return record
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    return run_cli(lambda: f"wrote {run(args)}", errors=USER_ERRORS + (ValueError,))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

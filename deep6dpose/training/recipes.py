@@ -18,7 +18,6 @@ Example:
 
 from __future__ import annotations
 
-import argparse
 import os
 import shlex
 import subprocess
@@ -31,12 +30,12 @@ from deep6dpose.errors import InputError
 
 # The console scripts a step may run, and their modules (run as ``python -m`` so the active interpreter is used).
 TOOLS = {
-    "deep6dpose-synth": "deep6dpose.synth.generator",
-    "deep6dpose-train": "deep6dpose.training.train",
-    "deep6dpose-pose-stage": "deep6dpose.training.pose_stage",
-    "deep6dpose-coords-stage": "deep6dpose.training.coords_stage",
-    "deep6dpose-calibrate": "deep6dpose.training.calibrate",
-    "deep6dpose-recipe-mark": "deep6dpose.training.recipes",  # run in-process: mark_main
+    "deep6dpose-synth": "deep6dpose.cli.synth",
+    "deep6dpose-train": "deep6dpose.cli.train",
+    "deep6dpose-pose-stage": "deep6dpose.cli.pose_stage",
+    "deep6dpose-coords-stage": "deep6dpose.cli.coords_stage",
+    "deep6dpose-calibrate": "deep6dpose.cli.calibrate",
+    "deep6dpose-recipe-mark": "deep6dpose.cli.recipe_mark",
 }
 # Resumable tools: a step whose run folder holds this state file continues with --resume.
 RESUME_STATE = {"deep6dpose-train": "train_state.pt", "deep6dpose-pose-stage": "pose_stage_state.pt",
@@ -300,60 +299,23 @@ def mark(checkpoint: str | os.PathLike, recipe: str, out: str | os.PathLike) -> 
     return Path(out)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="deep6dpose-recipe", description=__doc__.split("\n\n")[0])
-    p.add_argument("recipe", choices=sorted(RECIPES), help="which bundled checkpoint to make")
-    p.add_argument("--data", help="folder for the generated data sets ($DATA)")
-    p.add_argument("--runs", help="folder for the training runs ($RUNS)")
-    p.add_argument("--lmo", help="the LM-O dataset root ($LMO; only models/ is read)")
-    p.add_argument("--photos", help="the photo backgrounds of scripts/backgrounds.sh ($PHOTOS)")
-    p.add_argument("--dry-run", action="store_true", help="print each step with its status, run nothing")
-    return p
+def run(name: str, env: dict[str, str], dry_run: bool = False) -> tuple[int, str | None]:
+    """Run (or with ``dry_run`` print) recipe ``name``'s steps in order, each as ``python -m`` its tool's module;
+    a step that is done is skipped, one that was interrupted resumes (:func:`plan`).
 
-
-def _mark_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="deep6dpose-recipe-mark", description="store a recipe in a checkpoint's summary")
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--recipe", required=True, choices=sorted(RECIPES))
-    p.add_argument("--out", required=True)
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``deep6dpose-recipe NAME --data DIR --runs DIR [--lmo DIR] [--photos DIR] [--dry-run]``."""
-    from deep6dpose.cli.common import run_cli
-
-    args = _parser().parse_args(argv)
-    failed: list[int] = []
-
-    def work() -> str | None:
-        env = {"DATA": args.data or "", "RUNS": args.runs or "", "LMO": args.lmo or "", "PHOTOS": args.photos or ""}
-        steps = plan(args.recipe, env)
-        for k, (step, argv_, status) in enumerate(steps, start=1):
-            print(f"[{k}/{len(steps)}] {status} {step.name}: {' '.join([step.tool, *map(shlex.quote, argv_)])}",
-                  flush=True)
-            if args.dry_run or status == "done":
-                continue
-            if step.tool == "deep6dpose-recipe-mark":
-                rc = mark_main(argv_)
-            else:
-                rc = subprocess.call([sys.executable, "-m", TOOLS[step.tool], *argv_])
-            if rc != 0:
-                failed.append(rc)
-                return f"step {step.name} failed (exit {rc}); run the same command again to go on from there"
-        return None if args.dry_run else f"{args.recipe}: all {len(steps)} steps done"
-
-    rc = run_cli(work)
-    return failed[0] if rc == 0 and failed else rc
-
-
-def mark_main(argv: Sequence[str] | None = None) -> int:
-    """``deep6dpose-recipe-mark --checkpoint F --recipe NAME --out F2``."""
-    from deep6dpose.cli.common import run_cli
-
-    args = _mark_parser().parse_args(argv)
-    return run_cli(lambda: f"wrote {mark(args.checkpoint, args.recipe, args.out)}")
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    Returns:
+        (exit status, the last line to print): 0 when every step ran, else the failing step's status (the rest are
+        not run; rerunning the same command goes on from there).
+    Raises:
+        InputError: an unknown recipe, or a placeholder without a folder.
+    """
+    steps = plan(name, env)
+    for k, (step, argv, status) in enumerate(steps, start=1):
+        print(f"[{k}/{len(steps)}] {status} {step.name}: {' '.join([step.tool, *map(shlex.quote, argv)])}",
+              flush=True)
+        if dry_run or status == "done":
+            continue
+        rc = subprocess.call([sys.executable, "-m", TOOLS[step.tool], *argv])
+        if rc != 0:
+            return rc, f"step {step.name} failed (exit {rc}); run the same command again to go on from there"
+    return 0, None if dry_run else f"{name}: all {len(steps)} steps done"

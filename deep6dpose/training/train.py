@@ -1,4 +1,5 @@
-"""Training CLI: ``python -m deep6dpose.training.train --data DIR [--data DIR ...] --config fast|paper --out DIR``.
+"""End-to-end training (``deep6dpose-train``, :mod:`deep6dpose.cli.train`:
+``python -m deep6dpose.cli.train --data DIR [--data DIR ...] --config fast|paper --out DIR``).
 
 Trains on BOP-format data (``deep6dpose.synth.generator`` output or a real BOP dataset). Resumable: ``--resume`` continues
 from ``OUT/train_state.pt`` with the optimiser, the schedule and the RNG state; the data order is a pure function
@@ -6,18 +7,15 @@ of (seed, epoch), so a resumed run sees the same images as an uninterrupted one.
 (temporary file + rename) every ``--checkpoint-every-min`` minutes and at the end, so a kill loses at most that
 interval. Beside it: ``model.safetensors`` (the usable checkpoint), ``history.csv`` and ``loss_curves.png``.
 
-Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.training.train ...`` (DistributedDataParallel, one process per
+Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.cli.train ...`` (DistributedDataParallel, one process per
 device; gloo on CPU, nccl on CUDA). Each rank draws a disjoint share of every epoch; rank 0 writes the files.
 """
 
 from __future__ import annotations
 
-import argparse
-import math
 import os
 import random
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +27,12 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from deep6dpose.cli.common import option_defaults, options_record, parse_options, run_cli
+from deep6dpose.cli.common import options_record
 from deep6dpose.model.config import ModelConfig, get_config, with_overrides
-from deep6dpose.data.bop import BOPDataset, symmetry_transformations
+from deep6dpose.data.bop import BOPDataset
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
+from deep6dpose.geometry.symmetry import symmetry_rotations
 from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import build_model, count_parameters, weighted_loss
 from deep6dpose.training.engine import (SaveClock, StopSignals, lr_factor, optimizer_step, set_lr, subsample_history,
@@ -114,53 +113,6 @@ class TrainOptions:
     no_progress: bool = False
 
 
-def parse_args(argv: list[str] | None = None) -> TrainOptions:
-    d = option_defaults(TrainOptions)
-    p = argparse.ArgumentParser(prog="python -m deep6dpose.training.train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", action="append", required=True, help="BOP dataset root or split folder (repeatable)")
-    p.add_argument("--split", default=d["split"], help="split folder under each --data root (default: the only one)")
-    p.add_argument("--config", default=d["config"], help="preset: fast | paper")
-    p.add_argument("--set", action="append", default=d["set"], metavar="KEY=JSON",
-                   help="override a config field, e.g. --set rotation='\"so3\"' --set pose_fc='[512,256]'")
-    p.add_argument("--out", required=True, help="output folder (train_state.pt, model.safetensors, history)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.pt")
-    p.add_argument("--init", default=d["init"], help="start from a model checkpoint (fine-tuning): its network "
-                                                      "config (plus --set; --config is then not read) and weights")
-    p.add_argument("--freeze", action="append", default=d["freeze"], metavar="PREFIX",
-                   help="keep the parameters whose names start with PREFIX fixed (repeatable), e.g. --freeze "
-                        "backbone. --freeze roi_heads.pose_ --freeze roi_heads.coords_ fine-tunes the detector while "
-                        "the pose and coordinate branches, and the features they read, stay as they are")
-    p.add_argument("--iterations", type=int, default=d["iterations"], help="total iterations (paper: 350k)")
-    p.add_argument("--batch-size", type=int, default=d["batch_size"],
-                   help="images per process and iteration (paper: 1)")
-    p.add_argument("--optimizer", choices=["sgd", "adamw"], default=d["optimizer"], help="paper: SGD momentum 0.9")
-    p.add_argument("--lr", type=float, default=d["lr"], help="paper: 1e-3")
-    p.add_argument("--weight-decay", type=float, default=d["weight_decay"], help="paper: 5e-4")
-    p.add_argument("--schedule", choices=["step", "cosine"], default=d["schedule"])
-    p.add_argument("--lr-steps", type=float, nargs="*", default=d["lr_steps"],
-                   help="fractions of --iterations where the lr drops x0.1 (paper: 150k of 350k)")
-    p.add_argument("--warmup", type=int, default=d["warmup"], help="linear warm-up iterations")
-    p.add_argument("--crop", type=int, nargs=2, default=d["crop"], metavar=("H", "W"),
-                   help="train on random HxW windows of the camera image (K shifted; objects keep their scale)")
-    p.add_argument("--min-visib-fract", type=float, default=d["min_visib_fract"])
-    p.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
-    p.add_argument("--workers", type=int, default=d["workers"], help="DataLoader worker processes")
-    p.add_argument("--threads", type=int, default=d["threads"], help="torch CPU threads (0: all cores / processes)")
-    p.add_argument("--device", default=d["device"], help="auto | cpu | cuda")
-    p.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")
-    p.add_argument("--seed", type=int, default=d["seed"])
-    p.add_argument("--log-every", type=int, default=d["log_every"], help="iterations between history rows")
-    p.add_argument("--checkpoint-every-min", type=float, default=d["checkpoint_every_min"])
-    p.add_argument("--checkpoint-every-iters", type=int, default=d["checkpoint_every_iters"],
-                   help="also every N iterations (0: off)")
-    p.add_argument("--time-limit-min", type=float, default=d["time_limit_min"],
-                   help="stop (and save) after this many minutes")
-    p.add_argument("--stop-at", type=int, default=d["stop_at"], metavar="N",
-                   help="stop (and save, resumable) at iteration N, keeping the lr schedule of --iterations (0: off)")
-    p.add_argument("--no-progress", action="store_true")
-    return parse_options(p, argv, TrainOptions)
-
-
 def build_config(args: TrainOptions) -> ModelConfig:
     return with_overrides(get_config(args.config), args.set)
 
@@ -187,18 +139,6 @@ def portable_info(info: dict) -> dict:
         elif isinstance(v, (int, float, str)):
             out[k] = v
     return out
-
-
-def symmetry_rotations(classes: list[tuple[int, str]], models_info: dict[int, dict]) -> dict[int, list[np.ndarray]]:
-    """Per class label, the rotation parts of the object's symmetry transformations (continuous: 10 deg steps)."""
-    rots: dict[int, list[np.ndarray]] = {}
-    for i, (obj_id, _) in enumerate(classes):
-        info = models_info.get(obj_id, {})
-        if info.get("symmetries_discrete") or info.get("symmetries_continuous"):
-            step = 2 * math.sin(math.radians(5)) / 2  # ~10 deg between samples of a continuous symmetry
-            trs = symmetry_transformations(info, max_sym_disc_step=step)
-            rots[i + 1] = [np.asarray(R, dtype=np.float32) for R, _ in trs]
-    return rots
 
 
 def freeze_parameters(model: torch.nn.Module, prefixes: list[str]) -> int:
@@ -403,17 +343,3 @@ def train(args: TrainOptions) -> Path:
         dist.barrier()
         dist.destroy_process_group()
     return out / MODEL_FILE
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-
-    def work() -> str | None:
-        path = train(args)
-        return f"checkpoint: {path}" if int(os.environ.get("RANK", "0")) == 0 else None
-
-    return run_cli(work)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
