@@ -439,3 +439,50 @@ def _reset_for_tests() -> None:
     with _state_lock:
         _current = None
 
+
+
+class FairLock:
+    """A lock handed over first come, first served (``threading.Lock`` is not: a thread that releases and at once
+    acquires again, as a video does frame after frame, usually wins over threads already waiting). The
+    :class:`~deep6dpose.inference.predictor.Predictor` holds one around each network pass, so another session's
+    image runs between two frames of a long video. Not re-entrant; a context manager.
+
+    ``waiting``: how many threads are queued for it."""
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._queue: list[threading.Lock] = []
+        self._locked = False
+
+    @property
+    def waiting(self) -> int:
+        return len(self._queue)
+
+    def acquire(self, blocking: bool = True) -> bool:
+        with self._mutex:
+            if not self._locked and not self._queue:
+                self._locked = True
+                return True
+            if not blocking:
+                return False
+            ticket = threading.Lock()
+            ticket.acquire()
+            self._queue.append(ticket)
+        ticket.acquire()  # released by the holder's release(): the lock is handed over, still locked
+        return True
+
+    def release(self) -> None:
+        with self._mutex:
+            if not self._locked:
+                raise RuntimeError("release unlocked FairLock")
+            if self._queue:
+                self._queue.pop(0).release()
+            else:
+                self._locked = False
+
+    def __enter__(self) -> "FairLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()

@@ -64,7 +64,7 @@ def test_predict_page_runs_a_video_frame_by_frame(monkeypatch, tmp_path):
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "app"))
     from test_app import FakePredictor, _app, _texts
 
     from deep6dpose.app import tables

@@ -125,7 +125,7 @@ class Predictor:
         self.summary = ckpt.summary
         self.score_threshold = float(ckpt.config.box_score_thresh)
         self.last_timing: dict[str, float] = {}
-        self._lock = threading.Lock()
+        self._lock = _threads.FairLock()  # first come, first served: sessions interleave with a video
         # the library's thread policy (deep6dpose.threads): threads per call from the cores others leave free
         self.thread_policy = _threads.ensure_configured()
         # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default

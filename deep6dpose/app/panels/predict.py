@@ -147,11 +147,13 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
 @dataclass
 class VideoRun:
-    """A predicted video: its frames, the detections and times per frame, the K used, the per-frame BOP CSV and
+    """A predicted video: the uploaded file's bytes (the frames are decoded again, one at a time, to draw other
+    overlay layers; none is kept), the detections and times per frame, the K used, the per-frame BOP CSV and
     the annotated WebM of the overlay layers last drawn (``webm``: {layers: bytes})."""
 
     name: str
-    frames: list[np.ndarray]
+    data: bytes
+    n_frames: int
     fps: float
     K: np.ndarray
     detections: list[list[Detection]]
@@ -166,11 +168,16 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
                   meshes: Mapping[int, Any] | None = None) -> VideoRun | None:
     """Run the model on every frame of a short video (with a progress bar), then show the annotated video,
     each object's pose over time, and the downloads (the annotated WebM, one BOP CSV with ``im_id`` = frame).
-    The result is kept for the session (one video), so moving the frame slider or a toggle does not run the
-    network again. Returns it, or None after an error message."""
+
+    Streamed (:func:`deep6dpose.video.map_video`): each frame is decoded, predicted, drawn and encoded before
+    the next is decoded, so memory does not grow with the clip's length; the predictor is called once per frame
+    and hands its lock on between frames (other sessions interleave). The whole clip is bounded by
+    ``DEEP6DPOSE_MAX_VIDEO_PIXELS``. The result (detections, not frames) is kept for the session (one video), so
+    moving a toggle does not run the network again: the frames are decoded again and only drawn. Returns it,
+    or None after an error message."""
     import hashlib
 
-    from deep6dpose.video import read_video, write_webm
+    from deep6dpose.video import map_video
     from deep6dpose.viz.overlay import draw_detections, instance_color
 
     from deep6dpose.evaluation.evaluate import keep_best_per_object
@@ -181,34 +188,46 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     key = (hashlib.sha256(data).hexdigest(), float(threshold), id(predictor), refine_points is not None,
            choice.mode, choice.values, camera, upload_scene_id, one_per_object)
     run = cache.get(key)
+    layers = (repr(options), meshes is not None)
+
+    def draw(frame: np.ndarray, dets: list[Detection], K: np.ndarray) -> np.ndarray:
+        over = draw_detections(frame, dets, K, predictor.models_info, **options.layers())
+        return with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
+                             [instance_color(i) for i in range(len(dets))])
+
     try:
         if run is None:
             uploads.check_upload_size(data, name, "video")
-            frames, fps = read_video(data, name)
-            K, _ = choice.resolve(predictor, frames[0].shape[:2])
-            bar = st.progress(0.0, text=f"0 / {len(frames)} frames")
+            cache.clear()  # one video per session
+            bar = st.progress(0.0, text="decoding the first frame")
             t0 = time.perf_counter()
-            dets_all, times = [], []
-            for k, frame in enumerate(frames):
-                dets, dt = predict_once(predictor, frame, K, threshold, refine_points)
-                dets_all.append(keep_best_per_object(list(dets)) if one_per_object else list(dets))
+            dets_all: list[list[Detection]] = []
+            times: list[float] = []
+            Ks: list[np.ndarray] = []
+
+            def predict_frame(k: int, frame: np.ndarray) -> np.ndarray:
+                if k == 0:
+                    Ks.append(choice.resolve(predictor, frame.shape[:2])[0])
+                dets, dt = predict_once(predictor, frame, Ks[0], threshold, refine_points)
+                dets = keep_best_per_object(list(dets)) if one_per_object else list(dets)
+                dets_all.append(dets)
                 times.append(dt)
-                text = evaluation.eta_text(k + 1, len(frames), time.perf_counter() - t0).replace("images", "frames")
-                bar.progress((k + 1) / len(frames), text=text)
+                return draw(frame, dets, Ks[0])
+
+            def progress(done: int, total: int) -> None:
+                total = max(total, done)
+                text = evaluation.eta_text(done, total, time.perf_counter() - t0).replace("images", "frames")
+                bar.progress(min(1.0, done / total), text=text)
+
+            webm, fps, n = map_video(data, name, predict_frame, progress=progress)
             csv = tables.bop_results_csv_many([(d, upload_scene_id, k, t) for k, (d, t) in enumerate(zip(dets_all,
                                                                                                        times))])
-            run = VideoRun(name, frames, fps, K, dets_all, times, {}, csv)
-            cache.clear()  # one video per session: its frames take ~1 MB each
+            run = VideoRun(name, data, n, fps, Ks[0], dets_all, times, {layers: webm}, csv)
             cache[key] = run
-        layers = (repr(options), meshes is not None)
         if layers not in run.webm:  # the annotated video of these overlay layers (no network call)
-            annotated = []
-            for frame, dets in zip(run.frames, run.detections):
-                over = draw_detections(frame, dets, run.K, predictor.models_info, **options.layers())
-                annotated.append(with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], run.K, meshes,
-                                                [instance_color(i) for i in range(len(dets))]))
+            webm, _, _ = map_video(run.data, run.name, lambda k, frame: draw(frame, run.detections[k], run.K))
             run.webm.clear()
-            run.webm[layers] = write_webm(annotated, run.fps)
+            run.webm[layers] = webm
         webm = run.webm[layers]
     except Deep6DPoseError as e:
         show_error(e, name)
@@ -216,7 +235,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
         st.error(unexpected_error(e, f"{name}: prediction"))
         return None
-    n = len(run.frames)
+    n = run.n_frames
     st.markdown(f"**{name}**: {n} frames"
                 + (f" at {run.fps:.1f} fps" if run.fps else "")
                 + f", {sum(len(d) for d in run.detections)} detections, {1000 * float(np.median(run.times)):.0f} ms "
