@@ -65,7 +65,7 @@ REFUSED_IMAGES = {
     "tiny_1x1.png": (InputError, "1x1 pixels is too small"),
     "strip_20000x32.png": (InputError, "20000x32 pixels is too elongated for a camera image"),
     "strip_1500000x32.png": (InputError, "1500000x32 pixels is too elongated for a camera image"),
-    "bomb_30000x30000.png": (InputError, "decompression bomb"),
+    "bomb_30000x30000.png": (InputError, "the image is too large"),
 }
 CONVERTED_IMAGES = {  # name -> the note the app shows
     "gray.png": "grayscale image converted to RGB",

@@ -29,6 +29,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from deep6dpose import limits
 from deep6dpose.fileio import atomic_write_bytes, check_path_name, json_value, parse_json, user_path
 from deep6dpose.errors import BOPFormatError, InputError
 from deep6dpose.geometry import MAX_IMAGE_SIDE, check_intrinsics
@@ -90,6 +91,7 @@ def load_json(path: PathLike) -> Any:
     path = check_path_name(path, BOPFormatError)
     if not path.is_file():
         raise BOPFormatError(f"{path}: file not found")
+    limits.check_file_size(path, "MAX_JSON_BYTES", BOPFormatError)  # stat before reading
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -113,11 +115,28 @@ def _int_key(path: Path, key: str, what: str) -> int:
         raise BOPFormatError(f"{path}: key {key!r} is not an integer {what}") from None
 
 
+def _has_non_number(value: Any, depth: int = 0) -> bool:
+    """Whether a JSON value holds, at any list depth, a leaf that is no number (a bool, a string, null, an
+    object): numpy would turn ``true`` and ``"1"`` into 1.0 without a word."""
+    if isinstance(value, (list, tuple)):
+        return depth > 4 or any(_has_non_number(v, depth + 1) for v in value)
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind not in "iuf"
+    return isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating))
+
+
+# Largest magnitude (mm) of a translation, a size or a diameter: 10 km; beyond that numbers overflow the
+# geometry (1e300 squared is inf) and no camera sees the object.
+MAX_MM = 1e7
+
+
 def _numbers(path: Path, where: str, field: str, value: Any, n: int | None = None) -> np.ndarray:
-    """Validate a flat list of ``n`` finite numbers and return it as float64 (n,)."""
+    """Validate a flat list of ``n`` finite numbers (no bools, no strings) and return it as float64 (n,)."""
     prefix = f"{path}: {where}{', ' if where else ''}"
     if value is None:
         raise BOPFormatError(f"{prefix}{field} is missing")
+    if _has_non_number(value):
+        raise BOPFormatError(f"{prefix}{field} must be a list of numbers, got {value!r:.80}")
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError, OverflowError):  # OverflowError: JSON integers beyond float64
@@ -199,6 +218,7 @@ def load_ply(path: PathLike) -> Mesh:
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: model file not found")
+    limits.check_file_size(path, "MAX_PLY_BYTES", BOPFormatError)  # stat before reading
     try:
         # trimesh's default resolver refuses texture paths with ".." (and substitutes a gray placeholder).
         resolver = trimesh.resolvers.FilePathResolver(str(path.parent), allow_anywhere=True)
@@ -208,6 +228,9 @@ def load_ply(path: PathLike) -> Mesh:
     if not isinstance(tm, trimesh.Trimesh) or len(tm.vertices) == 0:
         raise BOPFormatError(f"{path}: not a triangle mesh with vertices")
     vertices = np.asarray(tm.vertices, dtype=np.float32)
+    if not np.all(np.isfinite(vertices)):
+        bad = int((~np.isfinite(vertices).all(axis=1)).sum())
+        raise BOPFormatError(f"{path}: {bad} of {len(vertices)} vertices are not finite (NaN or inf)")
     faces = np.asarray(tm.faces, dtype=np.int32).reshape(-1, 3)
 
     raw = tm.metadata.get("_ply_raw", {}).get("vertex", {}).get("data", {})
@@ -357,6 +380,9 @@ def load_models_info(path: PathLike) -> dict[int, dict]:
                 info[k] = float(_numbers(path, where, k, entry[k], 1)[0])
         if info["diameter"] <= 0:
             raise BOPFormatError(f"{path}: {where}, diameter must be > 0 mm, got {info['diameter']}")
+        for k in _INFO_FLOAT_KEYS:
+            if abs(info.get(k, 0.0)) > MAX_MM:
+                raise BOPFormatError(f"{path}: {where}, {k} must be at most {MAX_MM:g} mm (10 km), got {info[k]:g}")
         if "name" in entry:
             info["name"] = str(entry["name"])
         info["symmetries_discrete"] = [
@@ -372,6 +398,8 @@ def load_models_info(path: PathLike) -> dict[int, dict]:
             offset = _numbers(path, w, "offset", s.get("offset", [0.0, 0.0, 0.0]), 3)
             conts.append({"axis": axis, "offset": offset})
         info["symmetries_continuous"] = conts
+        check_symmetry_count(len(info["symmetries_discrete"]), len(conts), where=f"{path}: {where}",
+                             error=BOPFormatError)
         infos[obj_id] = info
     return infos
 
@@ -401,6 +429,19 @@ def save_models_info(path: PathLike, infos: Mapping[int, Mapping]) -> None:
     save_json(path, out)
 
 
+def check_symmetry_count(n_discrete: int, n_continuous: int, n_steps: int = 315, where: str = "an object",
+                         error: type[Exception] = InputError) -> int:
+    """The number of symmetry transformations :func:`symmetry_transformations` builds for ``n_discrete`` discrete
+    and ``n_continuous`` continuous symmetries of ``n_steps`` steps each (``(1 + n_discrete) x n_continuous x
+    n_steps``, or ``1 + n_discrete``); ``error`` naming ``where`` when it is above the setting
+    ``DEEP6DPOSE_MAX_SYMMETRIES`` (:mod:`deep6dpose.limits`). 315 steps: the default step of 0.01 diameters."""
+    n = (1 + n_discrete) * (n_continuous * n_steps if n_continuous else 1)
+    if n > limits.get("MAX_SYMMETRIES"):
+        raise error(f"{where}, {n_discrete} discrete x {n_continuous} continuous symmetries make {n:,} symmetry "
+                    f"transformations, too many to compare poses with ({limits.at_most('MAX_SYMMETRIES')})")
+    return n
+
+
 def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
     """The set of symmetry transformations of an object (the identity included), as bop_toolkit defines it.
 
@@ -422,13 +463,15 @@ def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float =
     """
     if max_sym_disc_step <= 0:
         raise ValueError(f"max_sym_disc_step must be > 0, got {max_sym_disc_step}")
+    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
+    check_symmetry_count(len(info.get("symmetries_discrete", []) or []),
+                         len(info.get("symmetries_continuous", []) or []), n_steps)
     discrete: list[tuple[np.ndarray, np.ndarray]] = [(np.eye(3), np.zeros(3))]
     for s in info.get("symmetries_discrete", []) or []:
         T = np.asarray(s, dtype=np.float64).reshape(4, 4)
         discrete.append((T[:3, :3].copy(), T[:3, 3].copy()))
 
     continuous: list[tuple[np.ndarray, np.ndarray]] = []
-    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
     for s in info.get("symmetries_continuous", []) or []:
         axis = np.asarray(s["axis"], dtype=np.float64).reshape(3)
         axis = axis / np.linalg.norm(axis)
@@ -602,6 +645,9 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
                 raise BOPFormatError(f"{path}: {where}: cam_R_m2c is not a rotation matrix "
                                      f"(max |R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.3g})")
             t = _numbers(path, where, "cam_t_m2c", _require(path, where, e, "cam_t_m2c"), 3)
+            if np.abs(t).max() > MAX_MM:
+                raise BOPFormatError(f"{path}: {where}, cam_t_m2c must be at most {MAX_MM:g} mm (10 km) in each "
+                                     f"coordinate, got {t.tolist()}")
             insts.append({"obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": t})
         out[im_id] = insts
     _check_translation_units(path, out, models_info)
@@ -845,25 +891,13 @@ def _check_image_bytes(path: Path, data: bytes) -> None:
     """Refuse, before decoding, what OpenCV would decode badly: empty files, images larger than
     :data:`deep6dpose.images.MAX_PIXELS` (a decompression bomb makes OpenCV allocate gigabytes) and truncated
     JPEGs (OpenCV fills their missing part with grey and only prints a warning)."""
-    import io
-    import warnings
-
-    from PIL import Image
-
-    from deep6dpose.images import MAX_PIXELS
+    from deep6dpose.images import MAX_PIXELS, header_size, too_large_message
 
     if not data:
         raise BOPFormatError(f"{path}: the image file is empty")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            w, h = Image.open(io.BytesIO(data)).size  # reads the header only
-    except Image.DecompressionBombError as e:
-        raise BOPFormatError(f"{path}: image too large, refused as a possible decompression bomb ({e})") from None
-    except Exception:  # noqa: BLE001 - not a format Pillow knows: OpenCV decides below
-        w = h = 0
+    w, h = header_size(data) or (0, 0)  # the header only; not a format Pillow knows: OpenCV decides below
     if w * h > MAX_PIXELS:
-        raise BOPFormatError(f"{path}: image too large ({w}x{h} pixels; at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+        raise BOPFormatError(too_large_message(str(path), f"{w}x{h}"))
     # JPEG: the end-of-image marker must follow the last start-of-scan (stuffed scan data holds neither marker).
     if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
         raise BOPFormatError(f"{path}: truncated JPEG (no end-of-image marker after the last scan)")
@@ -885,7 +919,11 @@ def load_image(path: PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: image file not found")
-    data = path.read_bytes()
+    limits.check_file_size(path, "MAX_IMAGE_BYTES", BOPFormatError)  # stat before reading
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise BOPFormatError(f"{path}: cannot read the file ({e.strerror or e})") from None
     _check_image_bytes(path, data)
     im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if im is None:

@@ -311,6 +311,18 @@ def check_image_size(size: Any, name: str = "image_size") -> tuple[int, int]:
     return out[0], out[1]
 
 
+def _holds_non_numbers(a: Any, depth: int = 0) -> bool:
+    """Whether ``a`` (an array, a tensor or nested lists) holds booleans, strings or other non-numbers."""
+    dtype = getattr(a, "dtype", None)
+    if dtype is not None and not isinstance(a, (np.generic,)):
+        kind = getattr(np.dtype(dtype), "kind", "O") if isinstance(dtype, np.dtype) else (
+            "b" if "bool" in str(dtype) else "f")
+        return kind not in "iuf"
+    if isinstance(a, (list, tuple)):
+        return depth > 3 or any(_holds_non_numbers(v, depth + 1) for v in a)
+    return not _is_number(a)
+
+
 def check_intrinsics(K: Any, image_size: tuple[int, int] | None = None, name: str = "K") -> np.ndarray:
     """Validate a camera intrinsic matrix and return it as a (3, 3) float64 array.
 
@@ -326,6 +338,8 @@ def check_intrinsics(K: Any, image_size: tuple[int, int] | None = None, name: st
             FOCAL_MAX_PX]``, a principal point or skew beyond ``PRINCIPAL_MAX_PX``, a non-zero skew row, or a
             principal point far from the image.
     """
+    if _holds_non_numbers(K):  # numpy turns True and "572.4" into numbers without a word
+        raise InputError(f"{name} must be numbers (a 3x3 matrix or 9 values), got {K!r:.80}")
     try:
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     except (ValueError, TypeError, OverflowError):

@@ -36,7 +36,9 @@ import torch
 from deep6dpose.model.config import ModelConfig
 from deep6dpose.errors import CheckpointError, InputError
 from deep6dpose.fileio import atomic_output, check_path_name, json_value, parse_json
+from deep6dpose.data.bop import MAX_MM
 from deep6dpose.geometry import check_image_size, check_intrinsics
+from deep6dpose.images import MAX_PIXELS
 
 FORMAT = "deep6dpose-checkpoint"
 FORMAT_VERSION = 1
@@ -409,11 +411,15 @@ def _validate_metadata(path: Path | str,
     for k, v in info.items():
         dia = v.get("diameter", 1.0)
         if not str(k).isdigit() or isinstance(dia, bool) or not isinstance(dia, (int, float)) \
-                or not (math.isfinite(dia) and dia > 0):
+                or not (math.isfinite(dia) and 0 < dia <= MAX_MM):
             raise CheckpointError(f"{path}: metadata 'models_info'[{k!r:.20}] must have an integer obj_id key and a "
-                                  f"positive finite 'diameter' (mm), got {v.get('diameter')!r:.40}")
+                                  f"positive finite 'diameter' (mm, at most {MAX_MM:g}), got "
+                                  f"{v.get('diameter')!r:.40}")
     try:
         image_size = check_image_size(meta["image_size"], name="metadata 'image_size'")
+        if image_size[0] * image_size[1] > MAX_PIXELS:
+            raise InputError(f"metadata 'image_size' {image_size[1]}x{image_size[0]} is larger than any camera "
+                             f"image (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
         K = check_intrinsics(meta["K"], image_size, name="metadata 'K'")
         config = validate_config(meta["config"], num_classes=len(classes))
     except InputError as e:
