@@ -32,6 +32,7 @@ from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkp
 from deep6dpose.cli.common import option_defaults, options_record, parse_options, run_cli
 from deep6dpose.model.config import ModelConfig, get_config, with_overrides
 from deep6dpose.data.bop import BOPDataset, symmetry_transformations
+from deep6dpose.training.state import check_run_folder, load_train_state, restore
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.fileio import atomic_output
@@ -88,6 +89,7 @@ class TrainOptions:
     config: str = "fast"  # preset: fast | paper
     set: list[str] = field(default_factory=list)  # KEY=JSON config overrides
     resume: bool = False
+    overwrite: bool = False  # replace the run already in --out
     init: str | None = None  # checkpoint to fine-tune
     freeze: list[str] = field(default_factory=list)  # parameter-name prefixes kept fixed
     iterations: int = 350_000
@@ -124,6 +126,8 @@ def parse_args(argv: list[str] | None = None) -> TrainOptions:
                    help="override a config field, e.g. --set rotation='\"so3\"' --set pose_fc='[512,256]'")
     p.add_argument("--out", required=True, help="output folder (train_state.pt, model.safetensors, history)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in OUT (without it, or "
+                                                            "--resume, an OUT holding a run is refused)")
     p.add_argument("--init", default=d["init"], help="start from a model checkpoint (fine-tuning): its network "
                                                       "config (plus --set; --config is then not read) and weights")
     p.add_argument("--freeze", action="append", default=d["freeze"], metavar="PREFIX",
@@ -252,6 +256,7 @@ def train(args: TrainOptions) -> Path:
     if device.type == "cpu":
         torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
     out = Path(args.out)
+    check_run_folder(out, STATE_FILE, args.resume, args.overwrite)
     out.mkdir(parents=True, exist_ok=True)
     main_proc = rank == 0
 
@@ -287,9 +292,8 @@ def train(args: TrainOptions) -> Path:
     if args.resume:
         if not state_path.is_file():
             raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume)")
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
+        st = load_train_state(state_path)
+        restore(state_path, st, model, opt, cfg.to_dict())
         it, epoch, batch_in_epoch = st["iteration"], st["epoch"], st["batch_in_epoch"]
         history, images_seen, train_seconds = st["history"], st["images_seen"], st["train_seconds"]
         torch.set_rng_state(st["torch_rng"])
