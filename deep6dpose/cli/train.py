@@ -25,6 +25,8 @@ def parse_args(argv: list[str] | None = None) -> TrainOptions:
                    help="override a config field, e.g. --set rotation='\"so3\"' --set pose_fc='[512,256]'")
     p.add_argument("--out", required=True, help="output folder (train_state.pt, model.safetensors, history)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in OUT (without it, or "
+                                                            "--resume, an OUT holding a run is refused)")
     p.add_argument("--init", default=d["init"], help="start from a model checkpoint (fine-tuning): its network "
                                                       "config (plus --set; --config is then not read) and weights")
     p.add_argument("--freeze", action="append", default=d["freeze"], metavar="PREFIX",

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deep6dpose import limits
 from deep6dpose.data.bop_json import PathLike
 from deep6dpose.fileio import atomic_write_bytes
 from deep6dpose.errors import BOPFormatError
@@ -69,25 +70,13 @@ def _check_image_bytes(path: Path, data: bytes) -> None:
     """Refuse, before decoding, what OpenCV would decode badly: empty files, images larger than
     :data:`deep6dpose.images.MAX_PIXELS` (a decompression bomb makes OpenCV allocate gigabytes) and truncated
     JPEGs (OpenCV fills their missing part with grey and only prints a warning)."""
-    import io
-    import warnings
-
-    from PIL import Image
-
-    from deep6dpose.images import MAX_PIXELS
+    from deep6dpose.images import MAX_PIXELS, header_size, too_large_message
 
     if not data:
         raise BOPFormatError(f"{path}: the image file is empty")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            w, h = Image.open(io.BytesIO(data)).size  # reads the header only
-    except Image.DecompressionBombError as e:
-        raise BOPFormatError(f"{path}: image too large, refused as a possible decompression bomb ({e})") from None
-    except Exception:  # noqa: BLE001 - not a format Pillow knows: OpenCV decides below
-        w = h = 0
+    w, h = header_size(data) or (0, 0)  # the header only; not a format Pillow knows: OpenCV decides below
     if w * h > MAX_PIXELS:
-        raise BOPFormatError(f"{path}: image too large ({w}x{h} pixels; at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+        raise BOPFormatError(too_large_message(str(path), f"{w}x{h}"))
     # JPEG: the end-of-image marker must follow the last start-of-scan (stuffed scan data holds neither marker).
     if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
         raise BOPFormatError(f"{path}: truncated JPEG (no end-of-image marker after the last scan)")
@@ -109,7 +98,11 @@ def load_image(path: PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: image file not found")
-    data = path.read_bytes()
+    limits.check_file_size(path, "MAX_IMAGE_BYTES", BOPFormatError)  # stat before reading
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise BOPFormatError(f"{path}: cannot read the file ({e.strerror or e})") from None
     _check_image_bytes(path, data)
     im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if im is None:

@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from deep6dpose import limits
 from deep6dpose.fileio import atomic_write_bytes, check_path_name, json_value, parse_json
 from deep6dpose.errors import BOPFormatError
 
@@ -49,6 +50,7 @@ def load_json(path: PathLike) -> Any:
     path = check_path_name(path, BOPFormatError)
     if not path.is_file():
         raise BOPFormatError(f"{path}: file not found")
+    limits.check_file_size(path, "MAX_JSON_BYTES", BOPFormatError)  # stat before reading
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -72,11 +74,28 @@ def _int_key(path: Path, key: str, what: str) -> int:
         raise BOPFormatError(f"{path}: key {key!r} is not an integer {what}") from None
 
 
+def _has_non_number(value: Any, depth: int = 0) -> bool:
+    """Whether a JSON value holds, at any list depth, a leaf that is no number (a bool, a string, null, an
+    object): numpy would turn ``true`` and ``"1"`` into 1.0 without a word."""
+    if isinstance(value, (list, tuple)):
+        return depth > 4 or any(_has_non_number(v, depth + 1) for v in value)
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind not in "iuf"
+    return isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating))
+
+
+# Largest magnitude (mm) of a translation, a size or a diameter: 10 km; beyond that numbers overflow the
+# geometry (1e300 squared is inf) and no camera sees the object.
+MAX_MM = 1e7
+
+
 def _numbers(path: Path, where: str, field: str, value: Any, n: int | None = None) -> np.ndarray:
-    """Validate a flat list of ``n`` finite numbers and return it as float64 (n,)."""
+    """Validate a flat list of ``n`` finite numbers (no bools, no strings) and return it as float64 (n,)."""
     prefix = f"{path}: {where}{', ' if where else ''}"
     if value is None:
         raise BOPFormatError(f"{prefix}{field} is missing")
+    if _has_non_number(value):
+        raise BOPFormatError(f"{prefix}{field} must be a list of numbers, got {value!r:.80}")
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError, OverflowError):  # OverflowError: JSON integers beyond float64

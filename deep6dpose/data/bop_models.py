@@ -12,9 +12,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from deep6dpose.data.bop_json import PathLike, _int_key, _list, _numbers, _require, load_json, save_json
+from deep6dpose import limits
+from deep6dpose.data.bop_json import MAX_MM, PathLike, _int_key, _list, _numbers, _require, load_json, save_json
 from deep6dpose.fileio import atomic_write_bytes
-from deep6dpose.errors import BOPFormatError
+from deep6dpose.errors import BOPFormatError, InputError
 
 _LM_NAMES = {
     1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller", 9: "duck",
@@ -87,6 +88,7 @@ def load_ply(path: PathLike) -> Mesh:
     path = Path(path)
     if not path.is_file():
         raise BOPFormatError(f"{path}: model file not found")
+    limits.check_file_size(path, "MAX_PLY_BYTES", BOPFormatError)  # stat before reading
     try:
         # trimesh's default resolver refuses texture paths with ".." (and substitutes a gray placeholder).
         resolver = trimesh.resolvers.FilePathResolver(str(path.parent), allow_anywhere=True)
@@ -96,6 +98,9 @@ def load_ply(path: PathLike) -> Mesh:
     if not isinstance(tm, trimesh.Trimesh) or len(tm.vertices) == 0:
         raise BOPFormatError(f"{path}: not a triangle mesh with vertices")
     vertices = np.asarray(tm.vertices, dtype=np.float32)
+    if not np.all(np.isfinite(vertices)):
+        bad = int((~np.isfinite(vertices).all(axis=1)).sum())
+        raise BOPFormatError(f"{path}: {bad} of {len(vertices)} vertices are not finite (NaN or inf)")
     faces = np.asarray(tm.faces, dtype=np.int32).reshape(-1, 3)
 
     raw = tm.metadata.get("_ply_raw", {}).get("vertex", {}).get("data", {})
@@ -245,6 +250,9 @@ def load_models_info(path: PathLike) -> dict[int, dict]:
                 info[k] = float(_numbers(path, where, k, entry[k], 1)[0])
         if info["diameter"] <= 0:
             raise BOPFormatError(f"{path}: {where}, diameter must be > 0 mm, got {info['diameter']}")
+        for k in _INFO_FLOAT_KEYS:
+            if abs(info.get(k, 0.0)) > MAX_MM:
+                raise BOPFormatError(f"{path}: {where}, {k} must be at most {MAX_MM:g} mm (10 km), got {info[k]:g}")
         if "name" in entry:
             info["name"] = str(entry["name"])
         info["symmetries_discrete"] = [
@@ -260,6 +268,8 @@ def load_models_info(path: PathLike) -> dict[int, dict]:
             offset = _numbers(path, w, "offset", s.get("offset", [0.0, 0.0, 0.0]), 3)
             conts.append({"axis": axis, "offset": offset})
         info["symmetries_continuous"] = conts
+        check_symmetry_count(len(info["symmetries_discrete"]), len(conts), where=f"{path}: {where}",
+                             error=BOPFormatError)
         infos[obj_id] = info
     return infos
 
@@ -289,6 +299,19 @@ def save_models_info(path: PathLike, infos: Mapping[int, Mapping]) -> None:
     save_json(path, out)
 
 
+def check_symmetry_count(n_discrete: int, n_continuous: int, n_steps: int = 315, where: str = "an object",
+                         error: type[Exception] = InputError) -> int:
+    """The number of symmetry transformations :func:`symmetry_transformations` builds for ``n_discrete`` discrete
+    and ``n_continuous`` continuous symmetries of ``n_steps`` steps each (``(1 + n_discrete) x n_continuous x
+    n_steps``, or ``1 + n_discrete``); ``error`` naming ``where`` when it is above the setting
+    ``DEEP6DPOSE_MAX_SYMMETRIES`` (:mod:`deep6dpose.limits`). 315 steps: the default step of 0.01 diameters."""
+    n = (1 + n_discrete) * (n_continuous * n_steps if n_continuous else 1)
+    if n > limits.get("MAX_SYMMETRIES"):
+        raise error(f"{where}, {n_discrete} discrete x {n_continuous} continuous symmetries make {n:,} symmetry "
+                    f"transformations, too many to compare poses with ({limits.at_most('MAX_SYMMETRIES')})")
+    return n
+
+
 def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
     """The set of symmetry transformations of an object (the identity included), as bop_toolkit defines it.
 
@@ -310,13 +333,15 @@ def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float =
     """
     if max_sym_disc_step <= 0:
         raise ValueError(f"max_sym_disc_step must be > 0, got {max_sym_disc_step}")
+    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
+    check_symmetry_count(len(info.get("symmetries_discrete", []) or []),
+                         len(info.get("symmetries_continuous", []) or []), n_steps)
     discrete: list[tuple[np.ndarray, np.ndarray]] = [(np.eye(3), np.zeros(3))]
     for s in info.get("symmetries_discrete", []) or []:
         T = np.asarray(s, dtype=np.float64).reshape(4, 4)
         discrete.append((T[:3, :3].copy(), T[:3, 3].copy()))
 
     continuous: list[tuple[np.ndarray, np.ndarray]] = []
-    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
     for s in info.get("symmetries_continuous", []) or []:
         axis = np.asarray(s["axis"], dtype=np.float64).reshape(3)
         axis = axis / np.linalg.norm(axis)

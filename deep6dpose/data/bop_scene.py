@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from deep6dpose.data.bop_json import PathLike, _READ, _document, _int_key, _numbers, _require, save_json
+from deep6dpose.data.bop_json import MAX_MM, PathLike, _READ, _document, _int_key, _numbers, _require, save_json
 from deep6dpose.fileio import atomic_write_bytes, json_value
 from deep6dpose.errors import BOPFormatError, InputError
 from deep6dpose.geometry import MAX_IMAGE_SIDE, check_intrinsics
@@ -179,6 +179,9 @@ def load_scene_gt(path: PathLike, models_info: Mapping[int, Mapping] | None = No
                 raise BOPFormatError(f"{path}: {where}: cam_R_m2c is not a rotation matrix "
                                      f"(max |R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.3g})")
             t = _numbers(path, where, "cam_t_m2c", _require(path, where, e, "cam_t_m2c"), 3)
+            if np.abs(t).max() > MAX_MM:
+                raise BOPFormatError(f"{path}: {where}, cam_t_m2c must be at most {MAX_MM:g} mm (10 km) in each "
+                                     f"coordinate, got {t.tolist()}")
             insts.append({"obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": t})
         out[im_id] = insts
     _check_translation_units(path, out, models_info)

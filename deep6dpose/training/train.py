@@ -30,6 +30,7 @@ from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, save_checkp
 from deep6dpose.cli.common import options_record
 from deep6dpose.model.config import ModelConfig, get_config, with_overrides
 from deep6dpose.data.bop import BOPDataset
+from deep6dpose.training.state import check_run_folder, load_train_state, restore
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.geometry.symmetry import symmetry_rotations
@@ -87,6 +88,7 @@ class TrainOptions:
     config: str = "fast"  # preset: fast | paper
     set: list[str] = field(default_factory=list)  # KEY=JSON config overrides
     resume: bool = False
+    overwrite: bool = False  # replace the run already in --out
     init: str | None = None  # checkpoint to fine-tune
     freeze: list[str] = field(default_factory=list)  # parameter-name prefixes kept fixed
     iterations: int = 350_000
@@ -192,6 +194,7 @@ def train(args: TrainOptions) -> Path:
     if device.type == "cpu":
         torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
     out = Path(args.out)
+    check_run_folder(out, STATE_FILE, args.resume, args.overwrite)
     out.mkdir(parents=True, exist_ok=True)
     main_proc = rank == 0
 
@@ -227,9 +230,8 @@ def train(args: TrainOptions) -> Path:
     if args.resume:
         if not state_path.is_file():
             raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume)")
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
+        st = load_train_state(state_path)
+        restore(state_path, st, model, opt, cfg.to_dict())
         it, epoch, batch_in_epoch = st["iteration"], st["epoch"], st["batch_in_epoch"]
         history, images_seen, train_seconds = st["history"], st["images_seen"], st["train_seconds"]
         torch.set_rng_state(st["torch_rng"])
