@@ -41,6 +41,49 @@ def image_rows(report: Any) -> list[dict[str, Any]]:
     return [t[4] for t in rows]
 
 
+TABLE_NOTE = ("Pose metrics in % of all ground-truth instances (unmatched = failure); F1 in %. 2D-pose: IoU of "
+              "projected-model boxes > 0.5; 5cm5deg: te < 50 mm and re < 5 deg; ADD(-S) < 10 % of the diameter; "
+              "proj 5px: mean 2D projection error < 5 px. Medians over the matched instances.")
+"""What the Evaluate page's per-object table holds (the Markdown report's note, in short)."""
+
+
+def object_table(report: Any, rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """The per-object table of a :class:`deep6dpose.metrics.DatasetReport`, then its "average" row, for
+    ``st.dataframe``: the object and its counts first, then the pose recalls (%), the medians, the F1s (%).
+    The object's label is ``"name (obj_id)"``, with ``" *"`` for a symmetric one (ADD-S)."""
+    objs = report.object_rows() if rows is None else rows
+    pct = lambda v: None if v is None else round(100.0 * float(v), 1)
+    num = lambda v, d=1: None if v is None else round(float(v), d)
+    out = []
+    for r in objs + [report.average_row(objs)]:
+        label = "average" if r["obj_id"] is None else (f"{r['name']} ({r['obj_id']})"
+                                                       + (" *" if r.get("metric") == "ADD-S" else ""))
+        out.append({"object": label, "GT": r["n_gt"], "matched": r["n_matched"], "FP": r["n_fp"],
+                    "ADD(-S) %": num(r["add_s"]), "5cm5deg %": num(r["cm5deg5"]), "2D-pose %": num(r["pose2d"]),
+                    "proj 5px %": num(r["proj5px"]), "med re (deg)": num(r["median_re_deg"], 2),
+                    "med te (mm)": num(r["median_te_mm"], 2), "med dz (mm)": num(r["median_te_z_mm"], 2),
+                    "det F1@0.5 %": pct(r["det_f1_50"]), "det F1@0.9 %": pct(r["det_f1_90"]),
+                    "seg F1@0.5 %": pct(r["seg_f1_50"]), "seg F1@0.9 %": pct(r["seg_f1_90"])})
+    return out
+
+
+def miss_table(rows: list[dict[str, Any]], report: Any) -> list[dict[str, Any]]:
+    """:meth:`DatasetReport.miss_rows` for ``st.dataframe``: who was missed, and mistaken for what."""
+    name = lambda o: report.names.get(o, f"obj_{o:06d}")
+    return [{"object": f"{r['name']} ({r['obj_id']})", "GT": r["n_gt"], "missed": r["n_missed"],
+             "boxed by another object": r["n_other"],
+             "mistaken for": ", ".join(f"{name(o)} ({c})" for o, c in r["mistaken_for"].items())} for r in rows]
+
+
+def visibility_table(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:meth:`DatasetReport.visibility_rows` for ``st.dataframe`` (% of each visible-fraction bin's instances)."""
+    keys = (("n_gt", "GT", 0), ("detected", "detected %", 1), ("pose2d", "2D-pose %", 1), ("add_s", "ADD(-S) %", 1),
+            ("median_re_deg", "med re (deg)", 2), ("median_te_z_mm", "med dz (mm)", 2))
+    return [{"visible fraction": f"{r['visib_lo']:.1f}-{r['visib_hi']:.1f}",
+             **{label: None if r.get(k) is None else (int(r[k]) if d == 0 else round(float(r[k]), d))
+                for k, label, d in keys}} for r in rows]
+
+
 def eta_text(done: int, total: int, elapsed_s: float) -> str:
     """``"12 / 50 images, 8 s left"`` from the mean time per image so far (no estimate before the first)."""
     text = f"{done} / {total} images"
@@ -181,3 +224,134 @@ def report_csv(report: Any) -> str:
     from deep6dpose.data.bop_results import bop_results_text
 
     return bop_results_text(report.bop_rows())
+
+
+class _OneImage:
+    """Image ``i`` of a dataset seen as a one-image dataset (for :func:`evaluate_dataset`, one image at a time);
+    everything else (models, names, root) is the dataset's."""
+
+    def __init__(self, dataset: Any, i: int) -> None:
+        self._dataset = dataset
+        self._i = int(i)
+        self.images = [dataset.images[self._i]]
+
+    def rgb(self, i: int) -> np.ndarray:
+        return self._dataset.rgb(self._i)
+
+    def K(self, i: int) -> Any:
+        return self._dataset.K(self._i)
+
+    def gt(self, i: int, *args: Any, **kwargs: Any) -> Any:
+        return self._dataset.gt(self._i, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._dataset, name)
+
+
+class EvaluationJob:
+    """One evaluation run in a thread of its own, so that the page's reruns (any widget the user touches) do not
+    stop it; only :meth:`cancel` does. The report grows image by image, so a cancelled run keeps the images it
+    scored.
+
+    The images are scored one at a time by :func:`deep6dpose.evaluation.evaluate.evaluate_dataset` (the CLI's
+    code), with the model points of the whole dataset read once, so the report equals one call over the same
+    images. Thread-safe: the page reads :meth:`snapshot` while the thread works.
+
+    Args:
+        predictor: the model (``predictor(image, K=..., score_threshold=...) -> list[Detection]``).
+        dataset: a :class:`deep6dpose.data.bop.BOPDataset` (or alike).
+        n: how many images (of the dataset's order, or of those ``targets`` lists).
+        key: what the run was asked for (:meth:`EvaluationStore.key`), kept with its result.
+        meta: what the page shows with the result (folder, split).
+        score_threshold, best_per_object, targets: as :func:`evaluate_dataset`'s.
+    """
+
+    def __init__(self, predictor: Any, dataset: Any, n: int, key: tuple, meta: dict[str, Any], *,
+                 score_threshold: float | None = None, best_per_object: bool = False,
+                 targets: Any = None) -> None:
+        import threading
+
+        from deep6dpose.evaluation.evaluate import listed_images
+
+        self.key, self.meta = key, dict(meta)
+        order = list(range(len(dataset.images))) if targets is None else listed_images(dataset.images, targets)
+        self.order = order[:max(0, int(n))]
+        self.total = len(self.order)
+        self._predictor, self._dataset = predictor, dataset
+        self._kwargs = dict(score_threshold=score_threshold, best_per_object=best_per_object, targets=targets)
+        self._lock = threading.Lock()
+        self._cancel = threading.Event()
+        self._finished = threading.Event()
+        self.report: Any = None
+        self.error: BaseException | None = None
+        self.elapsed = 0.0
+        self._thread = threading.Thread(target=self._run, name="deep6dpose-evaluate", daemon=True)
+
+    def start(self) -> EvaluationJob:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        import time
+
+        from deep6dpose.evaluation.evaluate import evaluate_dataset
+        from deep6dpose.metrics import DatasetReport
+
+        t0 = time.perf_counter()
+        try:
+            ids = sorted({int(o) for o in (getattr(self._dataset, "models_info", None) or {})})
+            points, _ = evaluation_points(self._dataset, ids)  # those without a file: evaluate_dataset says so
+            report = None
+            for i in self.order:
+                if self._cancel.is_set():
+                    break
+                one = evaluate_dataset(self._predictor, _OneImage(self._dataset, i), model_points=points,
+                                       progress=False, **self._kwargs)
+                with self._lock:
+                    if report is None:
+                        report = DatasetReport(names=dict(one.names))
+                        self.report = report
+                    for r in one.results:
+                        report.add_image(r)
+                    self.elapsed = time.perf_counter() - t0
+            with self._lock:
+                if self.report is None:
+                    self.report = DatasetReport(names={})
+        except BaseException as e:  # kept for the page to show; the thread ends
+            with self._lock:
+                self.error = e
+        finally:
+            with self._lock:
+                self.elapsed = time.perf_counter() - t0
+            self._finished.set()
+
+    def cancel(self) -> None:
+        """Stop after the image in progress; the images scored so far stay in the report."""
+        self._cancel.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    @property
+    def done(self) -> int:
+        """How many images are scored."""
+        with self._lock:
+            return 0 if self.report is None else len(self.report.results)
+
+    def finished(self) -> bool:
+        return self._finished.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the thread to end; True when it has."""
+        return self._finished.wait(timeout)
+
+    def snapshot(self) -> Any:
+        """A copy of the report so far (a :class:`deep6dpose.metrics.DatasetReport` of the scored images), or
+        None before the first."""
+        import dataclasses
+
+        with self._lock:
+            if self.report is None:
+                return None
+            return dataclasses.replace(self.report, results=list(self.report.results))

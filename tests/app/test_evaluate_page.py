@@ -5,20 +5,118 @@ progress and cancel, results kept across reloads.
 from __future__ import annotations
 
 import json
-
+import threading
 
 from deep6dpose.app import evaluation
-from app_testing import (_app, _texts, fake, sample_dataset)
+from app_testing import FakePredictor, _app, _texts, fake, sample_dataset
+
+
+def _objects(at):
+    """The per-object table (a dataframe, the "average" row last), or None."""
+    tables = [d.value for d in at.dataframe if "ADD(-S) %" in d.value.columns and "object" in d.value.columns
+              and "GT" in d.value.columns and "matched" in d.value.columns]
+    return tables[0] if tables else None
+
+
+def _evaluate(at, timeout: float = 120.0):
+    """Click Run, wait for the background run to end, then rerun the page to show its result."""
+    at.button(key="eval_run").click().run()
+    assert not at.exception, at.exception
+    if "_eval_job" in at.session_state:
+        assert at.session_state["_eval_job"].wait(timeout)
+        at.run()
+    assert not at.exception, at.exception
+    return at
+
+
+class _Gate:
+    """Holds the fake predictor's first call until released, and says when it has begun."""
+
+    def __init__(self, fake, monkeypatch):
+        self.entered, self.release = threading.Event(), threading.Event()
+        one = FakePredictor.__call__
+
+        def gated(predictor, image, K=None, score_threshold=None):
+            if predictor.calls == 0:
+                self.entered.set()
+                assert self.release.wait(60), "the test never released the predictor"
+            return one(predictor, image, K, score_threshold)
+
+        monkeypatch.setattr(FakePredictor, "__call__", gated)
+
+
+def test_a_widget_change_during_an_evaluation_does_not_cancel_it(fake, monkeypatch):
+    gate = _Gate(fake, monkeypatch)
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.button(key="eval_run").click().run()
+    assert gate.entered.wait(30)
+    assert any("Evaluating: 0 / 2 images" in p.proto.text for p in at.get("progress"))
+    at.radio(key="eval_protocol").set_value("the best per object").run()  # what used to cancel the run
+    at.number_input(key="eval_max").set_value(5).run()
+    assert not at.exception and not [t for t in _texts(at.warning) if "cancelled" in t]
+    job = at.session_state["_eval_job"]
+    assert not job.finished() and not job.cancelled
+    gate.release.set()
+    assert job.wait(60)
+    at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert fake.calls == 2 and any(t.endswith(": 2 images, " + t.rsplit(", ", 1)[1]) for t in _texts(at.subheader))
+    assert list(_objects(at)["object"])[:2] == ["cube (1)", "block (2)"]
+
+
+def test_cancel_keeps_the_images_scored_as_a_partial_result_with_its_count(fake, monkeypatch, sample_dataset):
+    gate = _Gate(fake, monkeypatch)
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.button(key="eval_run").click().run()
+    assert gate.entered.wait(30)
+    at.button(key="eval_cancel").click().run()  # while image 1 of 2 is in progress
+    job = at.session_state["_eval_job"]
+    assert job.cancelled
+    gate.release.set()
+    assert job.wait(60)
+    at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+    (w,) = [t for t in _texts(at.warning) if "cancelled" in t]
+    assert w.startswith("Evaluation cancelled after 1 of 2 images")
+    assert any("partial result, 1 of 2 images" in t for t in _texts(at.subheader)), _texts(at.subheader)
+    (worst,) = [d for d in at.dataframe if "false pos." in d.value.columns]
+    assert list(worst.value["im_id"]) == [0] and fake.calls == 1
+    # A new run clears the partial result while it goes on.
+    gate2 = _Gate(fake, monkeypatch)
+    fake.calls = 0
+    at.button(key="eval_run").click().run()
+    assert gate2.entered.wait(30)
+    assert not [t for t in _texts(at.subheader) if "images" in t] and not at.dataframe
+    gate2.release.set()
+    assert at.session_state["_eval_job"].wait(60)
+    at.run()
+    assert any(t.startswith(f"{sample_dataset.name}: 2 images") for t in _texts(at.subheader))
+
+
+def test_the_background_run_scores_as_one_evaluate_dataset_call(sample_dataset):
+    from deep6dpose.data.bop import BOPDataset
+    from deep6dpose.evaluation.evaluate import evaluate_dataset
+
+    ds = BOPDataset(sample_dataset)
+    whole = evaluate_dataset(FakePredictor(), ds, progress=False)
+    job = evaluation.EvaluationJob(FakePredictor(), ds, 2, ("k",), {"path": "x", "split": None}).start()
+    assert job.wait(60) and job.error is None and job.done == 2
+    got = job.snapshot()
+    assert got.to_markdown() == whole.to_markdown()
 
 
 def test_evaluate_page_runs_and_offers_report(fake, sample_dataset):
     at = _app()
     at.switch_page("pages/evaluate.py").run()
     assert at.text_input(key="eval_path").value == str(sample_dataset)
-    at.button(key="eval_run").click().run()
+    _evaluate(at)
     assert not at.exception and not at.error, _texts(at.error)
-    md = "\n".join(_texts(at.markdown))
-    assert "average" in md and "cube" in md and "block" in md
+    table = _objects(at)
+    assert list(table["object"]) == ["cube (1)", "block (2)", "average"]  # the table's order: obj_id
+    assert list(table.columns[:4]) == ["object", "GT", "matched", "FP"]  # the key columns first
+    assert not [t for t in _texts(at.markdown) if "|---|" in t]  # no Markdown table for data
     assert fake.calls == 2  # both images
     labels = [b.proto.label for b in at.get("download_button")]
     assert labels == ["Report (Markdown)", "Report (JSON)", "BOP results CSV"]
@@ -26,7 +124,6 @@ def test_evaluate_page_runs_and_offers_report(fake, sample_dataset):
     # ... its bars in the table's order (obj_id), not sorted by name ("block" < "cube"), labelled as the table.
     spec = json.loads(chart.proto.spec)
     assert spec["encoding"]["x"].get("sort", "default") is None, spec["encoding"]["x"]
-    assert md.index("cube (1)") < md.index("block (2)")
     from streamlit.dataframe_util import convert_arrow_bytes_to_pandas_df
 
     data = convert_arrow_bytes_to_pandas_df(chart.proto.datasets[0].data.data if chart.proto.datasets
@@ -39,12 +136,12 @@ def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake
     at = _app()
     at.switch_page("pages/evaluate.py").run()
     at.radio(key="eval_protocol").set_value("BOP targets").run()
-    at.button(key="eval_run").click().run()
+    _evaluate(at)
     (err,) = _texts(at.error)
     assert str(sample_dataset / "test_targets_bop19.json") in err and "not found" in err
     (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
         [{"scene_id": 5, "im_id": 0, "obj_id": 1, "inst_count": 1}]))
-    at.button(key="eval_run").click().run()
+    _evaluate(at)
     (err,) = _texts(at.error)
     assert "test_targets_bop19.json: lists none of the 2 images" in err
     assert fake.calls == 0
@@ -53,16 +150,16 @@ def test_evaluate_page_bop_targets_score_only_the_listed_images_and_objects(fake
     (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
         [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1},
          {"scene_id": 0, "im_id": 1, "obj_id": 2, "inst_count": 1}]))
-    at.button(key="eval_run").click().run()
+    _evaluate(at)
     assert not at.exception and not at.error, _texts(at.error)
     assert fake.calls == 2
-    cube = next(line for line in "\n".join(_texts(at.markdown)).splitlines() if line.startswith("| cube (1) |"))
-    assert cube.endswith("| 1 | 1 | 0 |"), cube  # GT, matched, false positives (without targets: 2, 2, 0)
+    cube = _objects(at).set_index("object").loc["cube (1)"]
+    assert (cube["GT"], cube["matched"], cube["FP"]) == (1, 1, 0)  # without targets: 2, 2, 0
     # with only image 1 listed, only image 1 is read
     (sample_dataset / "test_targets_bop19.json").write_text(json.dumps(
         [{"scene_id": 0, "im_id": 1, "obj_id": 1, "inst_count": 1}]))
-    at.button(key="eval_run").click().run()
-    assert fake.calls == 3 and "1 images." in "\n".join(_texts(at.markdown))
+    _evaluate(at)
+    assert fake.calls == 3 and any(t.endswith(": 1 images, " + t.rsplit(", ", 1)[1]) for t in _texts(at.subheader))
 
 
 def test_progress_dataset_reports_each_image():
@@ -83,9 +180,9 @@ def test_progress_dataset_reports_each_image():
 def test_evaluate_worst_images_open_in_the_ground_truth_page_and_results_survive_a_reload(fake, sample_dataset):
     at = _app()
     at.switch_page("pages/evaluate.py").run()
-    at.button(key="eval_run").click().run()
+    _evaluate(at)
     assert not at.exception and not at.error, _texts(at.error)
-    (worst,) = [d for d in at.dataframe if "missed" in d.value.columns]
+    (worst,) = [d for d in at.dataframe if "false pos." in d.value.columns]
     assert list(worst.value["im_id"]) == [0, 1] and list(worst.value["missed"]) == [1, 1]  # T2 is never found
     assert list(worst.value["found"]) == [1, 1]
     pick = at.selectbox(key="eval_worst_pick")
@@ -105,24 +202,11 @@ def test_evaluate_worst_images_open_in_the_ground_truth_page_and_results_survive
     again.switch_page("pages/evaluate.py").run()
     assert fake.calls == calls
     assert any("kept across page reloads" in t for t in _texts(again.caption))
-    assert "average" in "\n".join(_texts(again.markdown))
+    assert _objects(again) is not None
     # Other inputs: no stale result.
     again.number_input(key="eval_max").set_value(1).run()
     assert not any("kept across page reloads" in t for t in _texts(again.caption))
-    assert "average" not in "\n".join(_texts(again.markdown))
-
-
-def test_evaluate_cancel_says_how_far_it_got(fake, sample_dataset):
-    """Any click during a run ends Streamlit's script at its next call; the next run says where it stopped.
-    (AppTest runs a script to its end, so the interrupted run is simulated by its progress record.)"""
-    at = _app()
-    at.switch_page("pages/evaluate.py").run()
-    at.session_state["_eval_running"] = (1, 2)
-    at.run()
-    (w,) = [t for t in _texts(at.warning) if "cancelled" in t]
-    assert w.startswith("Evaluation cancelled after 1 of 2 images")
-    at.run()
-    assert not [t for t in _texts(at.warning) if "cancelled" in t]  # said once
+    assert _objects(again) is None
 
 
 def test_eta_text_and_image_rows_worst_first():

@@ -3,7 +3,6 @@ the downloadable report."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation
 from deep6dpose.errors import Deep6DPoseError
 from deep6dpose.app.panels.ground_truth import object_names, open_dataset
-from deep6dpose.app.widgets import persistent, set_kept, show_error, show_table, timed
+from deep6dpose.app.widgets import persistent, set_kept, show_error, show_table, unexpected_error
 
 
 @st.cache_resource
@@ -29,7 +28,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     result of the same inputs is shown again after a rerun or a reload of the page.
 
     ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
-    from deep6dpose.evaluation.evaluate import evaluate_dataset, listed_images
+    from deep6dpose.evaluation.evaluate import listed_images
 
     objects = objects or sup.ObjectModels(None, "boxes", "")
     samples = sup.sample_datasets()
@@ -46,14 +45,10 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     store = evaluation_store()
     key = store.key(checkpoint_path, path, split, max_images, protocol, threshold)
     ss = st.session_state
-    b1, b2 = st.columns([1, 5])
-    run = b1.button("Run evaluation", type="primary", key="eval_run")
-    if not run and ss.get("_eval_running") is not None:
-        # Any click during a run (the Cancel button, or another widget) stops Streamlit's script at its next
-        # call; the run is then over, with the images it had done.
-        done, n = ss.pop("_eval_running")
-        st.warning(f"Evaluation cancelled after {done} of {n} images; the last complete result is shown below.")
-    if run:
+    job: evaluation.EvaluationJob | None = ss.get("_eval_job")
+    running = job is not None and not job.finished()
+    if st.button("Run evaluation", type="primary", key="eval_run", disabled=running,
+                 help="Runs in the background: the other widgets can be used meanwhile; only Cancel stops it"):
         try:
             ds = open_dataset(path.strip(), predictor, objects, split.strip() or None)
             targets = evaluation.dataset_targets(ds) if protocol == evaluation.PROTOCOLS[2] else None
@@ -63,27 +58,23 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                 st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
                            + "; ".join(problems))
             n = min(max_images, len(ds.images) if targets is None else len(listed_images(ds.images, targets)))
-            b2.button("Cancel", key="eval_cancel", help="Stops the evaluation after the image in progress")
-            bar = st.progress(0.0, text=evaluation.eta_text(0, n, 0.0))
-            t0 = time.perf_counter()
-
-            def tick(i: int, total: int) -> None:
-                ss["_eval_running"] = (i, total)
-                bar.progress(i / total, text=evaluation.eta_text(i, total, time.perf_counter() - t0))
-
-            ss["_eval_running"] = (0, n)
-            wrapped = evaluation.ProgressDataset(ds, tick, total=n)
-            report, dt = timed(evaluate_dataset, predictor, wrapped, score_threshold=threshold, max_images=n,
-                               best_per_object=protocol == evaluation.PROTOCOLS[1], targets=targets,
-                               progress=False)
-            ss.pop("_eval_running", None)
-            bar.progress(1.0, text=f"{n} / {n} images in {dt:.1f} s")
-            result = (report, str(path), n, dt, str(split).strip() or None)
-            ss["eval_report"] = result
-            store.put(key, result)
+            job = evaluation.EvaluationJob(predictor, ds, n, key, {"path": str(path), "split": str(split).strip() or None},
+                                           score_threshold=threshold,
+                                           best_per_object=protocol == evaluation.PROTOCOLS[1],
+                                           targets=targets).start()
+            ss["_eval_job"] = job
+            ss.pop("eval_report", None)  # the previous result is not shown beside a new run
+            running = True
         except Deep6DPoseError as e:
-            ss.pop("_eval_running", None)
             show_error(e)
+    if running:
+        _evaluation_progress()
+        return
+    if job is not None:  # a run ended since the last rerun: its result (complete or partial) is the page's
+        ss.pop("_eval_job", None)
+        result = _finished_result(job, store)
+        if result is not None:
+            ss["eval_report"] = result
     result = ss.get("eval_report")
     stored = store.get(key)
     if stored is not None and (result is None or result is not stored):
@@ -95,13 +86,68 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
     _evaluation_result(*result)
 
 
-def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | None) -> None:
-    """The report of one evaluation: tables, chart, worst images, downloads."""
+def _finished_result(job: evaluation.EvaluationJob, store: evaluation.EvaluationStore) -> tuple | None:
+    """The page's result of an ended run: ``(report, folder, n, seconds, split, done)``; a complete run is also
+    kept in ``store``. A failed run shows its message, with the images it scored before, if any."""
+    report, done = job.snapshot(), job.done
+    if job.error is not None:
+        e = job.error
+        if isinstance(e, Deep6DPoseError):
+            show_error(e)
+        else:
+            st.error(unexpected_error(e, "evaluation"))
+    if report is None or done == 0:
+        if job.cancelled:
+            st.warning(f"Evaluation cancelled before its first image was scored (0 of {job.total} images).")
+        return None
+    result = (report, job.meta["path"], job.total, job.elapsed, job.meta["split"], done)
+    if done == job.total and job.error is None:
+        store.put(job.key, result)
+    elif job.cancelled:
+        st.warning(f"Evaluation cancelled after {done} of {job.total} images; the partial result of those is below.")
+    return result
+
+
+@st.fragment(run_every=1.0)
+def _evaluation_progress() -> None:
+    """The running evaluation's progress bar, ETA and Cancel button; redrawn every second, and the whole page
+    once the run has ended."""
+    job: evaluation.EvaluationJob | None = st.session_state.get("_eval_job")
+    if job is None:
+        return
+    if job.finished():
+        st.rerun()
+    done, n = job.done, job.total
+    if st.button("Cancel", key="eval_cancel", disabled=job.cancelled,
+                 help="Stops the evaluation after the image in progress; the images scored so far are kept"):
+        job.cancel()
+    text = evaluation.eta_text(done, n, job.elapsed)
+    st.progress(done / n if n else 0.0, text=("Cancelling after the image in progress: " if job.cancelled
+                                              else "Evaluating: ") + text)
+    st.caption("The result shows here when the run ends; the previous result is cleared meanwhile.")
+
+
+def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | None, done: int | None = None) -> None:
+    """The report of one evaluation: tables, chart, worst images, downloads. ``done`` < ``n``: a partial result
+    (a cancelled run), labelled "k of n images"."""
     import pandas as pd
 
-    st.subheader(f"{Path(rpath).name}: {n} images, {dt:.1f} s")
-    st.markdown(report.to_markdown())
+    done = n if done is None else int(done)
+    if done < n:
+        st.subheader(f"{Path(rpath).name}: partial result, {done} of {n} images, {dt:.1f} s")
+    else:
+        st.subheader(f"{Path(rpath).name}: {n} images, {dt:.1f} s")
     rows = report.object_rows()
+    show_table(evaluation.object_table(report, rows), key="eval_objects", column_config=evaluation_columns())
+    st.caption(evaluation.TABLE_NOTE + ("" if report._seg_available() else
+                                        " seg F1: n/a, the dataset has no ground-truth visible masks."))
+    misses, visib = report.miss_rows(), report.visibility_rows() if report.results else []
+    if any(r["n_missed"] for r in misses) or visib:
+        with st.expander("Missed instances by object, and results by visible fraction"):
+            if misses:
+                show_table(evaluation.miss_table(misses, report), key="eval_misses")
+            if visib:
+                show_table(evaluation.visibility_table(visib), key="eval_visib")
     if rows:  # the bars in the table's order (by obj_id), labelled as its rows are
         df = pd.DataFrame({"ADD(-S) %": [r["add_s"] for r in rows], "5cm5deg %": [r["cm5deg5"] for r in rows],
                            "2D-pose %": [r["pose2d"] for r in rows]},
@@ -126,6 +172,29 @@ def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | 
                        key="eval_dl_json")
     c3.download_button("BOP results CSV", evaluation.report_csv(report), "results.csv", "text/csv", on_click="ignore",
                        key="eval_dl_csv")
+
+
+def evaluation_columns() -> dict[str, Any]:
+    """The per-object table's columns: object and counts, the paper's pose metrics, then the rest (scrolls)."""
+    num = st.column_config.NumberColumn
+    return {
+        "object": st.column_config.TextColumn("object", width=130, pinned=True,
+                                              help="* symmetric: ADD-S (adi) instead of ADD"),
+        "GT": num("GT", width=48, help="ground-truth instances scored"),
+        "matched": num("matched", width=66, help="instances with a detection (box IoU >= 0.5)"),
+        "FP": num("FP", width=44, help="false positives"),
+        "ADD(-S) %": num("ADD(-S) %", width=82, format="%.1f", help="ADD(-S) < 10 % of the diameter"),
+        "5cm5deg %": num("5cm5deg %", width=84, format="%.1f", help="te < 50 mm and re < 5 deg"),
+        "2D-pose %": num("2D-pose %", width=80, format="%.1f", help="IoU of projected-model boxes > 0.5"),
+        "proj 5px %": num("proj 5px %", width=80, format="%.1f", help="mean 2D projection error < 5 px"),
+        "med re (deg)": num("med re (deg)", width=92, format="%.2f", help="median over matched instances"),
+        "med te (mm)": num("med te (mm)", width=92, format="%.2f", help="median over matched instances"),
+        "med dz (mm)": num("med dz (mm)", width=92, format="%.2f", help="the depth part of te, median"),
+        "det F1@0.5 %": num("det F1@0.5 %", width=92, format="%.1f"),
+        "det F1@0.9 %": num("det F1@0.9 %", width=92, format="%.1f"),
+        "seg F1@0.5 %": num("seg F1@0.5 %", width=92, format="%.1f"),
+        "seg F1@0.9 %": num("seg F1@0.9 %", width=92, format="%.1f"),
+    }
 
 
 def open_in_ground_truth(folder: str, split: str | None, scene_id: int, im_id: int) -> None:
