@@ -54,6 +54,20 @@ def _ckpt_upload_changed() -> None:
         st.session_state.pop("_ckpt_uploaded", None)
 
 
+def pnp_note(predictor: Any) -> None:
+    """Under the "Pose from" switch: how many of this session's poses PnP gave (the Predict page records them),
+    and when it is under half, that the checkpoint's coordinate head as trained rarely passes PnP's bars."""
+    counts = st.session_state.get("_pnp_counts", {}).get(id(predictor), {})
+    k, n = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
+    if not n:
+        return
+    text = f"PnP gave {k} of {n} poses in this session; the others are the regressed ones."
+    if k < n / 2:
+        text += (" This checkpoint's coordinate head, as trained, rarely passes PnP's bars (inliers, inlier ratio): "
+                 "the table's PnP column says why for each detection.")
+    st.sidebar.caption(text)
+
+
 def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
     """The sidebar's checkpoint picker (bundled files or an upload), kept across pages.
 
@@ -101,6 +115,8 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                      "from PnP-RANSAC on the coordinate maps (which the Predict page then shows)")
             if pick != own:
                 predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
+            if pick == "pnp":
+                pnp_note(predictor)
     except Deep6DPoseError as e:
         st.sidebar.error(named(str(e), path, label))
         return None, path

@@ -123,11 +123,53 @@ def axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
     return axis, math.degrees(angle)
 
 
-def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
-    """One table row per detection, the pose first: object, score, t (mm), rotation (axis-angle, degrees),
-    distance (mm), obj_id; and, when detections carry them, how the pose was obtained (``pose``: regress / pnp)
-    and the PnP ``inliers``; where any pose was refined on its mask, ``refined`` (yes / no) and the fit's
-    ``silhouette px`` cost. Unknown values are None (the app shows them blank)."""
+def pnp_outcomes(detections: Sequence[Detection], config: Any) -> list[str | None]:
+    """Why each detection's pose is not PnP's, when PnP was asked for: ``None`` for a PnP pose (or a detection
+    without coordinates), else the first bar of :func:`deep6dpose.inference.pnp.solve_pose` it missed, read from
+    the detection (its mask cells over 0.5, its RANSAC ``inliers``) and the checkpoint's ``config``
+    (``pnp_min_inliers``, ``pnp_min_inlier_ratio``): ``"too few mask cells (4 < 12)"``, ``"too few inliers
+    (7 < 12)"``, ``"inlier ratio 0.05 < 0.10"``, or ``"no valid pose (RANSAC)"``."""
+    need = max(6, int(getattr(config, "pnp_min_inliers", 12)))
+    ratio = float(getattr(config, "pnp_min_inlier_ratio", 0.0))
+    out: list[str | None] = []
+    for d in detections:
+        if getattr(d, "pose_source", None) == "pnp" or getattr(d, "coords_mask", None) is None:
+            out.append(None)
+            continue
+        n = int((np.asarray(d.coords_mask) >= 0.5).sum())
+        k = int(getattr(d, "inliers", 0) or 0)
+        if n < need:
+            out.append(f"too few mask cells ({n} < {need})")
+        elif k < need:
+            out.append(f"too few inliers ({k} < {need})")
+        elif k < ratio * n:
+            out.append(f"inlier ratio {k / n:.2f} < {ratio:.2f} ({k} of {n} cells)")
+        else:
+            out.append("no valid pose (RANSAC)")
+    return out
+
+
+def pnp_summary(detections: Sequence[Detection], outcomes: Sequence[str | None]) -> str:
+    """``"Poses: 3 of 9 from PnP; 6 fell back to the regressed pose (4 too few inliers, 2 inlier ratio)"``."""
+    n = len(detections)
+    k = sum(getattr(d, "pose_source", None) == "pnp" for d in detections)
+    text = f"Poses: {k} of {n} from PnP"
+    failed = [o for o in outcomes if o is not None]
+    if failed:
+        from collections import Counter
+
+        why = Counter(o.split(" (")[0].split(" 0.")[0] for o in failed)  # the reason, without its numbers
+        text += (f"; {len(failed)} fell back to the regressed pose ("
+                 + ", ".join(f"{c} {w}" for w, c in why.most_common()) + ")")
+    return text
+
+
+def detection_rows(detections: Sequence[Detection], pnp: Sequence[str | None] | None = None) -> list[dict[str, Any]]:
+    """One table row per detection, the pose first: object, score, t (mm); then, when detections carry them, how
+    the pose was obtained (``pose``: regress / pnp, ``"regress (PnP failed)"`` with ``pnp`` outcomes of
+    :func:`pnp_outcomes`, whose reason goes in a ``PnP`` column) and the PnP ``inliers``; where any pose was
+    refined on its mask, ``refined`` (yes / no) and the fit's ``silhouette px`` cost; then the rotation
+    (axis-angle, degrees), distance (mm), obj_id. Unknown values are None (the app shows them blank)."""
     extra = [f for f in ("pose_source", "inliers") if any(hasattr(d, f) for d in detections)]
     rows = []
     for i, d in enumerate(detections):
@@ -136,19 +178,24 @@ def detection_rows(detections: Sequence[Detection]) -> list[dict[str, Any]]:
         row: dict[str, Any] = {
             "#": i, "object": d.name, "score": round(float(d.score), 3),
             "t_x (mm)": round(float(t[0]), 1), "t_y (mm)": round(float(t[1]), 1), "t_z (mm)": round(float(t[2]), 1),
-            "rotation angle (deg)": round(angle, 1),
-            "rotation axis": f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})",
-            "distance (mm)": round(float(np.linalg.norm(t)), 1), "obj_id": int(d.obj_id),
         }
         if "pose_source" in extra:
             row["pose"] = getattr(d, "pose_source", None) or None
+            if pnp is not None and pnp[i] is not None:
+                row["pose"] = "regress (PnP failed)"
         if "inliers" in extra:
             n = getattr(d, "inliers", None)
-            row["inliers"] = None if n is None or (getattr(d, "pose_source", None) not in (None, "pnp")) else int(n)
+            shown = getattr(d, "pose_source", None) in (None, "pnp") or (pnp is not None and pnp[i] is not None)
+            row["inliers"] = None if n is None or not shown else int(n)
+        if pnp is not None and any(o is not None for o in pnp):
+            row["PnP"] = pnp[i]
         if any(getattr(x, "silhouette_cost", None) is not None for x in detections):
             cost = getattr(d, "silhouette_cost", None)
             row["refined"] = None if cost is None else ("yes" if getattr(d, "refined", False) else "no")
             row["silhouette px"] = None if cost is None else round(float(cost), 2)
+        row.update({"rotation angle (deg)": round(angle, 1),
+                    "rotation axis": f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})",
+                    "distance (mm)": round(float(np.linalg.norm(t)), 1), "obj_id": int(d.obj_id)})
         rows.append(row)
     return rows
 

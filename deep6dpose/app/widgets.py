@@ -131,8 +131,12 @@ DETECTION_COLUMNS: dict[str, Any] = {
     "rotation axis": st.column_config.TextColumn("axis", width=132, help="rotation axis (unit vector, camera frame)"),
     "distance (mm)": st.column_config.NumberColumn("distance (mm)", width=96, format="%.1f"),
     "obj_id": st.column_config.NumberColumn("obj_id", width=50),
-    "pose": st.column_config.TextColumn("pose", width=62, help="regress: the pose branch; pnp: PnP on coordinates"),
-    "inliers": st.column_config.NumberColumn("inliers", width=56, help="PnP inliers (PnP poses only)"),
+    "pose": st.column_config.TextColumn("pose", width=72, help="regress: the pose branch; pnp: PnP on coordinates; "
+                                        "regress (PnP failed): PnP was asked for, and the PnP column says why it "
+                                        "fell back"),
+    "inliers": st.column_config.NumberColumn("inliers", width=56, help="PnP's RANSAC inliers"),
+    "PnP": st.column_config.TextColumn("PnP", width=150, help="why PnP gave no pose: the checkpoint's bars are at "
+                                       "least pnp_min_inliers inliers and pnp_min_inlier_ratio of the mask's cells"),
     "refined": st.column_config.TextColumn("refined", width=58,
                                            help="yes: the pose was refined on the mask; no: its fit stayed poor"),
     "silhouette px": st.column_config.NumberColumn("silhouette px", width=80, format="%.2f",

@@ -422,3 +422,51 @@ def test_an_unexpected_model_failure_shows_one_line_with_a_reference_and_no_serv
     ref = err.rsplit("reference ", 1)[1].split()[0]
     logged = [r for r in caplog.records if ref in r.getMessage()]
     assert logged and logged[0].exc_info is not None  # the traceback is in the server log under that reference
+
+
+class _PnPPredictor(FakePredictor):
+    """A checkpoint with a coordinate head whose poses come from PnP (``pose_source`` "pnp"), its head forced to
+    fail: the coordinates are noise, so the library's own PnP (:func:`deep6dpose.inference.pnp.solve_pose`) finds
+    too few inliers and the regressed pose stays, as the real predictor does."""
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        super().__init__()
+        self.config = SimpleNamespace(coords_head=True, pnp_min_inliers=12, pnp_min_inlier_ratio=0.1,
+                                      pnp_reprojection_px=3.0)
+        self.pose_source = "pnp"
+
+    def __call__(self, image, K=None, score_threshold=None):
+        from deep6dpose.inference.pnp import solve_pose
+
+        (d,) = super().__call__(image, K, score_threshold)
+        out = []
+        for k, cells in enumerate((28 * 28, 4)):  # a full mask of noise; a mask of 4 cells (too few points)
+            rng = np.random.default_rng(k)
+            coords = rng.uniform(-40, 40, (28, 28, 3))
+            mask = np.zeros((28, 28))
+            mask.flat[:cells] = 1.0
+            res = solve_pose(coords, mask, d.box, self.default_K, 12, 3.0, min_inlier_ratio=0.1)
+            assert not res.ok
+            out.append(Detection(1, "cube", 0.9 - 0.1 * k, d.box, d.mask, d.R, d.t, pose_source="regress",
+                                 inliers=res.inliers, coords=coords, coords_mask=mask))
+        return out
+
+
+def test_pnp_caption_and_table_report_the_fallbacks_and_why(fake, monkeypatch):
+    pnp = _PnPPredictor()
+    monkeypatch.setattr(sidebar, "load_predictor", lambda path, mtime, *a: pnp)
+    at = _upload(_app(), "scene.png", _rgb_png())
+    assert not at.exception and not at.error, _texts(at.error)
+    (summary,) = [t for t in _texts(at.markdown) if "detections** in" in t]
+    assert "Poses: 0 of 2 from PnP; 2 fell back to the regressed pose" in summary, summary
+    assert ("1 too few inliers" in summary or "1 inlier ratio" in summary) and "1 too few mask cells" in summary
+    df = at.dataframe[0].value
+    assert list(df["pose"]) == ["regress (PnP failed)", "regress (PnP failed)"]
+    assert df["PnP"].iloc[0].startswith("too few inliers") or df["PnP"].iloc[0].startswith("inlier ratio")
+    assert df["PnP"].iloc[1].startswith("too few mask cells (4 < 12)"), list(df["PnP"])
+    assert list(df.columns).index("pose") < list(df.columns).index("rotation axis")  # in view at 1400 px
+    # next to the switch (from the next rerun on): PnP, as trained, rarely gives the pose
+    at.run()
+    assert any("PnP gave 0 of 2 poses" in t for t in _sidebar_captions(at)), _sidebar_captions(at)

@@ -63,6 +63,19 @@ def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold:
     return dets, dt
 
 
+def pnp_record(predictor: Any, dets: Sequence[Detection], key: Any) -> list[str | None] | None:
+    """When the predictor's poses come from PnP: each detection's reason for falling back
+    (:func:`tables.pnp_outcomes`), and this image's (PnP, all) counts kept in the session, so the sidebar can say
+    how often PnP gives the pose (``_pnp_counts``: {checkpoint: {image key: (pnp, n)}}). None otherwise."""
+    if getattr(predictor, "pose_source", None) != "pnp":
+        return None
+    out = tables.pnp_outcomes(dets, getattr(predictor, "config", None))
+    counts = st.session_state.setdefault("_pnp_counts", {}).setdefault(id(predictor), {})
+    if len(counts) < 256:
+        counts[key] = (sum(d.pose_source == "pnp" for d in dets), len(dets))
+    return out
+
+
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
                   options: OverlayOptions, upload_scene_id: int = 0,
                   refine_points: Mapping[int, np.ndarray] | None = None,
@@ -114,9 +127,11 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     c1.image(draw_coords((image * 0.35).astype(np.uint8), dets, predictor.models_info),
                              caption="Predicted object coordinates (x, y, z of the model = R, G, B)",
                              width="stretch")
+                pnp = pnp_record(predictor, dets, key)
                 c2.markdown(f"**{len(dets)} detection{'s' if len(dets) != 1 else ''}** in {dt * 1000:.0f} ms "
                             f"(score >= {threshold:.2f})  \nK: {k_note} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
-                            f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})")
+                            f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})"
+                            + ("" if pnp is None or not dets else "  \n" + tables.pnp_summary(dets, pnp)))
                 if not dets:
                     c2.info("No object found above the score threshold.")
                 stem = Path(name).stem
@@ -134,7 +149,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
                                    help=f"scene_id {scene_id}, im_id {im_id}")
                 if dets:  # the whole width, so the pose columns show without scrolling sideways
-                    show_table(tables.detection_rows(dets), key=f"table_{i}", column_config=DETECTION_COLUMNS,
+                    show_table(tables.detection_rows(dets, pnp), key=f"table_{i}", column_config=DETECTION_COLUMNS,
                                on_select="rerun", selection_mode="single-row")
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
