@@ -29,7 +29,12 @@ class Detection:
             the pose is the regressed one and ``pose_source`` says so).
         coords: (S, S, 3) float predicted model coordinates (mm) on the S x S grid of cells over ``box``, or None
             without a coordinate head; coords_mask: (S, S) mask probabilities on the same cells, or None.
-        refined: whether the pose was refined against the mask (:mod:`deep6dpose.inference.refine`; False also where the fit
+        hypothesis: which of the region refiner's hypotheses won (:mod:`deep6dpose.inference.verify`: e.g.
+            ``"regress"``, ``"pnp"``, ``"regress, depth +8%"``, ``"class"`` for another class of the box), None when
+            it did not run; verification: that hypothesis' verification score (higher is better; contour colour
+            agreement in [0.5, 0.93] plus half the outline's IoU with the mask), None when it did not run.
+        refined: whether the pose was refined (by the region refiner, or against the mask with ``refine="mask"``,
+            :mod:`deep6dpose.inference.refine`; False also where the fit
             was not good enough to be accepted); silhouette_cost: the refined fit's silhouette cost in pixels (mean
             spill plus mean shortfall of reach), None when refinement did not run.
     """
@@ -47,6 +52,8 @@ class Detection:
     coords_mask: np.ndarray | None = None
     refined: bool = False
     silhouette_cost: float | None = None
+    hypothesis: str | None = None
+    verification: float | None = None
 
 
 @dataclass

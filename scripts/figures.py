@@ -122,7 +122,7 @@ def refine_figure(checkpoint: str, data: str, split: str | None, out: str, n: in
             break
         rgb, K = ds.rgb(i), ds.K(i)
         dets = predictor(rgb, K=K)
-        refined = predictor(rgb, K=K, refine=True, object_points=points)
+        refined = predictor(rgb, K=K, refine="mask", object_points=points)
         gts = [g for g in ds.gt(i, load_masks=False) if g.visib_fract > 0]
         for d, r in zip(dets, refined):
             match = [g for g in gts if g.obj_id == d.obj_id and box_iou(g.box, d.box) > 0.5]

@@ -130,7 +130,7 @@ def _all_vertices(predictor) -> dict[int, np.ndarray]:
 
 def test_predictor_refines_on_request_and_leaves_its_default_alone(predictor):
     plain = predictor(SAMPLE)
-    refined = predictor(SAMPLE, refine=True, object_points=_all_vertices(predictor))
+    refined = predictor(SAMPLE, refine="mask", object_points=_all_vertices(predictor))
     assert not predictor.refine and not predictor.object_points  # a per-call option changes nothing for others
     again = predictor(SAMPLE)
     assert len(plain) == len(refined) == len(again) > 0
@@ -151,7 +151,7 @@ def test_objects_without_points_keep_their_pose(predictor):
     plain = predictor(SAMPLE)
     oid = plain[0].obj_id
     some = {o: v for o, v in _all_vertices(predictor).items() if o != oid}
-    dets = predictor(SAMPLE, refine=True, object_points=some)
+    dets = predictor(SAMPLE, refine="mask", object_points=some)
     for p, d in zip(plain, dets):
         if d.obj_id == oid:
             assert not d.refined and d.silhouette_cost is None and np.allclose(d.t, p.t, rtol=0, atol=0.01)
@@ -161,7 +161,7 @@ def test_object_points_for_an_unknown_object_or_of_a_bad_shape_are_refused_by_ob
     from deep6dpose.errors import InputError
 
     with pytest.raises(InputError, match="obj_id 99: the checkpoint has no such object"):
-        predictor(SAMPLE, refine=True, object_points={99: _vertices(1)})
+        predictor(SAMPLE, refine="mask", object_points={99: _vertices(1)})
     with pytest.raises(InputError, match=r"obj_id 1: .*\(V, 3\)"):
         predictor.set_object_points({1: np.zeros((4, 2))})
 
@@ -174,13 +174,14 @@ def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
     common = ["--checkpoint", str(BUNDLED), "--data", str(data), "--split", "test", "--models",
               str(data / "models"), "--max-images", "3", "--no-progress"]
     assert evaluate.main([*common, "--out", str(out_plain)]) == 0
-    assert evaluate.main([*common, "--out", str(out_ref), "--refine"]) == 0
+    assert evaluate.main([*common, "--out", str(out_ref), "--refine", "--refine-method", "mask"]) == 0
     plain = (out_plain / "results.csv").read_text().splitlines()
     ref = (out_ref / "results.csv").read_text().splitlines()
     assert len(plain) == len(ref) > 1 and plain != ref  # the same detections, some poses moved
     # a threshold no fit can meet keeps every network pose: the same poses as without --refine
     out_none = tmp_path / "none"
-    assert evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-option", "accept_cost=0"]) == 0
+    assert evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-method", "mask",
+                          "--refine-option", "accept_cost=0"]) == 0
     strip = [line.rsplit(",", 1)[0] for line in plain]  # all but the time column
     assert [line.rsplit(",", 1)[0] for line in (out_none / "results.csv").read_text().splitlines()] == strip
     with pytest.raises(SystemExit):

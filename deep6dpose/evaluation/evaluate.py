@@ -256,6 +256,39 @@ def _refine_option(value: str) -> tuple[str, float]:
     return name.strip(), int(number) if name.strip() in ("iterations", "crop_px", "directions") else number
 
 
+def _region_option(value: str) -> tuple[str, Any]:
+    """``--region-option NAME=JSON``: a field of :class:`deep6dpose.inference.verify.VerifyOptions` or of its
+    :class:`deep6dpose.inference.region.RegionOptions` (e.g. ``iterations=6``, ``scales=[4,2,1]``)."""
+    import dataclasses
+    import json
+
+    from deep6dpose.inference.region import RegionOptions
+    from deep6dpose.inference.verify import VerifyOptions
+
+    names = sorted({f.name for f in dataclasses.fields(VerifyOptions) if f.name != "region"}
+                   | {f.name for f in dataclasses.fields(RegionOptions)})
+    name, sep, raw = value.partition("=")
+    if not sep or name.strip() not in names:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {value!r}")
+    try:
+        parsed = json.loads(raw)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name.strip()}: expected a JSON value, got {raw!r}") from None
+    return name.strip(), parsed
+
+
+def region_options(pairs: Sequence[tuple[str, Any]]) -> Any:
+    """The :class:`~deep6dpose.inference.verify.VerifyOptions` of ``--region-option`` pairs (defaults elsewhere)."""
+    import dataclasses
+
+    from deep6dpose.inference.region import RegionOptions
+    from deep6dpose.inference.verify import VerifyOptions
+
+    region_fields = {f.name for f in dataclasses.fields(RegionOptions)}
+    region = RegionOptions(**{k: v for k, v in pairs if k in region_fields})
+    return VerifyOptions(**{k: v for k, v in pairs if k not in region_fields}, region=region)
+
+
 def sweep_thresholds(run_threshold: float) -> tuple[float, ...]:
     """The run's own score threshold and the :data:`SWEEP_THRESHOLDS` above it (a sweep is exact only upwards)."""
     return (float(run_threshold), *(t for t in SWEEP_THRESHOLDS if t > run_threshold + 1e-9))
@@ -296,9 +329,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a test-time config field for this run, e.g. --set rpn_post_nms_top_n_test=100 (repeatable; "
                         "fields: deep6dpose.model.config.TEST_TIME_FIELDS)")
     p.add_argument("--refine", action="store_true",
-                   help="refine each pose against its predicted mask (deep6dpose.inference.refine) with the dataset's models")
+                   help="refine the poses with the objects' models (--models, default <data>/models): by default on "
+                        "the image's colours with hypotheses and verification (deep6dpose.inference.verify)")
+    p.add_argument("--refine-method", default="region", choices=("region", "mask"),
+                   help="with --refine: region (the default: region-based refinement and verification) or mask "
+                        "(the silhouette fit to the predicted masks, deep6dpose.inference.refine)")
+    p.add_argument("--region-option", action="append", default=[], type=_region_option, metavar="NAME=JSON",
+                   help="an option of the region refiner (VerifyOptions / RegionOptions fields; repeatable), "
+                        "e.g. iterations=6 or class_score=0")
+    p.add_argument("--viewpoint-cache", default=None, metavar="DIR",
+                   help="where the objects' viewpoint models are cached (default: $XDG_CACHE_HOME/deep6dpose)")
     p.add_argument("--refine-option", action="append", default=[], type=_refine_option, metavar="NAME=VALUE",
-                   help="an option of deep6dpose.inference.refine.refine_poses for --refine (repeatable), e.g. accept_cost=1.0")
+                   help="an option of deep6dpose.inference.refine.refine_poses for --refine-method mask "
+                        "(repeatable), e.g. accept_cost=1.0")
     p.add_argument("--refine-points", type=int, default=1000, metavar="N",
                    help="model vertices the refinement fits per object (default 1000)")
     p.add_argument("--score-sweep", action="store_true",
@@ -334,9 +377,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise InputError(f"--refine-points must be at least 3, got {args.refine_points}")
             # the models are read once: the refinement fits them and the metrics score with them
             points = dataset_model_points(dataset, [o for o, _ in predictor.classes])
-            predictor.set_object_points(points, n=args.refine_points)
-            predictor.refine = True
-            predictor.refine_options = dict(args.refine_option)
+            if args.refine_method == "mask":
+                predictor.set_object_points(points, n=args.refine_points)
+                predictor.refine_options = dict(args.refine_option)
+            else:
+                models = args.models if args.models is not None else getattr(dataset, "models_dir", None)
+                if models is None:
+                    raise InputError(f"--refine: no models folder (give --models DIR; {args.data} has no models/)")
+                predictor.viewpoint_cache = args.viewpoint_cache
+                predictor.set_models(models)
+                predictor.verify_options = region_options(args.region_option)
+            predictor.refine = args.refine_method
         report = evaluate_dataset(
             predictor, dataset, model_points=points, score_threshold=args.score_threshold,
             min_visib_fract=args.min_visib_fract,

@@ -34,6 +34,8 @@ from deep6dpose.images import read_image
 from deep6dpose.model.network import fuse_frozen_batchnorm
 from deep6dpose.inference.pnp import solve_pose
 from deep6dpose.inference.refine import refine_poses, surface_points
+from deep6dpose.inference.verify import ClassAlternative, VerifyOptions, refine_detections
+from deep6dpose.inference.viewpoints import ViewpointModel, load_models
 from deep6dpose.structures import Detection
 
 __all__ = ["Predictor", "Detection"]
@@ -65,6 +67,21 @@ def _test_time_config(cfg: Any, overrides: Mapping[str, Any]) -> Any:
         raise InputError(f"config_overrides: {e}") from None
 
 
+def _refine_method(refine: bool | str) -> str | bool:
+    """``refine`` as given by a caller -> False, ``"region"`` or ``"mask"``.
+
+    Raises:
+        InputError: any other value.
+    """
+    if refine is True or refine == "region":
+        return "region"
+    if refine is False or refine is None:
+        return False
+    if refine == "mask":
+        return "mask"
+    raise InputError(f"refine must be True / 'region', 'mask' or False, got {refine!r}")
+
+
 class Predictor:
     """A loaded Deep-6DPose network ready for images.
 
@@ -77,21 +94,32 @@ class Predictor:
         last_timing: seconds spent in the last call (``total``, ``network``, ``refine``).
         optimize: whether the fast path of the module docstring is on (False: the network as trained, with its
             heads run down to a score of 0.05; kept for measuring the fast path against it).
-        refine: whether each pose is refined against its mask (:mod:`deep6dpose.inference.refine`; needs the objects'
-            points, :meth:`set_object_points`); refine_options: keyword arguments of
-            :func:`deep6dpose.inference.refine.refine_pose` (iterations, step sizes, ...).
-        object_points: obj_id -> (N, 3) model surface points (mm) the refinement fits.
+        refine: how poses are refined: False (the network's poses), ``"region"`` (the default of ``True``: each
+            detection's hypotheses refined on the image's colours and verified against it,
+            :mod:`deep6dpose.inference.verify`; needs the objects' models, ``models=DIR``) or ``"mask"`` (the
+            silhouette fit to the predicted mask, :mod:`deep6dpose.inference.refine`; needs the objects' points,
+            :meth:`set_object_points`, which ``models`` also gives); refine_options: keyword arguments of
+            :func:`deep6dpose.inference.refine.refine_pose` (iterations, step sizes, ...) for ``"mask"``;
+            verify_options: the :class:`~deep6dpose.inference.verify.VerifyOptions` of ``"region"``.
+        object_points: obj_id -> (N, 3) model surface points (mm) the mask fit fits.
+        viewpoint_models: obj_id -> :class:`~deep6dpose.inference.viewpoints.ViewpointModel` (the region
+            refiner's contours, from ``models``); objects without one keep the network's pose.
     """
 
     def __init__(self, ckpt: Checkpoint, device: str = "auto", optimize: bool = True,
                  class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
-                 refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None,
-                 config_overrides: Mapping[str, Any] | None = None) -> None:
+                 refine: bool | str = False, object_points: Mapping[int, np.ndarray] | None = None,
+                 config_overrides: Mapping[str, Any] | None = None,
+                 models: str | os.PathLike | Mapping[int, str | os.PathLike] | None = None,
+                 viewpoint_cache: str | os.PathLike | None = None) -> None:
         """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
         classes off; an IoU in (0, 1] turns it on with that threshold.
         pose_source: None keeps the checkpoint's ``config.pose_source``; ``"regress"``, ``"pnp"`` or ``"auto"``
         override it (``"pnp"`` needs a checkpoint with a coordinate head).
         refine, object_points: see the class attributes; objects without points are not refined.
+        models: a BOP models folder (``obj_XXXXXX.ply``, mm), or obj_id -> PLY path: the meshes of the
+            checkpoint's objects for the refinement (:meth:`set_models`); viewpoint_cache: where their viewpoint
+            models are cached (default :func:`deep6dpose.inference.viewpoints.default_cache_dir`).
         config_overrides: other values of the checkpoint's test-time config fields
         (:data:`deep6dpose.model.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``."""
         self.device = _pick_device(device)
@@ -131,11 +159,34 @@ class Predictor:
         # the network's own threshold is lowered to 0.05 so a caller can ask for less than the default
         # (optimize=False; the fast path sets it to the caller's threshold on every call instead)
         self.model.roi_heads.score_thresh = min(0.05, self.score_threshold)
-        self.refine = bool(refine)
+        self.refine = _refine_method(refine)
         self.refine_options: dict[str, Any] = {}
+        self.verify_options = VerifyOptions()
         self.object_points: dict[int, np.ndarray] = {}
+        self.viewpoint_models: dict[int, ViewpointModel] = {}
+        self.viewpoint_cache = viewpoint_cache
         if object_points:
             self.set_object_points(object_points)
+        if models is not None:
+            self.set_models(models)
+
+    def set_models(self, models: str | os.PathLike | Mapping[int, str | os.PathLike]) -> list[int]:
+        """Load the objects' meshes for the refinement: their viewpoint models (built once per model file
+        content and cached, :func:`deep6dpose.inference.viewpoints.load_models`) and their points for the mask fit.
+
+        Args:
+            models: a BOP models folder or obj_id -> PLY path. A folder may hold other objects too (they are not
+                read); objects of the checkpoint without a model keep the network's pose.
+        Returns:
+            the obj_ids that have a model now.
+        Raises:
+            InputError: the folder or a file is missing, a mapping names an obj_id the checkpoint does not know,
+                or the folder has none of the checkpoint's objects.
+        """
+        vms, points = load_models(models, [int(o) for o, _ in self.classes], self.viewpoint_cache)
+        self.viewpoint_models.update(vms)
+        self.object_points.update(self.prepare_object_points(points))
+        return sorted(self.viewpoint_models)
 
     def set_object_points(self, points: Mapping[int, np.ndarray], n: int = 1000) -> None:
         """Give the refinement the objects' models: obj_id -> (V, 3) vertices (mm), at most ``n`` kept of each.
@@ -166,12 +217,15 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "auto", optimize: bool = True,
                         class_agnostic_nms: float | bool | None = None, pose_source: str | None = None,
-                        refine: bool = False, object_points: Mapping[int, np.ndarray] | None = None,
-                        config_overrides: Mapping[str, Any] | None = None) -> "Predictor":
-        """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda")."""
+                        refine: bool | str = False, object_points: Mapping[int, np.ndarray] | None = None,
+                        config_overrides: Mapping[str, Any] | None = None,
+                        models: str | os.PathLike | Mapping[int, str | os.PathLike] | None = None,
+                        viewpoint_cache: str | os.PathLike | None = None) -> "Predictor":
+        """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda");
+        ``models``: the objects' BOP models folder, for ``refine=True`` (see :meth:`set_models`)."""
         return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms,
                    pose_source=pose_source, refine=refine, object_points=object_points,
-                   config_overrides=config_overrides)
+                   config_overrides=config_overrides, models=models, viewpoint_cache=viewpoint_cache)
 
     @property
     def pose_source(self) -> str:
@@ -195,18 +249,20 @@ class Predictor:
             image: (H, W, 3) uint8 RGB array, a PIL image, or a path / bytes of an image file; any size.
             K: (3, 3) intrinsics of ``image`` in its own pixels; None uses the checkpoint's K scaled to the size.
             score_threshold: minimum score (default ``self.score_threshold``).
-            refine: refine the poses on the masks (default ``self.refine``); object_points: obj_id -> model
-                vertices (mm) for this call's refinement (default ``self.object_points``).
+            refine: how to refine the poses (default ``self.refine``): True or ``"region"`` (on the image, with
+                hypotheses and verification; needs ``models``), ``"mask"`` (on the predicted masks), False;
+                object_points: obj_id -> model vertices (mm) for this call's mask fit (default ``self.object_points``).
         Returns:
             detections sorted by descending score.
         Raises:
-            InputError: not an image, wrong dtype / shape, or K not a valid intrinsic matrix.
+            InputError: not an image, wrong dtype / shape, K not a valid intrinsic matrix, or ``refine`` asks for the
+                region refiner and no object models were given (``models=DIR``).
         """
         return self.predict_batch([image], None if K is None else [K], score_threshold, refine, object_points)[0]
 
     def predict_batch(
         self, images: Sequence[Any], Ks: Sequence[Any] | None = None, score_threshold: float | None = None,
-        refine: bool | None = None, object_points: Mapping[int, np.ndarray] | None = None,
+        refine: bool | str | None = None, object_points: Mapping[int, np.ndarray] | None = None,
     ) -> list[list[Detection]]:
         """:meth:`__call__` over several images in one network pass. ``Ks``: one K (or None) per image."""
         t0 = time.perf_counter()
@@ -215,8 +271,15 @@ class Predictor:
             raise InputError(f"score_threshold must be in [0, 1], got {thr}")
         if Ks is not None and len(Ks) != len(images):
             raise InputError(f"got {len(images)} images but {len(Ks)} intrinsic matrices")
-        refine = self.refine if refine is None else bool(refine)
+        refine = _refine_method(self.refine if refine is None else refine)
+        if refine == "region" and not self.viewpoint_models:
+            raise InputError("refine=True (the region refiner) needs the objects' models, and none were given: "
+                             "Predictor.from_checkpoint(path, models=DIR) with a BOP models folder "
+                             "(obj_XXXXXX.ply); refine='mask' fits the predicted masks with object_points instead")
         points = self.object_points if object_points is None else self.prepare_object_points(object_points)
+        # the region refiner's class hypotheses: the network's other classes of a box, down to a low score
+        alt_thr = self.verify_options.class_score if refine == "region" else 1.0
+        net_thr = min(thr, alt_thr) if alt_thr > 0 else thr
         rgbs = [read_image(im) for im in images]
         tensors, K_net, scales, K_in = [], [], [], []
         for i, rgb in enumerate(rgbs):
@@ -239,18 +302,48 @@ class Predictor:
             if self.optimize:
                 # torchvision keeps scores > score_thresh; the float32 just below thr keeps scores >= thr,
                 # exactly the detections _to_detections returns
-                self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
+                self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(net_thr), np.float32(-math.inf)))
             outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
         t2 = time.perf_counter()
-        converted = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        converted = [self._to_detections(o, sc, net_thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        classes: list[list[list[ClassAlternative]]] = []
+        if net_thr < thr:
+            converted, classes = zip(*[self._split_classes(dets, alts, thr) for dets, alts in converted]) \
+                if converted else ([], [])
+            converted, classes = list(converted), list(classes)
         t3 = time.perf_counter()
-        if refine:
+        if refine == "mask":
             with self._lock:  # the thread policy's per-call threads are process-wide
                 for (dets, alts), K in zip(converted, K_in):
                     self._refine(dets, alts, K, points)
+        elif refine == "region":
+            with self._lock, self.thread_policy.call():
+                for i, ((dets, alts), K) in enumerate(zip(converted, K_in)):
+                    refine_detections(rgbs[i], K, dets, alts, classes[i] if classes else None,
+                                      self.viewpoint_models, self.verify_options)
         self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1,
                             "refine": time.perf_counter() - t3}
         return [dets for dets, _ in converted]
+
+    def _split_classes(self, dets: list[Detection], alts: list[list[tuple[np.ndarray, np.ndarray]]], thr: float
+                       ) -> tuple[tuple[list[Detection], list], list[list[ClassAlternative]]]:
+        """The detections at or above ``thr`` (the caller's), and for each the other classes the network gave the
+        same box below it (box IoU >= ``verify_options.class_iou``): their obj_id, score and pose."""
+        from deep6dpose.metrics.pose_error import box_iou
+
+        keep = [j for j, d in enumerate(dets) if d.score >= thr]
+        low = [d for d in dets if d.score < thr]
+        out_classes: list[list[ClassAlternative]] = []
+        for j in keep:
+            d = dets[j]
+            cands = [ClassAlternative(a.obj_id, a.name, a.score, a.R, a.t) for a in low
+                     if a.obj_id != d.obj_id and box_iou(a.box, d.box) >= self.verify_options.class_iou]
+            best: dict[int, ClassAlternative] = {}
+            for c in cands:  # one per class, the highest score
+                if c.obj_id not in best or c.score > best[c.obj_id].score:
+                    best[c.obj_id] = c
+            out_classes.append(sorted(best.values(), key=lambda c: -c.score)[: self.verify_options.max_classes])
+        return ([dets[j] for j in keep], [alts[j] for j in keep]), out_classes
 
     def _refine(self, dets: list[Detection], starts: list[list[tuple[np.ndarray, np.ndarray]]], K: np.ndarray,
                 points: Mapping[int, np.ndarray] | None = None) -> None:

@@ -48,7 +48,7 @@ def predict_once(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: fl
     """One call of the predictor (refined on the masks when ``refine_points`` are given) and its time, s."""
     if refine_points is None:
         return timed(predictor, image, K=K, score_threshold=threshold)
-    return timed(predictor, image, K=K, score_threshold=threshold, refine=True, object_points=refine_points)
+    return timed(predictor, image, K=K, score_threshold=threshold, refine="mask", object_points=refine_points)
 
 
 def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
