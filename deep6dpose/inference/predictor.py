@@ -280,6 +280,21 @@ class Predictor:
         # the region refiner's class hypotheses: the network's other classes of a box, down to a low score
         alt_thr = self.verify_options.class_score if refine == "region" else 1.0
         net_thr = min(thr, alt_thr) if alt_thr > 0 else thr
+        rgbs, K_in, converted, network_s = self.detect(images, Ks, net_thr)
+        t3 = time.perf_counter()
+        out = self.finish(refine, rgbs, K_in, converted, thr, points, copy=False)
+        self.last_timing = {"total": time.perf_counter() - t0, "network": network_s,
+                            "refine": time.perf_counter() - t3}
+        return out
+
+    def detect(self, images: Sequence[Any], Ks: Sequence[Any] | None, thr: float
+               ) -> tuple[list[np.ndarray], list[np.ndarray], list[tuple[list[Detection], list]], float]:
+        """The network's part of :meth:`predict_batch`: each image's detections at or above ``thr``, unrefined.
+
+        Returns:
+            (rgbs, Ks, converted, seconds): the images as (H, W, 3) uint8, their checked (3, 3) intrinsics, per
+            image (detections, their other poses) and the network's time.
+        """
         rgbs = [read_image(im) for im in images]
         tensors, K_net, scales, K_in = [], [], [], []
         for i, rgb in enumerate(rgbs):
@@ -302,16 +317,32 @@ class Predictor:
             if self.optimize:
                 # torchvision keeps scores > score_thresh; the float32 just below thr keeps scores >= thr,
                 # exactly the detections _to_detections returns
-                self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(net_thr), np.float32(-math.inf)))
+                self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
             outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
         t2 = time.perf_counter()
-        converted = [self._to_detections(o, sc, net_thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        converted = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        return rgbs, K_in, converted, t2 - t1
+
+    def finish(self, refine: str | bool, rgbs: Sequence[np.ndarray], K_in: Sequence[np.ndarray],
+               converted: Sequence[tuple[list[Detection], list]], thr: float,
+               points: Mapping[int, np.ndarray] | None = None, copy: bool = True) -> list[list[Detection]]:
+        """The refinement's part of :meth:`predict_batch`: of :meth:`detect`'s output (at a threshold <= ``thr``)
+        the detections at or above ``thr``, refined as ``refine`` (False, ``"mask"``, ``"region"``) asks; for
+        ``"region"`` the lower-scored other classes of a box become its class hypotheses. With ``copy`` the input
+        is not changed (the detections are copies; False refines them in place)."""
+        import copy as _copy
+
+        refine = _refine_method(refine)
+        if copy:
+            converted = [_copy.deepcopy(c) for c in converted]
         classes: list[list[list[ClassAlternative]]] = []
-        if net_thr < thr:
-            converted, classes = zip(*[self._split_classes(dets, alts, thr) for dets, alts in converted]) \
-                if converted else ([], [])
-            converted, classes = list(converted), list(classes)
-        t3 = time.perf_counter()
+        if refine == "region":
+            split = [self._split_classes(dets, alts, thr) for dets, alts in converted]
+            converted, classes = [c for c, _ in split], [k for _, k in split]
+        else:
+            converted = [([d for d in dets if d.score >= thr], [a for d, a in zip(dets, alts) if d.score >= thr])
+                         for dets, alts in converted]
+        points = self.object_points if points is None else points
         if refine == "mask":
             with self._lock:  # the thread policy's per-call threads are process-wide
                 for (dets, alts), K in zip(converted, K_in):
@@ -319,10 +350,8 @@ class Predictor:
         elif refine == "region":
             with self._lock, self.thread_policy.call():
                 for i, ((dets, alts), K) in enumerate(zip(converted, K_in)):
-                    refine_detections(rgbs[i], K, dets, alts, classes[i] if classes else None,
-                                      self.viewpoint_models, self.verify_options)
-        self.last_timing = {"total": time.perf_counter() - t0, "network": t2 - t1,
-                            "refine": time.perf_counter() - t3}
+                    refine_detections(rgbs[i], K, dets, alts, classes[i], self.viewpoint_models,
+                                      self.verify_options)
         return [dets for dets, _ in converted]
 
     def _split_classes(self, dets: list[Detection], alts: list[list[tuple[np.ndarray, np.ndarray]]], thr: float
@@ -332,7 +361,8 @@ class Predictor:
         from deep6dpose.metrics.pose_error import box_iou
 
         keep = [j for j, d in enumerate(dets) if d.score >= thr]
-        low = [d for d in dets if d.score < thr]
+        floor = self.verify_options.class_score
+        low = [d for d in dets if d.score < thr and floor > 0 and d.score >= floor]
         out_classes: list[list[ClassAlternative]] = []
         for j in keep:
             d = dets[j]

@@ -76,6 +76,8 @@ class VerifyOptions:
         class_score: the lowest network score of another class of the box that becomes a hypothesis (0: none);
             class_iou: the box IoU at which another class's box counts as the same box; max_classes: at most this
             many other classes per detection.
+        keep_unrefined: the network's own starts also compete unrefined (False: a refined pose always wins, the
+            refiner alone).
         region: the refiner's settings.
     """
 
@@ -87,6 +89,7 @@ class VerifyOptions:
     class_score: float = 0.1
     class_iou: float = 0.7
     max_classes: int = 2
+    keep_unrefined: bool = True
     region: RegionOptions = field(default_factory=RegionOptions)
 
 
@@ -181,7 +184,7 @@ def verify_region(img: ColourImage, K: np.ndarray, hyps: Sequence[Hypothesis], v
         penalty = np.array([o.class_penalty * max(0.0, own_score - starts[i].score) for i in idx])
         s0 = verification_scores(img, K, vm, R0, t0, hist0, mask, box, blocked, o) - penalty
         for k, i in enumerate(idx):
-            if starts[i].source == hyps[0].source or i < len(hyps):  # the network's own poses, unrefined
+            if o.keep_unrefined and i < len(hyps):  # the network's own poses, unrefined
                 cands.append((starts[i], R0[k], t0[k], False, float(s0[k])))
         hist = Histograms(np.repeat(hist0.fg, len(idx), 0), np.repeat(hist0.bg, len(idx), 0))
         R1, t1, hist = refine_region(img, K, vm, R0, t0, hist, blocked, mask, coarse)
