@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 refine_s, dets, accepted = [], [], []
 
                 def call(i: int) -> None:
-                    out = p(rgbs[i], K=Ks[i], refine=refine, object_points=points)
+                    out = p(rgbs[i], K=Ks[i], refine="mask" if refine else False, object_points=points)
                     refine_s.append(p.last_timing.get("refine", 0.0))
                     dets.append(len(out))
                     accepted.append(sum(d.refined for d in out))

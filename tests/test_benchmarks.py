@@ -28,7 +28,8 @@ def _run(script: str, tmp_path: Path, *args: str, timeout: float = 300) -> tuple
     return json.loads(out_json.read_text()), out_md.read_text(), proc
 
 
-@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine", "probe_int8"])
+@pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine", "bench_region",
+                                    "probe_int8"])
 def test_scripts_have_help(script):
     proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True, check=False,
                           timeout=120, cwd=ROOT)

@@ -3,13 +3,14 @@
 For a pose of an object the outline is known from its sparse viewpoint model
 (:mod:`deep6dpose.inference.viewpoints`): a few hundred points on the projected contour and their normals.
 Across each point a short *correspondence line* is laid along the normal; the pixels on it are read through two
-colour histograms, the object's (foreground) and its surroundings' (background), started from the detection's
-predicted mask and updated from the lines at the current pose. Where along the line the contour really lies is
+colour histograms, the object's (foreground) and its surroundings' (background), from the detection's predicted
+mask (optionally updated from the lines at the current pose, ``learn_rate``; off by default: validation renders
+preferred the mask's). Where along the line the contour really lies is
 a discrete posterior: the product over the line's segments of ``p_f h_f(x - d) + p_b h_b(x - d)``, with
 ``p_f, p_b`` the segment's colour posteriors and ``h_f = 0.5 - alpha tanh((x - d) / (2 slope))`` a smoothed step
-(``h_b = 1 - h_f``). Its mean and variance give each line a Gaussian residual along the normal, and Newton
+(``h_b = 1 - h_f``). Its mean and variance give each line a Gaussian residual along the normal, and Gauss-Newton
 steps with a Tikhonov regulariser on rotation and translation move the pose: rotation about the object's centre
-and translation, camera frame. This runs at several scales (segments of 5, 2, 1 pixels: coarse to fine), a few
+and translation, camera frame. This runs at several scales (segments of 5, 2, 1 pixels: coarse to fine), four
 iterations each, for all hypotheses of a detection at once (numpy, batched over the hypotheses).
 
 Lines whose middle falls on another detection's mask are left out (that part of the contour may be hidden), as
@@ -22,7 +23,7 @@ the pose implies along its lines (0.5: no better than chance; near ``0.5 + alpha
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import cv2
@@ -121,17 +122,14 @@ class Histograms:
         bg = _normalise(bg)
         return cls(np.repeat(fg[None], n, 0), np.repeat(bg[None], n, 0))
 
-    def take(self, rows: np.ndarray) -> "Histograms":
+    def take(self, rows: np.ndarray | Sequence[int]) -> "Histograms":
+        """Copies of the histograms of the hypotheses ``rows``."""
         return Histograms(self.fg[rows].copy(), self.bg[rows].copy())
 
 
 def _normalise(h: np.ndarray) -> np.ndarray:
     h = h + 1e-3 * max(h.sum(), 1.0) / h.shape[-1]  # a little of every colour: no bin is impossible
     return h / h.sum(-1, keepdims=True)
-
-
-def _skew_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.cross(a, b)
 
 
 def _so3_exp(w: np.ndarray) -> np.ndarray:
@@ -268,7 +266,7 @@ def _jacobian(lines: _Lines, centre_cam: np.ndarray, K: np.ndarray) -> np.ndarra
     a = np.stack([fx * n[..., 0] / z, fy * n[..., 1] / z,
                   -(fx * n[..., 0] * Xc[..., 0] + fy * n[..., 1] * Xc[..., 1]) / (z * z)], -1)
     r = Xc - centre_cam[:, None, :]
-    return np.concatenate([_skew_cross(r, a), a], -1)
+    return np.concatenate([np.cross(r, a), a], -1)
 
 
 def refine_region(img: ColourImage, K: np.ndarray, vm: ViewpointModel, R: np.ndarray, t: np.ndarray,

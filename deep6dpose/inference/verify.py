@@ -3,9 +3,8 @@
 For every detected object region a few *hypotheses* are refined with the region refiner
 (:mod:`deep6dpose.inference.region`) and the one the image agrees with best is kept:
 
-- starts: the network's pose (regressed, or PnP's), the other of the two where the checkpoint has both, a few
-  depth perturbations (the pose head is worst at depth) and, optionally, the pose turned half a turn about each
-  of the model's axes (the outline of many objects is nearly the same turned over, the network confuses them);
+- starts: the network's pose (regressed, or PnP's), the other of the two where the checkpoint has both, and
+  optionally a few depth perturbations (``depth_steps``; off by default: validation renders gained nothing);
 - classes: the other classes the network saw in the same box above a low score; each brings its own pose from
   the class-specific pose head and may replace the detection's label;
 - each start is also scored unrefined, so a refinement that makes things worse is not kept.
@@ -19,7 +18,6 @@ the image clearly prefers it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -38,7 +36,7 @@ class Hypothesis:
 
     Attributes:
         obj_id: BOP id; score: the network's score of that class for the box; R: (3, 3); t: (3,) mm;
-        source: where it came from (``"regress"``, ``"pnp"``, ``"depth-8%"``, ``"flip-x"``, ``"class"``, ...).
+        source: where it came from (``"regress"``, ``"pnp"``, ``"regress, depth -8%"``, ``"class"``).
     """
 
     obj_id: int
@@ -69,7 +67,6 @@ class VerifyOptions:
 
     Attributes:
         depth_steps: relative depth perturbations added as starts (e.g. (-0.08, 0.08)).
-        flips: also start from the pose turned half a turn about the model's x, y and z axes.
         iou_weight: weight of the outline's overlap with the mask in the score.
         class_penalty: score paid per unit of network score a class hypothesis is below the detection's class.
         keep_after_coarse: hypotheses kept after the coarsest scale (the rest are dropped by their score).
@@ -82,7 +79,6 @@ class VerifyOptions:
     """
 
     depth_steps: Sequence[float] = ()
-    flips: bool = False
     iou_weight: float = 0.5
     class_penalty: float = 0.5
     keep_after_coarse: int = 3
@@ -111,18 +107,8 @@ class Verified:
     scores: list[tuple[str, int, bool, float]]
 
 
-def _flip(R: np.ndarray, t: np.ndarray, axis: int, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pose turned half a turn about the model's ``axis`` through its centre (the centre stays put)."""
-    F = np.diag([1.0, 1.0, 1.0])
-    F[(axis + 1) % 3, (axis + 1) % 3] = -1.0
-    F[(axis + 2) % 3, (axis + 2) % 3] = -1.0
-    R2 = R @ F
-    # keep the centre's camera position: R c + t = R2 c + t2
-    return R2, t + R @ centre - R2 @ centre
-
-
 def expand_starts(hyps: Sequence[Hypothesis], vms: Mapping[int, ViewpointModel], o: VerifyOptions) -> list[Hypothesis]:
-    """The hypotheses plus their depth perturbations (and flips), for the first hypothesis of each class."""
+    """The hypotheses plus their depth perturbations, for the first hypothesis of each class."""
     out = list(hyps)
     seen = set()
     for h in hyps:
@@ -131,11 +117,6 @@ def expand_starts(hyps: Sequence[Hypothesis], vms: Mapping[int, ViewpointModel],
         seen.add(h.obj_id)
         for d in o.depth_steps:
             out.append(Hypothesis(h.obj_id, h.score, h.R, h.t * (1.0 + d), f"{h.source}, depth {100 * d:+.0f}%"))
-        if o.flips:
-            c = vms[h.obj_id].centre.astype(np.float64)
-            for a, name in enumerate("xyz"):
-                R2, t2 = _flip(h.R, h.t, a, c)
-                out.append(Hypothesis(h.obj_id, h.score, R2, t2, f"{h.source}, flip {name}"))
     return out
 
 
