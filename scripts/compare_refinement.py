@@ -32,7 +32,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deep6dpose.data.bop import BOPDataset  # noqa: E402
-from deep6dpose.evaluation.evaluate import dataset_model_points, region_options, write_report  # noqa: E402
+from deep6dpose.cli.evaluate import region_options  # noqa: E402
+from deep6dpose.evaluation.evaluate import dataset_model_points, write_report  # noqa: E402
 from deep6dpose.fileio import atomic_write_text  # noqa: E402
 from deep6dpose.inference.predictor import Predictor  # noqa: E402
 from deep6dpose.metrics.matching import evaluate_image  # noqa: E402
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--viewpoint-cache", default=None)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deep6dpose.evaluation.evaluate import _region_option
+    from deep6dpose.cli.evaluate import _region_option
 
     ds = BOPDataset(a.data, split=a.split, models=a.models)
     p = Predictor.from_checkpoint(a.checkpoint, device="cpu", models=a.models or ds.models_dir,
