@@ -150,12 +150,12 @@ def figure(real, render, fps, objects, names, path: Path, per: int = 4) -> None:
                 if k < len(picked):
                     ax.imshow(picked[k]["crop"])
                     if label == "false positive":
-                        ax.set_title(f"{picked[k]['score']:.2f}", fontsize=7)
+                        ax.set_xlabel(f"score {picked[k]['score']:.2f}", fontsize=7, labelpad=1)
                 if k == 0:
                     ax.set_ylabel(names.get(o, str(o)) if g == 0 else "", fontsize=8)
                 if r == 0 and k == 0:
-                    ax.set_title({"real": "LM-O photos (GT)", "render": "renders (GT)",
-                                  "false positive": "false positives, score"}[label], fontsize=8, loc="left")
+                    ax.set_title({"real": "LM-O photos (GT boxes)", "render": "renders (GT boxes)",
+                                  "false positive": "false positives on the photos"}[label], fontsize=8, loc="left")
     fig.tight_layout(pad=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
