@@ -22,7 +22,7 @@ def _state(model: torch.nn.Module, config: dict | None = None) -> dict:
 
 
 def test_a_run_folder_is_neither_replaced_nor_continued_silently(tmp_path):
-    from deep6dpose.training.train import main
+    from deep6dpose.cli.train import main
 
     out = tmp_path / "run"
     out.mkdir()
