@@ -410,7 +410,7 @@ def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
 
 
 def test_confusers_wear_a_target_s_colours_and_are_recorded(models):
-    from deep6dpose.synth.generator import _confusers, _distractor_bank
+    from deep6dpose.synth.distractors import _confusers, _distractor_bank
 
     bank = _distractor_bank(4)
     model = bop.load_ply(models / "obj_000002.ply")  # its 8 vertices: one colour, (140, 200, 90)
@@ -451,7 +451,7 @@ def test_blur_and_noise_options_take_effect(models):
 
 
 def test_white_balance_gains():
-    from deep6dpose.synth.generator import _white_balance_gains
+    from deep6dpose.synth.scene import _white_balance_gains
 
     assert np.allclose(_white_balance_gains(6500.0), 1.0)
     warm, cold = _white_balance_gains(3000.0), _white_balance_gains(10000.0)
