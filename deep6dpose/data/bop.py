@@ -38,12 +38,13 @@ from deep6dpose.structures import GTInstance
 # One module per kind of BOP file; their public names stay importable from here.
 from deep6dpose.data.bop_json import PathLike, load_json, save_json
 from deep6dpose.data.bop_models import (Mesh, known_object_names, load_models_info, load_ply, model_info_from_vertices,
-                                        save_models_info, save_ply, symmetry_transformations)
+                                        save_models_info, save_ply)
 from deep6dpose.data.bop_scene import (MAX_GT_INSTANCES, _ROTATION_TOL, bbox_xywh_to_xyxy, gt_info_from_masks,
                                        gt_instances, load_camera, load_scene_camera, load_scene_gt, load_scene_gt_info,
                                        mask_to_bbox_xywh, projected_model_box, save_camera, save_scene_camera,
                                        save_scene_gt, save_scene_gt_info)
 from deep6dpose.data.bop_images import image_path, load_image, load_mask, mask_path, save_image, save_mask
+from deep6dpose.geometry.symmetry import symmetry_transformations
 
 __all__ = [
     "BOPDataset", "PathLike", "load_json", "save_json",

@@ -4,7 +4,6 @@ symmetries; mm), and the names of known datasets' objects.
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -287,50 +286,3 @@ def save_models_info(path: PathLike, infos: Mapping[int, Mapping]) -> None:
             e["symmetries_continuous"] = cont
         out[str(int(obj_id))] = e
     save_json(path, out)
-
-
-def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The set of symmetry transformations of an object (the identity included), as bop_toolkit defines it.
-
-    A symmetry ``(R_s, t_s)`` maps the model onto itself: ``x -> R_s @ x + t_s`` (t_s in mm). Discrete symmetries
-    are read from ``symmetries_discrete``; each continuous symmetry (rotation about ``axis`` through ``offset``) is
-    discretised into ``n`` equal angle steps. A point at distance ``r`` from the axis moves by the chord
-    ``2 r sin(theta / 2) <= r theta`` and ``r <= diameter / 2`` (the point's mirror across the axis lies on the
-    model too), so ``theta = 2 pi / n <= 2 * max_sym_disc_step`` bounds every point's move by
-    ``max_sym_disc_step * diameter``: ``n = ceil(pi / max_sym_disc_step)``. With both kinds present the result is
-    every discrete symmetry (identity included) followed by every continuous step.
-
-    Args:
-        info: a :func:`load_models_info` entry (``diameter``, optional ``symmetries_discrete`` as (4, 4) or 16
-            values, ``symmetries_continuous`` with ``axis`` and ``offset``).
-        max_sym_disc_step: largest allowed move of a model point between two consecutive continuous steps, as a
-            fraction of the diameter.
-    Returns:
-        list of ``(R (3, 3) float64, t (3,) float64 mm)``; the first is the identity.
-    """
-    if max_sym_disc_step <= 0:
-        raise ValueError(f"max_sym_disc_step must be > 0, got {max_sym_disc_step}")
-    discrete: list[tuple[np.ndarray, np.ndarray]] = [(np.eye(3), np.zeros(3))]
-    for s in info.get("symmetries_discrete", []) or []:
-        T = np.asarray(s, dtype=np.float64).reshape(4, 4)
-        discrete.append((T[:3, :3].copy(), T[:3, 3].copy()))
-
-    continuous: list[tuple[np.ndarray, np.ndarray]] = []
-    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
-    for s in info.get("symmetries_continuous", []) or []:
-        axis = np.asarray(s["axis"], dtype=np.float64).reshape(3)
-        axis = axis / np.linalg.norm(axis)
-        offset = np.asarray(s.get("offset", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
-        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        for i in range(n_steps):
-            theta = 2.0 * math.pi * i / n_steps
-            R = np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * (K @ K)
-            continuous.append((R, offset - R @ offset))  # rotation about the axis line through `offset`
-
-    if not continuous:
-        return discrete
-    out = []
-    for R_d, t_d in discrete:
-        for R_c, t_c in continuous:
-            out.append((R_c @ R_d, R_c @ t_d + t_c))
-    return out

@@ -14,7 +14,7 @@ import numpy as np
 from deep6dpose.data.bop_json import PathLike, _READ, _document, _int_key, _numbers, _require, save_json
 from deep6dpose.fileio import atomic_write_bytes, json_value
 from deep6dpose.errors import BOPFormatError, InputError
-from deep6dpose.geometry import MAX_IMAGE_SIDE, check_intrinsics
+from deep6dpose.geometry import MAX_IMAGE_SIDE, box3d_corners, check_intrinsics, projected_box
 from deep6dpose.structures import GTInstance
 
 # LM-O's stored rotations are orthonormal to ~1e-6; synthetic writers round to 8 digits. 1e-2 rejects matrices
@@ -296,17 +296,15 @@ def gt_info_from_masks(mask: np.ndarray | None, mask_visib: np.ndarray) -> dict:
 
 def projected_model_box(info: Mapping[str, Any] | None, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Box (4,) x1, y1, x2, y2 px of a model's projected 3D bounding box (``models_info`` extents; not clipped to
-    the image); zeros without the extents or when a corner is behind the camera."""
-    if info is None or not all(k in info for k in ("min_x", "size_x")):
+    the image): :func:`deep6dpose.geometry.projected_box` of the :func:`~deep6dpose.geometry.box3d_corners`;
+    zeros without the extents or when a corner is behind the camera."""
+    if info is None or not all(k in info for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")):
         return np.zeros(4)
-    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64)
-    hi = lo + np.array([info["size_x"], info["size_y"], info["size_z"]], np.float64)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    cam = corners @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
-    if np.any(cam[:, 2] <= 0):
+    corners = box3d_corners(info)
+    R, t = np.asarray(R, np.float64).reshape(3, 3), np.asarray(t, np.float64).reshape(3)
+    if np.any(corners @ R[2] + t[2] <= 0):
         return np.zeros(4)
-    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    return np.concatenate([uv.min(0), uv.max(0)])
+    return projected_box(R, t, K, corners)
 
 
 def gt_instances(entries: Sequence[Mapping[str, Any]], infos: Sequence[Mapping[str, Any]] | None, K: np.ndarray,

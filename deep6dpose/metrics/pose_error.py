@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from deep6dpose.errors import InputError
-from deep6dpose.geometry import project_points
+from deep6dpose.geometry import project_points, projected_box
 
 # Thresholds of the paper's metrics (Deep-6DPose, Sec. 4.2), in the units of each metric.
 POSE2D_IOU_THRESHOLD = 0.5  # IoU of the projected-model boxes, 2D-pose metric
@@ -122,18 +122,6 @@ def _project(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np
         np.asarray(t, dtype=np.float64).reshape(3),
         np.asarray(K, dtype=np.float64).reshape(3, 3),
     )
-
-
-def projected_box(R: np.ndarray, t: np.ndarray, K: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Tight 2D box of the model projected with a pose.
-
-    Args:
-        R: (3, 3). t: (3,) mm. K: (3, 3) px. pts: (N, 3) model points, mm.
-    Returns:
-        (4,) float64 box x1, y1, x2, y2 in pixels (not clipped to any image).
-    """
-    uv = _project(pts, R, t, K)
-    return np.concatenate([uv.min(axis=0), uv.max(axis=0)])
 
 
 def pose_2d_iou(
