@@ -43,7 +43,7 @@ def test_paths_under_a_root_become_placeholders_and_others_names(tmp_path):
     assert portable_path(str(runs / "ps" / "model.safetensors"), roots) == "$RUNS/ps/model.safetensors"
     assert portable_path(str(runs), roots) == "$RUNS"
     assert portable_path(str(tmp_path / "elsewhere" / "a" / "m.safetensors"), roots) == "a/m.safetensors"
-    assert portable_path(r"C:\Users\me\runs\a\m.safetensors", {}) == "a/m.safetensors"
+    assert portable_path("C:\\" "Users\\me\\runs\\a\\m.safetensors", {}) == "a/m.safetensors"
     for kept in ("rel/x", "$DATA/lmo_train", "x", "", "https://example.org/a/b"):
         assert portable_path(kept, roots) == kept
     # inside a command line every absolute word is rewritten, nothing else
