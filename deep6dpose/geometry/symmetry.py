@@ -7,6 +7,9 @@ equivalent whose rotation is closest to the identity (the largest ``trace(R @ R_
 one and the same target. Continuous symmetries (rotation about an axis) are solved in closed form rather than by
 sampling angles, so the choice is exact: the angle ``theta`` about axis ``a`` that maximises
 ``trace(M @ Rot(a, theta))`` is ``atan2(B, A)`` with ``A = trace(M) - a^T M a`` and ``B = trace(M @ [a]_x)``.
+
+:func:`symmetry_transformations` lists an object's symmetries as bop_toolkit defines them (continuous ones
+discretised), for the metrics and the losses that take the minimum over them.
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["canonical_pose", "axis_rotation", "symmetry_rotations"]
+from deep6dpose import limits
+from deep6dpose.errors import InputError
+
+__all__ = ["canonical_pose", "axis_rotation", "check_symmetry_count", "symmetry_rotations", "symmetry_transformations"]
 
 
 def axis_rotation(axis: np.ndarray, theta: float) -> np.ndarray:
@@ -85,6 +91,61 @@ def canonical_pose(R: np.ndarray, t: np.ndarray, info: Mapping[str, Any] | None)
     return best[1], best[2]
 
 
+def check_symmetry_count(n_discrete: int, n_continuous: int, n_steps: int = 315, where: str = "an object",
+                         error: type[Exception] = InputError) -> int:
+    """The number of symmetry transformations :func:`symmetry_transformations` builds for ``n_discrete`` discrete
+    and ``n_continuous`` continuous symmetries of ``n_steps`` steps each (``(1 + n_discrete) x n_continuous x
+    n_steps``, or ``1 + n_discrete``); ``error`` naming ``where`` when it is above the setting
+    ``DEEP6DPOSE_MAX_SYMMETRIES`` (:mod:`deep6dpose.limits`). 315 steps: the default step of 0.01 diameters."""
+    n = (1 + n_discrete) * (n_continuous * n_steps if n_continuous else 1)
+    if n > limits.get("MAX_SYMMETRIES"):
+        raise error(f"{where}, {n_discrete} discrete x {n_continuous} continuous symmetries make {n:,} symmetry "
+                    f"transformations, too many to compare poses with ({limits.at_most('MAX_SYMMETRIES')})")
+    return n
+
+
+def symmetry_transformations(info: Mapping[str, Any], max_sym_disc_step: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The set of symmetry transformations of an object (the identity included), as bop_toolkit defines it.
+
+    A symmetry ``(R_s, t_s)`` maps the model onto itself: ``x -> R_s @ x + t_s`` (t_s in mm). Discrete symmetries
+    are read from ``symmetries_discrete``; each continuous symmetry (rotation about ``axis`` through ``offset``) is
+    discretised into ``n`` equal angle steps. A point at distance ``r`` from the axis moves by the chord
+    ``2 r sin(theta / 2) <= r theta`` and ``r <= diameter / 2`` (the point's mirror across the axis lies on the
+    model too), so ``theta = 2 pi / n <= 2 * max_sym_disc_step`` bounds every point's move by
+    ``max_sym_disc_step * diameter``: ``n = ceil(pi / max_sym_disc_step)``. With both kinds present the result is
+    every discrete symmetry (identity included) followed by every continuous step.
+
+    Args:
+        info: a ``models_info.json`` entry (:func:`deep6dpose.data.bop.load_models_info`: ``diameter``, optional
+            ``symmetries_discrete`` as (4, 4) or 16 values, ``symmetries_continuous`` with ``axis`` and ``offset``).
+        max_sym_disc_step: largest allowed move of a model point between two consecutive continuous steps, as a
+            fraction of the diameter.
+    Returns:
+        list of ``(R (3, 3) float64, t (3,) float64 mm)``; the first is the identity.
+    """
+    if max_sym_disc_step <= 0:
+        raise ValueError(f"max_sym_disc_step must be > 0, got {max_sym_disc_step}")
+    n_steps = int(math.ceil(math.pi / max_sym_disc_step))
+    check_symmetry_count(len(info.get("symmetries_discrete", []) or []),
+                         len(info.get("symmetries_continuous", []) or []), n_steps)
+    discrete = _discrete(info)
+
+    continuous: list[tuple[np.ndarray, np.ndarray]] = []
+    for s in info.get("symmetries_continuous", []) or []:
+        offset = np.asarray(s.get("offset", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
+        for i in range(n_steps):
+            R = axis_rotation(s["axis"], 2.0 * math.pi * i / n_steps)
+            continuous.append((R, offset - R @ offset))  # rotation about the axis line through `offset`
+
+    if not continuous:
+        return discrete
+    out = []
+    for R_d, t_d in discrete:
+        for R_c, t_c in continuous:
+            out.append((R_c @ R_d, R_c @ t_d + t_c))
+    return out
+
+
 def symmetry_rotations(classes: list[tuple[int, str]], models_info: Mapping[int, Mapping[str, Any]]
                        ) -> dict[int, list[np.ndarray]]:
     """Per class label (1-based, in the order of ``classes``), the rotation parts of the object's symmetry
@@ -96,8 +157,6 @@ def symmetry_rotations(classes: list[tuple[int, str]], models_info: Mapping[int,
     Returns:
         label -> list of (3, 3) float32 rotations, the identity first.
     """
-    from deep6dpose.data.bop import symmetry_transformations  # BOP's definition of the set; read lazily
-
     rots: dict[int, list[np.ndarray]] = {}
     for i, (obj_id, _) in enumerate(classes):
         info = models_info.get(obj_id, {})
