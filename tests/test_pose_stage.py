@@ -181,10 +181,10 @@ def test_a_cache_larger_than_the_free_memory_is_noted_and_still_trains(setup, tm
     assert load_checkpoint(out / "model.safetensors").summary["pose_stage"]["finished"]
     shards = sorted((out / "cache").glob("shard_*.npz"))
     need = sum(p.stat().st_size + feature_cache.feats_path(p).stat().st_size for p in shards)
-    assert pose_stage.memory_note(shards, None) is None  # unknown free memory: no note
-    assert pose_stage.memory_note(shards, 2 * need) is None
-    assert "GiB of memory are available" in pose_stage.memory_note(shards, need)
-    free = pose_stage.available_memory_bytes()  # the real /proc/meminfo on Linux
+    assert feature_cache.memory_note(shards, None) is None  # unknown free memory: no note
+    assert feature_cache.memory_note(shards, 2 * need) is None
+    assert "GiB of memory are available" in feature_cache.memory_note(shards, need)
+    free = feature_cache.available_memory_bytes()  # the real /proc/meminfo on Linux
     assert free is None or free > 0
 
 

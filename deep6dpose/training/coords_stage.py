@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -46,15 +45,15 @@ from deep6dpose.data.coords import instance_coordinates, render_depth, sample_on
 from deep6dpose.data.bop import BOPDataset
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
-from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import Deep6DPose, build_model, coords_loss
 from deep6dpose.inference.pnp import solve_pose
 from deep6dpose.training import feature_cache
 from deep6dpose.training.feature_cache import (augment_name, available_memory_bytes, build_shards, images_digest,
-                                              jitter_boxes, memory_note, network_fingerprint)
+                                              jitter_boxes, network_fingerprint)
+from deep6dpose.training.cached_stage import (branch_summary, cached_samples, stage_inputs, train_branch, train_only,
+                                             with_branch)
 from deep6dpose.training.stage_options import CachedStageOptions
 from deep6dpose.geometry.symmetry import canonical_pose
-from deep6dpose.training.engine import lr_factor, train_epochs, write_history
 
 STATE_FILE = "coords_stage_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -272,56 +271,20 @@ def validate(model: Deep6DPose, data: dict[str, Any], batch_size: int, max_pnp: 
 
 def train_coords(model: Deep6DPose, train: dict[str, Any], val: dict[str, Any], args: CoordsStageOptions,
                  out: Path) -> dict[str, Any]:
-    """Train the coordinate head on cached samples; resumable through ``OUT/coords_stage_state.pt``.
+    """Train the coordinate head on cached samples; resumable through ``OUT/coords_stage_state.pt``
+    (:func:`deep6dpose.training.cached_stage.train_branch`: AdamW, a cosine with the warm-up over its start).
 
     SIGTERM / SIGINT finish the current step, save and return. Returns the stage summary.
     """
     heads = model.roi_heads
     assert heads.coords_head is not None and heads.coords_predictor is not None
-    params = [p for m in (heads.coords_head, heads.coords_predictor) for p in m.parameters()]
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     n = len(train["labels"])
-    steps_per_epoch = n // args.batch_size
-    if steps_per_epoch == 0 and args.epochs > 0:
-        raise Deep6DPoseError(f"{n} cached training samples are fewer than one batch of {args.batch_size}")
-    total = steps_per_epoch * args.epochs
-    st: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "step": 0, "history": [], "seconds": 0.0}
-    state_path = out / STATE_FILE
-
-    def modules_state() -> dict[str, Any]:
-        return {"coords_head": heads.coords_head.state_dict(), "coords_predictor": heads.coords_predictor.state_dict()}
-
-    if args.resume:
-        if not state_path.is_file():
-            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume; the cache is "
-                                  f"reused either way)")
-        saved = torch.load(state_path, map_location="cpu", weights_only=True)
-        heads.coords_head.load_state_dict(saved["coords_head"])
-        heads.coords_predictor.load_state_dict(saved["coords_predictor"])
-        opt.load_state_dict(saved["optimizer"])
-        st = {k: saved[k] for k in st}
-        print(f"resumed from {state_path} at epoch {st['epoch']}, step {st['step']}", flush=True)
-
-    def save() -> None:
-        with atomic_output(state_path) as tmp:
-            torch.save({**modules_state(), "optimizer": opt.state_dict(), **st}, tmp)
-        write_history(out, st["history"])
-
-    train_epochs(
-        st, optimizer=opt, params=params, epochs=args.epochs, num_samples=n, steps_per_epoch=steps_per_epoch,
-        batch_size=args.batch_size, seed=args.seed,
-        lr_at=lambda step: args.lr * lr_factor(step, total, [], args.warmup, "cosine"),
-        batch_loss=lambda idx: (_loss(model, train, idx)[0], {}),
-        validate=lambda: validate(model, val, args.batch_size), save=save,
-        set_training=heads.coords_head.train, loss_name="loss_coords", log_every=args.log_every,
-        checkpoint_every_min=args.checkpoint_every_min, time_limit_min=args.time_limit_min)
-    history = st["history"]
+    st = train_branch({"coords_head": heads.coords_head, "coords_predictor": heads.coords_predictor}, n, args, out,
+                      STATE_FILE, batch_loss=lambda idx: (_loss(model, train, idx)[0], {}),
+                      validate=lambda: validate(model, val, args.batch_size), set_training=heads.coords_head.train,
+                      loss_name="loss_coords", schedule="cosine", seed=args.seed, time_limit_min=args.time_limit_min)
     heads.coords_head.eval()
-    last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
-    return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,
-            "val_samples": len(val.get("labels", [])), "seconds": round(st["seconds"], 1),
-            "batch_size": args.batch_size, "lr": args.lr, "jitter": args.jitter, "data": [str(d) for d in args.data],
-            **last_val}
+    return branch_summary(st, args, n, len(val.get("labels", [])))
 
 
 # ----------------------------------------------------------------------------------------------- the stage
@@ -338,11 +301,7 @@ class CoordsStageOptions(CachedStageOptions):
 
 
 def run(args: CoordsStageOptions) -> Path:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    base = load_checkpoint(args.checkpoint)
+    out, base, datasets, ids = stage_inputs(args)
     cfg = base.config.replace(coords_head=True)
     if not base.config.coords_head:
         cfg = cfg.replace(coords_layers=tuple(base.config.mask_layers), coords_upsample=base.config.mask_upsample,
@@ -360,50 +319,25 @@ def run(args: CoordsStageOptions) -> Path:
             **{k: v for k, v in base.state_dict.items() if not k.startswith(COORDS_PREFIXES)},
             **{k: v for k, v in donor.state_dict.items() if k.startswith(COORDS_PREFIXES)}})
     model = coords_network(base, cfg, from_mask_head=not args.no_mask_init, seed=args.seed)
-    datasets = [BOPDataset(d, split=args.split) for d in args.data]
-    ids = [o for o, _ in base.classes]
-    unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
-    if unknown:
-        raise InputError(f"--data has obj_ids {unknown} that {args.checkpoint} does not know (classes {ids})")
     for ds in datasets:
         for o in ds.obj_ids:
             if not ds.model_path(o).is_file():
                 raise InputError(f"--data {ds.root}: no model {ds.model_path(o)} to render coordinate targets from")
-    for p_ in model.parameters():
-        p_.requires_grad_(False)
     assert model.roi_heads.coords_head is not None and model.roi_heads.coords_predictor is not None
-    for mod in (model.roi_heads.coords_head, model.roi_heads.coords_predictor):
-        for p_ in mod.parameters():
-            p_.requires_grad_(True)
+    train_only(model, (model.roi_heads.coords_head, model.roi_heads.coords_predictor))
     dataset = PoseDetectionDataset(datasets, ids, min_visib_fract=args.min_visib_fract, min_px_visib=16,
                                    augment=None if args.no_augment else PhotometricAugment(), seed=args.seed)
     if args.max_images is not None:
         if args.max_images < 1:
             raise InputError(f"--max-images must be >= 1, got {args.max_images}")
         dataset._index = dataset._index[: args.max_images]  # the first images: shard keys stay those of a full run
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
     cache_dir = Path(args.cache) if args.cache else out / CACHE_DIR
-    paths = build_cache(model, dataset, base.models_info, ids, cache_dir, args,
-                        progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
-    if bar:
-        bar.close()
-    n_val = min(args.val_shards, max(0, len(paths) - 1))
-    if (note := memory_note(paths, available_memory_bytes())) is not None:
-        print(note, file=sys.stderr, flush=True)
-    train_data = load_shards(paths[: len(paths) - n_val])
-    val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
-    print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",
-          flush=True)
+    train_data, val_data = cached_samples(
+        lambda progress: build_cache(model, dataset, base.models_info, ids, cache_dir, args, progress=progress),
+        len(dataset), args, load_shards, available_memory_bytes())
     summary = train_coords(model, train_data, val_data, args, out)
 
-    state = dict(base.state_dict)
-    for prefix, mod in zip(COORDS_PREFIXES, (model.roi_heads.coords_head, model.roi_heads.coords_predictor)):
-        for k, v in mod.state_dict().items():
-            state[prefix + k] = v.detach().clone()
+    state = with_branch(base.state_dict, COORDS_PREFIXES, (model.roi_heads.coords_head, model.roi_heads.coords_predictor))
     record = {"from": str(args.checkpoint), **summary, "options": options_record(args)}
     if "coords_stage" in base.summary:
         record["previous"] = base.summary["coords_stage"]

@@ -1,11 +1,14 @@
-"""The training loop's shared core: learning-rate schedules, history files, stop signals, the save clock, one
-optimiser step, and the epoch loop of the stages that train one branch on cached RoI features.
+"""The one training engine: the loop, the learning-rate schedule, gradient clipping, periodic atomic saves, resume,
+stop signals and the time limit, for end-to-end training and the cached-feature stages alike.
 
-``deep6dpose-train`` (end to end, images through a DataLoader, iterations counted) and the cached-feature stages
-(``deep6dpose-pose-stage``, ``deep6dpose-coords-stage``: epochs of shuffled sample indices, :func:`train_epochs`)
-share everything here. Each supplies what differs: the loss of a batch, the validation, the save and the lr at a
-step. A stage's state (``epoch``, ``step``, ``step_in_epoch``, ``seconds``, ``history``) is its own, saved by its
-``save`` and restored on ``--resume``, so a resumed run continues exactly where the state was saved.
+A run is a :class:`LoopState` (its counters and history, which its state file stores and ``--resume`` restores)
+driven by :func:`fit`: epochs of :func:`train_one_epoch` (in the manner of torchvision's
+``references/detection/engine.py``) until the epochs or the steps are done, a signal arrives or the time is up.
+What differs between trainings is given as functions: the batches of an epoch (``deep6dpose-train``: a DataLoader
+over images, ``deep6dpose-pose-stage`` / ``deep6dpose-coords-stage``: sample indices of cached features,
+:func:`index_batches`), the loss of a batch, the validation after an epoch and the save. The data order is a pure
+function of (seed, epoch), and the state is saved between steps, so a resumed run continues exactly where the state
+was saved.
 """
 
 from __future__ import annotations
@@ -15,31 +18,49 @@ import io
 import math
 import signal
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator, Mapping, TypeVar
 
 import numpy as np
 import torch
 
+from deep6dpose.errors import Deep6DPoseError
 from deep6dpose.fileio import atomic_output, atomic_write_text
 
-# ----------------------------------------------------------------------------------------------- schedules
+B = TypeVar("B")
+SCHEDULES = ("step", "cosine", "cosine_after_warmup")
+
+
+# ----------------------------------------------------------------------------------------------- schedule
 def lr_factor(it: int, total: int, steps: list[float], warmup: int, schedule: str) -> float:
-    """Learning-rate multiplier at iteration ``it``: linear warm-up, then step (x0.1 at each fraction of
-    ``total`` in ``steps``; the paper drops at 150k of 350k) or cosine."""
+    """Learning-rate multiplier at step ``it`` of ``total``: a linear warm-up over ``warmup`` steps times
+
+    - ``"step"``: x0.1 at each fraction of ``total`` in ``steps`` (the paper drops at 150k of 350k);
+    - ``"cosine"``: a cosine from 1 to 0 over the whole run (the warm-up overlaps its start);
+    - ``"cosine_after_warmup"``: 1 during the warm-up, then a cosine from 1 to 0 over the remaining
+      ``total - warmup`` steps.
+
+    Raises:
+        ValueError: an unknown ``schedule``.
+
+    Example:
+        >>> lr_factor(150, 350, [150 / 350], 0, "step"), lr_factor(350, 350, [], 0, "cosine")
+        (0.1, 0.0)
+        >>> lr_factor(4, 100, [], 10, "cosine_after_warmup"), lr_factor(10, 110, [], 10, "cosine_after_warmup")
+        (0.5, 1.0)
+    """
     w = min(1.0, (it + 1) / warmup) if warmup > 0 else 1.0
+    if schedule == "step":
+        return w * 0.1 ** sum(it >= s * total for s in steps)
     if schedule == "cosine":
         return w * 0.5 * (1 + math.cos(math.pi * min(it, total) / max(total, 1)))
-    return w * 0.1 ** sum(it >= s * total for s in steps)
-
-
-def warmup_then_cosine(step: int, total: int, warmup: int) -> float:
-    """Learning-rate multiplier of the cached-feature pose stage: linear warm-up over ``warmup`` steps, then a
-    cosine from 1 to 0 over the remaining ``total - warmup``."""
-    if step < warmup:
-        return (step + 1) / warmup
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+    if schedule == "cosine_after_warmup":
+        if it < warmup:
+            return w
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (it - warmup) / max(1, total - warmup))))
+    raise ValueError(f"unknown lr schedule {schedule!r} (known: {', '.join(SCHEDULES)})")
 
 
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
@@ -55,6 +76,63 @@ def optimizer_step(optimizer: torch.optim.Optimizer, params: list[torch.nn.Param
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, max_norm)
     optimizer.step()
+
+
+# ----------------------------------------------------------------------------------------------- state
+@dataclass
+class LoopState:
+    """Where a run is: what its state file stores and ``--resume`` restores.
+
+    Attributes:
+        epoch: epochs completed. step: optimiser steps taken. step_in_epoch: steps taken in the current epoch.
+        seconds: time spent in steps (data loading included, saves excluded). samples: training samples seen
+        (images or cached RoIs, over all processes). history: one row per logged step.
+    """
+
+    epoch: int = 0
+    step: int = 0
+    step_in_epoch: int = 0
+    seconds: float = 0.0
+    samples: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "LoopState":
+        """The state saved by :meth:`to_dict` (``samples`` may be missing: 0)."""
+        return cls(epoch=int(d["epoch"]), step=int(d["step"]), step_in_epoch=int(d["step_in_epoch"]),
+                   seconds=float(d["seconds"]), samples=int(d.get("samples", 0)), history=list(d["history"]))
+
+
+def read_state(path: Path, start_hint: str = "start without --resume") -> dict[str, Any]:
+    """The contents of a run's state file (``torch.save`` of plain tensors and containers), for ``--resume``.
+
+    Raises:
+        Deep6DPoseError: the file does not exist (the message names it and says ``start_hint``).
+    """
+    if not path.is_file():
+        raise Deep6DPoseError(f"--resume: {path} does not exist ({start_hint})")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def save_modules_state(path: Path, modules: Mapping[str, torch.nn.Module], optimizer: torch.optim.Optimizer,
+                       state: LoopState, **extra: Any) -> None:
+    """Write (atomically) the state of a run that trains ``modules``: each module's ``state_dict`` under its name,
+    ``optimizer``, the :class:`LoopState` fields and ``extra``."""
+    with atomic_output(path) as tmp:
+        torch.save({**{k: m.state_dict() for k, m in modules.items()}, "optimizer": optimizer.state_dict(),
+                    **extra, **state.to_dict()}, tmp)
+
+
+def restore_modules_state(saved: Mapping[str, Any], modules: Mapping[str, torch.nn.Module],
+                          optimizer: torch.optim.Optimizer) -> LoopState:
+    """Load what :func:`save_modules_state` wrote into ``modules`` and ``optimizer``; returns the loop state."""
+    for k, m in modules.items():
+        m.load_state_dict(saved[k])
+    optimizer.load_state_dict(saved["optimizer"])
+    return LoopState.from_dict(saved)
 
 
 # ----------------------------------------------------------------------------------------------- history
@@ -119,6 +197,11 @@ def subsample_history(history: list[dict[str, float]], n: int = 400) -> dict[str
     return out
 
 
+def last_validation(history: list[dict[str, float]]) -> dict[str, float]:
+    """The latest value of each ``val_*`` column of the history."""
+    return {k: v for row in history for k, v in row.items() if k.startswith("val_")}
+
+
 # ----------------------------------------------------------------------------------------------- stopping, saving
 class StopSignals:
     """While in effect, SIGTERM and SIGINT set :attr:`requested` instead of killing the process (the loop
@@ -162,78 +245,147 @@ class SaveClock:
         self.last = time.time()
 
 
-# ----------------------------------------------------------------------------------------------- cached-feature stages
+# ----------------------------------------------------------------------------------------------- the loop
+@dataclass(frozen=True)
+class LoopSettings:
+    """How :func:`fit` runs.
 
-def train_epochs(
-    st: dict[str, Any],
-    *,
-    optimizer: torch.optim.Optimizer,
-    params: list[torch.nn.Parameter],
-    epochs: int,
-    num_samples: int,
-    steps_per_epoch: int,
-    batch_size: int,
-    seed: int,
-    lr_at: Callable[[int], float],
-    batch_loss: Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]],
-    validate: Callable[[], dict[str, float]],
-    save: Callable[[], None],
-    set_training: Callable[[bool], None],
-    loss_name: str,
-    log_every: int = 20,
-    checkpoint_every_min: float = 5.0,
-    time_limit_min: float = 0.0,
-) -> None:
-    """Train until ``epochs`` epochs are done, a signal arrives or ``time_limit_min`` has passed.
+    Attributes:
+        steps_per_epoch: batches in an epoch. epochs: stop after this many (None: only ``total_steps`` ends it).
+        total_steps: stop after this many steps (None: ``epochs * steps_per_epoch``). stop_at: stop (resumable)
+            at this step, the schedule unchanged (0: off). time_limit_min: stop after this long (0: no limit).
+        log_every: steps between history rows (the first step is always logged). checkpoint_every_min,
+            checkpoint_every_steps: periodic saves inside an epoch (0 steps: off). save_every_epoch: also save
+            when an epoch ends. max_grad_norm: gradient clipping.
+        loss_name, rate_name: the history keys of the loss and of the samples per second.
+    """
+
+    steps_per_epoch: int
+    epochs: int | None = None
+    total_steps: int | None = None
+    stop_at: int = 0
+    time_limit_min: float = 0.0
+    log_every: int = 20
+    checkpoint_every_min: float = 5.0
+    checkpoint_every_steps: int = 0
+    save_every_epoch: bool = True
+    max_grad_norm: float = 10.0
+    loss_name: str = "loss"
+    rate_name: str = "samples_per_s"
+
+    def finished(self, st: LoopState) -> bool:
+        """Whether the run is complete (its epochs or its steps done)."""
+        total = self.total_steps if self.total_steps is not None else (
+            None if self.epochs is None else self.epochs * self.steps_per_epoch)
+        return (self.epochs is not None and st.epoch >= self.epochs) or (total is not None and st.step >= total)
+
+
+def train_one_epoch(st: LoopState, batches: Iterable[B], settings: LoopSettings, *,
+                    optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], lr_at: Callable[[int], float],
+                    step: Callable[[B], tuple[torch.Tensor, dict[str, float], int]],
+                    must_stop: Callable[[], bool], save: Callable[[bool], None], clock: SaveClock,
+                    on_step: Callable[[dict[str, float] | None], None] | None = None) -> None:
+    """The steps of one epoch (or of what remains of it), in the manner of torchvision's ``train_one_epoch``.
+
+    Each batch: the lr of the step (``lr_at(st.step)``), ``step(batch) -> (loss, extra history terms, samples)``,
+    one clipped optimiser step, the counters, a history row every ``log_every`` steps, a periodic save when due.
+    Returns early (``st`` saved by the caller) when ``must_stop()`` or the run is finished.
 
     Args:
-        st: the stage's state (``epoch``, ``step``, ``step_in_epoch``, ``seconds``, ``history``), updated in place.
-        optimizer, params: what is trained (gradients clipped to norm 10).
-        epochs: the total. num_samples, steps_per_epoch, batch_size: an epoch is ``steps_per_epoch`` batches of
-            ``batch_size`` from a permutation of the ``num_samples`` samples seeded by ``seed * 1000 + epoch``.
-        lr_at: step -> learning rate. batch_loss: the sample indices of a batch -> (loss, extra history terms).
-        validate: the held-out metrics after an epoch (added to its last history row). save: writes the state.
-        set_training: switches the trained modules between training and evaluation mode.
-        loss_name: the history key of the loss. log_every: steps between history rows.
-        checkpoint_every_min: minutes between saves inside an epoch (one save also ends every epoch).
-        time_limit_min: stop (and save) after this long; 0: no limit.
+        st: updated in place. batches: this epoch's, from ``st.step_in_epoch`` on.
+        save: ``save(final)`` writes the state. on_step: called after each step with its history row (None when
+            the step logged none): progress bars and log lines.
     """
-    history = st["history"]
-    clock, t0 = SaveClock(checkpoint_every_min), time.time()
-    deadline = t0 + time_limit_min * 60 if time_limit_min else None
-    with StopSignals() as stop:
-        while st["epoch"] < epochs and not stop.requested:
-            perm = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed * 1000 + st["epoch"]))
-            set_training(True)
-            while st["step_in_epoch"] < steps_per_epoch and not stop.requested:
-                if deadline is not None and time.time() > deadline:
-                    stop.requested = True
-                    break
-                t_step = time.time()
-                s = st["step_in_epoch"] * batch_size
-                set_lr(optimizer, lr_at(st["step"]))
-                loss, terms = batch_loss(perm[s:s + batch_size])
-                optimizer_step(optimizer, params, loss)
-                st["step"] += 1
-                st["step_in_epoch"] += 1
-                st["seconds"] += time.time() - t_step
-                if st["step"] % log_every == 0 or st["step"] == 1:
-                    history.append({"iteration": st["step"], "epoch": st["epoch"],
-                                    "lr": optimizer.param_groups[0]["lr"], loss_name: loss.item(), **terms,
-                                    "samples_per_s": batch_size / max(time.time() - t_step, 1e-9)})
-                if clock.due():
-                    save()
-                    clock.saved()
-            if st["step_in_epoch"] >= steps_per_epoch:
-                set_training(False)
-                v = validate()
-                if history:
-                    history[-1].update(v)
-                print(f"epoch {st['epoch'] + 1}/{epochs}: step {st['step']}, train loss "
-                      f"{history[-1][loss_name]:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
-                      + f", {time.time() - t0:.0f} s", flush=True)
-                st["epoch"] += 1
-                st["step_in_epoch"] = 0
-            save()
+    t = time.time()
+    for batch in batches:
+        set_lr(optimizer, lr_at(st.step))
+        loss, terms, samples = step(batch)
+        optimizer_step(optimizer, params, loss, settings.max_grad_norm)
+        st.step += 1
+        st.step_in_epoch += 1
+        st.samples += samples
+        dt = time.time() - t
+        st.seconds += dt
+        row = None
+        if st.step % settings.log_every == 0 or st.step == 1:
+            row = {"iteration": st.step, "epoch": st.epoch, "lr": optimizer.param_groups[0]["lr"],
+                   settings.loss_name: loss.item(), **terms, settings.rate_name: samples / max(dt, 1e-9)}
+            st.history.append(row)
+        if on_step is not None:
+            on_step(row)
+        stopping = must_stop() or settings.finished(st)
+        epoch_done = st.step_in_epoch >= settings.steps_per_epoch
+        every = settings.checkpoint_every_steps
+        # a periodic save, unless the caller saves now anyway (the run stops, or the epoch ends and it saves then)
+        if not stopping and not (epoch_done and settings.save_every_epoch) and (
+                clock.due() or (every and st.step % every == 0)):
+            save(False)
             clock.saved()
-    set_training(False)
+        if stopping or epoch_done:
+            return
+        t = time.time()
+
+
+def fit(st: LoopState, settings: LoopSettings, *, epoch_batches: Callable[[int, int], Iterable[B]],
+        optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], lr_at: Callable[[int], float],
+        step: Callable[[B], tuple[torch.Tensor, dict[str, float], int]], save: Callable[[bool], None],
+        validate: Callable[[], dict[str, float]] | None = None, set_training: Callable[[bool], None] | None = None,
+        on_step: Callable[[dict[str, float] | None], None] | None = None) -> None:
+    """Train from ``st`` until the run is finished (:meth:`LoopSettings.finished`), a SIGTERM / SIGINT arrives
+    (the step in progress finishes), ``stop_at`` is reached or the time limit has passed; then save and return.
+
+    Args:
+        st: where the run is (a fresh :class:`LoopState` or a resumed one), updated in place.
+        epoch_batches: (epoch, first batch) -> the batches of that epoch from that one on; a pure function of its
+            arguments, so a resumed epoch replays exactly what remains.
+        optimizer, params: what is trained. lr_at: step -> learning rate.
+        step: a batch -> (loss, extra history terms, samples in it).
+        save: ``save(final)`` writes the state (and whatever else the run keeps); ``final``: the run is complete.
+        validate: the held-out metrics after each epoch (added to its last history row and printed).
+        set_training: switches the trained modules to training (True) or evaluation (False) mode.
+    """
+    clock, t0 = SaveClock(settings.checkpoint_every_min), time.time()
+    deadline = t0 + settings.time_limit_min * 60 if settings.time_limit_min else None
+    with StopSignals() as stop:
+
+        def must_stop() -> bool:
+            if (deadline is not None and time.time() > deadline) or (settings.stop_at and st.step >= settings.stop_at):
+                stop.requested = True
+            return stop.requested
+
+        while not settings.finished(st) and not must_stop():
+            if set_training is not None:
+                set_training(True)
+            train_one_epoch(st, epoch_batches(st.epoch, st.step_in_epoch), settings, optimizer=optimizer,
+                            params=params, lr_at=lr_at, step=step, must_stop=must_stop, save=save, clock=clock,
+                            on_step=on_step)
+            if st.step_in_epoch >= settings.steps_per_epoch:
+                if validate is not None:
+                    if set_training is not None:
+                        set_training(False)
+                    v = validate()
+                    if st.history:
+                        st.history[-1].update(v)
+                    print(f"epoch {st.epoch + 1}/{settings.epochs}: step {st.step}, train loss "
+                          f"{st.history[-1][settings.loss_name]:.4f}, " + ", ".join(f"{k} {x:.3f}" for k, x in v.items())
+                          + f", {time.time() - t0:.0f} s", flush=True)
+                st.epoch += 1
+                st.step_in_epoch = 0
+            if settings.save_every_epoch or settings.finished(st) or stop.requested:
+                save(settings.finished(st))
+                clock.saved()
+    if set_training is not None:
+        set_training(False)
+
+
+def index_batches(num_samples: int, batch_size: int, steps_per_epoch: int, seed: int
+                  ) -> Callable[[int, int], Iterator[torch.Tensor]]:
+    """The ``epoch_batches`` of cached samples: epoch ``e`` is a permutation of the ``num_samples`` indices seeded
+    by ``seed * 1000 + e``, cut into ``steps_per_epoch`` batches of ``batch_size`` (1-D int64 tensors)."""
+
+    def batches(epoch: int, start: int) -> Iterator[torch.Tensor]:
+        perm = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed * 1000 + epoch))
+        for s in range(start, steps_per_epoch):
+            yield perm[s * batch_size:(s + 1) * batch_size]
+
+    return batches

@@ -39,31 +39,27 @@ which the trained weights fit whatever their value.
 from __future__ import annotations
 
 import dataclasses
-import math
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from deep6dpose.model.checkpoint import Checkpoint, load_checkpoint, model_from_checkpoint, save_checkpoint
+from deep6dpose.model.checkpoint import Checkpoint, model_from_checkpoint, save_checkpoint
 from deep6dpose.cli.common import options_record
 from deep6dpose.model.config import POSE_BRANCH_FIELDS, POSE_TRAINING_FIELDS, with_overrides
-from deep6dpose.data.bop import BOPDataset
 from deep6dpose.data.dataset import PhotometricAugment, PoseDetectionDataset, collate_fn
 from deep6dpose.errors import Deep6DPoseError, InputError
-from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import Deep6DPose, build_model, decode_poses, pose_loss
 from deep6dpose.geometry.symmetry import symmetry_rotations
 from deep6dpose.training import feature_cache
-from deep6dpose.training.feature_cache import (MappedRows, available_memory_bytes, build_shards, augment_name,
-                                              feats_path, images_digest, jitter_boxes, memory_note,
-                                              network_fingerprint)
+from deep6dpose.training.feature_cache import (MappedRows, augment_name, available_memory_bytes, build_shards,
+                                              images_digest, jitter_boxes, network_fingerprint)
+from deep6dpose.training.cached_stage import (branch_summary, cached_samples, stage_inputs, train_branch, train_only,
+                                             with_branch)
 from deep6dpose.training.stage_options import CachedStageOptions
-from deep6dpose.training.engine import train_epochs, warmup_then_cosine, write_history
 
 STATE_FILE = "pose_stage_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -223,44 +219,20 @@ def validate(model: Deep6DPose, data: dict[str, torch.Tensor | MappedRows], batc
 
 def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedRows],
                       val: dict[str, torch.Tensor | MappedRows], args: PoseStageOptions, out: Path) -> dict[str, Any]:
-    """Train ``pose_head`` + ``pose_predictor`` on cached features; resumable through ``OUT/pose_stage_state.pt``.
+    """Train ``pose_head`` + ``pose_predictor`` on cached features; resumable through ``OUT/pose_stage_state.pt``
+    (:func:`deep6dpose.training.cached_stage.train_branch`: AdamW, warm-up then a cosine).
 
     SIGTERM / SIGINT finish the current step, save and return (the previous handlers are restored).
     Returns the stage summary (epochs, steps, samples, seconds, last validation numbers).
     """
     heads, cfg = model.roi_heads, model.cfg
-    params = list(heads.pose_head.parameters()) + list(heads.pose_predictor.parameters())
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
-    n = len(train["labels"])
-    steps_per_epoch = n // args.batch_size
-    if steps_per_epoch == 0:
-        raise Deep6DPoseError(f"{n} cached training samples are fewer than one batch of {args.batch_size}")
-    total = steps_per_epoch * args.epochs
-    st: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "step": 0, "history": [], "seconds": 0.0}
-    state_path = out / STATE_FILE
-    if args.resume:
-        if not state_path.is_file():
-            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume; the feature "
-                                  f"cache is reused either way)")
-        saved = torch.load(state_path, map_location="cpu", weights_only=True)
-        branch = {"fresh_pose_branch": args.fresh_pose_branch, "set": list(args.set)}
-        if {k: saved.get(k, v) for k, v in branch.items()} != branch:  # states of older versions carry neither
-            raise Deep6DPoseError(f"--resume: {state_path} was started with --fresh-pose-branch "
-                                  f"{saved.get('fresh_pose_branch')} and --set {saved.get('set')}; resume with the same")
-        heads.pose_head.load_state_dict(saved["pose_head"])
-        heads.pose_predictor.load_state_dict(saved["pose_predictor"])
-        opt.load_state_dict(saved["optimizer"])
-        st = {k: saved[k] for k in st}
-        print(f"resumed from {state_path} at epoch {st['epoch']}, step {st['step']}", flush=True)
-
-    def save() -> None:
-        with atomic_output(state_path) as tmp:
-            torch.save({"pose_head": heads.pose_head.state_dict(), "pose_predictor": heads.pose_predictor.state_dict(),
-                        "optimizer": opt.state_dict(), "fresh_pose_branch": args.fresh_pose_branch,
-                        "set": list(args.set), **st}, tmp)
-        write_history(out, st["history"])
-
     sym = heads.sym_rotations if cfg.symmetry == "min" else None
+    branch = {"fresh_pose_branch": args.fresh_pose_branch, "set": list(args.set)}
+
+    def same_branch(saved: Mapping[str, Any]) -> None:
+        if {k: saved.get(k, v) for k, v in branch.items()} != branch:  # states of older versions carry neither
+            raise Deep6DPoseError(f"--resume: {out / STATE_FILE} was started with --fresh-pose-branch "
+                                  f"{saved.get('fresh_pose_branch')} and --set {saved.get('set')}; resume with the same")
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         b = _batch(train, idx)
@@ -269,19 +241,13 @@ def train_pose_branch(model: Deep6DPose, train: dict[str, torch.Tensor | MappedR
         loss = pose_loss(pose, b["boxes"], b["R"], b["t"], b["K"], b["labels"], sym, cfg, terms=terms)
         return loss, {f"pose_{k}": v for k, v in terms.items()}
 
-    train_epochs(
-        st, optimizer=opt, params=params, epochs=args.epochs, num_samples=n, steps_per_epoch=steps_per_epoch,
-        batch_size=args.batch_size, seed=_branch_seed(args),
-        lr_at=lambda step: args.lr * warmup_then_cosine(step, total, args.warmup), batch_loss=batch_loss,
-        validate=lambda: validate(model, val, args.batch_size), save=save, set_training=heads.pose_head.train,
-        loss_name="loss_pose", log_every=args.log_every, checkpoint_every_min=args.checkpoint_every_min)
-    history = st["history"]
+    n = len(train["labels"])
+    st = train_branch({"pose_head": heads.pose_head, "pose_predictor": heads.pose_predictor}, n, args, out,
+                      STATE_FILE, batch_loss=batch_loss, validate=lambda: validate(model, val, args.batch_size),
+                      set_training=heads.pose_head.train, loss_name="loss_pose", schedule="cosine_after_warmup",
+                      seed=_branch_seed(args), extra_state=branch, check_resumed=same_branch)
     heads.pose_head.eval()
-    last_val = {k: v for row in history for k, v in row.items() if k.startswith("val_")}
-    return {"epochs": st["epoch"], "steps": st["step"], "finished": st["epoch"] >= args.epochs, "train_samples": n,
-            "val_samples": len(val.get("labels", [])), "seconds": round(st["seconds"], 1),
-            "batch_size": args.batch_size, "lr": args.lr, "jitter": args.jitter, "sigma_centre": args.sigma_centre,
-            "sigma_scale": args.sigma_scale, "data": [str(d) for d in args.data], **last_val}
+    return branch_summary(st, args, n, len(val.get("labels", [])))
 
 
 # ----------------------------------------------------------------------------------------------- the stage
@@ -305,53 +271,23 @@ def _branch_seed(args: PoseStageOptions) -> int:
 
 
 def run(args: PoseStageOptions) -> Path:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    base = load_checkpoint(args.checkpoint)
+    out, base, datasets, ids = stage_inputs(args)
     model = pose_stage_network(base, args.fresh_pose_branch, args.set, _branch_seed(args))
-    datasets = [BOPDataset(d, split=args.split) for d in args.data]
-    ids = [o for o, _ in base.classes]
-    unknown = sorted({o for ds in datasets for o in ds.obj_ids} - set(ids))
-    if unknown:
-        raise InputError(f"--data has obj_ids {unknown} that {args.checkpoint} does not know (classes {ids})")
     model.roi_heads.set_symmetries(
         {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(base.classes, base.models_info).items()},
         len(base.classes) + 1,
     )
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for mod in (model.roi_heads.pose_head, model.roi_heads.pose_predictor):
-        for p in mod.parameters():
-            p.requires_grad_(True)
+    train_only(model, (model.roi_heads.pose_head, model.roi_heads.pose_predictor))
     dataset = PoseDetectionDataset(datasets, ids, min_visib_fract=args.min_visib_fract, min_px_visib=16,
                                    augment=None if args.no_augment else PhotometricAugment(), seed=args.seed)
-
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=math.ceil(len(dataset) / args.shard_images), desc="cache shards", dynamic_ncols=True)
     cache_dir = Path(args.cache) if args.cache else out / CACHE_DIR
-    paths = build_cache(model, dataset, cache_dir, args.shard_images, args.jitter, args.sigma_centre,
-                        args.sigma_scale, args.seed, args.workers,
-                        progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
-    if bar:
-        bar.close()
-    n_val = min(args.val_shards, max(0, len(paths) - 1))
-    if (note := memory_note(paths, available_memory_bytes())) is not None:
-        print(note, file=sys.stderr, flush=True)
-    train_data = load_shards(paths[: len(paths) - n_val])
-    val_data = load_shards(paths[len(paths) - n_val:]) if n_val else {}
-    print(f"cached samples: {len(train_data['labels'])} train, {len(val_data.get('labels', []))} validation",
-          flush=True)
+    train_data, val_data = cached_samples(
+        lambda progress: build_cache(model, dataset, cache_dir, args.shard_images, args.jitter, args.sigma_centre,
+                                     args.sigma_scale, args.seed, args.workers, progress=progress),
+        len(dataset), args, load_shards, available_memory_bytes())
     summary = train_pose_branch(model, train_data, val_data, args, out)
 
-    state = {k: v for k, v in base.state_dict.items() if not k.startswith(POSE_PREFIXES)}
-    for prefix, mod in zip(POSE_PREFIXES, (model.roi_heads.pose_head, model.roi_heads.pose_predictor)):
-        for k, v in mod.state_dict().items():
-            state[prefix + k] = v.detach().clone()
+    state = with_branch(base.state_dict, POSE_PREFIXES, (model.roi_heads.pose_head, model.roi_heads.pose_predictor))
     summary = {**summary, "branch_seed": _branch_seed(args), "options": options_record(args)}
     if args.fresh_pose_branch:
         summary = {**summary, "fresh_pose_branch": True}

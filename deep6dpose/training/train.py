@@ -9,6 +9,10 @@ interval. Beside it: ``model.safetensors`` (the usable checkpoint), ``history.cs
 
 Multi-GPU: ``torchrun --nproc_per_node K -m deep6dpose.cli.train ...`` (DistributedDataParallel, one process per
 device; gloo on CPU, nccl on CUDA). Each rank draws a disjoint share of every epoch; rank 0 writes the files.
+
+The run is :func:`setup` (data, network, optimiser), then :func:`deep6dpose.training.engine.fit` over epochs of
+:func:`epoch_loader` batches, each through :func:`train_step`; :func:`load_state` and :func:`save_state` are the
+state file's I/O.
 """
 
 from __future__ import annotations
@@ -16,7 +20,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,8 +38,8 @@ from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.geometry.symmetry import symmetry_rotations
 from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import build_model, count_parameters, weighted_loss
-from deep6dpose.training.engine import (SaveClock, StopSignals, lr_factor, optimizer_step, set_lr, subsample_history,
-                            write_history)
+from deep6dpose.training.engine import (LoopSettings, LoopState, fit, lr_factor, read_state, subsample_history,
+                                        write_history)
 
 STATE_FILE = "train_state.pt"
 MODEL_FILE = "model.safetensors"
@@ -75,7 +78,7 @@ def _worker_init(worker_id: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
-# ----------------------------------------------------------------------------------------------- setup
+# ----------------------------------------------------------------------------------------------- options, objects, the checkpoint
 @dataclass
 class TrainOptions:
     """The options of ``deep6dpose-train`` (one field per flag, ``--help`` explains each); stored in the state
@@ -178,8 +181,44 @@ def make_checkpoint(model: torch.nn.Module, cfg: ModelConfig, classes, models_in
     )
 
 
-# ----------------------------------------------------------------------------------------------- main loop
-def train(args: TrainOptions) -> Path:
+# ----------------------------------------------------------------------------------------------- setup
+@dataclass
+class TrainRun:
+    """What :func:`setup` builds for a run: the process's place, the data, the network and its optimiser.
+
+    Attributes:
+        world, rank: processes and this one's index (DDP); device: where the network runs; out: the run folder.
+        datasets: the ``--data`` roots; classes, models_info: their objects (label ``i + 1`` is ``classes[i]``).
+        cfg, model: the network (``ddp_model``: the same, wrapped for DistributedDataParallel when ``world > 1``).
+        params, optimizer: what is trained. dataset: the training samples. steps_per_epoch: batches per process.
+        init_record: what the ``--init`` checkpoint had been trained with (None without ``--init``).
+    """
+
+    args: TrainOptions
+    world: int
+    rank: int
+    device: torch.device
+    out: Path
+    datasets: list[BOPDataset]
+    classes: list[tuple[int, str]]
+    models_info: dict[int, dict]
+    cfg: ModelConfig
+    model: torch.nn.Module
+    ddp_model: torch.nn.Module
+    params: list[torch.nn.Parameter]
+    optimizer: torch.optim.Optimizer
+    dataset: PoseDetectionDataset
+    steps_per_epoch: int
+    init_record: dict[str, Any] | None
+
+    @property
+    def main_process(self) -> bool:
+        return self.rank == 0
+
+
+def setup(args: TrainOptions) -> TrainRun:
+    """The process group, the seeds, the data, the network (from ``--init`` if given; ``--freeze`` applied) and
+    its optimiser, in this order (the initial weights are a function of the seed)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -193,7 +232,6 @@ def train(args: TrainOptions) -> Path:
         torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    main_proc = rank == 0
 
     torch.manual_seed(args.seed + rank)  # the initial weights are a function of the seed
     random.seed(args.seed + rank)
@@ -209,35 +247,17 @@ def train(args: TrainOptions) -> Path:
     )
     init_record: dict[str, Any] | None = None  # what the --init checkpoint had been trained with, kept in ours
     if init_ckpt is not None:
-        init = init_ckpt
-        model.load_state_dict(init.state_dict)
-        init_record = {"from": str(args.init), **{k: v for k, v in init.summary.items() if k != "loss_history"}}
+        model.load_state_dict(init_ckpt.state_dict)
+        init_record = {"from": str(args.init), **{k: v for k, v in init_ckpt.summary.items() if k != "loss_history"}}
     model.to(device)
     frozen = freeze_parameters(model, args.freeze)
-    if main_proc and args.freeze:
+    if rank == 0 and args.freeze:
         print(f"--freeze: {frozen} parameter tensors kept fixed", flush=True)
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "sgd":
-        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
+        opt: torch.optim.Optimizer = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
     else:
         opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
-
-    it, epoch, batch_in_epoch, history, images_seen, train_seconds = 0, 0, 0, [], 0, 0.0
-    state_path = out / STATE_FILE
-    if args.resume:
-        if not state_path.is_file():
-            raise Deep6DPoseError(f"--resume: {state_path} does not exist (start without --resume)")
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        it, epoch, batch_in_epoch = st["iteration"], st["epoch"], st["batch_in_epoch"]
-        history, images_seen, train_seconds = st["history"], st["images_seen"], st["train_seconds"]
-        torch.set_rng_state(st["torch_rng"])
-        random.setstate((st["py_rng"][0], tuple(st["py_rng"][1]), st["py_rng"][2]))
-        init_record = st.get("init_record", init_record)
-        if main_proc:
-            print(f"resumed from {state_path} at iteration {it}", flush=True)
-
     ddp_model = model
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(
@@ -251,95 +271,127 @@ def train(args: TrainOptions) -> Path:
     n_batches = batches_per_epoch(len(dataset), world, args.batch_size)
     if n_batches == 0:
         raise Deep6DPoseError(f"{len(dataset)} training images are fewer than one batch per process")
+    return TrainRun(args, world, rank, device, out, datasets, classes, models_info, cfg, model, ddp_model, params,
+                    opt, dataset, n_batches, init_record)
 
-    def save(final: bool = False) -> None:
-        if not main_proc:
-            return
-        st = {
-            "model": model.state_dict(), "optimizer": opt.state_dict(), "iteration": it, "epoch": epoch,
-            "batch_in_epoch": batch_in_epoch, "history": history, "images_seen": images_seen,
-            "train_seconds": train_seconds, "torch_rng": torch.get_rng_state(),
-            "py_rng": list(random.getstate()), "config": cfg.to_dict(), "args": options_record(args),
-            "init_record": init_record,
-        }
-        with atomic_output(state_path) as tmp:
-            torch.save(st, tmp)
-        summary = {
-            "iterations": it, "images_seen": images_seen, "train_hours": round(train_seconds / 3600, 3),
-            "data": [str(d) for d in args.data], "crop": args.crop, "batch_size": args.batch_size * world,
-            "optimizer": args.optimizer, "lr": args.lr, "schedule": args.schedule, "seed": args.seed,
-            "parameters": count_parameters(model), "device": str(device), "processes": world,
-            "final": final, "options": options_record(args), "loss_history": subsample_history(history),
-            "last_losses": history[-1] if history else {},
-        }
-        if init_record is not None:
-            summary["init"] = init_record
-        save_checkpoint(out / MODEL_FILE, make_checkpoint(model, cfg, classes, models_info, datasets, summary))
-        write_history(out, history)
 
+# ----------------------------------------------------------------------------------------------- one epoch
+def epoch_loader(run: TrainRun, epoch: int, start_batch: int) -> DataLoader:
+    """The batches of ``epoch`` from batch ``start_batch`` on, for this process (:class:`EpochSampler`)."""
+    args = run.args
+    run.dataset.set_epoch(epoch)
+    sampler = EpochSampler(len(run.dataset), args.seed, epoch, run.rank, run.world, args.batch_size, start_batch)
+    return DataLoader(run.dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
+                      num_workers=args.workers, persistent_workers=False, worker_init_fn=_worker_init,
+                      generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG
+
+
+def train_step(run: TrainRun, batch: tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]
+               ) -> tuple[torch.Tensor, dict[str, float], int]:
+    """The weighted loss of one batch of (images (3, H, W), targets), its terms, and the images it counts (all
+    processes').
+
+    Raises:
+        FloatingPointError: a non-finite loss (its terms named).
+    """
+    images, targets = batch
+    images = [im.to(run.device, non_blocking=True) for im in images]
+    targets = [{k: v.to(run.device) for k, v in t.items()} for t in targets]
+    with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=run.args.amp and run.device.type == "cuda"):
+        losses = run.ddp_model(images, targets)
+        loss = weighted_loss(losses, run.cfg)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"non-finite loss: { {k: v.item() for k, v in losses.items()} }")
+    terms = {**{k: v.item() for k, v in losses.items()},
+             **{f"pose_{k}": v for k, v in run.model.roi_heads.pose_terms.items()}}
+    return loss, terms, len(images) * run.world
+
+
+# ----------------------------------------------------------------------------------------------- state I/O
+def load_state(run: TrainRun, path: Path) -> LoopState:
+    """Resume: the network, the optimiser, the RNG and the loop state of ``path`` (``OUT/train_state.pt``)."""
+    st = read_state(path)
+    run.model.load_state_dict(st["model"])
+    run.optimizer.load_state_dict(st["optimizer"])
+    torch.set_rng_state(st["torch_rng"])
+    random.setstate((st["py_rng"][0], tuple(st["py_rng"][1]), st["py_rng"][2]))
+    run.init_record = st.get("init_record", run.init_record)
+    return LoopState(epoch=st["epoch"], step=st["iteration"], step_in_epoch=st["batch_in_epoch"],
+                     seconds=st["train_seconds"], samples=st["images_seen"], history=st["history"])
+
+
+def save_state(run: TrainRun, state: LoopState, final: bool = False) -> None:
+    """Write (rank 0 only, atomically) ``OUT/train_state.pt``, the usable ``OUT/model.safetensors`` (its summary:
+    the options, the counters, the thinned loss history; ``final``: the run is complete) and the history files."""
+    if not run.main_process:
+        return
+    args = run.args
+    st = {
+        "model": run.model.state_dict(), "optimizer": run.optimizer.state_dict(), "iteration": state.step,
+        "epoch": state.epoch, "batch_in_epoch": state.step_in_epoch, "history": state.history,
+        "images_seen": state.samples, "train_seconds": state.seconds, "torch_rng": torch.get_rng_state(),
+        "py_rng": list(random.getstate()), "config": run.cfg.to_dict(), "args": options_record(args),
+        "init_record": run.init_record,
+    }
+    with atomic_output(run.out / STATE_FILE) as tmp:
+        torch.save(st, tmp)
+    summary = {
+        "iterations": state.step, "images_seen": state.samples, "train_hours": round(state.seconds / 3600, 3),
+        "data": [str(d) for d in args.data], "crop": args.crop, "batch_size": args.batch_size * run.world,
+        "optimizer": args.optimizer, "lr": args.lr, "schedule": args.schedule, "seed": args.seed,
+        "parameters": count_parameters(run.model), "device": str(run.device), "processes": run.world,
+        "final": final, "options": options_record(args), "loss_history": subsample_history(state.history),
+        "last_losses": state.history[-1] if state.history else {},
+    }
+    if run.init_record is not None:
+        summary["init"] = run.init_record
+    save_checkpoint(run.out / MODEL_FILE,
+                    make_checkpoint(run.model, run.cfg, run.classes, run.models_info, run.datasets, summary))
+    write_history(run.out, state.history)
+
+
+# ----------------------------------------------------------------------------------------------- the run
+def train(args: TrainOptions) -> Path:
+    """Train end to end (or go on with ``--resume``) until ``--iterations``, ``--stop-at``, the time limit or a
+    signal; returns the checkpoint's path. The state is saved every ``--checkpoint-every-min`` minutes (and
+    ``--checkpoint-every-iters`` iterations) and at the end."""
+    run = setup(args)
+    state = LoopState()
+    if args.resume:
+        state = load_state(run, run.out / STATE_FILE)
+        if run.main_process:
+            print(f"resumed from {run.out / STATE_FILE} at iteration {state.step}", flush=True)
     bar = None
-    if main_proc and not args.no_progress:
+    if run.main_process and not args.no_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.iterations, initial=it, desc="train", dynamic_ncols=True)
-    t_start = time.time()
-    clock = SaveClock(args.checkpoint_every_min)
-    amp = args.amp and device.type == "cuda"
-    model.train()
-    with StopSignals() as stop:  # a signal finishes the step, saves and returns
-        while it < args.iterations and not stop.requested:
-            dataset.set_epoch(epoch)
-            sampler = EpochSampler(len(dataset), args.seed, epoch, rank, world, args.batch_size, batch_in_epoch)
-            loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, collate_fn=collate_fn,
-                                num_workers=args.workers, persistent_workers=False, worker_init_fn=_worker_init,
-                                generator=torch.Generator().manual_seed(args.seed * 100_003 + epoch))  # keeps the global RNG untouched
-            t_iter = time.time()
-            for images, targets in loader:
-                images = [im.to(device, non_blocking=True) for im in images]
-                targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-                set_lr(opt, args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule))
-                with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
-                    losses = ddp_model(images, targets)
-                    loss = weighted_loss(losses, cfg)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite loss at iteration {it}: { {k: v.item() for k, v in losses.items()} }")
-                optimizer_step(opt, params, loss)
-                it += 1
-                batch_in_epoch += 1
-                images_seen += len(images) * world
-                dt = time.time() - t_iter
-                t_iter = time.time()
-                train_seconds += dt
-                if it % args.log_every == 0 or it == 1:
-                    row = {"iteration": it, "lr": opt.param_groups[0]["lr"], "loss": loss.item(),
-                           **{k: v.item() for k, v in losses.items()},
-                           **{f"pose_{k}": v for k, v in model.roi_heads.pose_terms.items()},
-                           "img_per_s": len(images) * world / max(dt, 1e-9)}
-                    history.append(row)
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
-                                        ips=f"{row['img_per_s']:.2f}")
-                    elif main_proc and (it % (args.log_every * 10) == 0 or it == 1):
-                        # --no-progress (logs, batch jobs): a plain line every 10 history rows instead of a bar
-                        print(f"iteration {it}/{args.iterations}: loss {row['loss']:.3f}, pose {row.get('loss_pose', 0):.3f}, "
-                              f"lr {row['lr']:.2e}, {row['img_per_s']:.2f} img/s", flush=True)
-                if bar is not None:
-                    bar.update(1)
-                due = clock.due() or (args.checkpoint_every_iters and it % args.checkpoint_every_iters == 0)
-                out_of_time = args.time_limit_min and time.time() - t_start > args.time_limit_min * 60
-                if out_of_time or (args.stop_at and it >= args.stop_at):
-                    stop.requested = True
-                if due or it >= args.iterations or stop.requested:
-                    save(final=it >= args.iterations)
-                    clock.saved()
-                if it >= args.iterations or stop.requested:
-                    break
-            else:
-                epoch += 1
-                batch_in_epoch = 0
+        bar = tqdm(total=args.iterations, initial=state.step, desc="train", dynamic_ncols=True)
+
+    def on_step(row: dict[str, float] | None) -> None:
+        if row is not None and bar is not None:
+            bar.set_postfix(loss=f"{row['loss']:.3f}", pose=f"{row.get('loss_pose', 0):.3f}",
+                            ips=f"{row['img_per_s']:.2f}")
+        elif row is not None and run.main_process and (row["iteration"] % (args.log_every * 10) == 0
+                                                       or row["iteration"] == 1):
+            # --no-progress (logs, batch jobs): a plain line every 10 history rows instead of a bar
+            print(f"iteration {row['iteration']}/{args.iterations}: loss {row['loss']:.3f}, pose "
+                  f"{row.get('loss_pose', 0):.3f}, lr {row['lr']:.2e}, {row['img_per_s']:.2f} img/s", flush=True)
+        if bar is not None:
+            bar.update(1)
+
+    settings = LoopSettings(
+        steps_per_epoch=run.steps_per_epoch, total_steps=args.iterations, stop_at=args.stop_at,
+        time_limit_min=args.time_limit_min, log_every=args.log_every, checkpoint_every_min=args.checkpoint_every_min,
+        checkpoint_every_steps=args.checkpoint_every_iters, save_every_epoch=False, loss_name="loss",
+        rate_name="img_per_s")
+    run.model.train()
+    fit(state, settings, epoch_batches=lambda epoch, start: epoch_loader(run, epoch, start),
+        optimizer=run.optimizer, params=run.params,
+        lr_at=lambda it: args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule),
+        step=lambda batch: train_step(run, batch), save=lambda final: save_state(run, state, final), on_step=on_step)
     if bar is not None:
         bar.close()
-    if world > 1:
+    if run.world > 1:
         dist.barrier()
         dist.destroy_process_group()
-    return out / MODEL_FILE
+    return run.out / MODEL_FILE
