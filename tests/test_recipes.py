@@ -1,4 +1,4 @@
-"""The recipes of the bundled checkpoints as code: every step parses with its tool's parser, the plan skips what
+"""The recipes of the bundled checkpoints (recipes/NAME/recipe.json): every step parses with its tool's parser, the plan skips what
 is done and resumes what was interrupted, the runner stops at a failing step, and the mark step stores the
 recipe in the checkpoint's summary (the bundled checkpoints carry theirs)."""
 
@@ -65,10 +65,11 @@ def test_plan_skips_done_steps_and_resumes_interrupted_ones(tmp_path):
     ps1.mkdir()
     (ps1 / "model.safetensors").write_bytes(b"done")
     status = {s.name: (st, argv) for s, argv, st in recipes.plan("objects", env)}
-    assert status["objects_e2e1"][0] == "resume" and status["objects_e2e1"][1][-1] == "--resume"
-    assert status["objects_ps1"][0] == "done"
-    assert status["objects_ps2"][0] == "run" and "--resume" not in status["objects_ps2"][1]
-    assert status["objects_train"][0] == "run"  # the generator resumes by itself
+    first, pose, again = "end-to-end-from-imagenet", "pose-stage", "pose-stage-on-twice-the-scenes"
+    assert status[first][0] == "resume" and status[first][1][-1] == "--resume"
+    assert status[pose][0] == "done"
+    assert status[again][0] == "run" and "--resume" not in status[again][1]
+    assert status["render-objects_train"][0] == "run"  # the generator resumes by itself
 
 
 def test_unknown_recipe_and_missing_folders_are_refused():
