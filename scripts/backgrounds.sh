@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Collect freely licensed photos from Debian packages into one folder, for `python -m deep6dpose.synth.generator --backgrounds`.
+# Collect freely licensed photos from Debian packages into one folder, for `python -m deep6dpose.cli.synth --backgrounds`.
 #
 #   bash scripts/backgrounds.sh OUT
 #
