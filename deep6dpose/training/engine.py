@@ -293,8 +293,8 @@ def train_one_epoch(st: LoopState, batches: Iterable[B], settings: LoopSettings,
 
     Args:
         st: updated in place. batches: this epoch's, from ``st.step_in_epoch`` on.
-        save: ``save(final)`` writes the state. on_step: called after each step with its history row (None when
-            the step logged none): progress bars and log lines.
+        save: ``save(final)`` writes the state (and restarts ``clock``). on_step: called after each step with its
+            history row (None when the step logged none): progress bars and log lines.
     """
     t = time.time()
     for batch in batches:
@@ -320,7 +320,6 @@ def train_one_epoch(st: LoopState, batches: Iterable[B], settings: LoopSettings,
         if not stopping and not (epoch_done and settings.save_every_epoch) and (
                 clock.due() or (every and st.step % every == 0)):
             save(False)
-            clock.saved()
         if stopping or epoch_done:
             return
         t = time.time()
@@ -353,12 +352,23 @@ def fit(st: LoopState, settings: LoopSettings, *, epoch_batches: Callable[[int, 
                 stop.requested = True
             return stop.requested
 
-        while not settings.finished(st) and not must_stop():
+        saved_at: list[int] = []  # the step of the last save
+
+        def save_now(final: bool) -> None:
+            save(final)
+            saved_at[:] = [st.step]
+            clock.saved()
+
+        while not settings.finished(st):
+            if must_stop():  # before an epoch (a stop after a step is saved below): leave a state to resume
+                if saved_at != [st.step]:
+                    save_now(False)
+                break
             if set_training is not None:
                 set_training(True)
             train_one_epoch(st, epoch_batches(st.epoch, st.step_in_epoch), settings, optimizer=optimizer,
-                            params=params, lr_at=lr_at, step=step, must_stop=must_stop, save=save, clock=clock,
-                            on_step=on_step)
+                            params=params, lr_at=lr_at, step=step, must_stop=must_stop, save=save_now,
+                            clock=clock, on_step=on_step)
             if st.step_in_epoch >= settings.steps_per_epoch:
                 if validate is not None:
                     if set_training is not None:
@@ -372,8 +382,7 @@ def fit(st: LoopState, settings: LoopSettings, *, epoch_batches: Callable[[int, 
                 st.epoch += 1
                 st.step_in_epoch = 0
             if settings.save_every_epoch or settings.finished(st) or stop.requested:
-                save(settings.finished(st))
-                clock.saved()
+                save_now(settings.finished(st))
     if set_training is not None:
         set_training(False)
 
