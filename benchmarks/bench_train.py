@@ -1,8 +1,8 @@
 """Training throughput (images/s) of the Deep-6DPose presets on this machine.
 
 Plain script, not a test: writes a JSON record and a Markdown table. One in-process training step is what
-``python -m deep6dpose.training.train`` does per iteration (forward with losses, the weighted loss, backward, gradient
-clipping, optimizer step); the batches are read and cropped beforehand, so data loading is not timed (the CLI
+``deep6dpose-train`` does per iteration (:func:`deep6dpose.training.train.train_step` and the engine's optimiser
+step: forward with losses, the weighted loss, backward, gradient clipping, optimizer step); the batches are read and cropped beforehand, so data loading is not timed (the CLI
 overlaps it in a DataLoader worker). Networks start from random weights (the backbone's frozen blocks stay
 frozen as in the preset), so the time does not depend on the offline ImageNet wheel.
 
