@@ -7,11 +7,12 @@ own keys, so they persist while the user moves between pages (:func:`deep6dpose.
 
 import streamlit as st
 
+from deep6dpose.app import PAGE_ICON
 from deep6dpose.threads import ensure_configured
 
 ensure_configured()  # the thread policy of the library and CLIs (docs/performance.md), before a page runs the model
 
-st.set_page_config(page_title="deep6dpose", page_icon=":material/view_in_ar:", layout="wide")
+st.set_page_config(page_title="deep6dpose", page_icon=str(PAGE_ICON), layout="wide")  # served from the package
 
 page = st.navigation([
     st.Page("pages/predict.py", title="Predict", icon=":material/image_search:", default=True),

@@ -166,6 +166,16 @@ def test_object_points_for_an_unknown_object_or_of_a_bad_shape_are_refused_by_ob
         predictor.set_object_points({1: np.zeros((4, 2))})
 
 
+def _results(path: Path) -> list[tuple[tuple[int, int, int], np.ndarray]]:
+    """A BOP results CSV as ((scene_id, im_id, obj_id), [score, R (9), t (3)]) rows, the time column dropped."""
+    rows = []
+    for line in path.read_text().splitlines()[1:]:
+        scene_id, im_id, obj_id, score, R, t, _time = line.split(",")
+        rows.append(((int(scene_id), int(im_id), int(obj_id)),
+                     np.array([float(score), *map(float, R.split()), *map(float, t.split())])))
+    return rows
+
+
 def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
     from deep6dpose.evaluation import evaluate
 
@@ -175,13 +185,18 @@ def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
               str(data / "models"), "--max-images", "3", "--no-progress"]
     assert evaluate.main([*common, "--out", str(out_plain)]) == 0
     assert evaluate.main([*common, "--out", str(out_ref), "--refine"]) == 0
-    plain = (out_plain / "results.csv").read_text().splitlines()
-    ref = (out_ref / "results.csv").read_text().splitlines()
-    assert len(plain) == len(ref) > 1 and plain != ref  # the same detections, some poses moved
-    # a threshold no fit can meet keeps every network pose: the same poses as without --refine
+    plain = _results(out_plain / "results.csv")
+    ref = _results(out_ref / "results.csv")
+    assert len(plain) == len(ref) > 0  # the same detections
+    assert [p[0] for p in plain] == [r[0] for r in ref]
+    assert any(not np.allclose(p[1], r[1], atol=1e-3) for p, r in zip(plain, ref))  # some poses moved
+    # a threshold no fit can meet keeps every network pose: the same poses as without --refine (up to the
+    # float rounding the adaptive thread count changes from run to run)
     out_none = tmp_path / "none"
     assert evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-option", "accept_cost=0"]) == 0
-    strip = [line.rsplit(",", 1)[0] for line in plain]  # all but the time column
-    assert [line.rsplit(",", 1)[0] for line in (out_none / "results.csv").read_text().splitlines()] == strip
+    none = _results(out_none / "results.csv")
+    assert [n[0] for n in none] == [p[0] for p in plain]
+    for n, p in zip(none, plain):
+        np.testing.assert_allclose(n[1], p[1], rtol=1e-4, atol=1e-3)  # score, R, t (mm)
     with pytest.raises(SystemExit):
         evaluate.main([*common, "--out", str(out_none), "--refine", "--refine-option", "no_such=1"])

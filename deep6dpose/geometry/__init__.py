@@ -339,7 +339,8 @@ def check_intrinsics(K: Any, image_size: tuple[int, int] | None = None, name: st
             principal point far from the image.
     """
     if _holds_non_numbers(K):  # numpy turns True and "572.4" into numbers without a word
-        raise InputError(f"{name} must be numbers (a 3x3 matrix or 9 values), got {K!r:.80}")
+        raise InputError(f"{name} must be a 3x3 intrinsic matrix (or 9 values) of numbers, not booleans or "
+                         f"strings, got {K!r:.80}")
     try:
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     except (ValueError, TypeError, OverflowError):

@@ -43,6 +43,18 @@ def checkpoint(tmp_path_factory) -> Path:
                                       (240, 320), float32=True)
 
 
+def _same_rows(got: list, expected: list) -> bool:
+    """Rows (object, score, t_x, t_y, t_z, angle) equal up to the rounding of their last shown digit: the
+    adaptive thread count changes the last float bits from run to run, and a value on a rounding boundary may
+    then show one digit apart."""
+    if len(got) != len(expected):
+        return False
+    for g, e in zip(got, expected):
+        if g[0] != e[0] or abs(g[1] - e[1]) > 2e-3 or any(abs(a - b) > 0.2 for a, b in zip(g[2:], e[2:])):
+            return False
+    return True
+
+
 def _image(i: int) -> np.ndarray:
     """Eight different pictures, two sizes (so the per-image K scaling is exercised too)."""
     h, w = (240, 320) if i % 2 == 0 else (300, 400)
@@ -143,7 +155,7 @@ def test_eight_sessions_share_one_predictor(checkpoint, monkeypatch, distinct_se
             assert not at.error, (i, [e.value for e in at.error])
             (table,) = at.dataframe
             got = _rows(table.value)
-            assert got == expected[i], f"session {i} got another image's (or a corrupted) result"
+            assert _same_rows(got, expected[i]), f"session {i} got another image's (or a corrupted) result"
             (frame,) = at.get("iframe")
             urls.append(frame.proto.src)
         assert len(set(urls)) == N_SESSIONS, urls  # one viser server per session

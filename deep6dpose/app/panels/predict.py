@@ -63,6 +63,23 @@ def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold:
     return dets, dt
 
 
+def batch_pixels_refusal(files: Sequence[tuple[str, bytes]]) -> str | None:
+    """The message refusing a Predict run whose images hold more pixels in all than the setting
+    ``DEEP6DPOSE_MAX_BATCH_PIXELS`` (:mod:`deep6dpose.limits`), from their headers (nothing is decoded); None
+    when the run fits."""
+    from deep6dpose import limits
+    from deep6dpose.images import header_size
+
+    total = 0
+    for _, data in files:
+        size = header_size(data)
+        total += 0 if size is None else int(size[0]) * int(size[1])
+    if total <= limits.get("MAX_BATCH_PIXELS"):
+        return None
+    return (f"These {len(files)} images hold {total:,} pixels in all, more than one run takes "
+            f"({limits.at_most('MAX_BATCH_PIXELS')}); predict fewer or smaller images at a time")
+
+
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
                   options: OverlayOptions, upload_scene_id: int = 0,
                   refine_points: Mapping[int, np.ndarray] | None = None,
@@ -76,8 +93,13 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
     from deep6dpose.viz.overlay import draw_detections, instance_color
 
+    refusal = batch_pixels_refusal(files)
+    if refusal is not None:
+        st.error(refusal)
+        return []
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
+    zip_key: list = [repr(options), meshes is not None]
     batch: list[tables.BatchImage] = []
     for i, (name, data) in enumerate(files):
         run = ImageRun(name)
@@ -130,6 +152,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                                    f"{stem}_detections.json", "application/json", key=f"dl_json_{i}",
                                    on_click="ignore")
                 batch.append(tables.BatchImage(name, overlay, dets, K, dt, scene_id, im_id))
+                zip_key.append((name, key, picked, scene_id, im_id))
                 c2.download_button("BOP results CSV", tables.bop_results_csv(dets, scene_id, im_id, dt),
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
                                    help=f"scene_id {scene_id}, im_id {im_id}")
@@ -139,8 +162,13 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
         if bar is not None:
             bar.progress((i + 1) / len(files), text=f"{i + 1} / {len(files)} images")
     if len(batch) > 1:
+        # Built once per result: a rerun (a table click, another page and back) reuses it.
+        cached = st.session_state.get("_results_zip")
+        if cached is None or cached[0] != zip_key:
+            cached = (zip_key, tables.results_zip(batch))
+            st.session_state["_results_zip"] = cached
         st.download_button(f"All {len(batch)} images: overlays, detections and one BOP CSV (zip)",
-                           tables.results_zip(batch), "deep6dpose_results.zip", "application/zip", key="dl_zip",
+                           cached[1], "deep6dpose_results.zip", "application/zip", key="dl_zip",
                            on_click="ignore", help="MANIFEST.txt in the zip lists every file")
     return runs
 
