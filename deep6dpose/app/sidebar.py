@@ -52,6 +52,16 @@ def _ckpt_upload_changed() -> None:
     """The checkpoint uploader was cleared or given another file: forget the file uploaded before."""
     if st.session_state.get("ckpt_upload") is None:
         st.session_state.pop("_ckpt_uploaded", None)
+        st.session_state.pop("_ckpt_lease", None)  # the stored file goes with it
+
+
+def _discard_refused(path: Path) -> None:
+    """A refused upload is deleted at once (a bundled checkpoint is left alone)."""
+    ss = st.session_state
+    if ss.get("_ckpt_uploaded") and Path(ss["_ckpt_uploaded"][0]) == Path(path):
+        ss.pop("_ckpt_uploaded", None)
+        ss.pop("_ckpt_lease", None)
+        sup.discard_upload(path)
 
 
 def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
@@ -79,6 +89,9 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 ss["_ckpt_active"] = None
                 return None, None
             ss["_ckpt_uploaded"] = (str(path), label)
+            lease = ss.get("_ckpt_lease")
+            if lease is None or lease.path != path:
+                ss["_ckpt_lease"] = sup.UploadLease(path)  # the file goes when the session does
         elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
             path, label = Path(earlier[0]), earlier[1]
             st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
@@ -103,9 +116,11 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
     except Deep6DPoseError as e:
         st.sidebar.error(named(str(e), path, label))
+        _discard_refused(path)
         return None, path
     except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
         st.sidebar.error(named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label))
+        _discard_refused(path)
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
                        f"{predictor.image_size[0]} px")

@@ -7,10 +7,14 @@ The other helpers the pages use live beside it: :mod:`.uploads` (user files to c
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import math
 import os
+import shutil
 import tempfile
+import threading
+import weakref
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,25 +141,82 @@ def bundled_checkpoints(folder: Path | None = None) -> list[Path]:
     return sorted(folder.glob("*.safetensors")) if folder.is_dir() else []
 
 
+_store_lock = threading.Lock()
+_store_dir: Path | None = None
+_holders: dict[Path, int] = {}
+
+
+def upload_dir() -> Path:
+    """This process's private store of uploaded files: made once with ``tempfile.mkdtemp`` (mode 0700, a fresh
+    name no other user can have planted), removed with its files when the process exits."""
+    global _store_dir
+    with _store_lock:
+        if _store_dir is None or not _store_dir.is_dir():
+            _store_dir = Path(tempfile.mkdtemp(prefix="deep6dpose_uploads_"))
+            atexit.register(shutil.rmtree, str(_store_dir), True)
+        return _store_dir
+
+
+def _same_content(path: Path, digest: str) -> bool:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return False
+    return h.hexdigest() == digest
+
+
 def store_upload(data: bytes, name: str, folder: str | os.PathLike | None = None, kind: str = "checkpoint") -> Path:
-    """Write an uploaded file to a content-addressed temporary path (same bytes -> same path, so model caches
-    keyed by path hit again), atomically. Returns the path.
+    """Write an uploaded file to a content-addressed path in the private store (:func:`upload_dir`, or
+    ``folder``): the same bytes give the same path, so model caches keyed by path hit again. A file found there
+    is used only when its content matches the upload's SHA-256; else it is replaced, atomically. Returns the path.
 
     Raises:
         InputError: larger than ``MAX_UPLOAD_BYTES[kind]``.
     """
     check_upload_size(data, name, kind)
-    digest = hashlib.sha256(data).hexdigest()[:16]
-    d = Path(folder or Path(tempfile.gettempdir()) / "deep6dpose_uploads")
+    full = hashlib.sha256(data).hexdigest()
+    d = Path(folder) if folder is not None else upload_dir()
     d.mkdir(parents=True, exist_ok=True)
     suffix = "".join(Path(name).suffixes[-1:]) or ".bin"
-    p = d / f"{digest}{suffix}"
-    if not p.is_file():
+    p = d / f"{full[:16]}{suffix}"
+    if not (p.is_file() and not p.is_symlink() and _same_content(p, full)):
         fd, tmp = tempfile.mkstemp(dir=d, suffix=".part")
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, p)
     return p
+
+
+def discard_upload(path: str | os.PathLike) -> None:
+    """Delete a stored upload at once (a refused checkpoint), whoever else held it."""
+    p = Path(path)
+    with _store_lock:
+        _holders.pop(p, None)
+    p.unlink(missing_ok=True)
+
+
+class UploadLease:
+    """A session's hold on a stored upload: the file is deleted when the last lease on it is dropped (the
+    session ends, or it uploads another file). Keep it in the session state."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        with _store_lock:
+            _holders[self.path] = _holders.get(self.path, 0) + 1
+        weakref.finalize(self, _release, self.path)
+
+
+def _release(path: Path) -> None:
+    with _store_lock:
+        n = _holders.get(path, 0) - 1
+        if n > 0:
+            _holders[path] = n
+            return
+        _holders.pop(path, None)
+    path.unlink(missing_ok=True)
 
 
 def sample_datasets(folder: Path | None = None) -> list[Path]:
