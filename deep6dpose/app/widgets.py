@@ -67,8 +67,10 @@ def persistent(key: str, default: Any, valid: Any = None, on_change: Any = None)
 
 def show_error(e: BaseException, what: str = "") -> None:
     """Show a user-caused error as one clear message (the library's messages already name the file)."""
+    from deep6dpose.app.text import neutralize
+
     msg = str(e) if isinstance(e, Deep6DPoseError) else f"{type(e).__name__}: {e}"
-    st.error(f"{what}: {msg}" if what and what not in msg else msg)
+    st.error(neutralize(f"{what}: {msg}" if what and what not in msg else msg))  # names and paths as text
 
 
 def unexpected_error(e: BaseException, what: str) -> str:

@@ -107,3 +107,125 @@ def test_a_refused_uploaded_checkpoint_is_deleted_at_once(fake, monkeypatch):
     assert not at.exception
     assert any("not a deep6dpose checkpoint" in e for e in _texts(at.error))
     assert set(sup.upload_dir().iterdir()) <= before  # nothing of it left in the store
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# File-system errors: one line naming the path and the reason
+# ---------------------------------------------------------------------------------------------------------------
+
+def _deny(monkeypatch, where: str) -> None:
+    from deep6dpose.data import bop
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied", where)
+
+    monkeypatch.setattr(bop, "BOPDataset", denied)
+
+
+def _one_line_error(at, *must: str) -> str:
+    assert not at.exception, at.exception
+    errors = _texts(at.error)
+    assert len(errors) == 1 and "\n" not in errors[0] and all(m in errors[0] for m in must), errors
+    return errors[0]
+
+
+def test_ground_truth_page_file_system_errors_are_one_line(fake, monkeypatch, tmp_path, sample_dataset):
+    where = str(sample_dataset / "test" / "000000" / "scene_gt.json")
+    _deny(monkeypatch, where)
+    folder = tmp_path / "other_copy"
+    import shutil
+
+    shutil.copytree(sample_dataset, folder)  # a folder the cache has not seen
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Local BOP folder").run()
+    at.text_input(key="gt_path").input(str(folder)).run()
+    _one_line_error(at, where, "Permission denied")
+
+
+def test_evaluate_page_file_system_errors_are_one_line(fake, monkeypatch, tmp_path, sample_dataset):
+    import shutil
+
+    folder = tmp_path / "eval_copy"
+    shutil.copytree(sample_dataset, folder)
+    _deny(monkeypatch, str(folder))
+    at = _app()
+    at.switch_page("pages/evaluate.py").run()
+    at.text_input(key="eval_path").input(str(folder)).run()
+    at.button(key="eval_run").click().run()
+    _one_line_error(at, str(folder), "Permission denied")
+
+
+def test_ground_truth_drawing_errors_are_inside_the_guard(fake, monkeypatch):
+    from deep6dpose.errors import InputError
+
+    def bad_mesh(*a, **k):
+        raise InputError("add_mesh(8): face index 99 out of range for 8 vertices")
+
+    monkeypatch.setattr(tables, "gt_vs_pred_image", bad_mesh)
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    _one_line_error(at, "add_mesh(8)")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Untrusted strings as text: a planted Markdown image renders no <img>
+# ---------------------------------------------------------------------------------------------------------------
+
+PLANTED = "![x](http://evil.invalid/track.png)"
+
+
+def _rendered_images(at) -> list[str]:
+    """The <img> tags the Markdown of every text element the page emitted renders to (CommonMark + tables, as
+    Streamlit's front end reads it)."""
+    from markdown_it import MarkdownIt
+
+    md = MarkdownIt("commonmark", {"html": True}).enable("table")
+    found = []
+    for kind in ("markdown", "warning", "error", "info", "success", "caption", "subheader", "header", "title"):
+        for el in at.get(kind):
+            html = md.render(str(getattr(el, "value", "") or getattr(el.proto, "body", "")))
+            found += [h for h in html.split("<img")[1:] if "evil.invalid" in h]
+    return found
+
+
+def test_object_names_from_models_info_are_shown_as_text(fake, sample_dataset):
+    info_path = sample_dataset / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    info["2"]["name"] = PLANTED
+    info["2"]["diameter"] = 2 * info["2"]["diameter"]
+    info_path.write_text(json.dumps(info))
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    assert not at.exception, at.exception
+    assert any("evil.invalid" in t for t in _texts(at.warning)), _texts(at.warning)  # the route was taken
+    assert _rendered_images(at) == []
+
+
+def test_file_names_are_shown_as_text(fake):
+    at = _app()
+    at.file_uploader(key="images").upload(f"{PLANTED}.png", _rgb_png(seed=3), "image/png")
+    at.file_uploader(key="images").upload(f"{PLANTED}broken.png", b"no image", "image/png")
+    at.run()
+    assert not at.exception, at.exception
+    assert any("evil.invalid" in t for t in _texts(at.error))
+    assert _rendered_images(at) == []
+
+
+def test_checkpoint_summary_fields_are_shown_as_text(fake, monkeypatch, tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from test_checkpoint import make_ckpt
+
+    from deep6dpose.model.checkpoint import save_checkpoint
+
+    ckpt = make_ckpt()
+    ckpt.summary["recipe"] = {"name": f"x` {PLANTED} `y", "commands": ["deep6dpose-train ..."]}
+    folder = tmp_path / "planted_ckpts"
+    folder.mkdir()
+    save_checkpoint(folder / "planted.safetensors", ckpt)
+    monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(folder))
+    at = _app()
+    at.switch_page("pages/model.py").run()
+    assert not at.exception, at.exception
+    assert any("Recipe" in t and "track" in t for t in _texts(at.markdown)), _texts(at.markdown)
+    assert _rendered_images(at) == []

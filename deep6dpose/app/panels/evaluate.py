@@ -9,6 +9,8 @@ from typing import Any
 
 import streamlit as st
 
+from deep6dpose.app.text import neutralize, os_error_line
+
 from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation
 from deep6dpose.errors import Deep6DPoseError
@@ -61,7 +63,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                                                object_names(predictor, ds), obj_ids=ds.obj_ids, where="the dataset")
             if problems:
                 st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
-                           + "; ".join(problems))
+                           + "; ".join(neutralize(p) for p in problems))  # names from the dataset: text
             n = min(max_images, len(ds.images) if targets is None else len(listed_images(ds.images, targets)))
             b2.button("Cancel", key="eval_cancel", help="Stops the evaluation after the image in progress")
             bar = st.progress(0.0, text=evaluation.eta_text(0, n, 0.0))
@@ -84,6 +86,9 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
         except Deep6DPoseError as e:
             ss.pop("_eval_running", None)
             show_error(e)
+        except OSError as e:  # PermissionError, an unreadable file or folder: one line naming it
+            ss.pop("_eval_running", None)
+            st.error(os_error_line(e, path.strip()))
     result = ss.get("eval_report")
     stored = store.get(key)
     if stored is not None and (result is None or result is not stored):

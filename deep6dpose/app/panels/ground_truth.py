@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
+from deep6dpose.app.text import neutralize, os_error_line
+
 from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation, tables, uploads
 from deep6dpose.errors import Deep6DPoseError, InputError
@@ -143,6 +145,9 @@ def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None
     except Deep6DPoseError as e:
         show_error(e)
         return None
+    except OSError as e:  # PermissionError, an unreadable file or folder: one line naming it
+        st.error(os_error_line(e, st.session_state.get("gt_path", "")))
+        return None
 
 
 def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
@@ -209,7 +214,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
     problems = object_mismatch(predictor, case)
     if problems:
         st.warning("The ground truth's objects are not all this checkpoint's, so these cannot be found: "
-                   + "; ".join(problems))
+                   + "; ".join(neutralize(p) for p in problems))  # names from the dataset: text, not Markdown
     missing_info = sorted({g.obj_id for g in case.gts} - set(case.models_info))
     if missing_info:
         st.error(f"{case.title}: no models_info (diameter) for objects {missing_info}")
@@ -220,23 +225,29 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
         points = _points_for(case, sorted({g.obj_id for g in case.gts}))
         res = evaluate_image(dets, case.gts, case.K, case.models_info, points, scene_id=case.scene_id,
                              im_id=case.im_id)
+        # The drawing layers inside the same guard: a models folder with a bad mesh is one message too.
+        both = tables.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
+                                       case.names)
+        if meshes or gt_meshes:
+            from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR
+
+            both = with_outlines(both, [(g.obj_id, g.R, g.t) for g in case.gts], case.K, gt_meshes,
+                                 [GT_COLOR] * len(case.gts))
+            both = with_outlines(both, [(d.obj_id, d.R, d.t) for d in dets], case.K, meshes,
+                                 [PRED_COLOR] * len(dets))
+        pred_image = draw_detections(case.image, dets, case.K, predictor.models_info)
     except Deep6DPoseError as e:
         show_error(e, case.title)
         return None
-    both = tables.gt_vs_pred_image(case.image, dets, case.gts, case.K, case.models_info, predictor.models_info,
-                                case.names)
-    if meshes or gt_meshes:
-        from deep6dpose.viz.overlay import GT_COLOR, PRED_COLOR
-
-        both = with_outlines(both, [(g.obj_id, g.R, g.t) for g in case.gts], case.K, gt_meshes,
-                              [GT_COLOR] * len(case.gts))
-        both = with_outlines(both, [(d.obj_id, d.R, d.t) for d in dets], case.K, meshes, [PRED_COLOR] * len(dets))
+    except OSError as e:
+        st.error(os_error_line(e, case.title))
+        return None
     c1, c2 = st.columns(2)
-    c1.image(draw_detections(case.image, dets, case.K, predictor.models_info), caption="Prediction", width="stretch")
+    c1.image(pred_image, caption="Prediction", width="stretch")
     c2.image(both, caption="Ground truth (green) vs. prediction (red)", width="stretch")
     n_match = sum(r.matched for r in res.rows)
     n_add = sum(r.add_pass for r in res.rows)
-    st.markdown(f"**{case.title}**: {len(dets)} detections in {dt * 1000:.0f} ms; {n_match} / {len(res.rows)} "
+    st.markdown(f"**{neutralize(case.title)}**: {len(dets)} detections in {dt * 1000:.0f} ms; {n_match} / {len(res.rows)} "
                 f"ground-truth instances matched, {n_add} pass ADD(-S), {len(res.false_positives)} false positives.")
     rows = tables.metrics_rows(res, case.names, dets)
     present = set(rows[0]) if rows else set()

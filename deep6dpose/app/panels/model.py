@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import streamlit as st
 
+from deep6dpose.app.text import md_escape, neutralize
+
 from deep6dpose.app import support as sup
 from deep6dpose.errors import Deep6DPoseError
 from deep6dpose.app.sidebar import checkpoint_label
@@ -29,7 +31,7 @@ def model_panel(checkpoint_path: Path | None) -> None:
     except Deep6DPoseError as e:
         st.error(named(str(e), Path(checkpoint_path), label))
         return
-    st.subheader(label)
+    st.subheader(neutralize(label))
     classes = meta.get("classes", [])
     info = meta.get("models_info", {})
     summary = dict(meta.get("summary") or {})
@@ -52,7 +54,7 @@ def model_panel(checkpoint_path: Path | None) -> None:
             st.line_chart(pd.DataFrame(curves, index=pd.Index(it, name="iteration")))
     recipe = summary.pop("recipe", None)
     if isinstance(recipe, dict) and recipe.get("name"):
-        st.markdown(f"**Recipe**: made by `deep6dpose-recipe {recipe['name']}` (docs/training.md), "
+        st.markdown(f"**Recipe**: made by `deep6dpose-recipe` {md_escape(recipe['name'])} (docs/training.md), "
                     f"{len(recipe.get('commands') or [])} steps")
         with st.expander("The recipe's commands", expanded=False):
             st.code("\n".join(str(c) for c in recipe.get("commands") or []), language="bash")

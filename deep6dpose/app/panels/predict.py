@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
+from deep6dpose.app.text import neutralize
+
 from deep6dpose.app import evaluation, tables, uploads
 from deep6dpose.errors import Deep6DPoseError
 from deep6dpose.structures import Detection
@@ -105,7 +107,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
         run = ImageRun(name)
         runs.append(run)
         with st.container(border=True):
-            st.subheader(name)
+            st.subheader(neutralize(name))  # a file name: text, not Markdown
             try:
                 image, notes = uploads.decode_image(data, name)
                 for note in notes:
@@ -123,12 +125,12 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 show_error(e, name)
             except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
                 run.error = unexpected_error(e, f"{name}: prediction")
-                st.error(run.error)
+                st.error(neutralize(run.error))
             else:
                 run.image, run.K, run.detections, run.time_s = image, K, dets, dt
                 h, w = image.shape[:2]
                 c1, c2 = st.columns([3, 2])
-                c1.image(overlay, width="stretch", caption=f"{name}: {w}x{h} px" + (
+                c1.image(overlay, width="stretch", caption=f"{neutralize(name)}: {w}x{h} px" + (
                     "" if picked is None else f"; detection #{picked} highlighted (select its row again to clear)"))
                 if options.show_coords and any(d.coords is not None for d in dets):
                     from deep6dpose.viz.overlay import draw_coords
@@ -261,10 +263,10 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
         show_error(e, name)
         return None
     except Exception as e:  # a model failure must not take the page down; the log keeps the traceback
-        st.error(unexpected_error(e, f"{name}: prediction"))
+        st.error(neutralize(unexpected_error(e, f"{name}: prediction")))
         return None
     n = run.n_frames
-    st.markdown(f"**{name}**: {n} frames"
+    st.markdown(f"**{neutralize(name)}**: {n} frames"
                 + (f" at {run.fps:.1f} fps" if run.fps else "")
                 + f", {sum(len(d) for d in run.detections)} detections, {1000 * float(np.median(run.times)):.0f} ms "
                   f"per frame (median)")
