@@ -285,3 +285,17 @@ def lmo_dir() -> Path:
     if not (LMO / "test").is_dir():
         pytest.skip("../shared/data/lmo is absent")
     return LMO
+
+
+@pytest.fixture(autouse=True)
+def _data_roots_with_the_temporary_folder(monkeypatch):
+    """The app's folder inputs read only inside the data roots (deep6dpose.app.roots): the tests' datasets live
+    under the temporary folder, so it is one of them here, beside the defaults."""
+    import os
+
+    from deep6dpose.app.roots import ROOTS_ENV
+
+    if ROOTS_ENV not in os.environ:
+        repo = Path(__file__).resolve().parents[1]
+        roots = [tempfile.gettempdir(), str(repo / "assets"), str(repo), str(SHARED / "data")]
+        monkeypatch.setenv(ROOTS_ENV, os.pathsep.join(roots))

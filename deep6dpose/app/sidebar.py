@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
+from deep6dpose.app.text import neutralize
+
 from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation, uploads
 from deep6dpose.errors import Deep6DPoseError, InputError
@@ -198,7 +200,15 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
         typed = st.text_input("BOP models folder (blank: found automatically)", **persistent(key, ""),
                               help="A folder with models_info.json and obj_000001.ply ... of this checkpoint's "
                                    "objects (e.g. $DATA/lmo/models)")
-        found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        try:
+            if typed.strip():
+                from deep6dpose.app.roots import confine
+
+                confine(typed)  # a typed folder must lie inside the data roots
+            found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        except InputError as e:
+            st.error(neutralize(str(e)))
+            found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, None)
         for line in found.problems[:8]:
             st.caption(line)
     (st.sidebar.warning if found.problems or (typed.strip() and found.folder is None) else st.sidebar.caption)(

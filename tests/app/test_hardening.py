@@ -229,3 +229,41 @@ def test_checkpoint_summary_fields_are_shown_as_text(fake, monkeypatch, tmp_path
     assert not at.exception, at.exception
     assert any("Recipe" in t and "track" in t for t in _texts(at.markdown)), _texts(at.markdown)
     assert _rendered_images(at) == []
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Folder inputs confined to the data roots
+# ---------------------------------------------------------------------------------------------------------------
+
+def test_folder_inputs_outside_the_data_roots_get_one_message(tmp_path, monkeypatch):
+    from deep6dpose.app.roots import ROOTS_ENV, confine, data_roots
+    from deep6dpose.errors import InputError
+
+    root = tmp_path / "data"
+    (root / "lmo").mkdir(parents=True)
+    (tmp_path / "secret").mkdir()
+    os.symlink(tmp_path / "secret", root / "link_out")
+    monkeypatch.setenv(ROOTS_ENV, str(root))
+    assert confine(str(root / "lmo")) == (root / "lmo").resolve()
+    messages = []
+    for typed in ("/root", "/etc/ssl/private", "/no/such/folder", str(root / "link_out"), str(root / ".." / "secret")):
+        with pytest.raises(InputError) as e:
+            confine(typed)
+        messages.append(str(e.value).replace(typed, "PATH"))
+    assert len(set(messages)) == 1 and ROOTS_ENV in messages[0], messages
+    monkeypatch.delenv(ROOTS_ENV)
+    defaults = data_roots()
+    assert Path.cwd().resolve() in defaults and (sup.REPO_ROOT / "assets").resolve() in defaults
+
+
+def test_ground_truth_page_refuses_a_folder_outside_the_roots(fake, monkeypatch, tmp_path):
+    from deep6dpose.app.roots import ROOTS_ENV
+
+    monkeypatch.setenv(ROOTS_ENV, str(tmp_path / "only_here"))
+    at = _app()
+    at.switch_page("pages/ground_truth.py").run()
+    at.radio(key="gt_source").set_value("Local BOP folder").run()
+    at.text_input(key="gt_path").input("/proc/1").run()
+    first = _one_line_error(at, "/proc/1", ROOTS_ENV)
+    at.text_input(key="gt_path").input("/no/such/folder").run()
+    assert _one_line_error(at, "/no/such/folder").replace("/no/such/folder", "/proc/1") == first

@@ -59,7 +59,9 @@ def load_dataset(path: str, split: str | None, models: str | None, stamp: float,
 def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: str | None = None) -> Any:
     """Open a BOP folder. Without a models folder of its own it is read with the checkpoint's objects: their
     meshes folder when known (:func:`sidebar_object_models`), else the checkpoint's ``models_info``."""
-    p = user_path(path)
+    from deep6dpose.app.roots import confine
+
+    p = confine(path)  # inside the data roots, symbolic links resolved; else one message for every path
     if not p.is_dir():
         raise InputError(f"{p}: folder not found (expected a BOP dataset root or split folder)")
     has_models = (p / "models" / "models_info.json").is_file() or (p.parent / "models" / "models_info.json").is_file()
