@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
+from deep6dpose.app.text import neutralize
+
 from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation, uploads
 from deep6dpose.errors import Deep6DPoseError, InputError
@@ -52,6 +54,16 @@ def _ckpt_upload_changed() -> None:
     """The checkpoint uploader was cleared or given another file: forget the file uploaded before."""
     if st.session_state.get("ckpt_upload") is None:
         st.session_state.pop("_ckpt_uploaded", None)
+        st.session_state.pop("_ckpt_lease", None)  # the stored file goes with it
+
+
+def _discard_refused(path: Path) -> None:
+    """A refused upload is deleted at once (a bundled checkpoint is left alone)."""
+    ss = st.session_state
+    if ss.get("_ckpt_uploaded") and Path(ss["_ckpt_uploaded"][0]) == Path(path):
+        ss.pop("_ckpt_uploaded", None)
+        ss.pop("_ckpt_lease", None)
+        sup.discard_upload(path)
 
 
 def pnp_note(predictor: Any) -> None:
@@ -93,6 +105,9 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 ss["_ckpt_active"] = None
                 return None, None
             ss["_ckpt_uploaded"] = (str(path), label)
+            lease = ss.get("_ckpt_lease")
+            if lease is None or lease.path != path:
+                ss["_ckpt_lease"] = sup.UploadLease(path)  # the file goes when the session does
         elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
             path, label = Path(earlier[0]), earlier[1]
             st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
@@ -119,9 +134,11 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 pnp_note(predictor)
     except Deep6DPoseError as e:
         st.sidebar.error(named(str(e), path, label))
+        _discard_refused(path)
         return None, path
     except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
         st.sidebar.error(named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label))
+        _discard_refused(path)
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
                        f"{predictor.image_size[0]} px")
@@ -199,7 +216,15 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
         typed = st.text_input("BOP models folder (blank: found automatically)", **persistent(key, ""),
                               help="A folder with models_info.json and obj_000001.ply ... of this checkpoint's "
                                    "objects (e.g. $DATA/lmo/models)")
-        found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        try:
+            if typed.strip():
+                from deep6dpose.app.roots import confine
+
+                confine(typed)  # a typed folder must lie inside the data roots
+            found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
+        except InputError as e:
+            st.error(neutralize(str(e)))
+            found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, None)
         for line in found.problems[:8]:
             st.caption(line)
     (st.sidebar.warning if found.problems or (typed.strip() and found.folder is None) else st.sidebar.caption)(

@@ -8,6 +8,8 @@ from typing import Any
 
 import streamlit as st
 
+from deep6dpose.app.text import neutralize, os_error_line
+
 from deep6dpose.app import support as sup
 from deep6dpose.app import evaluation
 from deep6dpose.errors import Deep6DPoseError
@@ -56,7 +58,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                                                object_names(predictor, ds), obj_ids=ds.obj_ids, where="the dataset")
             if problems:
                 st.warning("The dataset's objects are not all this checkpoint's, so these cannot be found: "
-                           + "; ".join(problems))
+                           + "; ".join(neutralize(p) for p in problems))  # names from the dataset: text
             n = min(max_images, len(ds.images) if targets is None else len(listed_images(ds.images, targets)))
             job = evaluation.EvaluationJob(predictor, ds, n, key, {"path": str(path), "split": str(split).strip() or None},
                                            score_threshold=threshold,
@@ -67,6 +69,8 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
             running = True
         except Deep6DPoseError as e:
             show_error(e)
+        except OSError as e:  # PermissionError, an unreadable file or folder: one line naming it
+            st.error(os_error_line(e, path.strip()))
     if running:
         _evaluation_progress()
         return
