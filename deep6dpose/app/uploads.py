@@ -213,3 +213,24 @@ def scene_id_from_name(name: str) -> int | None:
     bundled samples' names) -> 2; None when the name holds no 6-digit scene folder."""
     parts = [q for q in Path(name).parts[:-1] if q != "rgb"]
     return int(parts[-1]) if parts and parts[-1].isdigit() and len(parts[-1]) == 6 else None
+
+
+def unique_files(files: list[tuple[str, bytes]]) -> tuple[list[tuple[str, bytes]], dict[str, list[str]]]:
+    """The (name, bytes) files with each content once, in order: the first name of a content is kept.
+
+    Returns:
+        (the kept files, {kept name: [the names of its repeats]}).
+    """
+    import hashlib
+
+    first: dict[str, str] = {}
+    kept: list[tuple[str, bytes]] = []
+    repeats: dict[str, list[str]] = {}
+    for name, data in files:
+        h = hashlib.sha256(data).hexdigest()
+        if h in first:
+            repeats.setdefault(first[h], []).append(name)
+            continue
+        first[h] = name
+        kept.append((name, data))
+    return kept, repeats

@@ -470,3 +470,29 @@ def test_pnp_caption_and_table_report_the_fallbacks_and_why(fake, monkeypatch):
     # next to the switch (from the next rerun on): PnP, as trained, rarely gives the pose
     at.run()
     assert any("PnP gave 0 of 2 poses" in t for t in _sidebar_captions(at)), _sidebar_captions(at)
+
+
+def test_a_repeated_upload_is_shown_once_with_one_set_of_csv_rows(fake):
+    at = _app()
+    for name, data in (("a.png", _rgb_png()), ("b.png", _rgb_png(seed=4)), ("a.png", _rgb_png()),
+                       ("copy_of_a.png", _rgb_png())):
+        at.file_uploader(key="images").upload(name, data, "image/png")
+    at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert _texts(at.subheader) == ["a.png", "b.png"]  # one section per image, not per upload
+    assert len(at.dataframe) == 2 and fake.calls == 2
+    assert any("a.png, copy_of_a.png: the same image as a.png, shown once" in t for t in _texts(at.caption)), \
+        _texts(at.caption)
+    (zip_button,) = [b for b in at.get("download_button") if "(zip)" in b.proto.label]
+    assert "All 2 images" in zip_button.proto.label  # its CSV: one row per (file, detection)
+    # the CSV of a file without a scene in its name says where the scene_id comes from
+    (csv_button,) = [b for b in at.get("download_button") if b.key == "dl_csv_0"]
+    assert csv_button.proto.help.startswith("scene_id 0 (the sidebar's Downloads -> scene_id")
+
+
+def test_a_bop_path_gives_the_scene_and_image_ids():
+    assert uploads.scene_id_from_name("lmo/test/000002/rgb/000005.png") == 2
+    assert uploads.im_id_from_name("lmo/test/000002/rgb/000005.png") == 5
+    assert uploads.scene_id_from_name("000002_000005.png") is None and uploads.im_id_from_name("photo.png") is None
+    kept, repeats = uploads.unique_files([("a.png", b"x"), ("b.png", b"y"), ("c.png", b"x")])
+    assert [n for n, _ in kept] == ["a.png", "b.png"] and repeats == {"a.png": ["c.png"]}

@@ -89,6 +89,9 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
     from deep6dpose.viz.overlay import draw_detections, instance_color
 
+    files, repeats = uploads.unique_files(list(files))
+    for first, again in repeats.items():
+        st.caption(f"{', '.join(again)}: the same image as {first}, shown once")
     bar = st.progress(0.0, text=f"0 / {len(files)} images") if len(files) > 1 else None
     runs = []
     batch: list[tables.BatchImage] = []
@@ -136,7 +139,11 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     c2.info("No object found above the score threshold.")
                 stem = Path(name).stem
                 scene_id = uploads.scene_id_from_name(name)
-                scene_id = upload_scene_id if scene_id is None else scene_id
+                where = ""
+                if scene_id is None:
+                    scene_id = upload_scene_id
+                    if not upload_scene_id:
+                        where = " (the sidebar's Downloads -> scene_id; the file name holds no BOP scene folder)"
                 im_id = uploads.im_id_from_name(name)
                 im_id = i if im_id is None else im_id  # a photo's place in the batch
                 c2.download_button("Overlay PNG", tables.encode_png(overlay), f"{stem}_overlay.png", "image/png",
@@ -147,7 +154,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 batch.append(tables.BatchImage(name, overlay, dets, K, dt, scene_id, im_id))
                 c2.download_button("BOP results CSV", tables.bop_results_csv(dets, scene_id, im_id, dt),
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
-                                   help=f"scene_id {scene_id}, im_id {im_id}")
+                                   help=f"scene_id {scene_id}{where}, im_id {im_id}")
                 if dets:  # the whole width, so the pose columns show without scrolling sideways
                     show_table(tables.detection_rows(dets, pnp), key=f"table_{i}", column_config=DETECTION_COLUMNS,
                                on_select="rerun", selection_mode="single-row")
