@@ -6,9 +6,9 @@ import streamlit as st
 from deep6dpose.app import support as sup
 
 from deep6dpose.app.uploads import image_size_of
-from deep6dpose.app.sidebar import (overlay_meshes, sidebar_checkpoint, sidebar_intrinsics, sidebar_object_models,
-                                    sidebar_one_per_object, sidebar_overlay_options, sidebar_refine, sidebar_threshold,
-                                    sidebar_upload_scene_id)
+from deep6dpose.app.sidebar import (overlay_meshes, possessive, sidebar_checkpoint, sidebar_intrinsics,
+                                    sidebar_object_models, sidebar_one_per_object, sidebar_overlay_options,
+                                    sidebar_refine, sidebar_threshold, sidebar_upload_scene_id)
 from deep6dpose.app.viewer_panel import viewer_enabled, viewer_panel
 from deep6dpose.app.panels.predict import predict_files, predict_video
 from deep6dpose.images import MAX_PIXELS
@@ -27,6 +27,12 @@ if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
 files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
+for n in picked:  # a bundled sample of other objects: its detections are guesses, say so (as Ground truth does)
+    problems = sup.sample_object_problems(n, predictor.names, predictor.models_info)
+    if problems:
+        st.warning(f"{n}: this bundled sample's ground truth names other objects than "
+                   f"{possessive(checkpoint_path.stem)}, "
+                   "so the detections below cannot be right: " + "; ".join(problems))
 threshold = sidebar_threshold(predictor)
 objects = sidebar_object_models(predictor)
 refine_points = sidebar_refine(predictor, objects)

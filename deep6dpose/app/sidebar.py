@@ -54,6 +54,11 @@ def _ckpt_upload_changed() -> None:
         st.session_state.pop("_ckpt_uploaded", None)
 
 
+def possessive(name: str) -> str:
+    """``"lmo's"``, ``"objects'"`` (a name ending in s takes the apostrophe alone)."""
+    return f"{name}'" if name.endswith(("s", "S")) else f"{name}'s"
+
+
 def pnp_note(predictor: Any) -> None:
     """Under the "Pose from" switch: how many of this session's poses PnP gave (the Predict page records them),
     and when it is under half, that the checkpoint's coordinate head as trained rarely passes PnP's bars."""
@@ -178,9 +183,9 @@ def sidebar_threshold(predictor: Any) -> float:
     value = st.sidebar.slider("Score threshold", 0.05, 1.0, step=0.05,
                               **persistent("score_threshold", calibrated, on_change=_threshold_set_by_user))
     if abs(value - calibrated) < 1e-9:
-        st.sidebar.caption(f"{'Set to ' if switched else ''}{name}'s calibrated threshold ({calibrated:.2f})")
+        st.sidebar.caption(f"{'Set to ' if switched else ''}{possessive(name)} calibrated threshold ({calibrated:.2f})")
     else:
-        st.sidebar.caption(f"Your threshold; {name}'s calibrated one is {calibrated:.2f}")
+        st.sidebar.caption(f"Your threshold; {possessive(name)} calibrated one is {calibrated:.2f}")
         st.sidebar.button(f"Use {calibrated:.2f}", key="thr_calibrated", on_click=_use_calibrated,
                           args=(calibrated,))
     return float(value)

@@ -182,6 +182,33 @@ def sample_images(folder: Path | None = None, limit: int = 24) -> dict[str, Path
     return out
 
 
+def sample_object_problems(name: str, names: Mapping[int, str], models_info: Mapping[Any, Mapping[str, Any]],
+                           folder: Path | None = None) -> list[str]:
+    """How a bundled sample's ground-truth objects differ from a checkpoint's (:func:`object_set_problems`), for
+    a name of :func:`sample_images` (``"<split>/<scene_id>/<file>"``); empty when they are the checkpoint's or
+    the sample has no ground truth.
+
+    Args:
+        name: the sample's picker name. names, models_info: the checkpoint's objects.
+        folder: the samples' BOP folder (default: the bundled one).
+    """
+    from deep6dpose.data.bop import BOPDataset
+
+    folder = Path(folder or SAMPLES_DIR)
+    path = sample_images(folder, limit=10**6).get(name)
+    if path is None:
+        return []
+    split, scene, im = path.parents[2].name, int(path.parents[1].name), int(path.stem)
+    try:
+        ds = BOPDataset(folder, split)
+        i = ds.images.index((scene, im))
+        ids = sorted({g.obj_id for g in ds.gt(i, load_masks=False)})
+    except (Deep6DPoseError, ValueError, OSError):  # no ground truth for it: nothing to compare
+        return []
+    return object_set_problems(names, models_info, ds.models_info, ds.names, obj_ids=ids,
+                               where="the sample's ground truth")
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Each checkpoint's own object models
 # ----------------------------------------------------------------------------------------------------------------

@@ -143,7 +143,7 @@ def test_switching_checkpoint_sets_its_calibrated_threshold(two_checkpoints):
     at.slider(key="score_threshold").set_value(0.6).run()
     at.selectbox(key="ckpt_choice").set_value("cubes.safetensors").run()
     assert at.slider(key="score_threshold").value == pytest.approx(0.6)
-    assert any("cubes's calibrated one is 0.50" in t for t in _sidebar_captions(at))
+    assert any("cubes' calibrated one is 0.50" in t for t in _sidebar_captions(at))
     at.button(key="thr_calibrated").click().run()
     assert at.slider(key="score_threshold").value == pytest.approx(0.5)
     at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()

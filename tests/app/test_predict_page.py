@@ -496,3 +496,15 @@ def test_a_bop_path_gives_the_scene_and_image_ids():
     assert uploads.scene_id_from_name("000002_000005.png") is None and uploads.im_id_from_name("photo.png") is None
     kept, repeats = uploads.unique_files([("a.png", b"x"), ("b.png", b"y"), ("c.png", b"x")])
     assert [n for n, _ in kept] == ["a.png", "b.png"] and repeats == {"a.png": ["c.png"]}
+
+
+def test_predict_warns_when_a_bundled_sample_holds_other_objects_than_the_checkpoints(two_checkpoints):
+    at = _app()  # the cubes checkpoint: the sample's own objects, no warning
+    at.multiselect(key="sample_images").select("test/000000/000000.png").run()
+    assert not at.exception and not [t for t in _texts(at.warning) if "bundled sample" in t]
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    (w,) = [t for t in _texts(at.warning) if "bundled sample" in t]
+    assert w.startswith("test/000000/000000.png: this bundled sample's ground truth names other objects than "
+                        "lmo's"), w
+    assert "obj_id 1: 'cube', 138.6 mm in the sample's ground truth; 'ape', 102.1 mm in the checkpoint" in w, w
+    assert len(at.dataframe) == 1  # it still runs, with the warning above it
