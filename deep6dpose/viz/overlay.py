@@ -36,6 +36,12 @@ def instance_color(i: int) -> tuple[int, int, int]:
     return PALETTE[i % len(PALETTE)]
 
 
+def object_color(obj_id: int) -> tuple[int, int, int]:
+    """The RGB colour of object ``obj_id`` (BOP ids start at 1: object 1 has :data:`PALETTE`'s first colour), the
+    same in every image and frame, whatever the detection's place in the list."""
+    return instance_color(int(obj_id) - 1)
+
+
 def as_rgb_uint8(image: Any) -> np.ndarray:
     """Check an image to draw on and return a contiguous copy as (H, W, 3) uint8 RGB.
 
@@ -156,7 +162,8 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
                     models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool = True,
                     show_boxes: bool = True, show_box3d: bool = True, show_axes: bool = True,
                     show_labels: bool = True, highlight: int | None = None) -> np.ndarray:
-    """Overlay detections on an image: one colour per instance, masks, 2D boxes, labels, 3D boxes, axes.
+    """Overlay detections on an image: one colour per object (:func:`object_color`), masks, 2D boxes, labels,
+    3D boxes, axes.
 
     Args:
         image: (H, W, 3) uint8 RGB (not modified). detections: from the predictor, in this image's pixels.
@@ -185,12 +192,12 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
 def _draw_items(out: np.ndarray, items: Sequence[tuple[int, Detection]], K: np.ndarray,
                 models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool, show_boxes: bool,
                 show_box3d: bool, show_axes: bool, show_labels: bool) -> np.ndarray:
-    """Draw (colour index, detection) pairs on ``out`` in place; returns it."""
+    """Draw (index, detection) pairs on ``out`` in place, each in its object's colour; returns it."""
     if show_masks:  # masks first, so lines stay crisp on top of them
         for i, d in items:
-            draw_mask(out, d.mask, instance_color(i))
+            draw_mask(out, d.mask, object_color(d.obj_id))
     for i, d in items:
-        color = instance_color(i)
+        color = object_color(d.obj_id)
         info = model_info(models_info, d.obj_id)
         if show_box3d and info is not None:
             draw_box3d(out, info, d.R, d.t, K, color)
@@ -202,7 +209,7 @@ def _draw_items(out: np.ndarray, items: Sequence[tuple[int, Detection]], K: np.n
         for i, d in items:
             b = np.asarray(d.box, np.float64).reshape(4)
             if np.all(np.isfinite(b)):
-                draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), instance_color(i))
+                draw_label(out, f"{d.name} {d.score:.2f}", _pt(b[:2]), object_color(d.obj_id))
     return out
 
 

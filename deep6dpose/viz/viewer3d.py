@@ -31,7 +31,7 @@ import numpy as np
 from deep6dpose.errors import InputError
 from deep6dpose.geometry import check_intrinsics
 from deep6dpose.structures import Detection, GTInstance
-from deep6dpose.viz.overlay import GT_COLOR, as_rgb_uint8, instance_color, model_info
+from deep6dpose.viz.overlay import GT_COLOR, as_rgb_uint8, model_info, object_color
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +289,7 @@ class ViewerServer:
             for i, d in enumerate(detections):
                 name = f"/camera/pred/{i:02d}_{_safe(d.name)}"
                 self.objects["pred"][name] = self._add_object(
-                    name, d.obj_id, d.R, d.t, meshes, models_info, instance_color(i), None, f"{d.name} {d.score:.2f}")
+                    name, d.obj_id, d.R, d.t, meshes, models_info, object_color(d.obj_id), None, f"{d.name} {d.score:.2f}")
             for g in gts:
                 label = (names or {}).get(g.obj_id, f"obj {g.obj_id}")
                 name = f"/camera/gt/{g.gt_id:02d}_{_safe(label)}"

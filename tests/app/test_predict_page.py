@@ -508,3 +508,28 @@ def test_predict_warns_when_a_bundled_sample_holds_other_objects_than_the_checkp
                         "lmo's"), w
     assert "obj_id 1: 'cube', 138.6 mm in the sample's ground truth; 'ape', 102.1 mm in the checkpoint" in w, w
     assert len(at.dataframe) == 1  # it still runs, with the warning above it
+
+
+def test_video_colours_of_one_object_are_the_same_in_every_frame():
+    from deep6dpose.app.panels.predict import outline_colors
+    from deep6dpose.viz.overlay import draw_detections, object_color
+
+    img = np.zeros((H, W, 3), np.uint8)
+    no_mask = np.zeros((H, W), bool)
+    domino = lambda: Detection(2, "domino", 0.9, np.array([20.0, 20, 100, 100]), no_mask, np.eye(3), T1.copy())
+    mug = lambda: Detection(5, "mug", 0.8, np.array([200.0, 120, 300, 220]), no_mask, np.eye(3), T2.copy())
+    frames = [[domino(), mug()], [mug(), domino()]]  # frame 0, frame 5: the domino first, then second
+    layers = dict(show_masks=False, show_box3d=False, show_axes=False, show_labels=False)
+    edge = (60, 20)  # (row, column) on the domino's box's left edge
+    colours = [tuple(draw_detections(img, dets, K, None, **layers)[edge]) for dets in frames]
+    assert colours[0] == colours[1] == object_color(2) != object_color(5)
+    assert outline_colors(frames[0])[0] == outline_colors(frames[1])[1] == object_color(2)
+    # the depth chart: each object's line in its overlay colour, the legend's names whole (not "power dri...")
+    from deep6dpose.app.panels.predict import depth_chart
+
+    spec = depth_chart(tables.pose_tracks(frames, {2: "domino", 5: "large power drill"}), frames,
+                       {2: "domino", 5: "large power drill"}).to_dict()
+    color = spec["encoding"]["color"]
+    assert color["scale"] == {"domain": ["domino", "large power drill"],
+                              "range": ["#%02x%02x%02x" % object_color(2), "#%02x%02x%02x" % object_color(5)]}
+    assert color["legend"]["labelLimit"] == 0 and color["legend"]["orient"] == "bottom"

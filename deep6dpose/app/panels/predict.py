@@ -63,6 +63,35 @@ def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold:
     return dets, dt
 
 
+def outline_colors(dets: Sequence[Detection]) -> list[tuple[int, int, int]]:
+    """The model-outline colours of detections: each its object's (:func:`deep6dpose.viz.overlay.object_color`),
+    as the overlay's, so one object keeps its colour in every frame."""
+    from deep6dpose.viz.overlay import object_color
+
+    return [object_color(d.obj_id) for d in dets]
+
+
+def depth_chart(tracks: Sequence[dict[str, Any]], frames: Sequence[Sequence[Detection]],
+                names: Mapping[int, str]) -> Any:
+    """The video's depth chart (Altair): ``t_z`` of each object over the frames (rows of
+    :func:`tables.pose_tracks`), each line in its object's overlay colour, the legend below the chart with whole
+    names (two columns)."""
+    import altair as alt
+    import pandas as pd
+
+    from deep6dpose.viz.overlay import object_color
+
+    ids = sorted({d.obj_id for dets in frames for d in dets})
+    label = {o: (names or {}).get(o) or next(d.name for dets in frames for d in dets if d.obj_id == o) for o in ids}
+    domain = list(dict.fromkeys(label[o] for o in ids))
+    colors = ["#%02x%02x%02x" % object_color(next(o for o in ids if label[o] == n)) for n in domain]
+    legend = alt.Legend(orient="bottom", labelLimit=0, columns=2, title=None)
+    return (alt.Chart(pd.DataFrame(list(tracks))).mark_line(point=True)
+            .encode(x=alt.X("frame:Q", title="frame"), y=alt.Y("t_z (mm):Q", title="t_z (mm)", scale=alt.Scale(zero=False)),
+                    color=alt.Color("object:N", scale=alt.Scale(domain=domain, range=colors), legend=legend))
+            .properties(height=260))
+
+
 def pnp_record(predictor: Any, dets: Sequence[Detection], key: Any) -> list[str | None] | None:
     """When the predictor's poses come from PnP: each detection's reason for falling back
     (:func:`tables.pnp_outcomes`), and this image's (PnP, all) counts kept in the session, so the sidebar can say
@@ -87,7 +116,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
 
-    from deep6dpose.viz.overlay import draw_detections, instance_color
+    from deep6dpose.viz.overlay import draw_detections
 
     files, repeats = uploads.unique_files(list(files))
     for first, again in repeats.items():
@@ -111,7 +140,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 overlay = draw_detections(image, dets, K, predictor.models_info, highlight=picked,
                                           **options.layers())
                 overlay = with_outlines(overlay, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
-                                         [instance_color(i) for i in range(len(dets))])
+                                         outline_colors(dets))
             except Deep6DPoseError as e:
                 run.error = str(e)
                 show_error(e, name)
@@ -193,7 +222,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     import hashlib
 
     from deep6dpose.video import read_video, write_webm
-    from deep6dpose.viz.overlay import draw_detections, instance_color
+    from deep6dpose.viz.overlay import draw_detections
 
     from deep6dpose.evaluation.evaluate import keep_best_per_object
 
@@ -228,7 +257,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
             for frame, dets in zip(run.frames, run.detections):
                 over = draw_detections(frame, dets, run.K, predictor.models_info, **options.layers())
                 annotated.append(with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], run.K, meshes,
-                                                [instance_color(i) for i in range(len(dets))]))
+                                                outline_colors(dets)))
             run.webm.clear()
             run.webm[layers] = write_webm(annotated, run.fps)
         webm = run.webm[layers]
@@ -247,11 +276,8 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     c1.video(webm, format="video/webm")
     tracks = tables.pose_tracks(run.detections, predictor.names)
     if tracks:
-        import pandas as pd
-
-        df = pd.DataFrame(tracks).pivot_table(index="frame", columns="object", values="t_z (mm)")
         c2.markdown("**Depth t_z (mm) of each object over the frames**")
-        c2.line_chart(df)
+        c2.altair_chart(depth_chart(tracks, run.detections, predictor.names), width="stretch")
     stem = Path(name).stem
     c2.download_button("Annotated video (WebM)", webm, f"{stem}_annotated.webm", "video/webm",
                        key="dl_video", on_click="ignore")
