@@ -62,10 +62,13 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     """
     from PIL import Image
 
-    from deep6dpose.images import read_image
+    from deep6dpose.images import MAX_PIXELS, read_image
 
     check_upload_size(data, name, "image")
 
+    size = header_size(data)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:  # the project's limit and words, before Pillow's own
+        raise InputError(f"{name}: {size[1]}x{size[0]} pixels is too large (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
     rgb = read_image(bytes(data), name=name)
     notes: list[str] = []
     try:  # the header was already parsed once by read_image; this second look only names the conversion
@@ -87,6 +90,32 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     if fmt not in ("PNG", "JPEG", "MPO"):
         notes.append(f"{name}: read as {fmt}")
     return rgb, notes
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) read from a PNG's IHDR or a JPEG's SOF marker, without Pillow (whose decompression-bomb
+    guard refuses huge images in its own words before their size can be read); None for other or broken files."""
+    import struct
+
+    b = bytes(data[:1 << 20])
+    if b.startswith(b"\x89PNG\r\n\x1a\n") and len(b) >= 24 and b[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", b[16:24])
+        return int(h), int(w)
+    if b.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 9 < len(b):
+            if b[i] != 0xFF:
+                return None
+            marker = b[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", b[i + 2:i + 4])
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame
+                h, w = struct.unpack(">HH", b[i + 5:i + 9])
+                return int(h), int(w)
+            i += 2 + length
+    return None
 
 
 def image_size_of(data: bytes) -> tuple[int, int] | None:

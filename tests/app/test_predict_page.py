@@ -533,3 +533,23 @@ def test_video_colours_of_one_object_are_the_same_in_every_frame():
     assert color["scale"] == {"domain": ["domino", "large power drill"],
                               "range": ["#%02x%02x%02x" % object_color(2), "#%02x%02x%02x" % object_color(5)]}
     assert color["legend"]["labelLimit"] == 0 and color["legend"]["orient"] == "bottom"
+
+
+def _png_header_only(w: int, h: int) -> bytes:
+    """A PNG whose header says ``w`` x ``h`` (8-bit grayscale), with no pixel data."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)) + chunk(b"IEND", b"")
+
+
+def test_a_too_large_image_gets_the_projects_limit_not_pillows(fake):
+    at = _app()
+    _upload(at, "huge.png", _png_header_only(10000, 10000))
+    (err,) = _texts(at.error)
+    assert err == "huge.png: 10000x10000 pixels is too large (at most 50 megapixels)", err
+    assert uploads.header_size(_png_header_only(321, 123)) == (123, 321)
+    assert uploads.header_size(b"not an image") is None
