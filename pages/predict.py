@@ -20,13 +20,18 @@ uploads = st.file_uploader(f"Drop one or more images (PNG or JPEG, any size up t
                            type=["png", "jpg", "jpeg"], accept_multiple_files=True, key="images")
 samples = sup.sample_images()
 picked = st.multiselect("... or pick bundled sample images", list(samples), key="sample_images") if samples else []
+photo = None
+if st.toggle("Take a photo with the webcam", key="use_camera",
+             help="The browser asks for the camera; each photo taken is predicted like an uploaded image"):
+    photo = st.camera_input("Webcam photo", key="camera")
 video = st.file_uploader(f"... or a short video (at most {MAX_FRAMES} frames), run frame by frame",
                          type=[s.lstrip(".") for s in VIDEO_SUFFIXES], key="video")
 
 if predictor is None:
     st.info("Choose or upload a checkpoint in the sidebar to run the model.")
     st.stop()
-files = [(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
+files = ([(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_bytes()) for n in picked]
+         + ([("webcam photo.jpg", photo.getvalue())] if photo is not None else []))
 for n in picked:  # a bundled sample of other objects: its detections are guesses, say so (as Ground truth does)
     problems = sup.sample_object_problems(n, predictor.names, predictor.models_info)
     if problems:

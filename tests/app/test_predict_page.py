@@ -553,3 +553,12 @@ def test_a_too_large_image_gets_the_projects_limit_not_pillows(fake):
     assert err == "huge.png: 10000x10000 pixels is too large (at most 50 megapixels)", err
     assert uploads.header_size(_png_header_only(321, 123)) == (123, 321)
     assert uploads.header_size(b"not an image") is None
+
+
+def test_the_predict_page_offers_a_webcam_photo(fake):
+    at = _app()
+    assert not at.get("camera_input")  # off by default: the browser does not ask for the camera unasked
+    at.toggle(key="use_camera").set_value(True).run()
+    assert not at.exception
+    (cam,) = at.get("camera_input")
+    assert cam.proto.label == "Webcam photo"
