@@ -39,13 +39,20 @@ def checkpoints_dir() -> Path:
 # ------------------------------------------------------------------------------------------------------------
 
 
-@st.cache_resource(show_spinner="Loading the checkpoint ...", max_entries=4)
+@st.cache_resource(show_spinner=False, max_entries=4)  # its spinner is the sidebar's (_load), under the picker
 def load_predictor(path: str, mtime_ns: int, pose_source: str | None = None) -> Any:
     """One :class:`deep6dpose.inference.predictor.Predictor` per checkpoint file version and pose source, shared by all
     sessions (it is thread-safe and read-only). ``pose_source`` None: the checkpoint's own."""
     from deep6dpose.inference.predictor import Predictor
 
     return Predictor.from_checkpoint(path, pose_source=pose_source)
+
+
+def _load(path: Path, label: str, pose_source: str | None = None) -> Any:
+    """:func:`load_predictor` with its spinner in the sidebar, under the checkpoint picker (not over the page's
+    uploader)."""
+    with st.sidebar, st.spinner(f"Loading the checkpoint {label} ..."):
+        return load_predictor(str(path), path.stat().st_mtime_ns, *(() if pose_source is None else (pose_source,)))
 
 
 def _ckpt_upload_changed() -> None:
@@ -109,7 +116,7 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
         label = path.name
     ss["_ckpt_active"] = (str(path), label)
     try:
-        predictor = load_predictor(str(path), path.stat().st_mtime_ns)
+        predictor = _load(path, label)
         if getattr(getattr(predictor, "config", None), "coords_head", False):
             sources = {"regress": "regressed (the pose head)", "pnp": "PnP on the predicted coordinates"}
             own = predictor.pose_source
@@ -119,7 +126,7 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 help="this checkpoint has an object-coordinate head: its poses can come from the regression or "
                      "from PnP-RANSAC on the coordinate maps (which the Predict page then shows)")
             if pick != own:
-                predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
+                predictor = _load(path, label, pick)
             if pick == "pnp":
                 pnp_note(predictor)
     except Deep6DPoseError as e:

@@ -173,8 +173,29 @@ def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
 
 def with_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np.ndarray,
                    meshes: Mapping[int, Any] | None, colors: Sequence[tuple[int, int, int]]) -> np.ndarray:
+    """``image`` with the objects' model outlines drawn at ``poses`` ((obj_id, R, t) each) in ``colors``
+    (:func:`deep6dpose.viz.mesh_overlay.draw_model_outlines`), or ``image`` itself without ``meshes``.
+
+    Rendering the meshes takes seconds on a CPU: it shows a spinner, and the result is kept in the session
+    (the last 16, keyed by the image, the poses, K, the meshes and the colours), so toggling a layer off and on
+    again, or a rerun, draws it at once."""
     if not meshes:
         return image
+    import hashlib
+
     from deep6dpose.viz.mesh_overlay import draw_model_outlines
 
-    return draw_model_outlines(image, poses, K, meshes, colors)
+    h = hashlib.sha1(np.ascontiguousarray(image).tobytes())
+    for oid, R, t in poses:
+        h.update(np.asarray([oid], np.float64).tobytes() + np.asarray(R, np.float64).tobytes()
+                 + np.asarray(t, np.float64).tobytes())
+    h.update(np.asarray(K, np.float64).tobytes() + repr(list(colors)).encode() + repr(sorted(meshes)).encode())
+    key = (h.hexdigest(), id(meshes))
+    cache: dict = st.session_state.setdefault("_outline_cache", {})
+    if key not in cache:
+        with st.spinner(f"Drawing the model outlines of {len(poses)} object{'s' if len(poses) != 1 else ''} ..."):
+            out = draw_model_outlines(image, poses, K, meshes, colors)
+        while len(cache) >= 16:
+            cache.pop(next(iter(cache)))
+        cache[key] = out
+    return cache[key]

@@ -562,3 +562,42 @@ def test_the_predict_page_offers_a_webcam_photo(fake):
     assert not at.exception
     (cam,) = at.get("camera_input")
     assert cam.proto.label == "Webcam photo"
+
+
+def test_model_outlines_are_drawn_once_per_image_and_setting(monkeypatch):
+    """The outline layer (seconds of rendering on a CPU) is kept per image, poses and meshes: a rerun, or the
+    layer toggled off and on again, does not render it again; another pose does."""
+    from streamlit.testing.v1 import AppTest
+
+    import deep6dpose.viz.mesh_overlay as mesh_overlay
+
+    drawn = []
+
+    def fake_draw(image, poses, K, meshes, colors):
+        drawn.append(len(poses))
+        return image + 1
+
+    monkeypatch.setattr(mesh_overlay, "draw_model_outlines", fake_draw)
+
+    def page():
+        import numpy as np
+        import streamlit as st
+
+        from deep6dpose.app.widgets import with_outlines
+
+        img = np.zeros((8, 8, 3), np.uint8)
+        t = np.array([0.0, 0.0, 500.0 + st.session_state.get("dz", 0.0)])
+        meshes = st.session_state.setdefault("meshes", {1: "mesh"})
+        out = with_outlines(img, [(1, np.eye(3), t)], np.eye(3), meshes, [(1, 2, 3)])
+        st.write(int(out.sum()))
+
+    at = AppTest.from_function(page)
+    at.run()
+    at.run()
+    assert not at.exception and drawn == [1]
+    at.session_state["dz"] = 5.0
+    at.run()
+    assert drawn == [1, 1]
+    at.session_state["dz"] = 0.0
+    at.run()
+    assert drawn == [1, 1]

@@ -25,7 +25,8 @@ def model_panel(checkpoint_path: Path | None) -> None:
         return
     label = checkpoint_label() or Path(checkpoint_path).name
     try:
-        meta = read_metadata(checkpoint_path)
+        with st.spinner(f"Reading what {label} holds (its metadata, not its weights) ..."):
+            meta = read_metadata(checkpoint_path)
     except Deep6DPoseError as e:
         st.error(named(str(e), Path(checkpoint_path), label))
         return

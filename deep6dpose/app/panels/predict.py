@@ -56,7 +56,9 @@ def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold:
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
     if key in cache:
         return cache[key]
-    dets, dt = predict_once(predictor, image, K, threshold, refine_points)
+    what = "Running the model" + (" and refining the poses on the masks" if refine_points is not None else "")
+    with st.spinner(what + " ..."):
+        dets, dt = predict_once(predictor, image, K, threshold, refine_points)
     if len(cache) >= 32:
         cache.pop(next(iter(cache)))
     cache[key] = (dets, dt)
