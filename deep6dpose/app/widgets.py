@@ -120,8 +120,8 @@ def selected_row(key: str, n: int) -> int | None:
 
 # The detection table: narrow columns so that the pose (t in mm, rotation) shows without scrolling sideways.
 DETECTION_COLUMNS: dict[str, Any] = {
-    "#": st.column_config.NumberColumn("#", width=36),
-    "object": st.column_config.TextColumn("object", width=105),
+    "#": st.column_config.NumberColumn("#", width=36, pinned=True),
+    "object": st.column_config.TextColumn("object", width=105, pinned=True),
     "score": st.column_config.NumberColumn("score", width=58, format="%.3f"),
     "t_x (mm)": st.column_config.NumberColumn("t_x (mm)", width=74, format="%.1f"),
     "t_y (mm)": st.column_config.NumberColumn("t_y (mm)", width=74, format="%.1f"),

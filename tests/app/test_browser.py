@@ -62,6 +62,26 @@ def _drop_iframes(page) -> None:
     page.evaluate("document.querySelectorAll('iframe').forEach(f => f.remove())")
 
 
+WIDE_TABLES_JS = """() => {
+  const out = [];
+  const check = (el, kind) => {
+    const box = el.closest('[data-testid=stVerticalBlock]') || el.parentElement;
+    const r = el.getBoundingClientRect(), c = box.getBoundingClientRect();
+    if (r.width > 0 && (r.right > c.right + 1 || r.width > c.width + 1))
+      out.push(kind + ' ' + Math.round(r.width) + ' px in ' + Math.round(c.width) + ' px');
+  };
+  document.querySelectorAll('[data-testid=stDataFrame]').forEach(e => check(e, 'dataframe'));
+  document.querySelectorAll('[data-testid=stMarkdownContainer] table, [data-testid=stTable] table')
+    .forEach(e => check(e, 'table'));
+  return out;
+}"""
+
+
+def _wide_tables(page) -> list[str]:
+    """The tables on the page wider than their container (none should be: dataframes scroll inside)."""
+    return page.evaluate(WIDE_TABLES_JS)
+
+
 def _answers(url: str) -> bool:
     try:
         with urllib.request.urlopen(url, timeout=3) as r:
@@ -131,6 +151,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             with urllib.request.urlopen(viewer_url, timeout=10) as r:
                 assert r.status == 200
             page.wait_for_timeout(4000)  # let the embedded scene draw
+            assert not _wide_tables(page), ("Predict", _wide_tables(page))
             page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
             # The rest of this session runs without the embedded viewer: software WebGL in this headless chromium
             # takes a core while a scene is shown. The session's viewer server keeps running (opened below).
@@ -170,6 +191,7 @@ def test_drop_image_overlay_and_viewer(app_url):
                 page.wait_for_timeout(2000)
                 assert not page.get_by_test_id("stException").count()
                 page.screenshot(path=str(shots / "ground_truth.png"), full_page=True, timeout=180_000)
+                assert not _wide_tables(page), ("Ground truth", _wide_tables(page))
 
                 # Evaluate the bundled sample: the worst images, one of which opens on the Ground-truth page.
                 _drop_iframes(page)
@@ -182,6 +204,7 @@ def test_drop_image_overlay_and_viewer(app_url):
                 page.get_by_role("button", name="Open in Ground truth").first.scroll_into_view_if_needed()
                 page.wait_for_timeout(1000)
                 page.screenshot(path=str(shots / "evaluate.png"), timeout=180_000)
+                assert not _wide_tables(page), ("Evaluate", _wide_tables(page))
                 page.get_by_role("button", name="Open in Ground truth").first.click()
                 page.get_by_text("ground-truth instances matched", exact=False).first.wait_for(timeout=180_000)
                 assert not page.get_by_test_id("stException").count()
@@ -192,6 +215,7 @@ def test_drop_image_overlay_and_viewer(app_url):
             page.get_by_text("The method", exact=False).first.wait_for(timeout=180_000)
             page.wait_for_timeout(1500)
             page.screenshot(path=str(shots / "model.png"), full_page=True, timeout=180_000)
+            assert not _wide_tables(page), ("Model", _wide_tables(page))
 
             viewer = browser.new_page(viewport={"width": 1200, "height": 800})
             viewer.goto(viewer_url, timeout=60_000)
@@ -220,6 +244,42 @@ def test_drop_image_overlay_and_viewer(app_url):
     assert (shots / "predict.png").stat().st_size > 10_000
     assert (shots / "predict_outlines.png").stat().st_size > 10_000
     assert (shots / "viewer3d.png").stat().st_size > 10_000
+
+
+def test_checkpoint_and_threshold_survive_a_visit_to_another_page(app_url):
+    from playwright.sync_api import sync_playwright
+
+    url, tmp, shots = app_url
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1200})
+            page.goto(url, timeout=60_000)
+            sidebar = page.get_by_test_id("stSidebar")
+            slider = sidebar.get_by_role("slider").first
+            slider.wait_for(timeout=180_000)
+            checkpoint = sidebar.get_by_test_id("stSelectbox").first.inner_text()
+            before = slider.get_attribute("aria-valuenow")
+            slider.focus()
+            slider.press("ArrowLeft")  # one step (0.05) down
+            page.wait_for_function("v => { const s = document.querySelector('[data-testid=stSidebar] [role=slider]');"
+                                   " return s && s.getAttribute('aria-valuenow') !== v; }", arg=before,
+                                   timeout=60_000)
+            chosen = slider.get_attribute("aria-valuenow")
+            common.wait_idle(page)
+            nav = page.get_by_test_id("stSidebarNav")
+            nav.get_by_text("Evaluate").click()
+            page.get_by_role("button", name="Run evaluation").first.wait_for(timeout=180_000)
+            common.wait_idle(page)
+            nav.get_by_text("Predict").click()
+            page.get_by_test_id("stFileUploader").first.wait_for(timeout=180_000)
+            common.wait_idle(page)
+            slider = page.get_by_test_id("stSidebar").get_by_role("slider").first
+            assert slider.get_attribute("aria-valuenow") == chosen != before
+            assert page.get_by_test_id("stSidebar").get_by_test_id("stSelectbox").first.inner_text() == checkpoint
+            assert not page.get_by_test_id("stException").count()
+        finally:
+            browser.close()
 
 
 LMO = ROOT.parent / "shared" / "data" / "lmo"
