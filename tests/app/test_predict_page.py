@@ -470,3 +470,134 @@ def test_pnp_caption_and_table_report_the_fallbacks_and_why(fake, monkeypatch):
     # next to the switch (from the next rerun on): PnP, as trained, rarely gives the pose
     at.run()
     assert any("PnP gave 0 of 2 poses" in t for t in _sidebar_captions(at)), _sidebar_captions(at)
+
+
+def test_a_repeated_upload_is_shown_once_with_one_set_of_csv_rows(fake):
+    at = _app()
+    for name, data in (("a.png", _rgb_png()), ("b.png", _rgb_png(seed=4)), ("a.png", _rgb_png()),
+                       ("copy_of_a.png", _rgb_png())):
+        at.file_uploader(key="images").upload(name, data, "image/png")
+    at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+    assert _texts(at.subheader) == ["a.png", "b.png"]  # one section per image, not per upload
+    assert len(at.dataframe) == 2 and fake.calls == 2
+    assert any("a.png, copy_of_a.png: the same image as a.png, shown once" in t for t in _texts(at.caption)), \
+        _texts(at.caption)
+    (zip_button,) = [b for b in at.get("download_button") if "(zip)" in b.proto.label]
+    assert "All 2 images" in zip_button.proto.label  # its CSV: one row per (file, detection)
+    # the CSV of a file without a scene in its name says where the scene_id comes from
+    (csv_button,) = [b for b in at.get("download_button") if b.key == "dl_csv_0"]
+    assert csv_button.proto.help.startswith("scene_id 0 (the sidebar's Downloads -> scene_id")
+
+
+def test_a_bop_path_gives_the_scene_and_image_ids():
+    assert uploads.scene_id_from_name("lmo/test/000002/rgb/000005.png") == 2
+    assert uploads.im_id_from_name("lmo/test/000002/rgb/000005.png") == 5
+    assert uploads.scene_id_from_name("000002_000005.png") is None and uploads.im_id_from_name("photo.png") is None
+    kept, repeats = uploads.unique_files([("a.png", b"x"), ("b.png", b"y"), ("c.png", b"x")])
+    assert [n for n, _ in kept] == ["a.png", "b.png"] and repeats == {"a.png": ["c.png"]}
+
+
+def test_predict_warns_when_a_bundled_sample_holds_other_objects_than_the_checkpoints(two_checkpoints):
+    at = _app()  # the cubes checkpoint: the sample's own objects, no warning
+    at.multiselect(key="sample_images").select("test/000000/000000.png").run()
+    assert not at.exception and not [t for t in _texts(at.warning) if "bundled sample" in t]
+    at.selectbox(key="ckpt_choice").set_value("lmo.safetensors").run()
+    (w,) = [t for t in _texts(at.warning) if "bundled sample" in t]
+    assert w.startswith("test/000000/000000.png: this bundled sample's ground truth names other objects than "
+                        "lmo's"), w
+    assert "obj_id 1: 'cube', 138.6 mm in the sample's ground truth; 'ape', 102.1 mm in the checkpoint" in w, w
+    assert len(at.dataframe) == 1  # it still runs, with the warning above it
+
+
+def test_video_colours_of_one_object_are_the_same_in_every_frame():
+    from deep6dpose.app.panels.predict import outline_colors
+    from deep6dpose.viz.overlay import draw_detections, object_color
+
+    img = np.zeros((H, W, 3), np.uint8)
+    no_mask = np.zeros((H, W), bool)
+    domino = lambda: Detection(2, "domino", 0.9, np.array([20.0, 20, 100, 100]), no_mask, np.eye(3), T1.copy())
+    mug = lambda: Detection(5, "mug", 0.8, np.array([200.0, 120, 300, 220]), no_mask, np.eye(3), T2.copy())
+    frames = [[domino(), mug()], [mug(), domino()]]  # frame 0, frame 5: the domino first, then second
+    layers = dict(show_masks=False, show_box3d=False, show_axes=False, show_labels=False)
+    edge = (60, 20)  # (row, column) on the domino's box's left edge
+    colours = [tuple(draw_detections(img, dets, K, None, **layers)[edge]) for dets in frames]
+    assert colours[0] == colours[1] == object_color(2) != object_color(5)
+    assert outline_colors(frames[0])[0] == outline_colors(frames[1])[1] == object_color(2)
+    # the depth chart: each object's line in its overlay colour, the legend's names whole (not "power dri...")
+    from deep6dpose.app.panels.predict import depth_chart
+
+    spec = depth_chart(tables.pose_tracks(frames, {2: "domino", 5: "large power drill"}), frames,
+                       {2: "domino", 5: "large power drill"}).to_dict()
+    color = spec["encoding"]["color"]
+    assert color["scale"] == {"domain": ["domino", "large power drill"],
+                              "range": ["#%02x%02x%02x" % object_color(2), "#%02x%02x%02x" % object_color(5)]}
+    assert color["legend"]["labelLimit"] == 0 and color["legend"]["orient"] == "bottom"
+
+
+def _png_header_only(w: int, h: int) -> bytes:
+    """A PNG whose header says ``w`` x ``h`` (8-bit grayscale), with no pixel data."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)) + chunk(b"IEND", b"")
+
+
+def test_a_too_large_image_gets_the_projects_limit_not_pillows(fake):
+    at = _app()
+    _upload(at, "huge.png", _png_header_only(10000, 10000))
+    (err,) = _texts(at.error)
+    assert err == "huge.png: 10000x10000 pixels is too large (at most 50 megapixels)", err
+    assert uploads.header_size(_png_header_only(321, 123)) == (123, 321)
+    assert uploads.header_size(b"not an image") is None
+
+
+def test_the_predict_page_offers_a_webcam_photo(fake):
+    at = _app()
+    assert not at.get("camera_input")  # off by default: the browser does not ask for the camera unasked
+    at.toggle(key="use_camera").set_value(True).run()
+    assert not at.exception
+    (cam,) = at.get("camera_input")
+    assert cam.proto.label == "Webcam photo"
+
+
+def test_model_outlines_are_drawn_once_per_image_and_setting(monkeypatch):
+    """The outline layer (seconds of rendering on a CPU) is kept per image, poses and meshes: a rerun, or the
+    layer toggled off and on again, does not render it again; another pose does."""
+    from streamlit.testing.v1 import AppTest
+
+    import deep6dpose.viz.mesh_overlay as mesh_overlay
+
+    drawn = []
+
+    def fake_draw(image, poses, K, meshes, colors):
+        drawn.append(len(poses))
+        return image + 1
+
+    monkeypatch.setattr(mesh_overlay, "draw_model_outlines", fake_draw)
+
+    def page():
+        import numpy as np
+        import streamlit as st
+
+        from deep6dpose.app.widgets import with_outlines
+
+        img = np.zeros((8, 8, 3), np.uint8)
+        t = np.array([0.0, 0.0, 500.0 + st.session_state.get("dz", 0.0)])
+        meshes = st.session_state.setdefault("meshes", {1: "mesh"})
+        out = with_outlines(img, [(1, np.eye(3), t)], np.eye(3), meshes, [(1, 2, 3)])
+        st.write(int(out.sum()))
+
+    at = AppTest.from_function(page)
+    at.run()
+    at.run()
+    assert not at.exception and drawn == [1]
+    at.session_state["dz"] = 5.0
+    at.run()
+    assert drawn == [1, 1]
+    at.session_state["dz"] = 0.0
+    at.run()
+    assert drawn == [1, 1]

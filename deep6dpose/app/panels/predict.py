@@ -58,11 +58,42 @@ def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold:
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
     if key in cache:
         return cache[key]
-    dets, dt = predict_once(predictor, image, K, threshold, refine_points)
+    what = "Running the model" + (" and refining the poses on the masks" if refine_points is not None else "")
+    with st.spinner(what + " ..."):
+        dets, dt = predict_once(predictor, image, K, threshold, refine_points)
     if len(cache) >= 32:
         cache.pop(next(iter(cache)))
     cache[key] = (dets, dt)
     return dets, dt
+
+
+def outline_colors(dets: Sequence[Detection]) -> list[tuple[int, int, int]]:
+    """The model-outline colours of detections: each its object's (:func:`deep6dpose.viz.overlay.object_color`),
+    as the overlay's, so one object keeps its colour in every frame."""
+    from deep6dpose.viz.overlay import object_color
+
+    return [object_color(d.obj_id) for d in dets]
+
+
+def depth_chart(tracks: Sequence[dict[str, Any]], frames: Sequence[Sequence[Detection]],
+                names: Mapping[int, str]) -> Any:
+    """The video's depth chart (Altair): ``t_z`` of each object over the frames (rows of
+    :func:`tables.pose_tracks`), each line in its object's overlay colour, the legend below the chart with whole
+    names (two columns)."""
+    import altair as alt
+    import pandas as pd
+
+    from deep6dpose.viz.overlay import object_color
+
+    ids = sorted({d.obj_id for dets in frames for d in dets})
+    label = {o: (names or {}).get(o) or next(d.name for dets in frames for d in dets if d.obj_id == o) for o in ids}
+    domain = list(dict.fromkeys(label[o] for o in ids))
+    colors = ["#%02x%02x%02x" % object_color(next(o for o in ids if label[o] == n)) for n in domain]
+    legend = alt.Legend(orient="bottom", labelLimit=0, columns=2, title=None)
+    return (alt.Chart(pd.DataFrame(list(tracks))).mark_line(point=True)
+            .encode(x=alt.X("frame:Q", title="frame"), y=alt.Y("t_z (mm):Q", title="t_z (mm)", scale=alt.Scale(zero=False)),
+                    color=alt.Color("object:N", scale=alt.Scale(domain=domain, range=colors), legend=legend))
+            .properties(height=260))
 
 
 def pnp_record(predictor: Any, dets: Sequence[Detection], key: Any) -> list[str | None] | None:
@@ -106,8 +137,11 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
     import hashlib
 
-    from deep6dpose.viz.overlay import draw_detections, instance_color
+    from deep6dpose.viz.overlay import draw_detections
 
+    files, repeats = uploads.unique_files(list(files))
+    for first, again in repeats.items():
+        st.caption(f"{', '.join(again)}: the same image as {first}, shown once")
     refusal = batch_pixels_refusal(files)
     if refusal is not None:
         st.error(refusal)
@@ -132,7 +166,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 overlay = draw_detections(image, dets, K, predictor.models_info, highlight=picked,
                                           **options.layers())
                 overlay = with_outlines(overlay, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
-                                         [instance_color(i) for i in range(len(dets))])
+                                         outline_colors(dets))
             except Deep6DPoseError as e:
                 run.error = str(e)
                 show_error(e, name)
@@ -160,7 +194,11 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     c2.info("No object found above the score threshold.")
                 stem = Path(name).stem
                 scene_id = uploads.scene_id_from_name(name)
-                scene_id = upload_scene_id if scene_id is None else scene_id
+                where = ""
+                if scene_id is None:
+                    scene_id = upload_scene_id
+                    if not upload_scene_id:
+                        where = " (the sidebar's Downloads -> scene_id; the file name holds no BOP scene folder)"
                 im_id = uploads.im_id_from_name(name)
                 im_id = i if im_id is None else im_id  # a photo's place in the batch
                 c2.download_button("Overlay PNG", tables.encode_png(overlay), f"{stem}_overlay.png", "image/png",
@@ -172,7 +210,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                 zip_key.append((name, key, picked, scene_id, im_id))
                 c2.download_button("BOP results CSV", tables.bop_results_csv(dets, scene_id, im_id, dt),
                                    f"{stem}_bop_results.csv", "text/csv", key=f"dl_csv_{i}", on_click="ignore",
-                                   help=f"scene_id {scene_id}, im_id {im_id}")
+                                   help=f"scene_id {scene_id}{where}, im_id {im_id}")
                 if dets:  # the whole width, so the pose columns show without scrolling sideways
                     show_table(tables.detection_rows(dets, pnp), key=f"table_{i}", column_config=DETECTION_COLUMNS,
                                on_select="rerun", selection_mode="single-row")
@@ -223,7 +261,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     import hashlib
 
     from deep6dpose.video import map_video
-    from deep6dpose.viz.overlay import draw_detections, instance_color
+    from deep6dpose.viz.overlay import draw_detections
 
     from deep6dpose.evaluation.evaluate import keep_best_per_object
 
@@ -237,8 +275,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
 
     def draw(frame: np.ndarray, dets: list[Detection], K: np.ndarray) -> np.ndarray:
         over = draw_detections(frame, dets, K, predictor.models_info, **options.layers())
-        return with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], K, meshes,
-                             [instance_color(i) for i in range(len(dets))])
+        return with_outlines(over, [(d.obj_id, d.R, d.t) for d in dets], K, meshes, outline_colors(dets))
 
     try:
         if run is None:
@@ -289,11 +326,8 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     c1.video(webm, format="video/webm")
     tracks = tables.pose_tracks(run.detections, predictor.names)
     if tracks:
-        import pandas as pd
-
-        df = pd.DataFrame(tracks).pivot_table(index="frame", columns="object", values="t_z (mm)")
         c2.markdown("**Depth t_z (mm) of each object over the frames**")
-        c2.line_chart(df)
+        c2.altair_chart(depth_chart(tracks, run.detections, predictor.names), width="stretch")
     stem = Path(name).stem
     c2.download_button("Annotated video (WebM)", webm, f"{stem}_annotated.webm", "video/webm",
                        key="dl_video", on_click="ignore")
