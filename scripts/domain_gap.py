@@ -155,7 +155,7 @@ def figure(real, render, fps, objects, names, path: Path, per: int = 4) -> None:
                     ax.set_ylabel(names.get(o, str(o)) if g == 0 else "", fontsize=8)
                 if r == 0 and k == 0:
                     ax.set_title({"real": "LM-O photos (GT boxes)", "render": "renders (GT boxes)",
-                                  "false positive": "false positives on the photos"}[label], fontsize=8, loc="left")
+                                  "false positive": "false positives"}[label], fontsize=8, loc="left")
     fig.tight_layout(pad=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -65,7 +65,7 @@ def test_predict_page_runs_a_video_frame_by_frame(monkeypatch, tmp_path):
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parent / "app"))
-    from test_app import FakePredictor, _app, _texts
+    from app_testing import FakePredictor, _app, _texts
 
     from deep6dpose.app import tables
     from deep6dpose.app import sidebar, viewer_panel

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_app import FakePredictor, _app, _rgb_png, _texts, _upload, fake, sample_dataset  # noqa: E402,F401
+from app_testing import FakePredictor, _app, _rgb_png, _texts, _upload, fake, sample_dataset  # noqa: E402,F401
 
 from deep6dpose.app import sidebar, tables, viewer_panel  # noqa: E402
 from deep6dpose.app import support as sup  # noqa: E402
