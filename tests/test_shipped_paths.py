@@ -1,7 +1,9 @@
 """Nothing of a machine ships: no tracked text file and no bundled checkpoint holds an absolute machine path.
 
 Tracked text is every file ``git ls-files`` lists that is not binary (no NUL byte); a hit is a
-:data:`deep6dpose.model.provenance.MACHINE_PATH` (``/home/...``, ``/tmp/...``, ``/work/...``, ``C:\\Users\\...``).
+:data:`deep6dpose.model.provenance.MACHINE_PATH`: a home folder, a temporary folder, a work or mount folder, a
+Windows user folder.
+
 A bundled checkpoint's metadata (``assets/checkpoints/*.safetensors``) may hold no absolute path at all: its
 summary stores ``$DATA`` / ``$RUNS`` paths or names (``scripts/scrub_checkpoint.py`` rewrites an old file).
 """
