@@ -24,7 +24,7 @@ if [[ ${1:-} == --prepare ]]; then
             -d .whl "$pkg"
     done
     mkdir -p .gl ${TMPDIR:-/tmp}/amd64/partial
-    o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=${TMPDIR:-/tmp}/amd64'
+    o="-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=${TMPDIR:-/tmp}/amd64"
     apt-get $o update -qq
     (cd .gl && apt-get $o download libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2 >/dev/null)
     du -sh .whl .gl
