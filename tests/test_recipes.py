@@ -141,6 +141,6 @@ def test_the_model_page_names_the_bundled_recipe(monkeypatch):
     at.switch_page("pages/model.py").run()
     assert not at.exception, at.exception
     text = "\n".join(str(m.value) for m in at.markdown)
-    assert "made by `deep6dpose-recipe objects`" in text and f"{len(recipes.RECIPES['objects']) - 1} steps" in text
+    assert "made by `deep6dpose-recipe` objects" in text and f"{len(recipes.RECIPES['objects']) - 1} steps" in text
     (code,) = [c for c in at.code if "deep6dpose-synth" in str(c.value)]
     assert str(code.value).splitlines()[0] == recipes.command_line(recipes.RECIPES["objects"][0])

@@ -177,7 +177,7 @@ def _results(path: Path) -> list[tuple[tuple[int, int, int], np.ndarray]]:
 
 
 def test_evaluate_cli_refines_with_the_datasets_models(tmp_path):
-    from deep6dpose.evaluation import evaluate
+    from deep6dpose.cli import evaluate
 
     data = ROOT / "assets" / "samples"
     out_plain, out_ref = tmp_path / "plain", tmp_path / "refine"

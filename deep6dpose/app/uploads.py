@@ -62,13 +62,13 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     """
     from PIL import Image
 
-    from deep6dpose.images import MAX_PIXELS, read_image
+    from deep6dpose.images import MAX_PIXELS, read_image, too_large_message
 
     check_upload_size(data, name, "image")
 
     size = header_size(data)
     if size is not None and size[0] * size[1] > MAX_PIXELS:  # the project's limit and words, before Pillow's own
-        raise InputError(f"{name}: {size[1]}x{size[0]} pixels is too large (at most {MAX_PIXELS / 1e6:.0f} megapixels)")
+        raise InputError(too_large_message(name, f"{size[1]}x{size[0]}"))
     rgb = read_image(bytes(data), name=name)
     notes: list[str] = []
     try:  # the header was already parsed once by read_image; this second look only names the conversion

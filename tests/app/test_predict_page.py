@@ -550,7 +550,7 @@ def test_a_too_large_image_gets_the_projects_limit_not_pillows(fake):
     at = _app()
     _upload(at, "huge.png", _png_header_only(10000, 10000))
     (err,) = _texts(at.error)
-    assert err == "huge.png: 10000x10000 pixels is too large (at most 50 megapixels)", err
+    assert err == "huge.png: the image is too large (10000x10000 pixels; at most 50 megapixels)", err
     assert uploads.header_size(_png_header_only(321, 123)) == (123, 321)
     assert uploads.header_size(b"not an image") is None
 
