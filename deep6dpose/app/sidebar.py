@@ -55,14 +55,17 @@ def _ckpt_upload_changed() -> None:
     if st.session_state.get("ckpt_upload") is None:
         st.session_state.pop("_ckpt_uploaded", None)
         st.session_state.pop("_ckpt_lease", None)  # the stored file goes with it
+        st.session_state.pop("_ckpt_refused", None)
 
 
-def _discard_refused(path: Path) -> None:
-    """A refused upload is deleted at once (a bundled checkpoint is left alone)."""
+def _discard_refused(path: Path, message: str) -> None:
+    """A refused upload is deleted at once (a bundled checkpoint is left alone); its message is kept, so the
+    other pages say it again while the uploader holds that file."""
     ss = st.session_state
     if ss.get("_ckpt_uploaded") and Path(ss["_ckpt_uploaded"][0]) == Path(path):
         ss.pop("_ckpt_uploaded", None)
         ss.pop("_ckpt_lease", None)
+        ss["_ckpt_refused"] = message
         sup.discard_upload(path)
 
 
@@ -91,12 +94,17 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 ss["_ckpt_active"] = None
                 return None, None
             ss["_ckpt_uploaded"] = (str(path), label)
+            ss.pop("_ckpt_refused", None)
             lease = ss.get("_ckpt_lease")
             if lease is None or lease.path != path:
                 ss["_ckpt_lease"] = sup.UploadLease(path)  # the file goes when the session does
         elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
             path, label = Path(earlier[0]), earlier[1]
             st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
+        elif ss.get("_ckpt_refused"):  # refused (and deleted) on another page
+            st.sidebar.error(ss["_ckpt_refused"])
+            ss["_ckpt_active"] = None
+            return None, None
         else:
             ss["_ckpt_active"] = None
             return None, None
@@ -117,12 +125,14 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
             if pick != own:
                 predictor = load_predictor(str(path), path.stat().st_mtime_ns, pick)
     except Deep6DPoseError as e:
-        st.sidebar.error(named(str(e), path, label))
-        _discard_refused(path)
+        message = named(str(e), path, label)
+        st.sidebar.error(message)
+        _discard_refused(path, message)
         return None, path
     except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
-        st.sidebar.error(named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label))
-        _discard_refused(path)
+        message = named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label)
+        st.sidebar.error(message)
+        _discard_refused(path, message)
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
                        f"{predictor.image_size[0]} px")
