@@ -61,18 +61,24 @@ SLOW_TESTS: dict[str, set[str]] = {
         "test_predict_converts_grayscale_rgba_16bit_with_a_note",
         "test_predict_page_shows_overlay_table_downloads",
     },
-    "test_bad_inputs": {
+    "test_bad_bop": {
         "test_bop_parsers_raise_only_bop_format_error",
-        "test_cli_processes_exit_2_with_one_line",
-        "test_committed_corpus_equals_generator_output",
         "test_evaluate_cli_refuses_bad_dataset_files",
         "test_ground_truth_page_bad_camera_file",
         "test_ground_truth_page_bad_gt_file_message_then_good_one",
-        "test_malicious_pickles_are_live_but_never_run",
         "test_predict_page_bad_camera_file_message_then_good_one",
+    },
+    "test_bad_checkpoints": {
+        "test_cli_processes_exit_2_with_one_line",
+        "test_malicious_pickles_are_live_but_never_run",
+        "test_uploaded_bad_checkpoint_message",
+    },
+    "test_bad_corpus": {
+        "test_committed_corpus_equals_generator_output",
+    },
+    "test_bad_images": {
         "test_predict_page_bad_image_message_then_good_image",
         "test_predict_page_converts_unusual_images",
-        "test_uploaded_bad_checkpoint_message",
     },
     "test_benchmarks": {
         "test_bench_app_one_upload",

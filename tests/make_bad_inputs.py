@@ -6,7 +6,7 @@ Usage::
     python tests/make_bad_inputs.py            # (re)write tests/data/bad/
     python tests/make_bad_inputs.py --check    # exit 1 when the committed corpus differs from what this writes
 
-The output is byte-for-byte deterministic (fixed seeds, no timestamps), so ``tests/test_bad_inputs.py`` checks
+The output is byte-for-byte deterministic (fixed seeds, no timestamps), so ``tests/bad_inputs/test_bad_corpus.py`` checks
 that the committed corpus equals what this script generates. Every file is small (the 30000 x 30000
 "decompression bomb" is a PNG whose header only *declares* that size). :data:`MANIFEST` says for each file what
 it is and what a reader must do with it; the tests and ``docs/reliability.md`` are driven by it.
