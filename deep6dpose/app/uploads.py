@@ -122,6 +122,10 @@ def image_size_of(data: bytes) -> tuple[int, int] | None:
     """(height, width) from an image file's header without decoding its pixels; None when unreadable."""
     from PIL import Image
 
+    size = header_size(data)  # PNG and JPEG without Pillow (and its decompression-bomb warning)
+    if size is not None:
+        return size
+
     try:
         with Image.open(io.BytesIO(data)) as im:
             w, h = im.size
