@@ -108,9 +108,10 @@ def _finished_result(job: evaluation.EvaluationJob, store: evaluation.Evaluation
     return result
 
 
-@st.fragment(run_every=1.0)
+@st.fragment(run_every=5.0)
 def _evaluation_progress() -> None:
-    """The running evaluation's progress bar, ETA and Cancel button; redrawn every second, and the whole page
+    """The running evaluation's progress bar, ETA and Cancel button; redrawn every 5 s (a redraw every second
+    slowed the run down many times in a real server), and the whole page
     once the run has ended."""
     job: evaluation.EvaluationJob | None = st.session_state.get("_eval_job")
     if job is None:
