@@ -52,7 +52,8 @@ def test_a_recipe_from_another_folder_passes_it_to_its_mark_step(tmp_path, capsy
     assert [s.name for s, _, _ in steps] == [s.name for s in recipes.RECIPES["objects"]]
     mark_argv = steps[-1][1]
     assert mark_argv[-2:] == ["--recipes", str(folder)]
-    assert recipe_cli.main(["mine", "--recipes", str(folder), "--data", "/d", "--runs", "/r", "--dry-run"]) == 0
+    assert recipe_cli.main(["mine", "--recipes", str(folder), "--data", "/d", "--runs", "/r", "--photos", "/p",
+                            "--dry-run"]) == 0
     assert f"mark: deep6dpose-recipe-mark" in capsys.readouterr().out
     with pytest.raises(InputError, match=r"unknown recipe 'objects' \(known: mine\)"):
         recipes.plan("objects", ENV, folder)
