@@ -259,13 +259,12 @@ def test_checkpoint_and_threshold_survive_a_visit_to_another_page(app_url):
             slider = sidebar.get_by_role("slider").first
             slider.wait_for(timeout=180_000)
             checkpoint = sidebar.get_by_test_id("stSelectbox").first.inner_text()
-            before = slider.get_attribute("aria-valuenow")
-            slider.focus()
+            before = slider.input_value()  # an <input type=range>
             slider.press("ArrowLeft")  # one step (0.05) down
-            page.wait_for_function("v => { const s = document.querySelector('[data-testid=stSidebar] [role=slider]');"
-                                   " return s && s.getAttribute('aria-valuenow') !== v; }", arg=before,
+            page.wait_for_function("v => { const s = document.querySelector('[data-testid=stSidebar] "
+                                   "input[type=range]'); return s && s.value !== v; }", arg=before,
                                    timeout=60_000)
-            chosen = slider.get_attribute("aria-valuenow")
+            chosen = slider.input_value()
             common.wait_idle(page)
             nav = page.get_by_test_id("stSidebarNav")
             nav.get_by_text("Evaluate").click()
@@ -275,7 +274,7 @@ def test_checkpoint_and_threshold_survive_a_visit_to_another_page(app_url):
             page.get_by_test_id("stFileUploader").first.wait_for(timeout=180_000)
             common.wait_idle(page)
             slider = page.get_by_test_id("stSidebar").get_by_role("slider").first
-            assert slider.get_attribute("aria-valuenow") == chosen != before
+            assert slider.input_value() == chosen != before
             assert page.get_by_test_id("stSidebar").get_by_test_id("stSelectbox").first.inner_text() == checkpoint
             assert not page.get_by_test_id("stException").count()
         finally:
