@@ -25,19 +25,7 @@ import common
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", default=str(common.ROOT / "assets" / "checkpoints" / "objects.safetensors"))
-    p.add_argument("--models", default=str(common.ROOT / "assets" / "objects"),
-                   help="BOP models folder of the checkpoint's objects (default: assets/objects)")
-    p.add_argument("--images", default=None, help="BOP dataset root of the test images (default: as bench_inference)")
-    p.add_argument("--split", default=None)
-    p.add_argument("--num-images", type=int, default=20)
-    p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--iterations", type=int, default=20, help="timed calls per row (images cycled)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the library's policy)")
-    p.add_argument("--out-json", default="out/bench_refine.json")
-    p.add_argument("--out-md", default="out/bench_refine.md")
+    p = common.refinement_parser(__doc__.split("\n\n")[0], "bench_refine")
     return p
 
 

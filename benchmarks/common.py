@@ -349,3 +349,24 @@ def threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def refinement_parser(description: str, name: str) -> "argparse.ArgumentParser":
+    """The options both refinement benchmarks take (``bench_refine.py``, ``bench_region.py``); ``name``: the
+    default output files' stem."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--checkpoint", default=str(ROOT / "assets" / "checkpoints" / "objects.safetensors"))
+    p.add_argument("--models", default=str(ROOT / "assets" / "objects"),
+                   help="BOP models folder of the checkpoint's objects (default: assets/objects)")
+    p.add_argument("--images", default=None, help="BOP dataset root of the test images (default: as bench_inference)")
+    p.add_argument("--split", default=None)
+    p.add_argument("--num-images", type=int, default=20)
+    p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--iterations", type=int, default=20, help="timed calls per row (images cycled)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the library's policy)")
+    p.add_argument("--out-json", default=f"out/{name}.json")
+    p.add_argument("--out-md", default=f"out/{name}.md")
+    return p

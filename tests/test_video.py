@@ -22,7 +22,7 @@ def _clip(n: int = 10, h: int = 96, w: int = 128, fps: float = 12.0) -> bytes:
         out = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
         assert out.isOpened()
         for k in range(n):
-            f = np.full((h, w, 3), 20 * k, np.uint8)
+            f = np.full((h, w, 3), 20 * k % 256, np.uint8)
             f[30:50, 8 * k:8 * k + 20] = 255
             out.write(f)
         out.release()

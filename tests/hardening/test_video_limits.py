@@ -18,25 +18,8 @@ import pytest
 from deep6dpose.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _clip(n: int = 10, h: int = 96, w: int = 128, fps: float = 12.0) -> bytes:
-    """An MP4 (MPEG-4 Part 2) of ``n`` frames, frame k a flat grey of level 20 k with a white square."""
-    import cv2
-
-    fd, path = tempfile.mkstemp(suffix=".mp4")
-    os.close(fd)
-    try:
-        out = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        assert out.isOpened()
-        for k in range(n):
-            f = np.full((h, w, 3), 20 * k % 256, np.uint8)
-            f[30:50, 8 * k:8 * k + 20] = 255
-            out.write(f)
-        out.release()
-        return Path(path).read_bytes()
-    finally:
-        os.unlink(path)
+sys.path.insert(0, str(ROOT / "tests"))
+from test_video import _clip  # noqa: E402  the one synthetic clip of the video tests
 
 
 def test_a_clip_above_the_pixel_frame_bound_is_refused_naming_the_setting(monkeypatch):
