@@ -2,7 +2,7 @@
 sim-to-real gap, measured on our own renders.
 
 Each :class:`RenderingChange` is a set of :class:`~deep6dpose.synth.generator.SynthOptions` fields changed from
-today's generator defaults (mesh detail, backgrounds, lights, blur and noise, JPEG). :func:`run_sensitivity` renders
+the generator's defaults (mesh detail, backgrounds, lights, blur and noise, JPEG). :func:`run_sensitivity` renders
 the same seed once per change (the scenes, objects and poses come from the seed; the change alters how they look),
 evaluates each checkpoint on the renders of its own models, and :func:`sensitivity_markdown` writes one row per
 change and checkpoint with its difference to the defaults' row. A detection F1 drop of more than
@@ -31,7 +31,7 @@ FINDING_DROP = 2.0
 
 @dataclass(frozen=True)
 class RenderingChange:
-    """One change of the renders against today's generator defaults.
+    """One change of the renders against the generator's defaults.
 
     Attributes:
         key: a short folder-safe name; label: what changed, for the table;
@@ -45,7 +45,7 @@ class RenderingChange:
 
 #: the rows of the table; the first is the reference every other row is compared with
 CHANGES: tuple[RenderingChange, ...] = (
-    RenderingChange("defaults", "today's generator defaults (the reference)"),
+    RenderingChange("defaults", "the generator's defaults (the reference)"),
     RenderingChange("coarse_meshes", "mesh detail: 4000 triangles, no silhouette bound (--max-faces 4000 --decimation-iou 0)",
                     {"max_faces": 4000, "decimation_iou": 0.0}),
     RenderingChange("procedural_bg", "backgrounds: procedural only (--photo-background 0)", {"photo_background": 0.0}),
