@@ -20,6 +20,7 @@ from deep6dpose.model.checkpoint import load_checkpoint
 from deep6dpose.data.bop import BOPDataset
 from deep6dpose.errors import InputError
 from deep6dpose.evaluation.evaluate import evaluate_dataset, sweep_thresholds
+from deep6dpose.model.provenance import portable_summary
 from deep6dpose.geometry import so3_exp
 from deep6dpose.inference.predictor import Predictor
 from deep6dpose.structures import Detection
@@ -106,7 +107,8 @@ def test_calibrated_checkpoint_changes_only_the_threshold(tiny, tmp_path, monkey
     assert record["value"] > 0.05 and record["previous"] == 0.5 and record["num_images"] == len(ds.images)
     a, b = load_checkpoint(src), load_checkpoint(out)
     assert b.config == a.config.replace(box_score_thresh=record["value"])
-    assert b.summary == {**a.summary, "score_threshold": record}
+    # the stored record is the returned one with its paths made portable (deep6dpose.model.provenance)
+    assert b.summary == portable_summary({**a.summary, "score_threshold": record})
     assert a.state_dict.keys() == b.state_dict.keys()
     assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
     assert Predictor(b).score_threshold == record["value"]

@@ -87,14 +87,15 @@ def test_a_4k_clip_is_decoded_in_bounded_memory():
 
 
 @pytest.mark.slow
-def test_a_150_frame_4k_clip_is_refused_by_the_bound_before_decoding():
+def test_a_150_frame_4k_clip_is_refused_by_the_bound_before_decoding(tmp_path):
+    clip = tmp_path / "4k.mp4"
+    clip.write_bytes(_clip(n=150, h=2160, w=3840))  # made here: the process below only reads it
     code = textwrap.dedent(f"""
-        import resource, sys
-        sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_video_limits import _clip
+        import resource
+        from pathlib import Path
         from deep6dpose.errors import InputError
         from deep6dpose.video import read_video
-        data = _clip(n=150, h=2160, w=3840)
+        data = Path({str(clip)!r}).read_bytes()
         try:
             read_video(data, "4k.mp4")
         except InputError as e:

@@ -116,10 +116,13 @@ def batch_pixels_refusal(files: Sequence[tuple[str, bytes]]) -> str | None:
     from deep6dpose import limits
     from deep6dpose.images import header_size
 
+    from deep6dpose.images import MAX_PIXELS
+
     total = 0
     for _, data in files:
         size = header_size(data)
-        total += 0 if size is None else int(size[0]) * int(size[1])
+        pixels = 0 if size is None else int(size[0]) * int(size[1])
+        total += pixels if pixels <= MAX_PIXELS else 0  # an image over the per-image limit gets its own message
     if total <= limits.get("MAX_BATCH_PIXELS"):
         return None
     return (f"These {len(files)} images hold {total:,} pixels in all, more than one run takes "
