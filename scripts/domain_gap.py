@@ -2,7 +2,7 @@
 detector's confusions on the photos, and the numbers behind them.
 
     python scripts/domain_gap.py --real $LMO --real-split test --render $DATA/lmo_val_all --render-split val \\
-        --checkpoint assets/checkpoints/lmo.safetensors --every 10 --out docs/lmo_domain_gap.png --table out/gap.md
+        --checkpoint assets/checkpoints/lmo.safetensors --every 10 --out out/lmo_domain_gap.png --table out/gap.md
 
 Per object, from the ground truth alone (no network): the mean colour of the visible pixels (RGB and HSV
 saturation / value), their spread (std of value: a proxy for shading contrast), the visible box's diagonal (scale
@@ -11,7 +11,8 @@ photo at a low score threshold (``--score-threshold``), and each GT instance of 
 listed with what the detector made of its box (the best-overlapping detection's label and score).
 
 The figure: one row per object of ``--objects``: real crops, rendered crops, and the false positives labelled as
-that object on the photos. The photos are evaluation data: the figure shows them, nothing is trained on them.
+that object on the photos. The photos are evaluation data: nothing is trained on them, and the figure (crops of
+them) stays where the data is, outside the repository.
 """
 
 from __future__ import annotations
