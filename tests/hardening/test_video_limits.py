@@ -57,19 +57,23 @@ def test_map_video_streams_frames_through_a_function_into_webm():
 
 
 _PEAK = textwrap.dedent("""
-    import resource, sys
+    import sys
     import numpy as np
+    def peak_kb():  # this process's own peak RSS (VmHWM); ru_maxrss keeps a vfork parent's peak across exec
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
     sys.path.insert(0, {tests!r})
     from test_video_limits import _clip
     from deep6dpose.video import VideoReader
     data = _clip(n={n}, h=2160, w=3840)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = peak_kb()
     count = 0
     with VideoReader(data, "4k.mp4") as v:
         for frame in v:
             assert frame.shape == (2160, 3840, 3)
             count += 1
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = peak_kb()
     print(count, (peak - base) // 1024)
 """)
 
@@ -91,7 +95,6 @@ def test_a_150_frame_4k_clip_is_refused_by_the_bound_before_decoding(tmp_path):
     clip = tmp_path / "4k.mp4"
     clip.write_bytes(_clip(n=150, h=2160, w=3840))  # made here: the process below only reads it
     code = textwrap.dedent(f"""
-        import resource
         from pathlib import Path
         from deep6dpose.errors import InputError
         from deep6dpose.video import read_video
@@ -100,7 +103,9 @@ def test_a_150_frame_4k_clip_is_refused_by_the_bound_before_decoding(tmp_path):
             read_video(data, "4k.mp4")
         except InputError as e:
             print(e)
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+        for line in open("/proc/self/status"):  # this process's own peak (ru_maxrss keeps a vfork parent's)
+            if line.startswith("VmHWM:"):
+                print(int(line.split()[1]) // 1024)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT)
