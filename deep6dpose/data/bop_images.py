@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deep6dpose import limits
-from deep6dpose.data.bop_json import PathLike
+from deep6dpose.data.bop_json import PathLike, read_checked_bytes
 from deep6dpose.fileio import atomic_write_bytes
 from deep6dpose.errors import BOPFormatError
 # ----------------------------------------------------------------------------------------------------------------
@@ -96,13 +95,7 @@ def load_image(path: PathLike) -> np.ndarray:
     from deep6dpose.images import to_uint8
 
     path = Path(path)
-    if not path.is_file():
-        raise BOPFormatError(f"{path}: image file not found")
-    limits.check_file_size(path, "MAX_IMAGE_BYTES", BOPFormatError)  # stat before reading
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise BOPFormatError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    data = read_checked_bytes(path, "MAX_IMAGE_BYTES", "image file")
     _check_image_bytes(path, data)
     im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if im is None:

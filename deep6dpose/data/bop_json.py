@@ -48,14 +48,20 @@ def load_json(path: PathLike) -> Any:
     """Load a JSON file; a missing, unreadable or unparsable file (nesting too deep for the parser included)
     raises :class:`BOPFormatError` naming it."""
     path = check_path_name(path, BOPFormatError)
+    return parse_json(read_checked_bytes(path, "MAX_JSON_BYTES"), str(path), BOPFormatError)
+
+
+def read_checked_bytes(path: Path, limit: str, what: str = "file") -> bytes:
+    """The bytes of a dataset file, its size checked (``stat``) against the setting ``limit`` of
+    :mod:`deep6dpose.limits` before it is read; a missing, too large or unreadable file raises
+    :class:`BOPFormatError` naming it (``what``: the kind of file, for the message)."""
     if not path.is_file():
-        raise BOPFormatError(f"{path}: file not found")
-    limits.check_file_size(path, "MAX_JSON_BYTES", BOPFormatError)  # stat before reading
+        raise BOPFormatError(f"{path}: {what} not found")
+    limits.check_file_size(path, limit, BOPFormatError)
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except OSError as e:
         raise BOPFormatError(f"{path}: cannot read the file ({e.strerror or e})") from None
-    return parse_json(data, str(path), BOPFormatError)
 
 
 _READ: Any = object()  # a loader's ``content`` default: read the file at ``path``
