@@ -410,6 +410,31 @@ def test_lights_and_shadows_are_drawn_recorded_and_reproducible(models):
         SynthOptions(lights=0)
 
 
+def test_soft_light_softens_darkens_and_is_recorded(models):
+    base = {**OPTS.__dict__, "blur": 0.0, "noise": 0.0}
+    soft = reproducible_samples(models, SynthOptions(**{**base, "soft_light": 1.0}), seed=5, n=4, k=2)
+    # the same draws before the soft-light step, with (almost) no chance of it: the same scenes, key-lit
+    hard_gen = SceneGenerator(models, SynthOptions(**{**base, "soft_light": 1e-12}), seed=5)
+    darker = 0
+    for i, s in enumerate(soft):
+        e = s.meta["soft_light"]["exposure"]
+        assert 0.6 <= e <= 1.0
+        key = s.meta["lights"][0]
+        assert 0.45 <= key["ambient"] <= 0.75 and 0.25 <= key["diffuse"] <= 0.55 and key["specular"] <= 0.15
+        h = hard_gen.generate(i)
+        assert h.meta["soft_light"] is None
+        assert [x.mask_visib.tobytes() for x in h.instances] == [x.mask_visib.tobytes() for x in s.instances]
+        objects = np.any([x.mask_visib for x in s.instances], axis=0) if s.instances else np.zeros(s.rgb.shape[:2], bool)
+        darker += int(s.rgb[objects].astype(int).std() < h.rgb[objects].astype(int).std())
+    hard_gen.close()
+    assert darker >= 3  # the softer, darker light spreads the objects' brightness less
+    plain = SceneGenerator(models, OPTS, seed=5)
+    assert "soft_light" not in plain.generate(0).meta and "soft_light" not in OPTS.to_json()
+    plain.close()
+    with pytest.raises(InputError, match="soft_light is a probability"):
+        SynthOptions(soft_light=1.5)
+
+
 def test_confusers_wear_a_target_s_colours_and_are_recorded(models):
     from deep6dpose.synth.distractors import _confusers, _distractor_bank
 

@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"most lights per image (1-{MAX_LIGHTS}): the key light plus up to N-1 fill lights")
     p.add_argument("--shadows", type=float, default=d.shadows, metavar="P",
                    help="probability per image that the key light casts shadows (objects on themselves and each other)")
+    p.add_argument("--soft-light", type=float, default=d.soft_light, metavar="P",
+                   help="probability per image of soft, even lighting with a darker exposure (as in LM-O's photos)")
     p.add_argument("--confusers", type=float, default=d.confusers, metavar="P",
                    help="probability per primitive distractor that it wears the colours of a random target object")
     p.add_argument("--workers", type=int, default=2, help="processes (each owns an OpenGL context)")
@@ -89,7 +91,8 @@ def options_from_args(a: argparse.Namespace) -> SynthOptions:
                         photo_background=a.photo_background, blur=a.blur, noise=a.noise,
                         color_temperature=a.color_temperature, hsv=a.hsv, motion_blur=a.motion_blur,
                         jpeg_artefacts=a.jpeg_artefacts, occluders=a.occluders, cluster=a.cluster,
-                        lights=a.lights, shadows=a.shadows, confusers=a.confusers)
+                        lights=a.lights, shadows=a.shadows, confusers=a.confusers,
+                        soft_light=a.soft_light)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

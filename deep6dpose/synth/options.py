@@ -19,10 +19,10 @@ from deep6dpose.synth.backgrounds import _PHOTO_SUFFIXES, _is_photo_name
 LMO_K = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy of LM-O / LINEMOD (640 x 480)
 
 _PROBABILITIES = ("photo_background", "blur", "noise", "color_temperature", "hsv", "motion_blur", "jpeg_artefacts",
-                  "occluders", "cluster", "shadows", "confusers")
+                  "occluders", "cluster", "shadows", "confusers", "soft_light")
 _OFF_VALUES: dict[str, Any] = {"backgrounds": [], "color_temperature": 0.0, "hsv": 0.0, "motion_blur": 0.0,
                                "jpeg_artefacts": 0.0, "occluders": 0.0, "decimation_iou": 0.0, "cluster": 0.0,
-                               "lights": 1, "shadows": 0.0, "confusers": 0.0}
+                               "lights": 1, "shadows": 0.0, "confusers": 0.0, "soft_light": 0.0}
 
 
 
@@ -79,6 +79,12 @@ class SynthOptions:
             shadow themselves and each other (``Renderer.render(shadows=True)``); the background receives none.
             With ``lights`` > 1 or ``shadows`` > 0 each image's lights and shadow flag are recorded in
             ``scene_synth.json`` (``lights``, ``shadows``).
+        soft_light: probability per image of soft, even lighting with a darker exposure, as in LM-O's photos
+            (docs/findings.md, "The LM-O photos against the renders": the renders were brighter and shaded about
+            twice as hard): the key light's ambient is redrawn in 0.45-0.75, its diffuse in 0.25-0.55 and its
+            specular in 0-0.15, and every light's colour is scaled by an exposure drawn in 0.6-1.0. With it each
+            image's lights and its ``soft_light`` draw (None, or ``{"exposure": e}``) are recorded in
+            ``scene_synth.json``.
         max_faces: the most triangles a mesh keeps for rendering (rendering cost on a CPU rasteriser grows with
             triangle count); meshes with more are decimated.
         decimation_iou: with it (> 0), each mesh is decimated to the fewest triangles of 1000, 2000, 4000, ...
@@ -111,6 +117,7 @@ class SynthOptions:
     lights: int = 1
     shadows: float = 0.0
     confusers: float = 0.0
+    soft_light: float = 0.0
     jpg_quality: int = 90
     max_faces: int = 64000
     decimation_iou: float = 0.99

@@ -333,7 +333,18 @@ class SceneGenerator:
                                 diffuse=rng.uniform(0.15, 0.5), specular=rng.uniform(0.0, 0.5),
                                 shininess=rng.uniform(4, 64)))
         shadows = bool(rng.random() < o.shadows) if o.shadows > 0 else False
-        if o.lights > 1 or o.shadows > 0:
+        if o.soft_light > 0:  # off: no random draws, so images made without the option stay byte-identical
+            meta["soft_light"] = None
+            if rng.random() < o.soft_light:
+                exposure = float(rng.uniform(0.6, 1.0))
+                key = lights[0]
+                lights[0] = Light(direction=key.direction, color=key.color, ambient=rng.uniform(0.45, 0.75),
+                                  diffuse=rng.uniform(0.25, 0.55), specular=rng.uniform(0.0, 0.15),
+                                  shininess=key.shininess)
+                lights = [Light(direction=li.direction, color=li.color * exposure, ambient=li.ambient,
+                                diffuse=li.diffuse, specular=li.specular, shininess=li.shininess) for li in lights]
+                meta["soft_light"] = {"exposure": round(exposure, 4)}
+        if o.lights > 1 or o.shadows > 0 or o.soft_light > 0:
             meta["lights"] = [{"direction": [round(float(x), 5) for x in li.direction / np.linalg.norm(li.direction)],
                                "color": [round(float(c), 4) for c in li.color], "ambient": round(float(li.ambient), 4),
                                "diffuse": round(float(li.diffuse), 4), "specular": round(float(li.specular), 4),
