@@ -9,6 +9,8 @@
     python scripts/figures.py scenes --data $DATA/lmo_s2r --out docs/synth_s2r_examples.png
     python scripts/figures.py lights --models $LMO/models --backgrounds $PHOTOS/opencv-doc \
         --out docs/synth_lights_examples.png
+    python scripts/figures.py lights --models assets/objects --backgrounds $PHOTOS/opencv-doc --vary soft_light \
+        --out docs/synth_soft_light_examples.png
     python scripts/figures.py refine --checkpoint assets/checkpoints/objects.safetensors \
         --data $DATA/objects_test --split test --n 8 --out docs/refine_objects.png
 
@@ -71,18 +73,21 @@ def synth_figure(models: str, out: str, seed: int) -> None:
     save_png(out, grid(tiles))
 
 
-def lights_figure(models: str, out: str, seed: int, backgrounds: list[str]) -> None:
+def lights_figure(models: str, out: str, seed: int, backgrounds: list[str], vary: str = "shadows") -> None:
+    """The same scenes without (top row) and with (bottom row) one lighting option: ``vary`` is ``"shadows"`` (the
+    key light's shadows) or ``"soft_light"`` (the soft, darker key light)."""
     from deep6dpose.synth.generator import SceneGenerator, SynthOptions
 
     opts = dict(cluster=1.0, lights=3, blur=0.0, noise=0.0, distractors=(0, 1), backgrounds=tuple(backgrounds))
-    # Any shadow probability > 0 draws the same random numbers; one this small never casts: the same scene unshadowed.
+    # Any probability > 0 draws the same random numbers before the scene's lights; one this small never switches
+    # the option on: the same scene without it.
     rows = []
-    for shadows in (1e-12, 1.0):
-        gen = SceneGenerator(models, SynthOptions(**opts, shadows=shadows), seed=seed)
+    for p in (1e-12, 1.0):
+        gen = SceneGenerator(models, SynthOptions(**opts, **{vary: p}), seed=seed)
         rows.append([gen.generate(i).rgb for i in range(12)])
         gen.close()
     changed = [int(np.any(a != b, axis=2).sum()) for a, b in zip(*rows)]
-    pick = sorted(np.argsort(changed)[::-1][:3])  # the three of the first twelve that the shadows change most
+    pick = sorted(np.argsort(changed)[::-1][:3])  # the three of the first twelve that the option changes most
     save_png(out, grid([rows[0][i] for i in pick] + [rows[1][i] for i in pick], cols=3))
 
 
@@ -267,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     li.add_argument("--out", required=True)
     li.add_argument("--seed", type=int, default=5)
     li.add_argument("--backgrounds", action="append", default=[], metavar="DIR")
+    li.add_argument("--vary", choices=("shadows", "soft_light"), default="shadows",
+                    help="the option the two rows differ by")
     sc = sub.add_parser("scenes")
     sc.add_argument("--data", required=True)
     sc.add_argument("--split", default=None)
@@ -285,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     elif a.what == "refine":
         refine_figure(a.checkpoint, a.data, a.split, a.out, a.n)
     elif a.what == "lights":
-        lights_figure(a.models, a.out, a.seed, a.backgrounds)
+        lights_figure(a.models, a.out, a.seed, a.backgrounds, a.vary)
     elif a.what == "scenes":
         scenes_figure(a.data, a.split, a.out)
     elif a.what == "simreal":
