@@ -86,19 +86,22 @@ def conditions_line(c: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------------------------- images
 def load_images(source: str | os.PathLike | None, n: int, size: tuple[int, int] = (480, 640),
                 split: str | None = None) -> tuple[list[np.ndarray], list[np.ndarray], str]:
-    """``n`` real-looking test images with their intrinsics, resized to ``size`` = (height, width).
+    """``n`` real-looking test images with their intrinsics, at the benchmark's input size ``size`` = (height, width).
+
+    The size is the caller's image size the benchmark measures (what a user would hand the Predictor), not the
+    network's: the network's transform shrinks whatever it is given to ``config.max_size`` itself.
 
     Args:
         source: a BOP dataset root (the held-out synthetic test set by default, else ``assets/samples``).
         n: number of images (cycled when the dataset has fewer).
-        size: (H, W) px the images are resized to; ``K`` is scaled with them.
+        size: (H, W) px the images are resized to; ``K`` follows them (:meth:`deep6dpose.geometry.Camera.scaled_to`).
     Returns:
         rgbs: n (H, W, 3) uint8 arrays; Ks: n (3, 3) float64 in those pixels; the source's description.
     """
     import cv2
 
-    from deep6dpose import geometry
     from deep6dpose.data.bop import BOPDataset
+    from deep6dpose.geometry import Camera
 
     roots = [Path(source)] if source else [p for p in DEFAULT_IMAGES if p.is_dir()]
     if not roots or not roots[0].is_dir():
@@ -108,13 +111,13 @@ def load_images(source: str | os.PathLike | None, n: int, size: tuple[int, int] 
     rgbs, Ks = [], []
     for i in range(n):
         j = i % len(ds)
-        rgb, K = ds.rgb(j), np.asarray(ds.K(j), np.float64)
+        rgb = ds.rgb(j)
+        cam = Camera(ds.K(j), rgb.shape[:2], name=f"{ds.image_path(j)} cam_K")
         if rgb.shape[:2] != (h, w):
-            sx, sy = w / rgb.shape[1], h / rgb.shape[0]
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-            K = geometry.scale_intrinsics(K, sx, sy)
+            cam = cam.scaled_to((h, w))
         rgbs.append(np.ascontiguousarray(rgb))
-        Ks.append(K)
+        Ks.append(np.array(cam.K))
     return rgbs, Ks, f"{roots[0]} ({len(ds)} images, first {min(n, len(ds))} used, {w}x{h})"
 
 

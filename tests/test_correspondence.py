@@ -279,11 +279,11 @@ def test_pnp_poses_when_the_head_is_right(monkeypatch: pytest.MonkeyPatch) -> No
     t_true = np.array([20.0, -10.0, 700.0])
     original = p.model.predict
 
-    def predict(images, Ks):
-        outs = original(images, Ks)
-        for o, K in zip(outs, Ks):
-            Kn = K.numpy().astype(np.float64)
-            for j, box in enumerate(o["boxes"].numpy()):
+    def predict(images, Ks, **kw):
+        outs = original(images, Ks, **kw)
+        for o in outs:  # the coordinates are over the boxes in the network's pixels, with its K
+            Kn = o["net_K"].numpy().astype(np.float64)
+            for j, box in enumerate(o["net_boxes"].numpy()):
                 S = o["coords"].shape[1]
                 x, y = cell_centres(box[None].astype(np.float64), S)
                 u, v = np.meshgrid(np.floor(x[0]), np.floor(y[0]))

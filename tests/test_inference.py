@@ -64,6 +64,20 @@ def test_default_K_is_scaled_to_the_image(predictor):
     np.testing.assert_allclose(K2[0, 0], K[0, 0] / 2)
 
 
+def test_a_camera_is_taken_as_it_is_and_must_be_of_the_image(predictor):
+    from deep6dpose.geometry import Camera
+
+    img = textured_image(480, 640, seed=5)
+    raw = predictor(img, K=K, score_threshold=0.0)
+    cam = predictor(img, K=Camera(K, (480, 640)), score_threshold=0.0)
+    assert raw and len(cam) == len(raw)
+    for a, b in zip(raw, cam):
+        assert np.array_equal(a.box, b.box) and np.array_equal(a.t, b.t) and np.array_equal(a.mask, b.mask)
+    assert predictor.camera_for((240, 320)).size == (240, 320)
+    with pytest.raises(InputError, match="camera is of a 320x240 image, the image is 640x480"):
+        predictor(img, K=Camera(K, (480, 640)).scaled_to((240, 320)))
+
+
 def test_accepts_paths_bytes_and_pil(predictor, tmp_path: Path):
     img = textured_image(240, 320)
     path = tmp_path / "x.png"

@@ -1,7 +1,7 @@
 """Pose geometry: the camera, rotations, projection and symmetries, one module each.
 
 * :mod:`~deep6dpose.geometry.camera`: intrinsics and image size checked once (``check_intrinsics``,
-  ``check_image_size``, ``Camera``), ``scale_intrinsics``;
+  ``check_image_size``, ``Camera``, ``as_camera``), ``scale_intrinsics``;
 * :mod:`~deep6dpose.geometry.so3`: so(3) exp/log, 6D rotations, allocentric frames;
 * :mod:`~deep6dpose.geometry.projection`: ``project_points``, ``recover_translation``, ``box3d_corners``,
   ``projected_box`` (the one 2D box of a projected model);
@@ -27,14 +27,14 @@ a scalar beside tensors takes their dtype and device.
 from __future__ import annotations
 
 from deep6dpose.geometry.camera import (FOCAL_MAX_PX, FOCAL_MIN_PX, MAX_IMAGE_SIDE, PRINCIPAL_MAX_PX, Camera,
-                                        check_image_size, check_intrinsics, scale_intrinsics)
+                                        as_camera, check_image_size, check_intrinsics, scale_intrinsics)
 from deep6dpose.geometry.projection import (BOX3D_EDGES, box3d_corners, project_points, projected_box,
                                             recover_translation)
 from deep6dpose.geometry.so3 import (allocentric_to_egocentric, egocentric_to_allocentric, hat, matrix_to_rot6d,
                                      ray_rotation, rot6d_to_matrix, so3_exp, so3_log)
 
 __all__ = [
-    "FOCAL_MAX_PX", "FOCAL_MIN_PX", "MAX_IMAGE_SIDE", "PRINCIPAL_MAX_PX", "Camera", "check_image_size",
+    "FOCAL_MAX_PX", "FOCAL_MIN_PX", "MAX_IMAGE_SIDE", "PRINCIPAL_MAX_PX", "Camera", "as_camera", "check_image_size",
     "check_intrinsics", "scale_intrinsics",
     "BOX3D_EDGES", "box3d_corners", "project_points", "projected_box", "recover_translation",
     "allocentric_to_egocentric", "egocentric_to_allocentric", "hat", "matrix_to_rot6d", "ray_rotation",

@@ -32,15 +32,17 @@ def _numpy_in_numpy_out(fn: F) -> F:
         values = list(args) + list(kwargs.values())
         tensors = [a for a in values if isinstance(a, torch.Tensor)]
         array_like = lambda a: isinstance(a, (np.ndarray, list, tuple)) or _is_number(a)
+        # a read-only array (a Camera's K) is copied: torch does not wrap one without a warning
+        f64 = lambda a: x if (x := np.asarray(a, dtype=np.float64)).flags.writeable else x.copy()
         if tensors:
             if not any(array_like(a) for a in values):
                 return fn(*args, **kwargs)
             ref = next((t for t in tensors if t.is_floating_point()), tensors[0])
             dtype = ref.dtype if ref.is_floating_point() else torch.get_default_dtype()
-            conv = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=ref.device) \
+            conv = lambda a: torch.as_tensor(f64(a), dtype=dtype, device=ref.device) \
                 if array_like(a) else a
             return fn(*[conv(a) for a in args], **{k: conv(v) for k, v in kwargs.items()})
-        conv = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64)) if array_like(a) else a
+        conv = lambda a: torch.as_tensor(f64(a)) if array_like(a) else a
         out = fn(*[conv(a) for a in args], **{k: conv(v) for k, v in kwargs.items()})
         return out.numpy() if isinstance(out, torch.Tensor) else out
 

@@ -1,5 +1,9 @@
 """The camera: intrinsics ``K`` and image size checked once (:func:`check_intrinsics`, :func:`check_image_size`,
 :class:`Camera`), and ``K`` scaled with the image.
+
+A :class:`Camera` is made where a camera enters the library (an upload, a dataset reader, a CLI, the Predictor)
+and travels down to the overlays, the viewer and the renderer, which take it through :func:`as_camera` without
+checking it again; they still take a raw ``K``, checked there.
 """
 
 from __future__ import annotations
@@ -145,6 +149,28 @@ class Camera:
     def __repr__(self) -> str:
         return f"Camera(fx={self.K[0, 0]:g}, fy={self.K[1, 1]:g}, cx={self.K[0, 2]:g}, cy={self.K[1, 2]:g}, " \
                f"size={self.size})"
+
+
+def as_camera(camera: Camera | Any, image_size: tuple[int, int], name: str = "K") -> Camera:
+    """The checked :class:`Camera` of an image of ``image_size`` = (height, width), from a caller's camera.
+
+    The one conversion at the library's doors (overlays, viewer, renderer, Predictor): a :class:`Camera` was
+    checked when it was made and is passed on as it is, once its size is seen to be the image's; anything else is
+    a raw ``K`` (3x3 or 9 values) checked here, as ``Camera(K, image_size)``.
+
+    Raises:
+        InputError: a Camera of another image size, or a raw K that :func:`check_intrinsics` refuses.
+
+    >>> cam = Camera([[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]], (480, 640))
+    >>> as_camera(cam, (480, 640)) is cam, as_camera(cam.K, (480, 640)).size
+    (True, (480, 640))
+    """
+    if isinstance(camera, Camera):
+        if camera.size != tuple(int(v) for v in image_size):
+            raise InputError(f"{name}: the camera is of a {camera.width}x{camera.height} image, the image is "
+                             f"{int(image_size[1])}x{int(image_size[0])}")
+        return camera
+    return Camera(camera, image_size, name=name)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:

@@ -1,8 +1,10 @@
-"""Inference API: ``Predictor.from_checkpoint(path)(image, K) -> list[Detection]``.
+"""Inference API: ``Predictor.from_checkpoint(path)(image, K) -> list[Detection]`` (``K`` a
+:class:`~deep6dpose.geometry.Camera` or a (3, 3) array).
 
-The network sees images at native resolution up to ``config.max_size`` on the long side; larger images are
-resized here, with ``K`` scaled to match, and boxes and masks mapped back to the caller's pixels. Poses are
-physical (mm), so they need no mapping. One Predictor may be shared between threads: calls are serialised.
+The network sees images at native resolution up to ``config.max_size`` on the long side; its transform
+(:class:`deep6dpose.model.transform.CameraTransform`) shrinks larger images, scales ``K`` with them and maps boxes
+and masks back to the caller's pixels. Poses are physical (mm), so they need no mapping. One Predictor may be
+shared between threads: calls are serialised.
 
 The CPU fast path (``optimize=True``, the default; measured in ``benchmarks/bench_inference.py`` and
 ``docs/performance.md``) changes how the network is run, never what it returns above the score threshold:
@@ -22,7 +24,6 @@ import threading
 import time
 from typing import Any, Mapping, Sequence
 
-import cv2
 import numpy as np
 import torch
 
@@ -237,9 +238,13 @@ class Predictor:
         """obj_id -> object name."""
         return dict(self.classes)
 
+    def camera_for(self, image_hw: tuple[int, int]) -> geometry.Camera:
+        """The checkpoint's default camera scaled to an image of (height, width)."""
+        return geometry.Camera(self.default_K, self.image_size).scaled_to(image_hw)
+
     def intrinsics_for(self, image_hw: tuple[int, int]) -> np.ndarray:
-        """The checkpoint's default K scaled to an image of (height, width)."""
-        return np.array(geometry.Camera(self.default_K, self.image_size).scaled_to(image_hw).K)
+        """The checkpoint's default K (3, 3) scaled to an image of (height, width): :meth:`camera_for`'s ``K``."""
+        return np.array(self.camera_for(image_hw).K)
 
     def __call__(self, image: Any, K: Any = None, score_threshold: float | None = None, refine: bool | None = None,
                  object_points: Mapping[int, np.ndarray] | None = None) -> list[Detection]:
@@ -247,7 +252,9 @@ class Predictor:
 
         Args:
             image: (H, W, 3) uint8 RGB array, a PIL image, or a path / bytes of an image file; any size.
-            K: (3, 3) intrinsics of ``image`` in its own pixels; None uses the checkpoint's K scaled to the size.
+            K: the camera of ``image``: a :class:`~deep6dpose.geometry.Camera` of its size (checked when it was
+                made), or (3, 3) intrinsics in its own pixels (checked here); None uses the checkpoint's camera
+                scaled to the size (:meth:`camera_for`).
             score_threshold: minimum score (default ``self.score_threshold``).
             refine: how to refine the poses (default ``self.refine``): True or ``"region"`` (on the image, with
                 hypotheses and verification; needs ``models``), ``"mask"`` (on the predicted masks), False;
@@ -296,31 +303,24 @@ class Predictor:
             image (detections, their other poses) and the network's time.
         """
         rgbs = [read_image(im) for im in images]
-        tensors, K_net, scales, K_in = [], [], [], []
+        tensors, K_in = [], []
         for i, rgb in enumerate(rgbs):
             h, w = rgb.shape[:2]
-            K = self.intrinsics_for((h, w)) if Ks is None or Ks[i] is None else Ks[i]
-            K = geometry.check_intrinsics(K, (h, w))
-            K_in.append(K)
-            s = min(1.0, self.config.max_size / max(h, w))
-            if s < 1.0:
-                nw, nh = max(1, round(w * s)), max(1, round(h * s))
-                rgb = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA)
-                sx, sy = nw / w, nh / h
-            else:
-                sx = sy = 1.0
-            scales.append((sx, sy, h, w))
-            K_net.append(torch.as_tensor(geometry.scale_intrinsics(K, sx, sy), dtype=torch.float32))
-            tensors.append(torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0).to(self.device))
+            cam = self.camera_for((h, w)) if Ks is None or Ks[i] is None else geometry.as_camera(Ks[i], (h, w))
+            K_in.append(np.array(cam.K))
+            # uint8, as read: the network's transform shrinks the image before it becomes float
+            tensors.append(torch.from_numpy(rgb if rgb.flags.writeable else rgb.copy()).permute(2, 0, 1)
+                           .to(self.device))
+        K_t = [torch.as_tensor(K, dtype=torch.float64, device=self.device) for K in K_in]
         t1 = time.perf_counter()
         with self._lock, torch.inference_mode(), self.thread_policy.call():
             if self.optimize:
                 # torchvision keeps scores > score_thresh; the float32 just below thr keeps scores >= thr,
                 # exactly the detections _to_detections returns
                 self.model.roi_heads.score_thresh = float(np.nextafter(np.float32(thr), np.float32(-math.inf)))
-            outs = self.model.predict(tensors, [k.to(self.device) for k in K_net])
+            outs = self.model.predict(tensors, K_t, mask_threshold=0.5)
         t2 = time.perf_counter()
-        converted = [self._to_detections(o, sc, thr, k.numpy()) for o, sc, k in zip(outs, scales, K_net)]
+        converted = [self._to_detections(o, thr) for o in outs]
         return rgbs, K_in, converted, t2 - t1
 
     def finish(self, refine: str | bool, rgbs: Sequence[np.ndarray], K_in: Sequence[np.ndarray],
@@ -401,15 +401,14 @@ class Predictor:
                     d.pose_source = "regress"
 
 
-    def _to_detections(self, out: dict[str, torch.Tensor], scale: tuple[float, float, int, int], thr: float,
-                       K_net: np.ndarray) -> tuple[list[Detection], list[list[tuple[np.ndarray, np.ndarray]]]]:
-        """The detections of one image, and for each the other poses it had (the regressed one where PnP won)."""
-        sx, sy, h, w = scale
+    def _to_detections(self, out: dict[str, torch.Tensor], thr: float
+                       ) -> tuple[list[Detection], list[list[tuple[np.ndarray, np.ndarray]]]]:
+        """The detections of one image (``out``: :meth:`~deep6dpose.model.network.Deep6DPose.predict`'s dict, in
+        the caller's pixels), and for each the other poses it had (the regressed one where PnP won)."""
         keep = out["scores"] >= thr
-        boxes_net = out["boxes"][keep].cpu().numpy().astype(np.float64)
-        boxes = boxes_net.copy()
-        boxes[:, [0, 2]] /= sx
-        boxes[:, [1, 3]] /= sy
+        boxes = out["boxes"][keep].cpu().numpy().astype(np.float64)
+        boxes_net = out["net_boxes"][keep].cpu().numpy().astype(np.float64)
+        K_net = out["net_K"].cpu().numpy().astype(np.float64)
         masks = out["masks"][keep, 0].cpu().numpy()
         coords = out["coords"][keep].cpu().numpy().astype(np.float64) if "coords" in out else None
         coords_mask = out["coords_mask"][keep].cpu().numpy().astype(np.float64) if "coords_mask" in out else None
@@ -417,9 +416,6 @@ class Predictor:
         cfg = self.config
         dets, alternatives = [], []
         for j, (lab, score) in enumerate(zip(out["labels"][keep].tolist(), out["scores"][keep].tolist())):
-            m = masks[j]
-            if m.shape != (h, w):
-                m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
             obj_id, name = self.classes[lab - 1]
             R = out["R"][keep][j].cpu().numpy().astype(np.float64)
             t = out["t"][keep][j].cpu().numpy().astype(np.float64)
@@ -439,7 +435,7 @@ class Predictor:
                     name=name,
                     score=float(score),
                     box=boxes[j],
-                    mask=m >= 0.5,
+                    mask=masks[j],
                     R=R,
                     t=t,
                     pose_source=source,

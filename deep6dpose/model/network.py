@@ -30,7 +30,6 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads
 from torchvision.models.detection.roi_heads import RoIHeads
-from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import MultiScaleRoIAlign, nms
 from torchvision.ops.poolers import initLevelMapper
 from torchvision.ops import misc as misc_nn_ops
@@ -38,6 +37,7 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from deep6dpose import geometry
 from deep6dpose.model.config import ModelConfig, get_config
+from deep6dpose.model.transform import CameraTransform
 from deep6dpose.errors import InputError
 
 _DEPTH_BOX_REF_MM = 100.0  # reference size of the "box" depth code: log(t_z * s / (f * 100 mm))
@@ -117,17 +117,6 @@ def build_backbone(cfg: ModelConfig) -> nn.Module:
 
 
 # ----------------------------------------------------------------------------------------------- heads
-class NativeResolutionTransform(GeneralizedRCNNTransform):
-    """Normalises and batches images without resizing them.
-
-    The network works in the pixels of the image it is given, so the camera ``K`` of that image is the camera of
-    the network; :class:`deep6dpose.inference.predictor.Predictor` resizes large images (and scales ``K``) beforehand.
-    """
-
-    def resize(self, image: Tensor, target: dict[str, Tensor] | None = None):  # type: ignore[override]
-        return image, target
-
-
 class MaskPredictor(nn.Module):
     """One transposed convolution (stride ``upsample``) then 1x1 logits; class-agnostic masks are broadcast.
 
@@ -415,8 +404,9 @@ class PoseRoIHeads(RoIHeads):
     """torchvision's RoIHeads plus the pose branch (pool -> :class:`PoseHead` -> :class:`PosePredictor`).
 
     Training targets need, besides torchvision's ``boxes``, ``labels``, ``masks``: ``R`` (N, 3, 3), ``t`` (N, 3) mm
-    and ``K`` (3, 3) of the (unresized) input image. Adds ``loss_pose``. At inference every result dict gets
-    ``pose`` (N, out_dim), the raw outputs on its final boxes, decoded by :func:`decode_poses`.
+    and ``K`` (3, 3) in the network's pixels (the transform scales it with the image). Adds ``loss_pose``. At
+    inference every result dict gets ``pose`` (N, out_dim), the raw outputs on its final boxes, decoded by
+    :func:`decode_poses`.
     """
 
     def __init__(self, *args: Any, pose_roi_pool: nn.Module, pose_head: PoseHead, pose_predictor: PosePredictor,
@@ -529,22 +519,35 @@ class Deep6DPose(MaskRCNN):
         self.roi_heads.cfg = value
 
     @torch.no_grad()
-    def predict(self, images: list[Tensor], Ks: list[Tensor]) -> list[dict[str, Tensor]]:
-        """Inference on images at native resolution.
+    def predict(self, images: list[Tensor], Ks: list[Tensor], mask_threshold: float | None = None
+                ) -> list[dict[str, Tensor]]:
+        """Inference with the cameras of the images: torchvision's forward, with each ``K`` carried through the
+        transform (:class:`~deep6dpose.model.transform.CameraTransform`) so the poses are decoded with the
+        intrinsics of the pixels the network saw.
 
         Args:
-            images: list of (3, H, W) float tensors in [0, 1]; Ks: list of (3, 3) intrinsics of those images.
+            images: list of (3, H, W) float tensors in [0, 1] or uint8, any size (the transform shrinks those
+                over ``cfg.max_size``); Ks: list of (3, 3) intrinsics of those images, in their own pixels.
+            mask_threshold: None: ``masks`` are probabilities; a number: bool masks (see
+                :meth:`~deep6dpose.model.transform.CameraTransform.postprocess`).
         Returns:
-            per image a dict: ``boxes`` (N, 4) x1, y1, x2, y2 px, ``labels`` (N,), ``scores`` (N,),
-            ``masks`` (N, 1, H, W) probabilities, ``R`` (N, 3, 3), ``t`` (N, 3) mm (the regressed pose); with a
-            coordinate head and ``cfg.pose_source`` resolving to ``"pnp"`` also ``coords`` (N, S, S, 3) model
-            coordinates (mm) and ``coords_mask`` (N, S, S) mask probabilities on an S x S grid of cells over
-            each box (see :mod:`deep6dpose.inference.pnp`).
+            per image a dict in the caller's pixels: ``boxes`` (N, 4) x1, y1, x2, y2 px, ``labels`` (N,),
+            ``scores`` (N,), ``masks`` (N, 1, H, W), ``R`` (N, 3, 3), ``t`` (N, 3) mm (the regressed pose);
+            ``net_boxes`` (N, 4) and ``net_K`` (3, 3): the boxes and intrinsics (in the boxes' dtype, as decoded)
+            in the network's pixels; with a coordinate head and ``cfg.pose_source`` resolving to ``"pnp"`` also
+            ``coords`` (N, S, S, 3) model coordinates (mm) and ``coords_mask`` (N, S, S) mask probabilities on an
+            S x S grid of cells over each box (see :mod:`deep6dpose.inference.pnp`; in the network's pixels, with ``net_boxes`` and
+            ``net_K``).
         """
-        out = self.forward(images)
-        for r, K in zip(out, Ks):
-            r["R"], r["t"] = decode_poses(r.pop("pose"), r["boxes"], K.to(r["boxes"]), self.cfg)
-        return out
+        sizes = [(int(im.shape[-2]), int(im.shape[-1])) for im in images]
+        image_list, cams = self.transform(images, [{"K": K} for K in Ks])
+        features = self.backbone(image_list.tensors)
+        proposals, _ = self.rpn(image_list, features)
+        result, _ = self.roi_heads(features, proposals, image_list.image_sizes)
+        for r, cam in zip(result, cams):
+            r["net_K"] = cam["K"].to(r["boxes"])  # in the boxes' dtype, as the poses are decoded with it
+            r["R"], r["t"] = decode_poses(r.pop("pose"), r["boxes"], r["net_K"], self.cfg)
+        return self.transform.postprocess(result, image_list.image_sizes, sizes, mask_threshold)
 
 
 def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
@@ -605,9 +608,7 @@ def build_model(cfg: ModelConfig | str, num_classes: int) -> Deep6DPose:
     for pool in (model.roi_heads.box_roi_pool, model.roi_heads.mask_roi_pool, model.roi_heads.pose_roi_pool):
         fix_pooler_scales(pool, strides)
     model.roi_heads.set_symmetries({}, n)
-    model.transform = NativeResolutionTransform(
-        min_size=1, max_size=1, image_mean=list(cfg.image_mean), image_std=list(cfg.image_std)
-    )
+    model.transform = CameraTransform(cfg.max_size, image_mean=list(cfg.image_mean), image_std=list(cfg.image_std))
     model.num_object_classes = num_classes
     return model
 

@@ -510,11 +510,19 @@ class Renderer:
             out.append((self._meshes[key], R, t, tint))
         return out
 
-    @staticmethod
-    def _check_K(K: Any) -> np.ndarray:
-        from deep6dpose.geometry import check_intrinsics  # lazily: geometry imports torch, which rendering does not need
+    def _check_K(self, K: Any) -> np.ndarray:
+        """The (3, 3) intrinsics of a :class:`~deep6dpose.geometry.Camera` of this frame's size (checked when it was
+        made), or of a raw K checked here; the renderer needs zero skew."""
+        # lazily: geometry imports torch, which rendering does not need
+        from deep6dpose.geometry import Camera, check_intrinsics
 
-        K = check_intrinsics(K)
+        if isinstance(K, Camera):
+            if K.size != (self.height, self.width):
+                raise InputError(f"the camera is of a {K.width}x{K.height} image, the renderer's frame is "
+                                 f"{self.width}x{self.height}")
+            K = K.K
+        else:
+            K = check_intrinsics(K)
         if abs(K[0, 1]) > 1e-9:
             raise InputError(f"K must have zero skew for this renderer, got K[0, 1] = {K[0, 1]}")
         return K
@@ -531,7 +539,8 @@ class Renderer:
 
         Args:
             objects: list of (mesh key, R (3, 3) ``cam_R_m2c``, t (3,) ``cam_t_m2c`` mm).
-            K: (3, 3) intrinsics in pixels (OpenCV convention) of this renderer's frame size.
+            K: the camera of this renderer's frame: a :class:`~deep6dpose.geometry.Camera` of its size, or (3, 3)
+                intrinsics in pixels (OpenCV convention).
             background: None (black), an (h, w, 3) uint8 image stretched to the frame, or a :class:`Background`.
             light: shading parameters: one :class:`Light` or up to ``MAX_LIGHTS`` of them, whose contributions
                 add up (ambient terms included); None: :class:`Light` defaults (head light).
@@ -674,12 +683,12 @@ class Renderer:
         ctx.blend_equation = mgl.FUNC_ADD
         ctx.disable(mgl.BLEND)
 
-    def render_masks_full(self, objects: Sequence[ObjectPose], K: np.ndarray) -> np.ndarray:
+    def render_masks_full(self, objects: Sequence[ObjectPose], K: Any) -> np.ndarray:
         """Each object's full (unoccluded) silhouette inside the frame, as if it were alone in the scene.
 
         Args:
             objects: list of (mesh key, R (3, 3), t (3,) mm).
-            K: (3, 3) intrinsics in pixels.
+            K: the frame's camera (a Camera, or (3, 3) intrinsics in pixels), as :meth:`render`.
         Returns:
             (N, H, W) bool masks (BOP's ``mask``), in the order of ``objects``.
         """

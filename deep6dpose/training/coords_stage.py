@@ -181,8 +181,9 @@ def build_cache(model: Deep6DPose, dataset: PoseDetectionDataset, models_info: d
             rng = np.random.default_rng([args.seed, int(tgt["image_id"])])
             boxes = jitter_boxes(tgt["boxes"].numpy(), args.jitter, rng, args.sigma_centre, args.sigma_scale,
                                  (H, W))
-            image_list, _ = model.transform([image])
-            feats = model.roi_heads.mask_roi_pool(model.backbone(image_list.tensors), [torch.from_numpy(boxes)],
+            # the transform shrinks an image over cfg.max_size as at inference, and the boxes with it
+            image_list, net = model.transform([image], [{"boxes": torch.from_numpy(boxes)}])
+            feats = model.roi_heads.mask_roi_pool(model.backbone(image_list.tensors), [net[0]["boxes"]],
                                                   image_list.image_sizes)
             for i, (coords, valid) in enumerate(per):
                 sel = boxes[i * args.jitter:(i + 1) * args.jitter]

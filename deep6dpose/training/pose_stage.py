@@ -112,9 +112,10 @@ def pooled_pose_features(model: Deep6DPose, images: list[torch.Tensor], boxes: l
     Returns:
         (sum M_i, C, S, S) float32, exactly what ``roi_heads.pose_head`` receives for these boxes at inference.
     """
-    image_list, _ = model.transform(images)
+    # the transform shrinks an image over cfg.max_size as at inference, and the boxes with it
+    image_list, targets = model.transform(images, [{"boxes": b} for b in boxes])
     features = model.backbone(image_list.tensors)
-    return model.roi_heads.pose_roi_pool(features, boxes, image_list.image_sizes)
+    return model.roi_heads.pose_roi_pool(features, [t["boxes"] for t in targets], image_list.image_sizes)
 
 
 def shard_key(fingerprint: str, dataset: PoseDetectionDataset, indices: list[int], jitter: int, sigma_centre: float,

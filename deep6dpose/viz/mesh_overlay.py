@@ -14,7 +14,7 @@ from typing import Any, Mapping, Sequence
 import cv2
 import numpy as np
 
-from deep6dpose.geometry import check_intrinsics
+from deep6dpose.geometry import Camera, as_camera
 from deep6dpose.viz.overlay import _thickness, as_rgb_uint8
 
 __all__ = ["model_silhouettes", "draw_model_outlines", "renderer_available"]
@@ -33,20 +33,21 @@ def renderer_available() -> bool:
         return False
 
 
-def model_silhouettes(poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np.ndarray,
+def model_silhouettes(poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: Camera | np.ndarray,
                       image_size: tuple[int, int], meshes: Mapping[int, Any]) -> np.ndarray:
     """Each model's full silhouette at its pose, as if alone in the scene.
 
     Args:
-        poses: ``(obj_id, R (3, 3) cam_R_m2c, t (3,) cam_t_m2c mm)`` per object; K: (3, 3) pixels;
-        image_size: (H, W); meshes: obj_id -> mesh with ``vertices`` (mm) and ``faces``.
+        poses: ``(obj_id, R (3, 3) cam_R_m2c, t (3,) cam_t_m2c mm)`` per object; K: the image's camera, a
+        :class:`~deep6dpose.geometry.Camera` (checked when made, passed to the renderer as it is) or (3, 3)
+        intrinsics in pixels (checked here); image_size: (H, W); meshes: obj_id -> mesh with ``vertices`` (mm) and ``faces``.
     Returns:
         (N, H, W) bool, in the order of ``poses``; an object without a mesh, or behind the camera, gets an empty mask.
     """
     from deep6dpose.render.renderer import Renderer
 
     H, W = image_size
-    K = check_intrinsics(K, (H, W))
+    camera = as_camera(K, (H, W))
     out = np.zeros((len(poses), H, W), dtype=bool)
     todo = [i for i, (oid, _R, t) in enumerate(poses) if int(oid) in meshes and float(np.asarray(t).reshape(3)[2]) > 0]
     if not todo:
@@ -54,12 +55,13 @@ def model_silhouettes(poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np
     with Renderer(W, H) as r:
         for oid in {int(poses[i][0]) for i in todo}:
             r.add_mesh(oid, meshes[oid])
-        masks = r.render_masks_full([(int(poses[i][0]), poses[i][1], poses[i][2]) for i in todo], K)
+        masks = r.render_masks_full([(int(poses[i][0]), poses[i][1], poses[i][2]) for i in todo], camera)
     out[todo] = masks
     return out
 
 
-def draw_model_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.ndarray]], K: np.ndarray,
+def draw_model_outlines(image: np.ndarray, poses: Sequence[tuple[int, np.ndarray, np.ndarray]],
+                        K: Camera | np.ndarray,
                         meshes: Mapping[int, Any], colors: Sequence[tuple[int, int, int]],
                         thickness: int | None = None) -> np.ndarray:
     """Outline each model's rendered silhouette on the image.

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from deep6dpose.errors import InputError
-from deep6dpose.geometry import BOX3D_EDGES, box3d_corners, check_intrinsics, project_points
+from deep6dpose.geometry import BOX3D_EDGES, Camera, as_camera, box3d_corners, project_points
 from deep6dpose.structures import Detection, GTInstance
 
 # One colour per instance (RGB), a qualitative palette (Tableau 10) so neighbouring instances stay distinct.
@@ -158,7 +158,7 @@ def axis_length_mm(info: Mapping[str, float] | None, t: np.ndarray) -> float:
     return 0.05 * float(np.linalg.norm(np.asarray(t, np.float64)))
 
 
-def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.ndarray,
+def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: Camera | np.ndarray,
                     models_info: Mapping[Any, Mapping[str, float]] | None, show_masks: bool = True,
                     show_boxes: bool = True, show_box3d: bool = True, show_axes: bool = True,
                     show_labels: bool = True, highlight: int | None = None) -> np.ndarray:
@@ -167,7 +167,8 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
 
     Args:
         image: (H, W, 3) uint8 RGB (not modified). detections: from the predictor, in this image's pixels.
-        K: (3, 3) intrinsics in pixels of ``image``. models_info: obj_id -> BOP ``models_info`` entry (mm);
+        K: the camera of ``image``: a :class:`~deep6dpose.geometry.Camera` of its size (checked when made) or
+            its (3, 3) intrinsics in pixels (checked here). models_info: obj_id -> BOP ``models_info`` entry (mm);
             objects without an entry get no 3D box.
         show_*: switch each layer on or off. Labels read ``"<name> <score>"``.
         highlight: index of one detection to stand out: the others are drawn faded (30 % over the image), it
@@ -178,7 +179,7 @@ def draw_detections(image: np.ndarray, detections: Sequence[Detection], K: np.nd
         InputError: malformed image or K.
     """
     out = as_rgb_uint8(image)
-    K = check_intrinsics(K, out.shape[:2])
+    K = as_camera(K, out.shape[:2]).K
     layers = dict(show_masks=show_masks, show_boxes=show_boxes, show_box3d=show_box3d, show_axes=show_axes,
                   show_labels=show_labels)
     items = list(enumerate(detections))
@@ -213,20 +214,22 @@ def _draw_items(out: np.ndarray, items: Sequence[tuple[int, Detection]], K: np.n
     return out
 
 
-def draw_gt_vs_pred(image: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance], K: np.ndarray,
+def draw_gt_vs_pred(image: np.ndarray, detections: Sequence[Detection], gts: Sequence[GTInstance],
+                    K: Camera | np.ndarray,
                     models_info: Mapping[Any, Mapping[str, float]] | None, names: Mapping[int, str] | None = None,
                     show_labels: bool = True) -> np.ndarray:
     """The paper's comparison figure: ground-truth 3D boxes in green, predicted 3D boxes in red.
 
     Args:
         image: (H, W, 3) uint8 RGB. detections: predictions; gts: ground-truth instances of the image.
-        K: (3, 3) pixels. models_info: obj_id -> ``models_info`` entry (mm); objects without one are skipped.
+        K: the camera of ``image`` (a Camera or (3, 3) pixels, as :func:`draw_detections`). models_info: obj_id ->
+            ``models_info`` entry (mm); objects without one are skipped.
         names: optional obj_id -> name for the labels (predictions carry their own names).
     Returns:
         (H, W, 3) uint8 RGB, a new array.
     """
     out = as_rgb_uint8(image)
-    K = check_intrinsics(K, out.shape[:2])
+    K = as_camera(K, out.shape[:2]).K
     for g in gts:
         info = model_info(models_info, g.obj_id)
         if info is not None:

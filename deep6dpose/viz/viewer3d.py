@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from deep6dpose.errors import InputError
-from deep6dpose.geometry import check_intrinsics
+from deep6dpose.geometry import Camera, as_camera
 from deep6dpose.structures import Detection, GTInstance
 from deep6dpose.viz.overlay import GT_COLOR, as_rgb_uint8, model_info, object_color
 
@@ -220,7 +220,7 @@ class ViewerServer:
             if h is not None:
                 h.visible = bool(box.value)
 
-    def show(self, image: np.ndarray, K: np.ndarray, detections: Sequence[Detection],
+    def show(self, image: np.ndarray, K: Camera | np.ndarray, detections: Sequence[Detection],
              gts: Sequence[GTInstance] | None = None,
              meshes: Mapping[int, Any] | str | os.PathLike | None = None,
              models_info: Mapping[Any, Mapping[str, float]] | None = None,
@@ -230,7 +230,8 @@ class ViewerServer:
         """Replace the scene by one image's: camera frustum with the image, predicted and GT objects.
 
         Args:
-            image: (H, W, 3) uint8 RGB. K: (3, 3) its intrinsics, pixels.
+            image: (H, W, 3) uint8 RGB. K: its camera, a :class:`~deep6dpose.geometry.Camera` (checked when made)
+                or (3, 3) intrinsics in pixels (checked here).
             detections: predicted instances (R model-to-camera, t mm). gts: ground truth, shown semi-transparent.
             meshes: the detections' object models: {obj_id: Mesh with vertices in mm} or a BOP models folder;
                 objects without a mesh get the wireframe 3D box of their ``models_info`` entry (nothing when that
@@ -244,7 +245,7 @@ class ViewerServer:
         """
         img = as_rgb_uint8(image)
         h, w = img.shape[:2]
-        K = check_intrinsics(K, (h, w))
+        K = as_camera(K, (h, w)).K
         gts = list(gts or [])
         same_gt_set = gt_meshes is None and gt_models_info is None
         if gt_meshes is None:
