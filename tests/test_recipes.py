@@ -4,6 +4,7 @@ recipe in the checkpoint's summary (the bundled checkpoints carry theirs)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -90,14 +91,39 @@ def test_runner_runs_steps_in_order_and_stops_at_a_failure(tmp_path, monkeypatch
     calls = []
     real = recipes.subprocess.call
 
-    def call(cmd):
+    def call(cmd, env=None):
         calls.append(cmd)
-        return real([sys.executable, *cmd[3:]])  # python -m "" <args> -> python <args>
+        return real([sys.executable, *cmd[3:]], env=env)  # python -m "" <args> -> python <args>
 
     monkeypatch.setattr(recipes.subprocess, "call", call)
     assert recipe_cli.main(["objects", "--runs", str(tmp_path)]) == 3
     assert made.read_text() == "1" and len(calls) == 2
     assert "step two failed (exit 3)" in capsys.readouterr().out
+
+
+def test_each_step_runs_with_the_recipes_folders_exported(tmp_path, monkeypatch, capsys):
+    """The steps see $DATA and $RUNS as DEEP6DPOSE_DATA / DEEP6DPOSE_RUNS, so what they write records
+    ``$RUNS/...``; a root the recipe was not given is not passed on from the caller's shell."""
+    from deep6dpose.model import provenance
+
+    seen = tmp_path / "env.json"
+    code = ("import json, os; json.dump({k: v for k, v in os.environ.items() if k.startswith('DEEP6DPOSE_')}, "
+            f"open({str(seen)!r}, 'w'))")
+    monkeypatch.setitem(recipes.RECIPES, "objects", [recipes.Step("env", "deep6dpose-synth", ("-c", code), None)])
+    monkeypatch.setitem(recipes.TOOLS, "deep6dpose-synth", "")
+    real = recipes.subprocess.call
+    monkeypatch.setattr(recipes.subprocess, "call", lambda cmd, env=None: real([sys.executable, *cmd[3:]], env=env))
+    monkeypatch.setenv("DEEP6DPOSE_LMO", "/elsewhere/lmo")
+    runs, data = tmp_path / "runs", tmp_path / "data"
+    assert recipe_cli.main(["objects", "--runs", str(runs), "--data", str(data)]) == 0
+    env = json.loads(seen.read_text())
+    assert env["DEEP6DPOSE_RUNS"] == str(runs) and env["DEEP6DPOSE_DATA"] == str(data)
+    assert "DEEP6DPOSE_LMO" not in env and "DEEP6DPOSE_PHOTOS" not in env
+    assert f"DEEP6DPOSE_RUNS={runs}" in capsys.readouterr().out
+    roots = provenance.roots_from_environment(env)
+    assert provenance.portable_path(str(runs / "objects_ps" / "model.safetensors"), roots) == \
+        "$RUNS/objects_ps/model.safetensors"
+    assert provenance.portable_path(str(data / "objects_train"), roots) == "$DATA/objects_train"
 
 
 def test_mark_stores_the_recipe_and_keeps_the_weights(tmp_path):

@@ -14,7 +14,9 @@ data sets), ``$RUNS`` (training runs), ``$LMO`` (the LM-O dataset, of which only
 ``output`` is the file whose existence means the step is done (null: the tool resumes by itself, as the generator
 skips the images it has written, so the step always runs); ``note`` (optional) is one line for the dry run. A step
 whose output exists is skipped, and an interrupted training step is resumed (``--resume``), so the command can be
-re-run after any interruption. The last step, ``deep6dpose-recipe-mark``, writes the recipe's name and commands
+re-run after any interruption. Each step runs with the recipe's folders exported as ``DEEP6DPOSE_DATA``,
+``DEEP6DPOSE_RUNS``, ``DEEP6DPOSE_LMO`` and ``DEEP6DPOSE_PHOTOS`` (:func:`step_environment`), so the checkpoints it
+writes record their data and initial weights as ``$DATA/...`` and ``$RUNS/...``. The last step, ``deep6dpose-recipe-mark``, writes the recipe's name and commands
 into the checkpoint's summary (``summary["recipe"]``), as the bundled checkpoints carry it.
 
 Example:
@@ -34,9 +36,10 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 from deep6dpose.errors import InputError
+from deep6dpose.model.provenance import ROOT_VARIABLES
 
 # The console scripts a step may run, and their modules (run as ``python -m`` so the active interpreter is used).
 TOOLS = {
@@ -204,10 +207,30 @@ def plan(name: str, env: dict[str, str], folder: str | os.PathLike | None = None
     return out
 
 
+def step_environment(env: dict[str, str], base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment each step runs in: ``base`` (default ``os.environ``) plus, for every placeholder with a
+    folder, its root variable (``DEEP6DPOSE_DATA``, ``DEEP6DPOSE_RUNS``, ...; the folder made absolute), so that the
+    summary a step writes stores its paths as ``$DATA/...`` / ``$RUNS/...``
+    (:mod:`deep6dpose.model.provenance`), never this machine's folders.
+
+    >>> e = step_environment({"DATA": "/d", "RUNS": "/r", "LMO": "", "PHOTOS": ""}, base={"PATH": "/bin"})
+    >>> sorted(e.items())
+    [('DEEP6DPOSE_DATA', '/d'), ('DEEP6DPOSE_RUNS', '/r'), ('PATH', '/bin')]
+    """
+    out = dict(os.environ if base is None else base)
+    for key, var in ROOT_VARIABLES.items():
+        if env.get(key):
+            out[var] = os.path.abspath(env[key])
+        else:
+            out.pop(var, None)  # a root the recipe was not given is not one of the caller's shell either
+    return out
+
+
 def run(name: str, env: dict[str, str], dry_run: bool = False, folder: str | os.PathLike | None = None
         ) -> tuple[int, str | None]:
-    """Run (or with ``dry_run`` print) recipe ``name``'s steps in order, each as ``python -m`` its tool's module;
-    a step that is done is skipped, one that was interrupted resumes (:func:`plan`).
+    """Run (or with ``dry_run`` print) recipe ``name``'s steps in order, each as ``python -m`` its tool's module
+    with the recipe's folders exported (:func:`step_environment`); a step that is done is skipped, one that was
+    interrupted resumes (:func:`plan`).
 
     Returns:
         (exit status, the last line to print): 0 when every step ran, else the failing step's status (the rest are
@@ -216,12 +239,15 @@ def run(name: str, env: dict[str, str], dry_run: bool = False, folder: str | os.
         InputError: an unknown recipe, or a placeholder without a folder.
     """
     steps = plan(name, env, folder)
+    child_env = step_environment(env)
+    exported = [f"{var}={child_env[var]}" for var in ROOT_VARIABLES.values() if var in child_env]
+    print(f"{name}: each step runs with {' '.join(map(shlex.quote, exported))}", flush=True)
     for k, (step, argv, status) in enumerate(steps, start=1):
         print(f"[{k}/{len(steps)}] {status} {step.name}: {' '.join([step.tool, *map(shlex.quote, argv)])}",
               flush=True)
         if dry_run or status == "done":
             continue
-        rc = subprocess.call([sys.executable, "-m", TOOLS[step.tool], *argv])
+        rc = subprocess.call([sys.executable, "-m", TOOLS[step.tool], *argv], env=child_env)
         if rc != 0:
             return rc, f"step {step.name} failed (exit {rc}); run the same command again to go on from there"
     return 0, None if dry_run else f"{name}: all {len(steps)} steps done"
