@@ -9,6 +9,7 @@ image is completely hidden behind another (visib_fract 0, bbox_visib -1s). The f
 from __future__ import annotations
 
 import shutil
+import sys
 import tempfile
 import warnings
 from dataclasses import dataclass, field
@@ -20,6 +21,10 @@ import pytest
 
 from deep6dpose.data import bop
 from bop_writer import SceneWriter
+
+# the helpers other folders' tests share, importable by module name from any test (``from test_checkpoint import
+# make_ckpt``: the checkpoint builders of tests/model/test_checkpoint.py)
+sys.path.insert(0, str(Path(__file__).resolve().parent / "model"))
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 LMO = SHARED / "data" / "lmo"
@@ -101,7 +106,7 @@ SLOW_TESTS: dict[str, set[str]] = {
     "test_figures": {
         "test_compare_draws_one_colour_per_report_and_names_a_bad_item",
     },
-    "test_inference": {
+    "test_predictor": {
         "test_batch_and_threads_agree_with_single_calls",
     },
     "test_model": {
@@ -119,10 +124,10 @@ SLOW_TESTS: dict[str, set[str]] = {
         "test_shards_of_other_weights_are_rebuilt_and_a_longer_data_list_reuses_them",
         "test_shards_without_their_features_file_are_rebuilt",
     },
-    "test_render": {
+    "test_renderer": {
         "test_torchvision_can_be_imported_after_a_renderer_exists",
     },
-    "test_synth": {
+    "test_generator": {
         "test_blur_and_noise_options_take_effect",
         "test_cli_workers_resume_and_layout",
         "test_same_seed_same_sample",

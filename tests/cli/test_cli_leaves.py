@@ -8,7 +8,7 @@ import ast
 import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "deep6dpose"
 ALLOWED = {"deep6dpose.cli", "deep6dpose.cli.common"}
 

@@ -224,7 +224,7 @@ def test_torchvision_can_be_imported_after_a_renderer_exists():
             "import torchvision.ops\n"
             "print('imported')\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          cwd=Path(__file__).resolve().parents[1])
+                          cwd=Path(__file__).resolve().parents[2])
     assert proc.returncode == 0 and "imported" in proc.stdout, proc.stderr[-2000:]
 
 

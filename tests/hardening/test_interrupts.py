@@ -6,7 +6,7 @@
 * The evaluation report is written atomically: after a SIGKILL at any moment, ``report.json`` is either the
   previous file, intact, or a complete new one, never a partial file.
 
-(Training's SIGKILL resume is tested in ``tests/test_train.py``.)
+(Training's SIGKILL resume is tested in ``tests/training/test_train.py``.)
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 
 from deep6dpose.data import bop
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
 N_IMAGES = 24

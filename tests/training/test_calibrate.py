@@ -120,7 +120,7 @@ def test_calibrate_runs_the_real_network_end_to_end(tiny, tmp_path):
                                      ds.models_info, K_TINY, (H, W))
     r = subprocess.run([sys.executable, "-m", "deep6dpose.cli.calibrate", "--checkpoint", str(src), "--data",
                         str(tiny.root), "--out", str(tmp_path / "out.safetensors"), "--no-progress"],
-                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[2], timeout=300)
     assert r.returncode == 0, r.stderr
     assert "| score threshold |" in r.stdout and "score threshold 0.5 ->" in r.stdout
     record = load_checkpoint(tmp_path / "out.safetensors").summary["score_threshold"]

@@ -15,7 +15,7 @@ from deep6dpose.cli import recipe as recipe_cli
 from deep6dpose.errors import InputError
 from deep6dpose.training import recipes
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {"DATA": "/nonexistent/data", "RUNS": "/nonexistent/runs", "LMO": "/nonexistent/lmo",
        "PHOTOS": "/nonexistent/photos"}
 

@@ -16,7 +16,7 @@ from deep6dpose.training import recipes
 from deep6dpose.model.checkpoint import read_metadata
 from deep6dpose.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {"DATA": "/nonexistent/data", "RUNS": "/nonexistent/runs", "LMO": "/nonexistent/lmo",
        "PHOTOS": "/nonexistent/photos"}
 

@@ -148,7 +148,7 @@ from deep6dpose.model import checkpoint as C  # noqa: E402
 from deep6dpose.model.config import ModelConfig, paper_config  # noqa: E402
 from deep6dpose.errors import InputError  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 BUNDLED = sorted((REPO / "assets" / "checkpoints").glob("*.safetensors"))
 
 

@@ -533,7 +533,7 @@ def test_occluders_keep_the_visibility_ground_truth_exact(models, photo_dir, tmp
     assert n_occluded >= 3
 
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LMO_MODELS = REPO.parent / "shared" / "data" / "lmo" / "models"
 
 

@@ -16,7 +16,7 @@ from deep6dpose.data.bop import load_ply
 from deep6dpose.inference.pnp import solve_pose
 from deep6dpose.geometry.symmetry import axis_rotation, canonical_pose
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OBJECTS = ROOT / "assets" / "objects"
 SHARED_LMO = ROOT.parent / "shared" / "data" / "lmo" / "models"
 

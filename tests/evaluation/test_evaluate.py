@@ -28,7 +28,7 @@ from deep6dpose.metrics import box_iou
 from deep6dpose.structures import Detection
 from bop_writer import SceneWriter
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED = Path(__file__).resolve().parents[3] / "shared"
 LMO = SHARED / "data" / "lmo"
 H, W = 96, 128
 K = np.array([[200.0, 0.0, 64.0], [0.0, 200.0, 48.0], [0.0, 0.0, 1.0]])
@@ -278,7 +278,7 @@ def test_cli_score_sweep_adds_the_table_from_the_run_threshold_up(tiny_bop, tmp_
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "deep6dpose.cli.evaluate", *args], capture_output=True, text=True,
-                          cwd=Path(__file__).resolve().parents[1], timeout=120)
+                          cwd=Path(__file__).resolve().parents[2], timeout=120)
 
 
 def test_cli_targets_evaluate_the_listed_images_and_refuse_a_second_protocol(tiny_bop, tmp_path, oracle_cli, capsys):
@@ -361,7 +361,7 @@ def test_set_changes_test_time_fields_only_and_checks_their_values(tmp_path, cap
     refuses fields the weights depend on and values outside a checkpoint's limits, by name."""
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     common = ["--checkpoint", str(root / "assets" / "checkpoints" / "objects.safetensors"), "--data",
               str(root / "assets" / "samples"), "--split", "test", "--max-images", "2", "--no-progress"]
     assert EC.main([*common, "--out", str(tmp_path / "a")]) == 0

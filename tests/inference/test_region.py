@@ -19,7 +19,7 @@ from deep6dpose.metrics import re as rotation_error
 
 pytest.importorskip("moderngl")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OBJECTS = ROOT / "assets" / "objects"
 BUNDLED = ROOT / "assets" / "checkpoints" / "objects.safetensors"
 SAMPLE = ROOT / "assets" / "samples" / "test" / "000000" / "rgb" / "000000.jpg"

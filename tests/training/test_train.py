@@ -67,7 +67,7 @@ def test_resume_after_sigkill_reaches_the_same_state(data: Path, tmp_path: Path)
     n = 12
     a, b = tmp_path / "a", tmp_path / "b"
     cmd = [sys.executable, "-m", "deep6dpose.cli.train"]
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     subprocess.run(cmd + args(data, a, n, "--checkpoint-every-iters", "3"), check=True, env=env, timeout=300)
     proc = subprocess.Popen(cmd + args(data, b, n, "--checkpoint-every-iters", "3"), env=env)
     deadline = time.time() + 240
@@ -90,7 +90,7 @@ def test_ddp_on_gloo_with_two_processes(data: Path, tmp_path: Path):
     torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
     assert torchrun, "torchrun comes with torch"
     out = tmp_path / "ddp"
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep6dpose.cli.train"] + args(data, out, 3),
                        env=env, timeout=300, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -122,7 +122,7 @@ def test_a_signal_to_the_process_group_saves_before_stopping(data: Path, tmp_pat
     """A scheduler's SIGTERM or a terminal's Ctrl-C reaches the DataLoader workers too; the run must still save
     and exit 0."""
     out = tmp_path / "int"
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     cmd = [sys.executable, "-m", "deep6dpose.cli.train"] + args(data, out, 400, "--checkpoint-every-iters", "2")
     cmd[cmd.index("--workers") + 1] = "1"
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)

@@ -13,7 +13,7 @@ from deep6dpose.metrics import add
 from deep6dpose.inference.refine import refine_pose, refine_poses, silhouette_cost, surface_points
 from deep6dpose.geometry.symmetry import axis_rotation
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OBJECTS = ROOT / "assets" / "objects"
 BUNDLED = ROOT / "assets" / "checkpoints" / "objects.safetensors"
 SAMPLE = ROOT / "assets" / "samples" / "test" / "000000" / "rgb" / "000000.jpg"
