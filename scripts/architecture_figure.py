@@ -24,7 +24,8 @@ STAGES = [
     ("app", ["app/", "viz/", "pages/"], "Streamlit pages:\npredict, ground truth,\nevaluate, 3D viewer"),
 ]
 ARTEFACTS = ["BOP\nfolder", "check-\npoint", "Detec-\ntions", "report"]
-FOUNDATION = [("geometry/", "camera, so3, projection, symmetry"), ("model/", "config, network, checkpoint"),
+FOUNDATION = [("geometry/", "camera, so3, projection, symmetry"),
+              ("model/", "config, network, transform (resize + K), checkpoint"),
               ("top level", "errors, structures, fileio, images, video, threads")]
 
 
