@@ -61,6 +61,11 @@ def parse_args(argv: list[str] | None = None) -> TrainOptions:
     p.add_argument("--stop-at", type=int, default=d["stop_at"], metavar="N",
                    help="stop (and save, resumable) at iteration N, keeping the lr schedule of --iterations (0: off)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--qat", action="store_true",
+                   help="quantisation-aware fine-tune of the --init network's backbone + FPN for int8 (FX fake "
+                        "quantisers, deep6dpose.model.quantize); its checkpoint loads as an int8 network")
+    p.add_argument("--qat-freeze-observers", type=float, default=d["qat_freeze_observers"], metavar="FRACTION",
+                   help="with --qat: fix the activation ranges after this fraction of --iterations (default 0.5)")
     return parse_options(p, argv, TrainOptions)
 
 

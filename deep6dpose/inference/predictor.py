@@ -111,7 +111,7 @@ class Predictor:
                  refine: bool | str = False, object_points: Mapping[int, np.ndarray] | None = None,
                  config_overrides: Mapping[str, Any] | None = None,
                  models: str | os.PathLike | Mapping[int, str | os.PathLike] | None = None,
-                 viewpoint_cache: str | os.PathLike | None = None) -> None:
+                 viewpoint_cache: str | os.PathLike | None = None, int8: str = "auto") -> None:
         """class_agnostic_nms: None keeps the checkpoint's ``config.class_agnostic_nms``; False turns NMS across
         classes off; an IoU in (0, 1] turns it on with that threshold.
         pose_source: None keeps the checkpoint's ``config.pose_source``; ``"regress"``, ``"pnp"`` or ``"auto"``
@@ -121,7 +121,11 @@ class Predictor:
             checkpoint's objects for the refinement (:meth:`set_models`); viewpoint_cache: where their viewpoint
             models are cached (default :func:`deep6dpose.inference.viewpoints.default_cache_dir`).
         config_overrides: other values of the checkpoint's test-time config fields
-        (:data:`deep6dpose.model.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``."""
+        (:data:`deep6dpose.model.config.TEST_TIME_FIELDS`), e.g. ``{"rpn_post_nms_top_n_test": 100}``.
+        int8: for a checkpoint with an int8 backbone (``config.quantization == "qat_int8"``): ``"auto"`` runs it
+        in int8 where torch's int8 kernels run (the CPU) and emulates it in float32 elsewhere, with a warning;
+        ``"require"`` refuses (:class:`~deep6dpose.errors.CheckpointError`) where int8 cannot run; ``"emulate"``
+        always emulates (:func:`deep6dpose.model.quantize.int8_network`)."""
         self.device = _pick_device(device)
         if config_overrides:
             ckpt = dataclasses.replace(ckpt, config=_test_time_config(ckpt.config, config_overrides))
@@ -132,7 +136,7 @@ class Predictor:
                 raise InputError("pose_source 'pnp' needs a checkpoint with a coordinate head (config.coords_head); "
                                  "this one has none")
             ckpt = dataclasses.replace(ckpt, config=ckpt.config.replace(pose_source=pose_source))
-        self.model = model_from_checkpoint(ckpt).to(self.device).eval()
+        self.model = model_from_checkpoint(ckpt, device=self.device, int8=int8).to(self.device).eval()
         if class_agnostic_nms is not None:
             iou = None if class_agnostic_nms is False else float(class_agnostic_nms)
             if iou is not None and not 0.0 < iou <= 1.0:
@@ -220,12 +224,12 @@ class Predictor:
                         refine: bool | str = False, object_points: Mapping[int, np.ndarray] | None = None,
                         config_overrides: Mapping[str, Any] | None = None,
                         models: str | os.PathLike | Mapping[int, str | os.PathLike] | None = None,
-                        viewpoint_cache: str | os.PathLike | None = None) -> "Predictor":
+                        viewpoint_cache: str | os.PathLike | None = None, int8: str = "auto") -> "Predictor":
         """Load a checkpoint file (safetensors; pickles are refused) onto ``device`` ("auto", "cpu", "cuda");
         ``models``: the objects' BOP models folder, for ``refine=True`` (see :meth:`set_models`)."""
         return cls(load_checkpoint(path), device=device, optimize=optimize, class_agnostic_nms=class_agnostic_nms,
                    pose_source=pose_source, refine=refine, object_points=object_points,
-                   config_overrides=config_overrides, models=models, viewpoint_cache=viewpoint_cache)
+                   config_overrides=config_overrides, models=models, viewpoint_cache=viewpoint_cache, int8=int8)
 
     @property
     def pose_source(self) -> str:

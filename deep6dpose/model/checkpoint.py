@@ -95,10 +95,14 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint, dtype: torch.dtyp
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {
-        k: (v.detach().to("cpu", dtype) if v.is_floating_point() else v.detach().cpu()).contiguous()
-        for k, v in ckpt.state_dict.items()
-    }
+    tensors: dict[str, torch.Tensor] = {}
+    seen: set[int] = set()
+    for k, v in ckpt.state_dict.items():
+        t = (v.detach().to("cpu", dtype) if v.is_floating_point() else v.detach().cpu()).contiguous()
+        if t.untyped_storage().data_ptr() in seen:
+            t = t.clone()  # safetensors refuses shared storage (an int8 network's shared quantisers)
+        seen.add(t.untyped_storage().data_ptr())
+        tensors[k] = t
     meta = {_META_KEY: json.dumps(ckpt.metadata())}
     with atomic_output(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -566,8 +570,13 @@ def _check_class_count(path: Path | str, state: dict[str, torch.Tensor], classes
         )
 
 
-def model_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:
+def model_from_checkpoint(ckpt: Checkpoint, device: torch.device | str = "cpu", int8: str = "auto"
+                          ) -> torch.nn.Module:
     """Build the network of a checkpoint and load its weights (strict: shapes must match the class count).
+
+    A checkpoint with ``config.quantization == "qat_int8"`` gives the int8 network of
+    :func:`deep6dpose.model.quantize.int8_network` (``int8``: ``"auto"``, ``"require"`` or ``"emulate"``, see
+    there), already on ``device`` and in eval mode; other networks come back in float32 on the CPU.
 
     Raises:
         CheckpointError: a config out of range or over the memory budget (:func:`validate_config`); tensors
@@ -581,6 +590,12 @@ def model_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:
     except InputError as e:
         raise CheckpointError(f"checkpoint of {len(ckpt.classes)} classes: {e}") from None
     model = build_model(ckpt.config.replace(backbone_weights=None), num_classes=len(ckpt.classes))
+    if ckpt.config.quantization != "none":
+        from deep6dpose.model.quantize import int8_network
+
+        model, _ = int8_network(model, ckpt.state_dict, device=device, int8=int8,  # type: ignore[arg-type]
+                                where=f"checkpoint of {len(ckpt.classes)} classes")
+        return model
     try:
         model.load_state_dict(ckpt.state_dict, strict=True)
     except RuntimeError:

@@ -27,6 +27,7 @@ Centre = Literal["box_centre", "offset"]
 Depth = Literal["focal", "box"]
 Symmetry = Literal["none", "min"]
 PoseSource = Literal["regress", "pnp", "auto"]
+Quantization = Literal["none", "qat_int8"]
 
 
 @dataclass
@@ -58,6 +59,9 @@ class ModelConfig:
     fpn: bool = True
     fpn_channels: int = 128
     frozen_backbone_blocks: int = 4  # leading backbone blocks kept frozen (ImageNet features)
+    # "qat_int8": the backbone (body + FPN) was trained quantisation-aware and runs in int8
+    # (:mod:`deep6dpose.model.quantize`); the checkpoint then holds its fake quantisers' state
+    quantization: Quantization = "none"
     # Input (the network sees images at their native resolution; the Predictor rescales larger ones)
     max_size: int = 640  # the longest image side the Predictor feeds the network
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)

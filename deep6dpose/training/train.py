@@ -17,6 +17,7 @@ state file's I/O.
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import signal
@@ -39,6 +40,7 @@ from deep6dpose.errors import Deep6DPoseError, InputError
 from deep6dpose.geometry.symmetry import symmetry_rotations
 from deep6dpose.fileio import atomic_output
 from deep6dpose.model.network import build_model, count_parameters, weighted_loss
+from deep6dpose.model.quantize import QUANTIZATION, freeze_observers, is_qat, prepare_qat, quantization_summary
 from deep6dpose.training.engine import (LoopSettings, LoopState, fit, lr_factor, subsample_history,
                                         write_history)
 
@@ -116,6 +118,8 @@ class TrainOptions:
     time_limit_min: float = 0.0
     stop_at: int = 0  # stop (resumable) at this iteration, keeping the schedule of iterations
     no_progress: bool = False
+    qat: bool = False  # quantisation-aware fine-tune of the backbone + FPN for int8 (needs --init)
+    qat_freeze_observers: float = 0.5  # fraction of iterations after which the activation ranges stay fixed
 
 
 def build_config(args: TrainOptions) -> ModelConfig:
@@ -243,15 +247,24 @@ def setup(args: TrainOptions) -> TrainRun:
     init_ckpt = load_checkpoint(args.init) if args.init else None
     # a fine-tune keeps the network of its --init checkpoint (e.g. its coordinate head); --set still applies
     cfg = with_overrides(init_ckpt.config, args.set) if init_ckpt is not None else build_config(args)
+    if args.qat and init_ckpt is None:
+        raise InputError("--qat fine-tunes a trained network for int8: give the float checkpoint with --init")
+    quantized = args.qat or cfg.quantization != "none"
     model = build_model(cfg, num_classes=len(classes))
     model.roi_heads.set_symmetries(
         {k: [torch.from_numpy(r) for r in v] for k, v in symmetry_rotations(classes, models_info).items()},
         len(classes) + 1,
     )
     init_record: dict[str, Any] | None = None  # what the --init checkpoint had been trained with, kept in ours
+    if quantized and init_ckpt is not None and init_ckpt.config.quantization != "none":
+        prepare_qat(model)  # an int8 checkpoint fine-tuned further: its quantisers' state is part of its weights
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt.state_dict)
         init_record = {"from": str(args.init), **{k: v for k, v in init_ckpt.summary.items() if k != "loss_history"}}
+    if quantized and not is_qat(model):
+        prepare_qat(model)
+    if quantized:
+        cfg = cfg.replace(quantization=QUANTIZATION)
     model.to(device)
     frozen = freeze_parameters(model, args.freeze)
     if rank == 0 and args.freeze:
@@ -349,8 +362,12 @@ def save_state(run: TrainRun, state: LoopState, final: bool = False) -> None:
     }
     if run.init_record is not None:
         summary["init"] = run.init_record
+    if run.cfg.quantization != "none":
+        summary["quantization"] = quantization_summary()
+    # an int8 network's quantisers (scales, observed ranges) are kept in float32, hence its weights too
     save_checkpoint(run.out / MODEL_FILE,
-                    make_checkpoint(run.model, run.cfg, run.classes, run.models_info, run.datasets, summary))
+                    make_checkpoint(run.model, run.cfg, run.classes, run.models_info, run.datasets, summary),
+                    dtype=torch.float32 if run.cfg.quantization != "none" else torch.float16)
     write_history(run.out, state.history)
 
 
@@ -389,10 +406,21 @@ def train(args: TrainOptions) -> Path:
         checkpoint_every_steps=args.checkpoint_every_iters, save_every_epoch=False, loss_name="loss",
         rate_name="img_per_s")
     run.model.train()
+    freeze_at = math.ceil(args.qat_freeze_observers * args.iterations)
+
+    def step(batch: tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]
+             ) -> tuple[torch.Tensor, dict[str, float], int]:
+        if run.cfg.quantization != "none" and state.step == freeze_at:
+            # the last iterations train the weights for fixed activation scales (the ones int8 will use)
+            n = freeze_observers(run.model)
+            if run.main_process:
+                print(f"iteration {state.step}: activation ranges of {n} quantisers fixed", flush=True)
+        return train_step(run, batch)
+
     fit(state, settings, epoch_batches=lambda epoch, start: epoch_loader(run, epoch, start),
         optimizer=run.optimizer, params=run.params,
         lr_at=lambda it: args.lr * lr_factor(it, args.iterations, args.lr_steps, args.warmup, args.schedule),
-        step=lambda batch: train_step(run, batch), save=lambda final: save_state(run, state, final), on_step=on_step)
+        step=step, save=lambda final: save_state(run, state, final), on_step=on_step)
     if bar is not None:
         bar.close()
     if run.world > 1:
