@@ -28,7 +28,8 @@ their calls, so drift of the machine hits all of them alike:
         --out-json out/bench_inference_busy.json --out-md out/bench_inference_busy.md
 
 ``--test-proposals N`` and ``--variant KEY=JSON[,KEY=JSON]`` add rows of the checkpoint with test-time settings
-changed (``--variant max_size=480``: the network sees the image at 480 px on its long side).
+changed (``--variant max_size=480``: the network sees the image at 480 px on its long side). ``--checkpoint`` may be
+given more than once (a float checkpoint and its int8 fine-tune, say): each gets the same rows, measured in turn.
 """
 
 from __future__ import annotations
@@ -266,7 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random-score-threshold", type=float, default=None,
                    help="score threshold of the random-weight rows (default: each preset's; 0 gives the worst case, "
                         "box_detections_per_img detections)")
-    p.add_argument("--checkpoint", default=None, help="a trained fast checkpoint to measure too")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="a trained fast checkpoint to measure too (repeatable: each gets its rows, in this order; "
+                        "--busy measures the first)")
     p.add_argument("--score-threshold", type=float, default=None, help="threshold of the checkpoint row (default: its own)")
     p.add_argument("--compare-unoptimized", action="store_true",
                    help="also time the checkpoint with Predictor(optimize=False), the network as trained")
@@ -381,8 +384,8 @@ def busy_worker(a: argparse.Namespace) -> int:
     if a.checkpoint:
         from deep6dpose.inference.predictor import Predictor
 
-        pr = Predictor.from_checkpoint(a.checkpoint, device=device)
-        name, thr = f"{pr.config.name}, trained ({Path(a.checkpoint).name})", a.score_threshold
+        pr = Predictor.from_checkpoint(a.checkpoint[0], device=device)
+        name, thr = f"{pr.config.name}, trained ({Path(a.checkpoint[0]).name})", a.score_threshold
     else:
         preset = a.presets[0] if a.presets else "fast"
         pr = random_predictor(preset, a.num_classes, device)
@@ -515,13 +518,15 @@ def main(argv: list[str] | None = None) -> int:
         variants: list[tuple[bool, dict[str, Any]]] = [(True, {})] + ([(False, {})] if a.compare_unoptimized else [])
         variants += [(True, {"rpn_post_nms_top_n_test": int(k)}) for k in a.test_proposals]
         variants += [(True, variant_overrides(v)) for v in a.variant]
-        for optimize, overrides in variants:
+        for ckpt, (optimize, overrides) in [(c, v) for c in a.checkpoint for v in variants]:
             # test-time-only settings (e.g. the RoIs the box head sees, the network's input size); they can change
             # the outputs, so their accuracy is measured by deep6dpose-evaluate --set, not here
-            pr = Predictor.from_checkpoint(a.checkpoint, device=device, optimize=optimize,
+            pr = Predictor.from_checkpoint(ckpt, device=device, optimize=optimize,
                                            config_overrides=overrides or None)
-            name = (f"fast, trained ({Path(a.checkpoint).name})" if pr.config.name == "fast"
+            name = (f"fast, trained ({Path(ckpt).name})" if pr.config.name == "fast"
                     else f"{pr.config.name}, trained")
+            if pr.config.quantization != "none":
+                name += f", {pr.config.quantization} backbone ({type(pr.model.backbone).__name__})"
             if not optimize:
                 name += ", optimize=False"
             name += "".join(f", {k}={json.dumps(v)}" for k, v in overrides.items())
@@ -531,6 +536,7 @@ def main(argv: list[str] | None = None) -> int:
             row = measure(name, call, pr.model, pr, n, a.warmup, a.iterations, bd, sync)
             row.update(kind="deep6dpose", preset=pr.config.name, weights="trained", optimize=optimize,
                        rpn_post_nms_top_n_test=pr.model.rpn._post_nms_top_n["testing"], overrides=overrides,
+                       checkpoint=Path(ckpt).name, quantization=pr.config.quantization,
                        score_threshold=pr.score_threshold if a.score_threshold is None else a.score_threshold)
             rows.append(row)
             del pr, call
