@@ -134,6 +134,7 @@ SLOW_TESTS: dict[str, set[str]] = {
         "test_a_few_steps_write_a_usable_checkpoint_and_history",
         "test_a_signal_to_the_process_group_saves_before_stopping",
         "test_ddp_on_gloo_with_two_processes",
+        "test_qat_fine_tune_writes_an_int8_checkpoint",
         "test_resume_after_sigkill_reaches_the_same_state",
         "test_stop_at_saves_a_resumable_state_on_the_full_schedule",
     },

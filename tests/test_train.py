@@ -190,3 +190,28 @@ def test_each_training_cli_parses_into_its_typed_options(module: str):
         if name not in ("data", "out", "checkpoint"):
             assert getattr(opts, name) == default, name
     assert opts.data == ["D"] and opts.out == "O"
+
+
+def test_qat_fine_tune_writes_an_int8_checkpoint(data: Path, tmp_path: Path, capsys):
+    """--qat fine-tunes a float checkpoint quantisation-aware: the activation ranges are fixed at the stated
+    fraction, the checkpoint says what it is and loads as an int8 network, and it can be fine-tuned further."""
+    from deep6dpose.model import quantize
+
+    base = tmp_path / "float"
+    assert main(args(data, base, 2)) == 0
+    assert main(args(data, tmp_path / "none", 2, "--qat")) == 2  # nothing to quantise: one clear error
+    assert "--init" in capsys.readouterr().err
+    out = tmp_path / "qat"
+    assert main(args(data, out, 4, "--init", str(base / "model.safetensors"), "--qat",
+                     "--qat-freeze-observers", "0.5")) == 0
+    assert "iteration 2: activation ranges of " in capsys.readouterr().out
+    p = Predictor.from_checkpoint(out / "model.safetensors", device="cpu", int8="emulate")
+    assert p.config.quantization == "qat_int8" and p.summary["quantization"]["scheme"] == "qat_int8"
+    fqs = quantize._fake_quantizers(p.model)
+    assert fqs and all(int(fq.observer_enabled) == 0 for fq in fqs)  # the ranges int8 will use, fixed
+    if quantize.int8_unavailable_reason() is None:
+        assert not quantize.is_qat(Predictor.from_checkpoint(out / "model.safetensors", device="cpu").model)
+    again = tmp_path / "qat2"
+    assert main(args(data, again, 1, "--init", str(out / "model.safetensors"))) == 0  # stays int8
+    assert Predictor.from_checkpoint(again / "model.safetensors", device="cpu",
+                                     int8="emulate").config.quantization == "qat_int8"
