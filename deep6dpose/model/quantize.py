@@ -102,8 +102,8 @@ def _relu6_to_relu(backbone: nn.Module) -> set[str]:
     torch's FX flow fuses a convolution with a following ReLU into one int8 kernel whose output quantiser sees the
     activation; a ReLU6 is not fused, and its int8 version keeps the scale of the convolution's *unclipped* output
     (its own quantiser is dropped at conversion): the emulated network and the int8 one then differ (measured on
-    the bundled ``objects`` backbone: 15-30% mean relative difference of the FPN maps). The clip at 6 is kept by
-    the fixed [0, 6] output range of :func:`_fix_relu6_ranges`.
+    the bundled ``objects`` backbone, calibrated on a sample render: mean relative difference 0.30 of the finest
+    FPN map). The clip at 6 is kept by the fixed [0, 6] output range of :func:`_fix_relu6_ranges`.
     """
     names: set[str] = set()
     for prefix, seq in [(n, m) for n, m in backbone.named_modules() if isinstance(m, nn.Sequential)]:
@@ -279,7 +279,9 @@ def _load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], where: str
 def quantization_summary() -> dict[str, Any]:
     """What a checkpoint's summary records of its int8 scheme."""
     return {"scheme": QUANTIZATION, "quantised": "backbone (MobileNetV2 body + FPN)", "engine": ENGINE,
-            "weights": "int8 per-channel symmetric", "activations": "uint8 per-tensor (moving-average ranges)",
+            "weights": "int8 per-channel symmetric",
+            "activations": "uint8 per-tensor, 0-255 (moving-average ranges; convolution + ReLU6 as fused "
+                           "convolution + ReLU of fixed range [0, 6])",
             "tool": "torch.ao.quantization.quantize_fx (prepare_qat_fx / convert_fx)"}
 
 
