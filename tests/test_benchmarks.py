@@ -91,6 +91,24 @@ def test_bench_inference_variant_rows_apply_test_time_settings(tmp_path):
     assert variant["rpn_post_nms_top_n_test"] == 5 and "max_size=64" in variant["name"] and variant["name"] in md
 
 
+def test_bench_inference_gives_each_checkpoint_its_rows(tmp_path):
+    from test_checkpoint import make_ckpt
+
+    from deep6dpose.model.checkpoint import save_checkpoint
+
+    a, b = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    save_checkpoint(a, make_ckpt(seed=2))
+    save_checkpoint(b, make_ckpt(seed=3))
+    rec, md, _ = _run("bench_inference", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--num-images", "1",
+                      "--threads", "1", "--warmup", "0", "--iterations", "1", "--presets", "--no-reference",
+                      "--breakdown-iterations", "0", "--checkpoint", str(a), "--checkpoint", str(b),
+                      "--test-proposals", "7")
+    assert [(r["checkpoint"], r["rpn_post_nms_top_n_test"]) for r in rec["rows"]] == [
+        ("a.safetensors", rec["rows"][0]["rpn_post_nms_top_n_test"]), ("a.safetensors", 7),
+        ("b.safetensors", rec["rows"][2]["rpn_post_nms_top_n_test"]), ("b.safetensors", 7)]
+    assert all(r["quantization"] == "none" for r in rec["rows"]) and md.count("b.safetensors") >= 2
+
+
 def test_bench_inference_variant_refuses_a_training_field(monkeypatch):
     monkeypatch.syspath_prepend(str(BENCH))
     import bench_inference
