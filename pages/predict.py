@@ -4,6 +4,7 @@ the results."""
 import streamlit as st
 
 from deep6dpose.app import support as sup
+from deep6dpose.app.text import neutralize
 
 from deep6dpose.app.uploads import image_size_of
 from deep6dpose.app.sidebar import (overlay_meshes, possessive, sidebar_checkpoint, sidebar_intrinsics,
@@ -35,9 +36,9 @@ files = ([(u.name, u.getvalue()) for u in uploads or []] + [(n, samples[n].read_
 for n in picked:  # a bundled sample of other objects: its detections are guesses, say so (as Ground truth does)
     problems = sup.sample_object_problems(n, predictor.names, predictor.models_info)
     if problems:
-        st.warning(f"{n}: this bundled sample's ground truth names other objects than "
-                   f"{possessive(checkpoint_path.stem)}, "
-                   "so the detections below cannot be right: " + "; ".join(problems))
+        st.warning(neutralize(f"{n}: this bundled sample's ground truth names other objects than "  # names: text
+                              f"{possessive(checkpoint_path.stem)}, "
+                              "so the detections below cannot be right: " + "; ".join(problems)))
 threshold = sidebar_threshold(predictor)
 objects = sidebar_object_models(predictor)
 refine_points = sidebar_refine(predictor, objects)

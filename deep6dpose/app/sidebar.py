@@ -53,7 +53,7 @@ def load_predictor(path: str, mtime_ns: int, pose_source: str | None = None) -> 
 def _load(path: Path, label: str, pose_source: str | None = None) -> Any:
     """:func:`load_predictor` with its spinner in the sidebar, under the checkpoint picker (not over the page's
     uploader)."""
-    with st.sidebar, st.spinner(f"Loading the checkpoint {label} ..."):
+    with st.sidebar, st.spinner(f"Loading the checkpoint {neutralize(label)} ..."):
         return load_predictor(str(path), path.stat().st_mtime_ns, *(() if pose_source is None else (pose_source,)))
 
 
@@ -116,7 +116,7 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
             try:
                 path, label = sup.store_upload(up.getvalue(), up.name), up.name
             except InputError as e:
-                st.sidebar.error(str(e))
+                st.sidebar.error(neutralize(e))
                 ss["_ckpt_active"] = None
                 return None, None
             ss["_ckpt_uploaded"] = (str(path), label)
@@ -126,9 +126,9 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 ss["_ckpt_lease"] = sup.UploadLease(path)  # the file goes when the session does
         elif earlier is not None and Path(earlier[0]).is_file():  # uploaded on another page
             path, label = Path(earlier[0]), earlier[1]
-            st.sidebar.caption(f"Using {label}, uploaded earlier (drop another file to replace it)")
+            st.sidebar.caption(f"Using {neutralize(label)}, uploaded earlier (drop another file to replace it)")
         elif ss.get("_ckpt_refused"):  # refused (and deleted) on another page
-            st.sidebar.error(ss["_ckpt_refused"])
+            st.sidebar.error(neutralize(ss["_ckpt_refused"]))
             ss["_ckpt_active"] = None
             return None, None
         else:
@@ -154,12 +154,12 @@ def sidebar_checkpoint() -> tuple[Any | None, Path | None]:
                 pnp_note(predictor)
     except Deep6DPoseError as e:
         message = named(str(e), path, label)
-        st.sidebar.error(message)
+        st.sidebar.error(neutralize(message))  # the file's own name and what it holds: text
         _discard_refused(path, message)
         return None, path
     except Exception as e:  # noqa: BLE001 - a foreign file can fail deep inside safetensors; one message
         message = named(f"cannot load checkpoint ({type(e).__name__}: {e})", path, label)
-        st.sidebar.error(message)
+        st.sidebar.error(neutralize(message))  # the file's own name and what it holds: text
         _discard_refused(path, message)
         return None, path
     st.sidebar.caption(f"{len(predictor.classes)} objects, trained at {predictor.image_size[1]}x"
@@ -217,9 +217,10 @@ def sidebar_threshold(predictor: Any) -> float:
     value = st.sidebar.slider("Score threshold", 0.05, 1.0, step=0.05,
                               **persistent("score_threshold", calibrated, on_change=_threshold_set_by_user))
     if abs(value - calibrated) < 1e-9:
-        st.sidebar.caption(f"{'Set to ' if switched else ''}{possessive(name)} calibrated threshold ({calibrated:.2f})")
+        st.sidebar.caption(f"{'Set to ' if switched else ''}{neutralize(possessive(name))} calibrated threshold "
+                           f"({calibrated:.2f})")
     else:
-        st.sidebar.caption(f"Your threshold; {possessive(name)} calibrated one is {calibrated:.2f}")
+        st.sidebar.caption(f"Your threshold; {neutralize(possessive(name))} calibrated one is {calibrated:.2f}")
         st.sidebar.button(f"Use {calibrated:.2f}", key="thr_calibrated", on_click=_use_calibrated,
                           args=(calibrated,))
     return float(value)
@@ -247,10 +248,10 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
         except InputError as e:
             st.error(neutralize(str(e)))
             found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, None)
-        for line in found.problems[:8]:
-            st.caption(line)
+        for line in found.problems[:8]:  # names from the folder's models_info, its path: text
+            st.caption(neutralize(line))
     (st.sidebar.warning if found.problems or (typed.strip() and found.folder is None) else st.sidebar.caption)(
-        found.note)
+        neutralize(found.note))
     return found
 
 
@@ -385,7 +386,7 @@ def sidebar_intrinsics(predictor: Any, example_size: tuple[int, int] | None) -> 
             if up is not None:
                 ss["_k_file"] = (up.name, up.getvalue())
             elif ss.get("_k_file") is not None:  # uploaded on another page
-                st.caption(f"Using {ss['_k_file'][0]}, uploaded earlier (drop another file to replace it).")
+                st.caption(f"Using {neutralize(ss['_k_file'][0])}, uploaded earlier (drop another file to replace it).")
             else:
                 st.caption("No file yet: using the checkpoint default.")
             if ss.get("_k_file") is not None:

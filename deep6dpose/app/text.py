@@ -5,12 +5,12 @@ span.
 
 :func:`md_escape`: every Markdown and HTML character backslash-escaped (the string shows as typed).
 :func:`neutralize`: for whole messages, which tests and users read verbatim: only what can fetch, link or inject
-(images, links, HTML, code spans) is escaped.
+(images, links and link definitions, bare URLs that GFM turns into links, HTML, code spans) is escaped.
 
 >>> md_escape("a_b `x` ![i](http://h/i.png)")
 'a\\\\_b \\\\`x\\\\` \\\\!\\\\[i\\\\]\\\\(http\\\\://h/i\\\\.png\\\\)'
 >>> neutralize("f.png: ![i](http://h/i.png) <img src=x>")
-'f.png: !\\\\[i]\\\\(http://h/i.png) \\\\<img src=x>'
+'f.png: !\\\\[i]\\\\(http:\\\\/\\\\/h/i.png) \\\\<img src=x>'
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ import re
 from typing import Any
 
 _MARKDOWN = re.compile(r"([\\`*_{}\[\]()<>#+\-.!|~$&:])")
+_SCHEME = re.compile(r"(?<=[A-Za-z0-9])://")  # the scheme of a bare URL
+_WWW = re.compile(r"\bwww\.", re.IGNORECASE)
 
 
 def md_escape(s: Any) -> str:
@@ -29,7 +31,9 @@ def md_escape(s: Any) -> str:
 def neutralize(s: Any) -> str:
     """A message with its images, links, HTML tags and code spans disarmed, the rest left as it reads."""
     s = str(s).replace("\\", "\\\\")
-    return s.replace("![", "!\\[").replace("](", "]\\(").replace("<", "\\<").replace("`", "\\`")
+    s = s.replace("![", "!\\[").replace("](", "]\\(").replace("]:", "]\\:").replace("<", "\\<").replace("`", "\\`")
+    s = _SCHEME.sub(r":\\/\\/", s)  # http://host: GFM would link it; http:\/\/ reads the same
+    return _WWW.sub(lambda m: m.group(0)[:-1] + "\\.", s)
 
 
 def os_error_line(e: OSError, path: Any) -> str:

@@ -13,6 +13,7 @@ import streamlit as st
 
 from deep6dpose.errors import Deep6DPoseError
 from deep6dpose.structures import Detection, GTInstance
+from deep6dpose.app.text import md_escape, neutralize
 from deep6dpose.app.widgets import persistent, show_error
 
 
@@ -64,14 +65,14 @@ def viewer_panel(image: np.ndarray, K: np.ndarray, detections: Sequence[Detectio
             title=title, gt_meshes=gt_models_dir if gt_models_dir is not None else models_dir,
             gt_models_info=gt_models_info if gt_models_info is not None else models_info)
     except ViewerStopped as e:  # the server shut down under this session three times: say so, keep serving
-        st.warning(f"3D viewer unavailable: {e}")
+        st.warning(neutralize(f"3D viewer unavailable: {e}"))
         return
     except Deep6DPoseError as e:
         show_error(e, "3D viewer")
         return
     except OSError as e:  # no free port, interface not available
-        st.warning(f"3D viewer unavailable: {e}")
+        st.warning(neutralize(f"3D viewer unavailable: {e}"))
         return
-    st.markdown(f"**3D view** of *{title}*: [open in a new tab]({viewer.url}) "
+    st.markdown(f"**3D view** of *{md_escape(title)}*: [open in a new tab]({viewer.url}) "
                 f"(predicted in colour{', ground truth green' if gts else ''}; drag to orbit)")
     st.iframe(viewer.url, height=height)

@@ -139,9 +139,9 @@ def _evaluation_result(report: Any, rpath: str, n: int, dt: float, split: str | 
 
     done = n if done is None else int(done)
     if done < n:
-        st.subheader(f"{Path(rpath).name}: partial result, {done} of {n} images, {dt:.1f} s")
+        st.subheader(f"{neutralize(Path(rpath).name)}: partial result, {done} of {n} images, {dt:.1f} s")
     else:
-        st.subheader(f"{Path(rpath).name}: {n} images, {dt:.1f} s")
+        st.subheader(f"{neutralize(Path(rpath).name)}: {n} images, {dt:.1f} s")
     rows = report.object_rows()
     show_table(evaluation.object_table(report, rows), key="eval_objects", column_config=evaluation_columns())
     st.caption(evaluation.TABLE_NOTE + ("" if report._seg_available() else

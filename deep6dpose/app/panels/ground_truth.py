@@ -96,7 +96,7 @@ def _go_to(key: str, scene_id: int, im_id: int) -> None:
 def _browse(ds: Any, predictor: Any, key: str, gallery: int = 8) -> GTCase | None:
     """Scene and image pickers, previous / next, and a strip of thumbnails around the current image."""
     if not ds.images:
-        st.warning(f"{ds.split_dir}: no images with ground truth")
+        st.warning(neutralize(f"{ds.split_dir}: no images with ground truth"))
         return None
     c1, c2, c3, c4 = st.columns([2, 2, 1, 1], vertical_alignment="bottom")
     scene_id = c1.selectbox("Scene", ds.scene_ids, **persistent(f"{key}_scene", ds.scene_ids[0],
@@ -168,7 +168,7 @@ def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
         return None
     image, notes = uploads.decode_image(up_img.getvalue(), up_img.name)
     for note in notes:
-        st.warning(note)
+        st.warning(neutralize(note))
     im_id = uploads.im_id_from_name(up_img.name)
     im_id = int(st.number_input("im_id", min_value=0, value=im_id or 0, step=1, key="gt_im_id"))
     K, _ = uploads.parse_camera_file(up_cam.getvalue(), up_cam.name, im_id=im_id, image_size=image.shape[:2])
@@ -219,7 +219,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
                    + "; ".join(neutralize(p) for p in problems))  # names from the dataset: text, not Markdown
     missing_info = sorted({g.obj_id for g in case.gts} - set(case.models_info))
     if missing_info:
-        st.error(f"{case.title}: no models_info (diameter) for objects {missing_info}")
+        st.error(neutralize(f"{case.title}: no models_info (diameter) for objects {missing_info}"))
         return None
     key = (hashlib.sha256(case.image.tobytes()).hexdigest(), case.K.tobytes(), float(threshold), id(predictor))
     try:

@@ -27,10 +27,10 @@ def model_panel(checkpoint_path: Path | None) -> None:
         return
     label = checkpoint_label() or Path(checkpoint_path).name
     try:
-        with st.spinner(f"Reading what {label} holds (its metadata, not its weights) ..."):
+        with st.spinner(f"Reading what {neutralize(label)} holds (its metadata, not its weights) ..."):
             meta = read_metadata(checkpoint_path)
     except Deep6DPoseError as e:
-        st.error(named(str(e), Path(checkpoint_path), label))
+        st.error(neutralize(named(str(e), Path(checkpoint_path), label)))
         return
     st.subheader(neutralize(label))
     classes = meta.get("classes", [])
@@ -72,7 +72,8 @@ def model_panel(checkpoint_path: Path | None) -> None:
     cfg = meta.get("config", {}) or {}
     pose = {k: cfg[k] for k in ("rotation", "rotation_frame", "centre", "backbone") if k in cfg}
     if pose:
-        st.markdown("**Pose branch**: " + ", ".join(f"{k} = `{v}`" for k, v in pose.items()))
+        # escaped, not in a code span: a backtick in a checkpoint's value would end the span
+        st.markdown("**Pose branch**: " + ", ".join(f"{k} = {md_escape(v)}" for k, v in pose.items()))
     with st.expander("Configuration"):
         st.json(cfg)
     with st.expander("Default camera K (px)"):

@@ -144,7 +144,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
 
     files, repeats = uploads.unique_files(list(files))
     for first, again in repeats.items():
-        st.caption(f"{', '.join(again)}: the same image as {first}, shown once")
+        st.caption(neutralize(f"{', '.join(again)}: the same image as {first}, shown once"))  # file names: text
     refusal = batch_pixels_refusal(files)
     if refusal is not None:
         st.error(refusal)
@@ -161,7 +161,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
             try:
                 image, notes = uploads.decode_image(data, name)
                 for note in notes:
-                    st.warning(note)
+                    st.warning(neutralize(note))
                 K, k_note = choice.resolve(predictor, image.shape[:2], im_id=uploads.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
                 dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
@@ -190,8 +190,8 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                              width="stretch")
                 pnp = pnp_record(predictor, dets, key)
                 c2.markdown(f"**{len(dets)} detection{'s' if len(dets) != 1 else ''}** in {dt * 1000:.0f} ms "
-                            f"(score >= {threshold:.2f})  \nK: {k_note} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
-                            f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})"
+                            f"(score >= {threshold:.2f})  \nK: {neutralize(k_note)} "  # a camera file's name: text
+                            f"(fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f})"
                             + ("" if pnp is None or not dets else "  \n" + tables.pnp_summary(dets, pnp)))
                 if not dets:
                     c2.info("No object found above the score threshold.")
