@@ -241,9 +241,9 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
                                    "objects (e.g. $DATA/lmo/models)")
         try:
             if typed.strip():
-                from deep6dpose.app.roots import confine
+                from deep6dpose.app.roots import confine, confine_models
 
-                confine(typed)  # a typed folder must lie inside the data roots
+                confine_models(confine(typed), predictor.names)  # inside the data roots, and the files in it
             found = sup.resolve_object_models(stem, predictor.names, predictor.models_info, typed or None)
         except InputError as e:
             st.error(neutralize(str(e)))

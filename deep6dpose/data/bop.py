@@ -27,7 +27,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -92,6 +92,9 @@ class BOPDataset:
             ``{obj_id: info}`` dict; defaults to ``<root>/models`` when it exists. When models are known, every
             ``obj_id`` of ``scene_gt.json`` must be among them.
         dataset_name: name used for :func:`known_object_names` (defaults to the root folder's name).
+        confine: called with every file's path before the file is read (JSON files, models, images, masks);
+            it raises to refuse the file (the app's :func:`deep6dpose.app.roots.confine_file`: a symbolic link
+            out of its data folders). None: every file is read.
 
     Attributes:
         root: dataset root; split_dir: the split folder.
@@ -104,7 +107,8 @@ class BOPDataset:
     """
 
     def __init__(self, path: PathLike, split: str | None = None, models: PathLike | Mapping[int, Mapping] | None = None,
-                 dataset_name: str | None = None) -> None:
+                 dataset_name: str | None = None, confine: Callable[[Path], Any] | None = None) -> None:
+        self._confine = confine
         path = user_path(path, BOPFormatError)  # "~/data", "~nosuchuser/x", over-long names: a message each
         if not path.is_dir():
             raise BOPFormatError(f"{path}: dataset folder not found")
@@ -131,13 +135,14 @@ class BOPDataset:
         if models is None:
             if (self.root / "models" / "models_info.json").is_file():
                 self.models_dir = self.root / "models"
-            self.models_info: dict[int, dict] = load_models_info(self.models_dir / "models_info.json") if self.models_dir else {}
+            self.models_info: dict[int, dict] = (load_models_info(self._checked(self.models_dir / "models_info.json"))
+                                                 if self.models_dir else {})
         elif isinstance(models, Mapping):
             self.models_info = {int(k): dict(v) for k, v in models.items()}
         else:
             self.models_dir = user_path(models, BOPFormatError)
-            self.models_info = load_models_info(self.models_dir / "models_info.json")
-        self.camera = load_camera(self.root / "camera.json") if (self.root / "camera.json").is_file() else None
+            self.models_info = load_models_info(self._checked(self.models_dir / "models_info.json"))
+        self.camera = load_camera(self._checked(self.root / "camera.json")) if (self.root / "camera.json").is_file() else None
 
         known = self.models_info or None
         self._scenes: dict[int, _Scene] = {}
@@ -157,11 +162,18 @@ class BOPDataset:
             o: self.models_info.get(o, {}).get("name") or table.get(o) or f"obj_{o:06d}" for o in self.obj_ids}
         self._meshes: dict[int, Mesh] = {}
 
+    def _checked(self, path: Path) -> Path:
+        """``path``, after the ``confine`` check (which raises to refuse it)."""
+        if self._confine is not None:
+            self._confine(path)
+        return path
+
     def _load_scene(self, d: Path, models_info: Mapping | None) -> _Scene:
         scene_id = int(d.name)
-        gt = load_scene_gt(d / "scene_gt.json", models_info)
-        camera = load_scene_camera(d / "scene_camera.json")
-        gt_info = load_scene_gt_info(d / "scene_gt_info.json") if (d / "scene_gt_info.json").is_file() else None
+        gt = load_scene_gt(self._checked(d / "scene_gt.json"), models_info)
+        camera = load_scene_camera(self._checked(d / "scene_camera.json"))
+        info_path = d / "scene_gt_info.json"
+        gt_info = load_scene_gt_info(self._checked(info_path)) if info_path.is_file() else None
         for im_id, insts in gt.items():
             if im_id not in camera:
                 raise BOPFormatError(f"{d / 'scene_camera.json'}: im_id {im_id} (in scene_gt.json) is missing")
@@ -214,8 +226,8 @@ class BOPDataset:
         return self._scenes[scene_id], im_id
 
     def image_path(self, i: int) -> Path:
-        """Path of image ``i``'s RGB (or gray) file."""
-        return self._image_paths[self.images[i]]
+        """Path of image ``i``'s RGB (or gray) file (checked by ``confine``)."""
+        return self._checked(self._image_paths[self.images[i]])
 
     def rgb(self, i: int) -> np.ndarray:
         """Image ``i`` as (H, W, 3) uint8 RGB."""
@@ -238,12 +250,12 @@ class BOPDataset:
     def mask_visib(self, i: int, gt_id: int) -> np.ndarray | None:
         """(H, W) bool visible mask of instance ``gt_id`` of image ``i``, or None when the scene has no masks."""
         scene, im_id = self._scene(i)
-        return load_mask(mask_path(scene.dir, im_id, gt_id, visib=True)) if scene.has_mask_visib else None
+        return load_mask(self._checked(mask_path(scene.dir, im_id, gt_id, visib=True))) if scene.has_mask_visib else None
 
     def mask(self, i: int, gt_id: int) -> np.ndarray | None:
         """(H, W) bool full (unoccluded) silhouette of instance ``gt_id`` of image ``i``, or None."""
         scene, im_id = self._scene(i)
-        return load_mask(mask_path(scene.dir, im_id, gt_id, visib=False)) if scene.has_mask else None
+        return load_mask(self._checked(mask_path(scene.dir, im_id, gt_id, visib=False))) if scene.has_mask else None
 
     def gt_info(self, i: int) -> list[dict] | None:
         """The ``scene_gt_info.json`` entries of image ``i`` (aligned with :meth:`gt`), or None."""
@@ -262,7 +274,8 @@ class BOPDataset:
         infos = scene.gt_info[im_id] if scene.gt_info is not None else None
         masks = None
         if load_masks and scene.has_mask_visib:
-            masks = [load_mask(mask_path(scene.dir, im_id, gt_id, visib=True)) for gt_id in range(len(scene.gt[im_id]))]
+            masks = [load_mask(self._checked(mask_path(scene.dir, im_id, gt_id, visib=True)))
+                     for gt_id in range(len(scene.gt[im_id]))]
         return gt_instances(scene.gt[im_id], infos, scene.camera[im_id]["cam_K"], self.models_info,
                             scene_id=scene.scene_id, im_id=im_id, masks_visib=masks)
 
@@ -270,7 +283,7 @@ class BOPDataset:
         """``models/obj_{obj_id:06d}.ply``."""
         if self.models_dir is None:
             raise BOPFormatError(f"{self.root}: no models folder known (pass models=)")
-        return self.models_dir / f"obj_{obj_id:06d}.ply"
+        return self._checked(self.models_dir / f"obj_{obj_id:06d}.ply")
 
     def model(self, obj_id: int) -> Mesh:
         """The object model of ``obj_id`` (:func:`load_ply`, cached)."""

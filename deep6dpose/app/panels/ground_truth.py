@@ -50,10 +50,16 @@ class GTCase:
 def load_dataset(path: str, split: str | None, models: str | None, stamp: float, objects_key: str = "",
                  _models_info: dict | None = None) -> Any:
     """A :class:`deep6dpose.data.bop.BOPDataset` (read-only), cached per folder, modification time and the
-    objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``)."""
+    objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``). Every file
+    it reads is checked by :func:`deep6dpose.app.roots.confine_file`: a link out of the data roots is refused."""
+    from deep6dpose.app.roots import confine_file, confine_models
     from deep6dpose.data.bop import BOPDataset
 
-    return BOPDataset(path, split=split or None, models=models or _models_info or None)
+    ds = BOPDataset(path, split=split or None, models=models or _models_info or None, confine=confine_file)
+    confine_models(ds.models_dir, ds.obj_ids)  # read by the overlays, the viewer and the metrics, not by ds
+    if (ds.root / "models_eval").is_dir():
+        confine_models(ds.root / "models_eval", ds.obj_ids)
+    return ds
 
 
 def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: str | None = None) -> Any:
