@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -76,13 +78,21 @@ class _Scene:
     gt_info: dict[int, list[dict]] | None
     has_mask_visib: bool
     has_mask: bool
+    image_paths: dict[int, Path] = field(default_factory=dict)
+
+
+# Scenes a lazy dataset keeps loaded at once (the least recently used one goes first).
+LAZY_SCENES = 4
 
 
 class BOPDataset:
     """Read-only index of a BOP dataset split: images, intrinsics, ground-truth poses, boxes, masks and models.
 
     All scene files are loaded and validated up front (a malformed file fails at construction with a
-    :class:`BOPFormatError` naming it); images and masks are read on demand.
+    :class:`BOPFormatError` naming it); images and masks are read on demand. With ``lazy``, a scene's files are
+    read and validated when one of its images is first asked for (by ``(scene_id, im_id)``,
+    :meth:`image_ids`), and at most :data:`LAZY_SCENES` scenes are kept: a browser of a large dataset reads what
+    it shows, in bounded memory (one scene's files are bounded by the ``MAX_JSON_BYTES`` setting).
 
     Args:
         path: a split folder (it holds 6-digit scene folders with ``scene_gt.json``, e.g. ``lmo/test``) or a
@@ -95,6 +105,10 @@ class BOPDataset:
         confine: called with every file's path before the file is read (JSON files, models, images, masks);
             it raises to refuse the file (the app's :func:`deep6dpose.app.roots.confine_file`: a symbolic link
             out of its data folders). None: every file is read.
+        lazy: read each scene when it is first used (see above). ``images``, ``len()`` and ``num_instances``
+            then read every scene's ``scene_gt.json`` once (not kept); ``scene_ids`` and the per-image methods
+            called with ``(scene_id, im_id)`` do not. Without known models (``obj_ids`` from the ground truth)
+            the dataset is read up front.
 
     Attributes:
         root: dataset root; split_dir: the split folder.
@@ -107,7 +121,8 @@ class BOPDataset:
     """
 
     def __init__(self, path: PathLike, split: str | None = None, models: PathLike | Mapping[int, Mapping] | None = None,
-                 dataset_name: str | None = None, confine: Callable[[Path], Any] | None = None) -> None:
+                 dataset_name: str | None = None, confine: Callable[[Path], Any] | None = None,
+                 lazy: bool = False) -> None:
         self._confine = confine
         path = user_path(path, BOPFormatError)  # "~/data", "~nosuchuser/x", over-long names: a message each
         if not path.is_dir():
@@ -144,16 +159,19 @@ class BOPDataset:
             self.models_info = load_models_info(self._checked(self.models_dir / "models_info.json"))
         self.camera = load_camera(self._checked(self.root / "camera.json")) if (self.root / "camera.json").is_file() else None
 
-        known = self.models_info or None
-        self._scenes: dict[int, _Scene] = {}
-        self.images: list[tuple[int, int]] = []
-        self._image_paths: dict[tuple[int, int], Path] = {}
-        for d in sorted(c for c in split_dir.iterdir() if _SCENE_DIR.match(c.name) and c.is_dir()):
-            if not (d / "scene_gt.json").is_file():
-                continue
-            scene = self._load_scene(d, known)
-            self._scenes[scene.scene_id] = scene
-            self.images += [(scene.scene_id, im_id) for im_id in sorted(scene.gt)]
+        self._known = self.models_info or None
+        self._lazy = bool(lazy and self.models_info)
+        self._scene_dirs: dict[int, Path] = {
+            int(d.name): d for d in sorted(c for c in split_dir.iterdir() if _SCENE_DIR.match(c.name) and c.is_dir())
+            if (d / "scene_gt.json").is_file()}
+        self._scenes: OrderedDict[int, _Scene] = OrderedDict()
+        self._image_ids: dict[int, list[int]] = {}  # per scene, once it was read (kept when the scene goes)
+        self._images: list[tuple[int, int]] | None = None
+        self._lock = threading.RLock()  # one dataset serves every session of the app
+        if not self._lazy:
+            for scene_id in self._scene_dirs:
+                self._load(scene_id)
+            self._images = [(s, im) for s in self._scene_dirs for im in self._image_ids[s]]
 
         seen = sorted({e["obj_id"] for s in self._scenes.values() for insts in s.gt.values() for e in insts})
         self.obj_ids: list[int] = sorted(self.models_info) if self.models_info else seen
@@ -167,6 +185,42 @@ class BOPDataset:
         if self._confine is not None:
             self._confine(path)
         return path
+
+    def __getstate__(self) -> dict:  # a DataLoader's worker processes get a copy: the lock is not pickled
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
+    def _load(self, scene_id: int) -> _Scene:
+        """Scene ``scene_id``, read on first use (lazy: kept among the :data:`LAZY_SCENES` last used)."""
+        with self._lock:
+            scene = self._scenes.get(scene_id)
+            if scene is None:
+                if scene_id not in self._scene_dirs:
+                    raise KeyError(f"{self.split_dir}: no scene {scene_id} (scenes: {self.scene_ids[:10]} ...)")
+                scene = self._load_scene(self._scene_dirs[scene_id], self._known)
+                self._image_ids[scene_id] = sorted(scene.gt)
+                self._scenes[scene_id] = scene
+                if self._lazy and len(self._scenes) > LAZY_SCENES:
+                    self._scenes.popitem(last=False)
+            elif self._lazy:
+                self._scenes.move_to_end(scene_id)
+            return scene
+
+    @property
+    def images(self) -> list[tuple[int, int]]:
+        """``(scene_id, im_id)`` of every image, sorted (lazy: every scene is read once to list them)."""
+        if self._images is None:
+            self._images = [(s, im) for s in self._scene_dirs for im in self.image_ids(s)]
+        return self._images
+
+    def image_ids(self, scene_id: int) -> list[int]:
+        """The sorted im_ids with ground truth of scene ``scene_id`` (lazy: reads that scene only)."""
+        if scene_id not in self._image_ids:
+            self._load(scene_id)
+        return self._image_ids[scene_id]
 
     def _load_scene(self, d: Path, models_info: Mapping | None) -> _Scene:
         scene_id = int(d.name)
@@ -186,12 +240,13 @@ class BOPDataset:
         # One listing per folder instead of a stat per file: missing files fail here, with their names.
         listing = {sub: set(os.listdir(d / sub)) if (d / sub).is_dir() else set()
                    for sub in ("rgb", "gray", "mask", "mask_visib")}
+        image_paths: dict[int, Path] = {}
         for im_id in sorted(gt):
             stem = f"{im_id:06d}"
             for sub, ext in (("rgb", ".png"), ("rgb", ".jpg"), ("rgb", ".jpeg"), ("gray", ".png"), ("gray", ".tif"),
                              ("gray", ".jpg")):
                 if stem + ext in listing[sub]:
-                    self._image_paths[(scene_id, im_id)] = d / sub / (stem + ext)
+                    image_paths[im_id] = d / sub / (stem + ext)
                     break
             else:
                 raise BOPFormatError(f"{d / 'rgb' / (stem + '.png')}: image file of im_id {im_id} not found (also looked "
@@ -203,66 +258,75 @@ class BOPDataset:
                     name = f"{stem}_{gt_id:06d}.png"
                     if name not in listing[sub]:
                         raise BOPFormatError(f"{d / sub / name}: mask file not found (im_id {im_id}, gt {gt_id})")
-        return _Scene(scene_id, d, camera, gt, gt_info, bool(listing["mask_visib"]), bool(listing["mask"]))
+        return _Scene(scene_id, d, camera, gt, gt_info, bool(listing["mask_visib"]), bool(listing["mask"]), image_paths)
 
     def __len__(self) -> int:
         return len(self.images)
 
     def __repr__(self) -> str:
-        return (f"BOPDataset({str(self.split_dir)!r}, {len(self._scenes)} scenes, {len(self.images)} images, "
+        return (f"BOPDataset({str(self.split_dir)!r}, {len(self._scene_dirs)} scenes, {len(self.images)} images, "
                 f"{self.num_instances} instances, obj_ids={self.obj_ids})")
 
     @property
     def scene_ids(self) -> list[int]:
-        return sorted(self._scenes)
+        """The scenes' ids, sorted (their folders: no scene file is read)."""
+        return list(self._scene_dirs)
 
     @property
     def num_instances(self) -> int:
         """Number of ground-truth instances over all images (visible or not)."""
-        return sum(len(s.gt[im]) for s in self._scenes.values() for im in s.gt)
+        if not self._lazy:
+            return sum(len(s.gt[im]) for s in self._scenes.values() for im in s.gt)
+        return sum(len(self._load(s).gt[im]) for s in self._scene_dirs for im in self.image_ids(s))
 
-    def _scene(self, i: int) -> tuple[_Scene, int]:
-        scene_id, im_id = self.images[i]
-        return self._scenes[scene_id], im_id
+    def _scene(self, i: int | tuple[int, int]) -> tuple[_Scene, int]:
+        """The scene and im_id of image ``i``: an index into :attr:`images`, or ``(scene_id, im_id)``."""
+        scene_id, im_id = (int(i[0]), int(i[1])) if isinstance(i, tuple) else self.images[i]
+        scene = self._load(scene_id)
+        if im_id not in scene.gt:
+            raise KeyError(f"{scene.dir / 'scene_gt.json'}: no im_id {im_id}")
+        return scene, im_id
 
-    def image_path(self, i: int) -> Path:
-        """Path of image ``i``'s RGB (or gray) file (checked by ``confine``)."""
-        return self._checked(self._image_paths[self.images[i]])
+    def image_path(self, i: int | tuple[int, int]) -> Path:
+        """Path of image ``i``'s RGB (or gray) file (checked by ``confine``). ``i``, here and in every per-image
+        method: an index into :attr:`images`, or ``(scene_id, im_id)``."""
+        scene, im_id = self._scene(i)
+        return self._checked(scene.image_paths[im_id])
 
-    def rgb(self, i: int) -> np.ndarray:
+    def rgb(self, i: int | tuple[int, int]) -> np.ndarray:
         """Image ``i`` as (H, W, 3) uint8 RGB."""
         return load_image(self.image_path(i))
 
-    def K(self, i: int) -> np.ndarray:
+    def K(self, i: int | tuple[int, int]) -> np.ndarray:
         """Intrinsics of image ``i``: (3, 3) float64 ``cam_K`` in pixels."""
         scene, im_id = self._scene(i)
         return scene.camera[im_id]["cam_K"].copy()
 
-    def scene_camera(self, i: int) -> dict:
+    def scene_camera(self, i: int | tuple[int, int]) -> dict:
         """The full ``scene_camera.json`` entry of image ``i``."""
         scene, im_id = self._scene(i)
         return scene.camera[im_id]
 
-    def has_masks(self, i: int) -> bool:
+    def has_masks(self, i: int | tuple[int, int]) -> bool:
         """Whether image ``i``'s scene has ``mask_visib/`` files."""
         return self._scene(i)[0].has_mask_visib
 
-    def mask_visib(self, i: int, gt_id: int) -> np.ndarray | None:
+    def mask_visib(self, i: int | tuple[int, int], gt_id: int) -> np.ndarray | None:
         """(H, W) bool visible mask of instance ``gt_id`` of image ``i``, or None when the scene has no masks."""
         scene, im_id = self._scene(i)
         return load_mask(self._checked(mask_path(scene.dir, im_id, gt_id, visib=True))) if scene.has_mask_visib else None
 
-    def mask(self, i: int, gt_id: int) -> np.ndarray | None:
+    def mask(self, i: int | tuple[int, int], gt_id: int) -> np.ndarray | None:
         """(H, W) bool full (unoccluded) silhouette of instance ``gt_id`` of image ``i``, or None."""
         scene, im_id = self._scene(i)
         return load_mask(self._checked(mask_path(scene.dir, im_id, gt_id, visib=False))) if scene.has_mask else None
 
-    def gt_info(self, i: int) -> list[dict] | None:
+    def gt_info(self, i: int | tuple[int, int]) -> list[dict] | None:
         """The ``scene_gt_info.json`` entries of image ``i`` (aligned with :meth:`gt`), or None."""
         scene, im_id = self._scene(i)
         return None if scene.gt_info is None else scene.gt_info[im_id]
 
-    def gt(self, i: int, load_masks: bool = True) -> list[GTInstance]:
+    def gt(self, i: int | tuple[int, int], load_masks: bool = True) -> list[GTInstance]:
         """Ground truth of image ``i``, one :class:`GTInstance` per ``scene_gt.json`` entry (invisible ones too).
 
         ``box`` is ``bbox_visib`` as x1, y1, x2, y2 (all zeros when the instance is not visible, ``bbox_visib``

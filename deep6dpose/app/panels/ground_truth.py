@@ -3,6 +3,7 @@ browser) and the side-by-side comparison with per-object metrics."""
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -48,23 +49,27 @@ class GTCase:
 
 @st.cache_resource(show_spinner="Reading the BOP dataset ...", max_entries=4, ttl=3600)
 def load_dataset(path: str, split: str | None, models: str | None, stamp: float, objects_key: str = "",
-                 _models_info: dict | None = None) -> Any:
+                 _models_info: dict | None = None, lazy: bool = False) -> Any:
     """A :class:`deep6dpose.data.bop.BOPDataset` (read-only), cached per folder, modification time and the
-    objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``). Every file
+    objects it was given (``models``: a models folder; else ``_models_info``, named by ``objects_key``), and
+    ``lazy`` (the browser's: each scene read when shown, :class:`~deep6dpose.data.bop.BOPDataset`). Every file
     it reads is checked by :func:`deep6dpose.app.roots.confine_file`: a link out of the data roots is refused."""
     from deep6dpose.app.roots import confine_file, confine_models
     from deep6dpose.data.bop import BOPDataset
 
-    ds = BOPDataset(path, split=split or None, models=models or _models_info or None, confine=confine_file)
+    ds = BOPDataset(path, split=split or None, models=models or _models_info or None, confine=confine_file,
+                    lazy=lazy)
     confine_models(ds.models_dir, ds.obj_ids)  # read by the overlays, the viewer and the metrics, not by ds
     if (ds.root / "models_eval").is_dir():
         confine_models(ds.root / "models_eval", ds.obj_ids)
     return ds
 
 
-def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: str | None = None) -> Any:
+def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: str | None = None,
+                 lazy: bool = False) -> Any:
     """Open a BOP folder. Without a models folder of its own it is read with the checkpoint's objects: their
-    meshes folder when known (:func:`sidebar_object_models`), else the checkpoint's ``models_info``."""
+    meshes folder when known (:func:`sidebar_object_models`), else the checkpoint's ``models_info``. ``lazy``: for
+    browsing (see :func:`load_dataset`); Evaluate reads and checks the whole dataset up front."""
     from deep6dpose.app.roots import confine
 
     p = confine(path)  # inside the data roots, symbolic links resolved; else one message for every path
@@ -78,7 +83,7 @@ def open_dataset(path: str, predictor: Any, objects: sup.ObjectModels, split: st
         else:
             info = {int(k): dict(v) for k, v in predictor.models_info.items()}
             key = str(st.session_state.get("_ckpt_active"))
-    return load_dataset(str(p.resolve()), split, models, p.stat().st_mtime, key, info)
+    return load_dataset(str(p.resolve()), split, models, p.stat().st_mtime, key, info, lazy)
 
 
 def object_names(predictor: Any, ds: Any) -> dict[int, str]:
@@ -89,45 +94,63 @@ def object_names(predictor: Any, ds: Any) -> dict[int, str]:
 
 
 @st.cache_data(max_entries=512, show_spinner=False)
-def _thumbnail(folder: str, stamp: float, i: int, _ds: Any) -> np.ndarray:
-    """Image ``i`` of the dataset at ``folder`` (modification time ``stamp``), scaled to 160 px."""
-    return sup.thumbnail(_ds.rgb(i))
+def _thumbnail(folder: str, stamp: float, image: tuple[int, int], _ds: Any) -> np.ndarray:
+    """Image ``(scene_id, im_id)`` of the dataset at ``folder`` (modification time ``stamp``), scaled to 160 px."""
+    return sup.thumbnail(_ds.rgb(image))
 
 
-def _go_to(key: str, scene_id: int, im_id: int) -> None:
+def _go_to(key: str, scene_id: int, im_id: int | None) -> None:
     set_kept(f"{key}_scene", int(scene_id))
-    set_kept(f"{key}_im", int(im_id))
+    set_kept(f"{key}_im", None if im_id is None else int(im_id))  # None: the scene's first image
+
+
+def _neighbour(ds: Any, scenes: list[int], s: int, im_ids: list[int], k: int, step: int) -> tuple[int, int | None] | None:
+    """The image before (``step`` -1) or after (+1) image ``k`` of scene ``scenes[s]``: in the same scene, else
+    the last / first image of the adjacent scene (that scene is read), else None (the dataset's end)."""
+    if 0 <= k + step < len(im_ids):
+        return scenes[s], im_ids[k + step]
+    if not 0 <= s + step < len(scenes):
+        return None
+    other = ds.image_ids(scenes[s + step])
+    return scenes[s + step], (other[-1] if step < 0 else other[0]) if other else None
 
 
 def _browse(ds: Any, predictor: Any, key: str, gallery: int = 8) -> GTCase | None:
-    """Scene and image pickers, previous / next, and a strip of thumbnails around the current image."""
-    if not ds.images:
+    """Scene and image pickers, previous / next, and a strip of thumbnails around the current image. Reads what
+    it shows: the chosen scene's files (an adjacent one's at a scene's first or last image) and the images on
+    the page, never the whole dataset (``ds`` is opened lazily, :func:`open_dataset`)."""
+    scenes = ds.scene_ids
+    if not scenes:
         st.warning(neutralize(f"{ds.split_dir}: no images with ground truth"))
         return None
     c1, c2, c3, c4 = st.columns([2, 2, 1, 1], vertical_alignment="bottom")
-    scene_id = c1.selectbox("Scene", ds.scene_ids, **persistent(f"{key}_scene", ds.scene_ids[0],
-                                                                lambda v: v in ds.scene_ids))
-    im_ids = [im for s, im in ds.images if s == scene_id]
+    scene_id = c1.selectbox("Scene", scenes, **persistent(f"{key}_scene", scenes[0], lambda v: v in scenes))
+    im_ids = ds.image_ids(scene_id)
+    if not im_ids:
+        st.warning(neutralize(f"{ds.split_dir}: no images with ground truth" if len(scenes) == 1 else
+                              f"{ds.split_dir}: scene {scene_id:06d} has no images with ground truth"))
+        return None
     im_id = c2.selectbox("Image", im_ids, **persistent(f"{key}_im", im_ids[0], lambda v: v in im_ids))
-    i = ds.images.index((scene_id, im_id))
-    n = len(ds.images)
-    c3.button("Previous", key=f"{key}_prev", disabled=i == 0, on_click=_go_to, args=(key, *ds.images[max(0, i - 1)]),
-              width="stretch")
-    c4.button("Next", key=f"{key}_next", disabled=i >= n - 1, on_click=_go_to,
-              args=(key, *ds.images[min(n - 1, i + 1)]), width="stretch")
-    if gallery and n > 1:
-        window = sup.gallery_window(n, i, gallery)
+    s, k = scenes.index(scene_id), bisect.bisect_left(im_ids, im_id)
+    before, after = _neighbour(ds, scenes, s, im_ids, k, -1), _neighbour(ds, scenes, s, im_ids, k, 1)
+    c3.button("Previous", key=f"{key}_prev", disabled=before is None, on_click=_go_to,
+              args=(key, *(before or (scene_id, im_id))), width="stretch")
+    c4.button("Next", key=f"{key}_next", disabled=after is None, on_click=_go_to,
+              args=(key, *(after or (scene_id, im_id))), width="stretch")
+    if gallery and len(im_ids) > 1:
+        window = sup.gallery_window(len(im_ids), k, gallery)
         cols = st.columns(len(window))
         stamp = ds.split_dir.stat().st_mtime
         for col, j in zip(cols, window):
-            s_j, im_j = ds.images[j]
-            col.image(_thumbnail(str(ds.split_dir), stamp, j, ds), width="stretch",
-                      caption=f"{'> ' if j == i else ''}{s_j:06d}/{im_j:06d}")
-            col.button("Open", key=f"{key}_thumb_{j}", disabled=j == i, on_click=_go_to, args=(key, s_j, im_j),
-                       width="stretch")
-    return GTCase(title=f"{ds.split_dir.name}/{scene_id:06d}/{im_id:06d}", image=ds.rgb(i), K=ds.K(i), gts=ds.gt(i),
-                  models_info={**predictor.models_info, **ds.models_info}, names=object_names(predictor, ds),
-                  models_dir=ds.models_dir, points_source=ds, scene_id=scene_id, im_id=im_id)
+            col.image(_thumbnail(str(ds.split_dir), stamp, (scene_id, im_ids[j]), ds), width="stretch",
+                      caption=f"{'> ' if j == k else ''}{scene_id:06d}/{im_ids[j]:06d}")
+            col.button("Open", key=f"{key}_thumb_{j}", disabled=j == k, on_click=_go_to,
+                       args=(key, scene_id, im_ids[j]), width="stretch")
+    here = (scene_id, im_id)
+    return GTCase(title=f"{ds.split_dir.name}/{scene_id:06d}/{im_id:06d}", image=ds.rgb(here), K=ds.K(here),
+                  gts=ds.gt(here), models_info={**predictor.models_info, **ds.models_info},
+                  names=object_names(predictor, ds), models_dir=ds.models_dir, points_source=ds, scene_id=scene_id,
+                  im_id=im_id)
 
 
 def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
@@ -139,7 +162,7 @@ def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None
     try:
         if src == "Bundled sample":
             path = samples[0] if len(samples) == 1 else st.selectbox("Sample", samples, format_func=lambda p: p.name)
-            return _browse(open_dataset(str(path), predictor, objects), predictor, "sample")
+            return _browse(open_dataset(str(path), predictor, objects, lazy=True), predictor, "sample")
         if src == "Local BOP folder":
             c1, c2 = st.columns([3, 1])
             path = c1.text_input("BOP dataset folder (root or split folder, e.g. $DATA/lmo)",
@@ -148,7 +171,8 @@ def gt_source_picker(predictor: Any, objects: sup.ObjectModels) -> GTCase | None
             if not path.strip():
                 st.caption("A folder with 6-digit scene folders holding scene_gt.json, scene_camera.json and rgb/.")
                 return None
-            return _browse(open_dataset(path.strip(), predictor, objects, split.strip() or None), predictor, "local")
+            return _browse(open_dataset(path.strip(), predictor, objects, split.strip() or None, lazy=True),
+                           predictor, "local")
         return _uploaded_case(predictor, objects)
     except Deep6DPoseError as e:
         show_error(e)
