@@ -7,6 +7,7 @@ Everything that can go wrong with a user's file happens here and raises :class:`
 from __future__ import annotations
 
 import io
+import re
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -235,16 +236,29 @@ def parse_scene_gt_file(data: bytes, name: str, models_info: Mapping[int, Mappin
         raise BOPFormatError(f"{info_name}: {e}") from None
 
 
+_IMAGE_FOLDERS = ("rgb", "gray")  # where a BOP scene keeps its images (the writer's rgb/<im_id>.jpg included)
+
+
+def _name_parts(name: str) -> list[str]:
+    """The folders and file of an upload's name, ``/`` or ``\\`` separated (a Windows path too)."""
+    return [q for q in re.split(r"[\\/]+", str(name)) if q]
+
+
 def im_id_from_name(name: str) -> int | None:
-    """BOP image files are named by their im_id (``000003.png`` -> 3); None for other names."""
-    stem = Path(name).stem
+    """BOP image files are named by their im_id (``000003.png``, ``.../rgb/000003.jpg`` -> 3); None for other
+    names."""
+    parts = _name_parts(name)
+    stem = Path(parts[-1]).stem if parts else ""
     return int(stem) if stem.isdigit() else None
 
 
 def scene_id_from_name(name: str) -> int | None:
-    """The scene of an image named as a BOP path (``test/000002/000003.png`` or ``000002/rgb/000003.png``, the
-    bundled samples' names) -> 2; None when the name holds no 6-digit scene folder."""
-    parts = [q for q in Path(name).parts[:-1] if q != "rgb"]
+    """The scene of an image named as a BOP path -> 2: ``.../000002/rgb/000003.png`` (or ``gray/``, ``.jpg``,
+    the files the BOP writers make), ``test/000002/000003.png`` (the bundled samples' names), ``/`` or ``\\``
+    separated. None when the folder above the image (above its ``rgb`` / ``gray`` folder) is no 6-digit scene."""
+    parts = _name_parts(name)[:-1]
+    if parts and parts[-1] in _IMAGE_FOLDERS:
+        parts = parts[:-1]
     return int(parts[-1]) if parts and parts[-1].isdigit() and len(parts[-1]) == 6 else None
 
 

@@ -472,6 +472,18 @@ def test_pnp_caption_and_table_report_the_fallbacks_and_why(fake, monkeypatch):
     assert any("PnP gave 0 of 2 poses" in t for t in _sidebar_captions(at)), _sidebar_captions(at)
 
 
+def test_an_upload_named_by_its_bop_path_gets_its_scene_and_image_ids(fake):
+    at = _app()
+    at.number_input(key="upload_scene_id").set_value(7).run()  # the sidebar's value: for names without a scene
+    for name, seed in (("lmo/test/000002/rgb/000005.png", 1), ("train_pbr\\000003\\rgb\\000011.jpg", 2),
+                       ("photo.png", 3)):
+        at.file_uploader(key="images").upload(name, _rgb_png(seed=seed), "image/png")
+    at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+    helps = [b.proto.help for b in at.get("download_button") if b.proto.label == "BOP results CSV"]
+    assert helps == ["scene_id 2, im_id 5", "scene_id 3, im_id 11", "scene_id 7, im_id 2"], helps
+
+
 def test_a_repeated_upload_is_shown_once_with_one_set_of_csv_rows(fake):
     at = _app()
     for name, data in (("a.png", _rgb_png()), ("b.png", _rgb_png(seed=4)), ("a.png", _rgb_png()),
@@ -494,6 +506,13 @@ def test_a_bop_path_gives_the_scene_and_image_ids():
     assert uploads.scene_id_from_name("lmo/test/000002/rgb/000005.png") == 2
     assert uploads.im_id_from_name("lmo/test/000002/rgb/000005.png") == 5
     assert uploads.scene_id_from_name("000002_000005.png") is None and uploads.im_id_from_name("photo.png") is None
+    # the files the BOP writers make (rgb/<im_id>.jpg, gray/), and Windows paths
+    assert uploads.scene_id_from_name("out/train_synth/000004/rgb/000017.jpg") == 4
+    assert uploads.im_id_from_name("out/train_synth/000004/rgb/000017.jpg") == 17
+    assert uploads.scene_id_from_name("itodd\\test\\000001\\gray\\000009.tif") == 1
+    assert uploads.im_id_from_name("itodd\\test\\000001\\gray\\000009.tif") == 9
+    assert uploads.scene_id_from_name("000002/mask/000005.png") is None  # not an image folder
+    assert uploads.scene_id_from_name("rgb/000005.png") is None and uploads.scene_id_from_name("000005.png") is None
     kept, repeats = uploads.unique_files([("a.png", b"x"), ("b.png", b"y"), ("c.png", b"x")])
     assert [n for n, _ in kept] == ["a.png", "b.png"] and repeats == {"a.png": ["c.png"]}
 

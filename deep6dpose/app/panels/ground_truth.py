@@ -207,7 +207,7 @@ def _uploaded_case(predictor: Any, objects: sup.ObjectModels) -> GTCase | None:
                                          info_name="scene_gt_info.json" if up_info is None else up_info.name)
     return GTCase(title=f"{up_img.name} (im_id {im_id})", image=image, K=K, gts=gts,
                   models_info=dict(predictor.models_info), names=predictor.names, models_dir=objects.folder,
-                  points_source=objects.folder, scene_id=0, im_id=im_id)
+                  points_source=objects.folder, scene_id=uploads.scene_id_from_name(up_img.name) or 0, im_id=im_id)
 
 
 def _points_for(case: GTCase, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
