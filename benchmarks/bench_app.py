@@ -8,8 +8,15 @@ overlay image is on the page. Every upload is a different image (the page caches
 so the network runs each time. The first page load, which loads the checkpoint, is reported separately.
 Browser transfer and rendering are not included (AppTest has no browser).
 
+The model time the page reports ("N detections in T ms") is compared with a direct call: beside each upload the
+same image goes through a second ``Predictor.from_checkpoint`` of the same file, in the same process (right
+after the upload's rerun, or right before it on odd uploads, so neither comes always first), so each pair runs
+under the same load; the record keeps both times per image, their ratio and whether it is within
+``--bar`` (the app's model time within that factor of a direct call). ``--viewer`` keeps the 3D viewer on (a
+viser server per session, fed each result), as a user sees the page.
+
     .venv/bin/python benchmarks/bench_app.py --checkpoint assets/checkpoints/objects.safetensors --threads 2 \
-        --out-json out/bench_app.json --out-md out/bench_app.md
+        --viewer --out-json out/bench_app.json --out-md out/bench_app.md
 """
 
 from __future__ import annotations
@@ -68,24 +75,24 @@ def _checkpoint_folder(checkpoint: str | None) -> tuple[Path, str]:
     return tmp, "random_fast.safetensors (random weights)"
 
 
-def direct_calls(checkpoint: Path, images: list[np.ndarray], warmup: int) -> dict[str, Any]:
-    """The same images through ``Predictor.from_checkpoint(checkpoint)`` directly (the app's predictor, its own
-    threshold), timed as the page times its call: milliseconds of each call after ``warmup`` untimed ones."""
+def direct_predictor(checkpoint: Path) -> Any:
+    """A second ``Predictor.from_checkpoint(checkpoint)`` (the app's predictor, its own threshold), called directly
+    on each uploaded image right after the page's call, timed as the page times its call."""
     from deep6dpose.inference.predictor import Predictor
 
-    predictor = Predictor.from_checkpoint(checkpoint)
-    ts = common.time_calls(predictor, images[warmup:], warmup=min(warmup, len(images)), iterations=len(images) - warmup)
-    return common.summarize(ts)
+    return Predictor.from_checkpoint(checkpoint)
 
 
-def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float) -> dict[str, Any]:
-    """Upload each image in turn to a running AppTest of ``app.py``; seconds per upload-to-overlay rerun."""
+def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float, viewer: bool = False,
+            direct: Any = None) -> dict[str, Any]:
+    """Upload each image in turn to a running AppTest of ``app.py``; seconds per upload-to-overlay rerun, the
+    model time the page reports, and (``direct``: a predictor) the same image's direct call right after."""
     if not APP.is_file():
         raise AppMissing(f"{APP} does not exist: the Streamlit app has to be written before it can be measured")
     from streamlit.testing.v1 import AppTest
 
     os.environ["DEEP6DPOSE_CHECKPOINTS"] = str(ckpt_dir)  # deep6dpose.app.sidebar.CHECKPOINTS_ENV
-    os.environ["DEEP6DPOSE_VIEWER"] = "0"  # the 3D viewer (a viser server) is not part of upload-to-overlay
+    os.environ["DEEP6DPOSE_VIEWER"] = "1" if viewer else "0"  # deep6dpose.app.viewer_panel.VIEWER_ENV
     t = time.perf_counter()
     at = AppTest.from_file(str(APP), default_timeout=timeout)
     at.run()
@@ -96,9 +103,17 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
         at.file_uploader(key=UPLOADER_KEY)
     except KeyError:
         raise AppMissing(f"{APP}: no file uploader with key {UPLOADER_KEY!r} on the default page (Predict)") from None
-    ts, dets, pred_ms = [], [], []
+    ts, dets, pred_ms, direct_ms = [], [], [], []
+    def call_direct(rgb: np.ndarray) -> float:
+        if direct is None:
+            return float("nan")
+        t = time.perf_counter()
+        direct(rgb)
+        return (time.perf_counter() - t) * 1e3
+
     for i, rgb in enumerate(images):
         data = _png(rgb)
+        t_direct = call_direct(rgb) if i % 2 else float("nan")  # before the upload on odd uploads, after on even
         t = time.perf_counter()
         at.file_uploader(key=UPLOADER_KEY).set_value((f"bench_{i:04d}.png", data, "image/png")).run()
         dt = time.perf_counter() - t
@@ -111,13 +126,16 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
         # the page reports "**N detections** in T ms" (T: the predictor call, as timed by the app)
         found = [re.search(r"\*\*(\d+) detections?\*\* in (\d+) ms", str(m.value)) for m in at.markdown]
         found = [f for f in found if f]
+        if not i % 2:
+            t_direct = call_direct(rgb)
         if i >= warmup:
             ts.append(dt)
             dets.append(int(found[0].group(1)) if found else -1)
             pred_ms.append(float(found[0].group(2)) if found else float("nan"))
+            direct_ms.append(t_direct)
     return {"first_page_load_s": first_load, "upload_to_overlay": common.summarize(ts),
             "predictor_ms_median": float(np.nanmedian(pred_ms)) if ts else float("nan"),
-            "detections": dets, "uploads_timed": len(ts)}
+            "predictor_ms": pred_ms, "direct_ms": direct_ms, "detections": dets, "uploads_timed": len(ts)}
 
 
 def run_browser(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float) -> dict[str, Any]:
@@ -178,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=8, help="timed uploads (default 8)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--timeout", type=float, default=120.0, help="seconds allowed per app rerun")
+    p.add_argument("--viewer", action="store_true",
+                   help="keep the 3D viewer on (a viser server per session, fed each result), as a user sees it")
+    p.add_argument("--bar", type=float, default=1.2,
+                   help="the bar: the app's model time within this factor of a direct call (default 1.2)")
     p.add_argument("--browser", action="store_true",
                    help="also time the uploads in a real browser (streamlit run + chromium via Playwright)")
     p.add_argument("--out-json", default="out/bench_app.json")
@@ -204,8 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     cond = common.conditions()
     ckpt_dir, ck_name = _checkpoint_folder(a.checkpoint)
     try:
-        res = run_app(rgbs, ckpt_dir, a.warmup, a.timeout)
-        direct = direct_calls(next(ckpt_dir.glob("*.safetensors")), rgbs, a.warmup)
+        res = run_app(rgbs, ckpt_dir, a.warmup, a.timeout, a.viewer,
+                      direct_predictor(next(ckpt_dir.glob("*.safetensors"))))
         if a.browser:
             res["browser"] = run_browser(rgbs, ckpt_dir, a.warmup, a.timeout)
     except AppMissing as e:
@@ -213,11 +235,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
-    res["direct_call"] = direct
+    direct = res["direct_call"] = common.summarize(np.asarray(res["direct_ms"]) / 1e3)
+    ratios = np.asarray(res["predictor_ms"]) / np.asarray(res["direct_ms"])
+    ratio = res["predictor_ms_median"] / direct["median_ms"]
+    res.update(ratio_of_medians=ratio, ratio_per_image=ratios.tolist(), bar=a.bar, viewer=a.viewer,
+               within_bar=bool(ratio <= a.bar))
     u = res["upload_to_overlay"]
     rec = {"command": common.command_line(), "conditions": cond, "checkpoint": ck_name, "images": source,
            "image_size": f"{size[1]}x{size[0]}", "method": "streamlit.testing.v1.AppTest, Predict page", **res}
-    md = [f"App upload-to-overlay time (AppTest rerun of the Predict page after one PNG upload, 3D viewer off), "
+    md = [f"App upload-to-overlay time (AppTest rerun of the Predict page after one PNG upload, 3D viewer "
+          f"{'shown' if a.viewer else 'off'}), "
           f"{size[1]}x{size[0]} images from {source}, checkpoint `{ck_name}`; {common.conditions_line(cond)}", "",
           "| measurement | value |", "|---|---|",
           f"| first page load (imports + checkpoint load) | {res['first_page_load_s']:.2f} s |",
@@ -225,7 +252,10 @@ def main(argv: list[str] | None = None) -> int:
           f"| of which the predictor call (as the page reports it), median | {res['predictor_ms_median']:.0f} ms |",
           f"| the same predictor called directly on the same images, median / p90 | {direct['median_ms']:.0f} / "
           f"{direct['p90_ms']:.0f} ms |",
-          f"| in-app call / direct call (medians) | {res['predictor_ms_median'] / direct['median_ms']:.2f}x |",
+          f"| in-app call / direct call (medians) | {ratio:.2f}x |",
+          f"| in-app / direct, each image (its direct call beside it), median / max | {np.median(ratios):.2f}x / "
+          f"{ratios.max():.2f}x |",
+          f"| bar: in-app model time within {a.bar:.2f}x of a direct call | {'met' if ratio <= a.bar else 'not met'} |",
           f"| detections shown per image | {', '.join(map(str, res['detections']))} |"]
     if "browser" in res:
         b = res["browser"]

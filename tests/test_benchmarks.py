@@ -150,6 +150,11 @@ def test_bench_app_one_upload(tmp_path):
     assert rec["predictor_ms_median"] >= 0
     assert rec["direct_call"]["n"] == 1 and rec["direct_call"]["median_ms"] > 0
     assert "upload to overlay" in md and "in-app call / direct call" in md
+    # each upload paired with a direct call on the same image, right after it; the bar stated with its verdict
+    assert len(rec["predictor_ms"]) == len(rec["direct_ms"]) == len(rec["ratio_per_image"]) == 1
+    assert rec["ratio_per_image"][0] == pytest.approx(rec["predictor_ms"][0] / rec["direct_ms"][0])
+    assert rec["bar"] == 1.2 and rec["within_bar"] == (rec["ratio_of_medians"] <= 1.2) and rec["viewer"] is False
+    assert "bar: in-app model time within 1.20x of a direct call" in md
 
 
 def test_bench_app_fails_clearly_without_the_app(tmp_path, monkeypatch):
