@@ -29,7 +29,7 @@ def _run(script: str, tmp_path: Path, *args: str, timeout: float = 300) -> tuple
 
 
 @pytest.mark.parametrize("script", ["bench_inference", "bench_train", "bench_app", "bench_refine", "bench_region",
-                                    "probe_int8"])
+                                    "probe_int8", "bench_browse"])
 def test_scripts_have_help(script):
     proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True, check=False,
                           timeout=120, cwd=ROOT)
@@ -155,6 +155,12 @@ def test_bench_app_one_upload(tmp_path):
     assert rec["ratio_per_image"][0] == pytest.approx(rec["predictor_ms"][0] / rec["direct_ms"][0])
     assert rec["bar"] == 1.2 and rec["within_bar"] == (rec["ratio_of_medians"] <= 1.2) and rec["viewer"] is False
     assert "bar: in-app model time within 1.20x of a direct call" in md
+
+
+def test_bench_browse_tiny_dataset(tmp_path):
+    rec, md, _ = _run("bench_browse", tmp_path, "--scenes", "3", "--images", "4", "--instances", "2")
+    assert rec["images"] == 12 and rec["eager"]["instances_shown"] == rec["lazy"]["instances_shown"] == 2
+    assert rec["eager"]["seconds"] > 0 and rec["lazy"]["added_mib"] >= 0 and "lazy=True (the browser)" in md
 
 
 def test_bench_app_fails_clearly_without_the_app(tmp_path, monkeypatch):
