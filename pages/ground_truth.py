@@ -10,7 +10,7 @@ from deep6dpose.app.panels.ground_truth import gt_compare, gt_source_picker
 
 st.title("Prediction vs. ground truth")
 predictor, checkpoint_path, threshold, objects = page_model()
-refine_points = sidebar_refine(predictor, objects)
+refine = sidebar_refine(predictor, objects)
 sidebar_one_per_object()
 case = gt_source_picker(predictor, objects)
 if case is None:
@@ -21,7 +21,7 @@ with st.sidebar:
 meshes = overlay_meshes(outlines, objects.folder, sorted(predictor.names))
 gt_meshes = overlay_meshes(outlines and meshes is not None, case.models_dir or objects.folder,
                            sorted({g.obj_id for g in case.gts}))
-result = gt_compare(predictor, case, threshold, refine_points, meshes, gt_meshes)
+result = gt_compare(predictor, case, threshold, refine, meshes, gt_meshes)
 if viewer_on and result is not None:
     st.divider()
     viewer_panel(case.image, case.K, result, case.gts, predictor.models_info, case.names, case.title,

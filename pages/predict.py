@@ -40,7 +40,7 @@ for n in picked:  # a bundled sample of other objects: its detections are guesse
                    "so the detections below cannot be right: " + "; ".join(problems))
 threshold = sidebar_threshold(predictor)
 objects = sidebar_object_models(predictor)
-refine_points = sidebar_refine(predictor, objects)
+refine = sidebar_refine(predictor, objects)
 sidebar_one_per_object()
 options = sidebar_overlay_options()
 choice = sidebar_intrinsics(predictor, image_size_of(files[0][1]) if files else None)
@@ -51,13 +51,13 @@ if not files and video is None:
                "to each image unless you set K.")
     st.stop()
 meshes = overlay_meshes(options.show_models, objects.folder, sorted(predictor.names))
-results = predict_files(predictor, files, choice, threshold, options, scene_id, refine_points, meshes) if files else []
+results = predict_files(predictor, files, choice, threshold, options, scene_id, refine, meshes) if files else []
 ok = [r for r in results if r.error is None]
 clip = None
 if video is not None:
     with st.container(border=True):
         clip = predict_video(predictor, video.name, video.getvalue(), choice, threshold, options, scene_id,
-                             refine_points, meshes)
+                             refine, meshes)
 if viewer_on and ok:
     st.divider()
     names = [r.name for r in ok]

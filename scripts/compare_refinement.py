@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     obj_ids = [o for o, _ in p.classes]
     points = dataset_model_points(ds, obj_ids)
     thr = p.score_threshold
-    net_thr = min(thr, base.class_score) if base.class_score > 0 else thr
+    p.verify_options = base
+    net_thr = p.network_threshold(thr, "region")
     reports = {v: DatasetReport(names=dict(p.classes)) for v in a.variants}
     times: dict[str, list[tuple[float, int]]] = {v: [] for v in a.variants}
     network_s = []

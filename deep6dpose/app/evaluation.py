@@ -93,6 +93,20 @@ def eta_text(done: int, total: int, elapsed_s: float) -> str:
     return text + (f", {left:.0f} s left" if left < 120 else f", {left / 60:.1f} min left")
 
 
+class RefiningPredictor:
+    """A predictor whose calls all refine as ``refine`` asks (``predictor(image, ..., refine=refine)``), without
+    changing the shared predictor; its other attributes are the predictor's."""
+
+    def __init__(self, predictor: Any, refine: str) -> None:
+        self.predictor, self.refine = predictor, refine
+
+    def __call__(self, image: Any, *args: Any, **kwargs: Any) -> Any:
+        return self.predictor(image, *args, refine=self.refine, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.predictor, name)
+
+
 class EvaluationStore:
     """The last evaluations of this server process, keyed by what they were run on (checkpoint file version,
     folder, split, image count, options, threshold), so a reloaded page shows its last result again. Bounded:
@@ -108,12 +122,12 @@ class EvaluationStore:
 
     @staticmethod
     def key(checkpoint: str | os.PathLike | None, folder: str, split: str, max_images: int, protocol: str,
-            threshold: float) -> tuple:
-        """The identity of one evaluation; the checkpoint's modification time is part of it."""
+            threshold: float, refine: str | None = None) -> tuple:
+        """The identity of one evaluation; the checkpoint's modification time and the refinement are part of it."""
         ck = Path(checkpoint) if checkpoint else None
         stamp = ck.stat().st_mtime_ns if ck is not None and ck.is_file() else None
         return (str(ck) if ck else None, stamp, str(folder).strip(), str(split).strip(), int(max_images),
-                str(protocol), round(float(threshold), 4))
+                str(protocol), round(float(threshold), 4), refine or None)
 
     def put(self, key: tuple, value: Any) -> None:
         with self._lock:
@@ -264,11 +278,12 @@ class EvaluationJob:
         key: what the run was asked for (:meth:`EvaluationStore.key`), kept with its result.
         meta: what the page shows with the result (folder, split).
         score_threshold, best_per_object, targets: as :func:`evaluate_dataset`'s.
+        refine: the predictor's ``refine`` argument for every image (``"region"``), or None: its own default.
     """
 
     def __init__(self, predictor: Any, dataset: Any, n: int, key: tuple, meta: dict[str, Any], *,
                  score_threshold: float | None = None, best_per_object: bool = False,
-                 targets: Any = None) -> None:
+                 targets: Any = None, refine: str | None = None) -> None:
         import threading
 
         from deep6dpose.evaluation.evaluate import listed_images
@@ -277,7 +292,8 @@ class EvaluationJob:
         order = list(range(len(dataset.images))) if targets is None else listed_images(dataset.images, targets)
         self.order = order[:max(0, int(n))]
         self.total = len(self.order)
-        self._predictor, self._dataset = predictor, dataset
+        self._predictor = predictor if not refine else RefiningPredictor(predictor, refine)
+        self._dataset = dataset
         self._kwargs = dict(score_threshold=score_threshold, best_per_object=best_per_object, targets=targets)
         self._lock = threading.Lock()
         self._cancel = threading.Event()

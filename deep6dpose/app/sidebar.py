@@ -254,28 +254,47 @@ def sidebar_object_models(predictor: Any) -> sup.ObjectModels:
     return found
 
 
-@st.cache_resource(show_spinner="Reading the object models ...", max_entries=8)
-def _model_vertices(folder: str, obj_ids: tuple[int, ...]) -> dict[int, np.ndarray]:
-    """Model vertices (mm) of a models folder, read once per folder for every session."""
-    return evaluation.evaluation_points(folder, obj_ids)[0]
+@st.cache_resource(show_spinner=False, max_entries=8)
+def _region_models(_predictor: Any, predictor_id: int, folder: str) -> list[int]:
+    """Give the (shared) predictor the viewpoint models of a models folder, once per predictor and folder for
+    every session (:meth:`deep6dpose.inference.predictor.Predictor.set_models`; read from the cache, built the
+    first time). Returns the obj_ids that have one."""
+    return _predictor.set_models(folder)
 
 
-def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> dict[int, np.ndarray] | None:
-    """The sidebar switch of the silhouette refinement (:mod:`deep6dpose.inference.refine`), kept across pages.
+def can_refine(predictor: Any) -> bool:
+    """Whether ``predictor`` is a Predictor that can refine on the image (loads models, takes ``refine=``)."""
+    return callable(getattr(predictor, "set_models", None))
+
+
+def sidebar_refine(predictor: Any, objects: sup.ObjectModels) -> str | None:
+    """The sidebar switch of the region refiner (``refine=True``: hypotheses refined on the image's colours and
+    verified against it, :mod:`deep6dpose.inference.verify`), kept across pages; on by default when the
+    checkpoint's object models were found.
 
     Returns:
-        the object models' vertices the refinement fits when it is on, else None. It needs the meshes, so it is
-        off (and says why) when the checkpoint's object models were not found.
+        ``"region"`` (the predictor's ``refine`` argument) when it is on and the predictor has the models' viewpoint
+        models (loaded here once per folder), else None: off, or no models found (it then says why).
     """
-    available = objects.folder is not None
-    on = st.sidebar.checkbox(
-        "Refine poses on the masks", **persistent("refine", False), disabled=not available,
-        help="a few gradient steps that fit each object's projected model to its predicted mask (depth and tilt "
-             "above all); a fit that stays poor keeps the network's pose. It needs the object models"
-             + ("" if available else ": none were found for this checkpoint (see Object models)"))
-    if not (on and available):
+    label = "Refine poses on the image"
+    what = ("each detection's pose hypotheses refined on the image's own colours along the model's outline, and "
+            "the one the image agrees with best kept (it may change a detection's class); off: the network's "
+            "poses. It needs the object models")
+    if objects.folder is None or not can_refine(predictor):
+        # shown off (the user's choice is kept for a checkpoint whose models are found)
+        st.sidebar.checkbox(label, value=False, disabled=True, key="refine_unavailable",
+                            help=what + ": none were found for this checkpoint (see Object models)")
         return None
-    return _model_vertices(str(objects.folder), tuple(sorted(predictor.names)))
+    if not st.sidebar.checkbox(label, **persistent("refine", True), help=what):
+        return None
+    try:
+        with st.sidebar, st.spinner("Preparing the object models' outlines (built once per model, about 20 s "
+                                    "each) ..."):
+            _region_models(predictor, id(predictor), str(objects.folder))
+    except Deep6DPoseError as e:
+        st.sidebar.error(neutralize(f"Refinement off: {e}"))
+        return None
+    return "region"
 
 
 @dataclass

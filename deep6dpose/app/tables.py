@@ -168,7 +168,8 @@ def detection_rows(detections: Sequence[Detection], pnp: Sequence[str | None] | 
     """One table row per detection, the pose first: object, score, t (mm); then, when detections carry them, how
     the pose was obtained (``pose``: regress / pnp, ``"regress (PnP failed)"`` with ``pnp`` outcomes of
     :func:`pnp_outcomes`, whose reason goes in a ``PnP`` column) and the PnP ``inliers``; where any pose was
-    refined on its mask, ``refined`` (yes / no) and the fit's ``silhouette px`` cost; then the rotation
+    refined on its mask, ``refined`` (yes / no) and the fit's ``silhouette px`` cost; where the region refiner ran
+    (``refine=True``), ``refined``, the winning ``hypothesis`` and its ``verification`` score; then the rotation
     (axis-angle, degrees), distance (mm), obj_id. Unknown values are None (the app shows them blank)."""
     extra = [f for f in ("pose_source", "inliers") if any(hasattr(d, f) for d in detections)]
     rows = []
@@ -193,6 +194,12 @@ def detection_rows(detections: Sequence[Detection], pnp: Sequence[str | None] | 
             cost = getattr(d, "silhouette_cost", None)
             row["refined"] = None if cost is None else ("yes" if getattr(d, "refined", False) else "no")
             row["silhouette px"] = None if cost is None else round(float(cost), 2)
+        if any(getattr(x, "hypothesis", None) is not None for x in detections):
+            hyp = getattr(d, "hypothesis", None)
+            row["refined"] = None if hyp is None else ("yes" if getattr(d, "refined", False) else "no")
+            row["hypothesis"] = hyp
+            v = getattr(d, "verification", None)
+            row["verification"] = None if v is None else round(float(v), 3)
         row.update({"rotation angle (deg)": round(angle, 1),
                     "rotation axis": f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})",
                     "distance (mm)": round(float(np.linalg.norm(t)), 1), "obj_id": int(d.obj_id)})
@@ -216,6 +223,8 @@ def detections_json(detections: Sequence[Detection], K: np.ndarray, image_name: 
             "pose_source": getattr(d, "pose_source", None),
             "refined": bool(getattr(d, "refined", False)),
             "silhouette_cost_px": getattr(d, "silhouette_cost", None),
+            "hypothesis": getattr(d, "hypothesis", None),
+            "verification": getattr(d, "verification", None),
         } for d in detections],
     }
     return json.dumps(content, indent=2)

@@ -140,7 +140,16 @@ DETECTION_COLUMNS: dict[str, Any] = {
     "PnP": st.column_config.TextColumn("PnP", width=150, help="why PnP gave no pose: the checkpoint's bars are at "
                                        "least pnp_min_inliers inliers and pnp_min_inlier_ratio of the mask's cells"),
     "refined": st.column_config.TextColumn("refined", width=58,
-                                           help="yes: the pose was refined on the mask; no: its fit stayed poor"),
+                                           help="yes: the pose was refined; no: the network's pose stayed (its "
+                                                "fit stayed poor, or the image agreed with it better)"),
+    "hypothesis": st.column_config.TextColumn("hypothesis", width=90,
+                                              help="the region refiner's winning hypothesis: regress / pnp (the "
+                                                   "network's pose) or class (another class of the box, which "
+                                                   "changed the label)"),
+    "verification": st.column_config.NumberColumn("verification", width=80, format="%.3f",
+                                                  help="the winner's verification score: the colour agreement "
+                                                       "along its outline plus half its outline's IoU with the "
+                                                       "mask (higher is better)"),
     "silhouette px": st.column_config.NumberColumn("silhouette px", width=80, format="%.2f",
                                                    help="the refined fit's silhouette cost (pixels; accepted <= 0.5)"),
 }

@@ -93,6 +93,13 @@ def region_options(pairs: Sequence[tuple[str, Any]]) -> Any:
     return VerifyOptions(**{k: v for k, v in pairs if k not in region_fields}, region=region)
 
 
+def verify_options_of(args: argparse.Namespace) -> Any:
+    """The region refiner's options of parsed arguments: ``--region-option`` pairs, and ``--no-class-hypotheses``
+    (``class_score=0``)."""
+    pairs = list(args.region_option) + ([("class_score", 0.0)] if args.no_class_hypotheses else [])
+    return region_options(pairs)
+
+
 def _load_dataset(data: str, split: str | None, models: str | None) -> Any:
     from deep6dpose.data.bop import BOPDataset
 
@@ -136,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--region-option", action="append", default=[], type=_region_option, metavar="NAME=JSON",
                    help="an option of the region refiner (VerifyOptions / RegionOptions fields; repeatable), "
                         "e.g. iterations=6 or class_score=0")
+    p.add_argument("--no-class-hypotheses", action="store_true",
+                   help="with --refine: no class hypotheses (the box's other classes are not tried), so the "
+                        "network's heads run at the score threshold only, as without refinement (faster); the "
+                        "same as --region-option class_score=0")
     p.add_argument("--viewpoint-cache", default=None, metavar="DIR",
                    help="where the objects' viewpoint models are cached (default: $XDG_CACHE_HOME/deep6dpose)")
     p.add_argument("--refine-option", action="append", default=[], type=_refine_option, metavar="NAME=VALUE",
@@ -185,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     raise InputError(f"--refine: no models folder (give --models DIR; {args.data} has no models/)")
                 predictor.viewpoint_cache = args.viewpoint_cache
                 predictor.set_models(models)
-                predictor.verify_options = region_options(args.region_option)
+                predictor.verify_options = verify_options_of(args)
             predictor.refine = args.refine_method
         report = evaluate_dataset(
             predictor, dataset, model_points=points, score_threshold=args.score_threshold,

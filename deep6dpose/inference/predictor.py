@@ -277,15 +277,21 @@ class Predictor:
                              "Predictor.from_checkpoint(path, models=DIR) with a BOP models folder "
                              "(obj_XXXXXX.ply); refine='mask' fits the predicted masks with object_points instead")
         points = self.object_points if object_points is None else self.prepare_object_points(object_points)
-        # the region refiner's class hypotheses: the network's other classes of a box, down to a low score
-        alt_thr = self.verify_options.class_score if refine == "region" else 1.0
-        net_thr = min(thr, alt_thr) if alt_thr > 0 else thr
-        rgbs, K_in, converted, network_s = self.detect(images, Ks, net_thr)
+        rgbs, K_in, converted, network_s = self.detect(images, Ks, self.network_threshold(thr, refine))
         t3 = time.perf_counter()
         out = self.finish(refine, rgbs, K_in, converted, thr, points, copy=False)
         self.last_timing = {"total": time.perf_counter() - t0, "network": network_s,
                             "refine": time.perf_counter() - t3}
         return out
+
+    def network_threshold(self, thr: float, refine: bool | str | None = None) -> float:
+        """The score the network's heads run down to for a call at threshold ``thr``: ``thr`` itself, except for
+        the region refiner with class hypotheses on (``verify_options.class_hypotheses``), whose hypotheses are
+        the box's other classes down to ``verify_options.class_score`` (a slower pass of the heads)."""
+        refine = _refine_method(self.refine if refine is None else refine)
+        if refine == "region" and self.verify_options.class_hypotheses:
+            return min(float(thr), float(self.verify_options.class_score))
+        return float(thr)
 
     def detect(self, images: Sequence[Any], Ks: Sequence[Any] | None, thr: float
                ) -> tuple[list[np.ndarray], list[np.ndarray], list[tuple[list[Detection], list]], float]:

@@ -70,7 +70,8 @@ class VerifyOptions:
         iou_weight: weight of the outline's overlap with the mask in the score.
         class_penalty: score paid per unit of network score a class hypothesis is below the detection's class.
         keep_after_coarse: hypotheses kept after the coarsest scale (the rest are dropped by their score).
-        class_score: the lowest network score of another class of the box that becomes a hypothesis (0: none);
+        class_score: the lowest network score of another class of the box that becomes a hypothesis (0: none, and
+            the network's heads then run at the caller's threshold only, as without refinement);
             class_iou: the box IoU at which another class's box counts as the same box; max_classes: at most this
             many other classes per detection.
         keep_unrefined: the network's own starts also compete unrefined (False: a refined pose always wins, the
@@ -87,6 +88,12 @@ class VerifyOptions:
     max_classes: int = 2
     keep_unrefined: bool = True
     region: RegionOptions = field(default_factory=RegionOptions)
+
+    @property
+    def class_hypotheses(self) -> bool:
+        """Whether the box's other classes become hypotheses (``class_score`` > 0 and ``max_classes`` > 0); when
+        not, the network's heads need not run below the caller's score threshold."""
+        return self.class_score > 0 and self.max_classes > 0
 
 
 @dataclass

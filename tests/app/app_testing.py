@@ -140,11 +140,29 @@ BUNDLED_SAMPLES = Path(__file__).resolve().parents[2] / "assets" / "samples"
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[2] / "assets" / "checkpoints" / sidebar.DEFAULT_CHECKPOINT
 
 
+_VIEWPOINT_CACHE: list[Path] = []
+
+
+def _quick_viewpoints(monkeypatch) -> None:
+    """The region refiner's viewpoint models (on by default in the app when the models are found) built from 42
+    views, not 642, in a cache folder of this test process: seconds per object instead of about 20 s."""
+    import tempfile
+
+    from deep6dpose.inference import viewpoints
+
+    if not _VIEWPOINT_CACHE:
+        _VIEWPOINT_CACHE.append(Path(tempfile.mkdtemp(prefix="deep6dpose_app_viewpoints_")))
+    monkeypatch.setattr(viewpoints, "DEFAULT_VIEWS", 42)
+    monkeypatch.setenv("DEEP6DPOSE_CACHE", str(_VIEWPOINT_CACHE[0]))
+
+
 def _bundled_app_on_first_sample(monkeypatch):
-    """The app on the bundled default checkpoint (one thread, no viewer) with the first bundled sample picked."""
+    """The app on the bundled default checkpoint (one thread, no viewer, quick viewpoint models) with the first
+    bundled sample picked."""
     import torch
 
     torch.set_num_threads(1)
+    _quick_viewpoints(monkeypatch)
     monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.delenv(sidebar.CHECKPOINTS_ENV, raising=False)
     at = _app()

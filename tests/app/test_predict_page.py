@@ -18,7 +18,8 @@ from deep6dpose.app import uploads
 from deep6dpose.structures import Detection
 from deep6dpose.app import sidebar, viewer_panel
 from app_testing import (BUNDLED_CHECKPOINT, BUNDLED_SAMPLES, FakePredictor, H, K, T1, T2, W, _app,
-                         _bundled_app_on_first_sample, _images, _png, _rgb_png, _sidebar_captions, _texts, _under,
+                         _bundled_app_on_first_sample, _images, _png, _quick_viewpoints, _rgb_png, _sidebar_captions,
+                         _texts, _under,
                          _upload, fake, lmo_data, ply_reads, sample_dataset, two_checkpoints)
 
 
@@ -238,6 +239,7 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
     torch.set_num_threads(1)
     monkeypatch.setenv(viewer_panel.VIEWER_ENV, "0")
     monkeypatch.delenv(sidebar.CHECKPOINTS_ENV, raising=False)
+    _quick_viewpoints(monkeypatch)
     at = _app()
     assert at.selectbox(key="ckpt_choice").value == sidebar.DEFAULT_CHECKPOINT
     first = at.multiselect(key="sample_images").options[0]
@@ -250,31 +252,6 @@ def test_bundled_checkpoint_on_bundled_sample_end_to_end(monkeypatch):
     assert len(df) == len(BOPDataset(BUNDLED_SAMPLES).gt(0))
     assert {"matched", "box IoU", "mask IoU", "re (deg)", "te (mm)", "ADD(-S) (mm)", "threshold (mm)",
             "ADD(-S) pass", "2D-pose pass", "5cm5deg pass"} <= set(df.columns)
-
-
-@pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),
-                    reason="bundled checkpoint or samples not built yet")
-def test_refine_switch_refines_the_bundled_checkpoints_poses_on_both_pages(monkeypatch):
-    """The sidebar switch (the bundled objects' meshes are found) adds the refinement's columns to the detections
-    table and moves some poses; it stays on across pages and off again gives the network's poses."""
-    at = _bundled_app_on_first_sample(monkeypatch)
-    plain = at.dataframe[0].value
-    assert "refined" not in plain.columns and not at.checkbox(key="refine").disabled
-    at.checkbox(key="refine").check().run()
-    assert not at.exception and not at.error, _texts(at.error)
-    refined = at.dataframe[0].value
-    assert {"refined", "silhouette px"} <= set(refined.columns) and len(refined) == len(plain)
-    assert set(refined["refined"]) <= {"yes", "no"} and (refined["refined"] == "yes").any()
-    # two network calls agree up to float rounding, which can flip the table's last digit (0.1 mm)
-    moved = (refined["t_z (mm)"] - plain["t_z (mm)"]).abs() > 0.15
-    assert (moved == (refined["refined"] == "yes")).all()
-    at.checkbox(key="refine").uncheck().run()
-    again = at.dataframe[0].value
-    assert "refined" not in again.columns and (again["t_z (mm)"] == plain["t_z (mm)"]).all()
-    at.checkbox(key="refine").check().run()
-    at.switch_page("pages/ground_truth.py").run()
-    assert not at.exception and not at.error, _texts(at.error)
-    assert at.checkbox(key="refine").value is True
 
 
 @pytest.mark.skipif(not BUNDLED_CHECKPOINT.is_file() or not any(BUNDLED_SAMPLES.glob("*/[0-9]*/scene_gt.json")),

@@ -24,12 +24,13 @@ def evaluation_store() -> evaluation.EvaluationStore:
 
 
 def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | None,
-                   objects: sup.ObjectModels | None = None) -> None:
+                   objects: sup.ObjectModels | None = None, refine: str | None = None) -> None:
     """Dataset folder + options, a Run button with a progress bar, an ETA and a Cancel button, then the
     paper-style table, chart, the worst images (each opens in the Ground-truth page) and downloads. The last
     result of the same inputs is shown again after a rerun or a reload of the page.
 
-    ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models."""
+    ``objects``: the checkpoint's object models (:func:`sidebar_object_models`), for a folder without models;
+    ``refine``: how every image's poses are refined (:func:`sidebar_refine`), or None: the network's poses."""
     from deep6dpose.evaluation.evaluate import listed_images
 
     objects = objects or sup.ObjectModels(None, "boxes", "")
@@ -45,7 +46,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
                              "task, where the folder's test_targets_bop19.json names the images and the objects to "
                              "find in each, and how many (--targets)")
     store = evaluation_store()
-    key = store.key(checkpoint_path, path, split, max_images, protocol, threshold)
+    key = store.key(checkpoint_path, path, split, max_images, protocol, threshold, refine)
     ss = st.session_state
     job: evaluation.EvaluationJob | None = ss.get("_eval_job")
     running = job is not None and not job.finished()
@@ -63,7 +64,7 @@ def evaluate_panel(predictor: Any, threshold: float, checkpoint_path: Path | Non
             job = evaluation.EvaluationJob(predictor, ds, n, key, {"path": str(path), "split": str(split).strip() or None},
                                            score_threshold=threshold,
                                            best_per_object=protocol == evaluation.PROTOCOLS[1],
-                                           targets=targets).start()
+                                           targets=targets, refine=refine).start()
             ss["_eval_job"] = job
             ss.pop("eval_report", None)  # the previous result is not shown beside a new run
             running = True

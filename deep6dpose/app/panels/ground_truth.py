@@ -204,11 +204,11 @@ def object_mismatch(predictor: Any, case: GTCase) -> list[str]:
 
 
 def gt_compare(predictor: Any, case: GTCase, threshold: float,
-               refine_points: Mapping[int, np.ndarray] | None = None,
+               refine: str | None = None,
                meshes: Mapping[int, Any] | None = None, gt_meshes: Mapping[int, Any] | None = None,
                ) -> list[Detection] | None:
     """Predict on the case's image, then show prediction | GT-vs-prediction and the per-object metrics table.
-    ``refine_points``: see :func:`run_predictor`; ``meshes``, ``gt_meshes``: the model-outline layer's meshes of
+    ``refine``: see :func:`run_predictor`; ``meshes``, ``gt_meshes``: the model-outline layer's meshes of
     the checkpoint's and of the ground truth's objects (:func:`overlay_meshes`), or None."""
     from deep6dpose.metrics import evaluate_image
     from deep6dpose.viz.overlay import draw_detections
@@ -223,7 +223,7 @@ def gt_compare(predictor: Any, case: GTCase, threshold: float,
         return None
     key = (hashlib.sha256(case.image.tobytes()).hexdigest(), case.K.tobytes(), float(threshold), id(predictor))
     try:
-        dets, dt = run_predictor(predictor, case.image, case.K, threshold, key, refine_points)
+        dets, dt = run_predictor(predictor, case.image, case.K, threshold, key, refine)
         points = _points_for(case, sorted({g.obj_id for g in case.gts}))
         res = evaluate_image(dets, case.gts, case.K, case.models_info, points, scene_id=case.scene_id,
                              im_id=case.im_id)

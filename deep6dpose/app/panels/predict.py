@@ -33,34 +33,34 @@ class ImageRun:
 
 
 def run_predictor(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
-                  refine_points: Mapping[int, np.ndarray] | None = None) -> tuple[list[Detection], float]:
+                  refine: str | None = None) -> tuple[list[Detection], float]:
     """Predict with a per-session cache, so changing an overlay toggle does not run the network again.
-    ``refine_points``: the object models' vertices when the poses are refined on the masks (:func:`sidebar_refine`).
+    ``refine``: the predictor's ``refine`` argument when the poses are refined (:func:`sidebar_refine`), or None.
     With the "One detection per object" switch on, only each object's best detection is returned."""
     from deep6dpose.evaluation.evaluate import keep_best_per_object
 
-    dets, dt = _predict_cached(predictor, image, K, threshold, (key, refine_points is not None), refine_points)
+    dets, dt = _predict_cached(predictor, image, K, threshold, (key, refine), refine)
     if st.session_state.get("one_per_object"):
         dets = keep_best_per_object(list(dets))
     return dets, dt
 
 
 def predict_once(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float,
-                 refine_points: Mapping[int, np.ndarray] | None = None) -> tuple[list[Detection], float]:
-    """One call of the predictor (refined on the masks when ``refine_points`` are given) and its time, s."""
-    if refine_points is None:
+                 refine: str | None = None) -> tuple[list[Detection], float]:
+    """One call of the predictor (its poses refined as ``refine`` asks, when given) and its time, s."""
+    if not refine:
         return timed(predictor, image, K=K, score_threshold=threshold)
-    return timed(predictor, image, K=K, score_threshold=threshold, refine="mask", object_points=refine_points)
+    return timed(predictor, image, K=K, score_threshold=threshold, refine=refine)
 
 
 def _predict_cached(predictor: Any, image: np.ndarray, K: np.ndarray, threshold: float, key: Any,
-                    refine_points: Mapping[int, np.ndarray] | None) -> tuple[list[Detection], float]:
+                    refine: str | None) -> tuple[list[Detection], float]:
     cache: dict = st.session_state.setdefault("_prediction_cache", {})
     if key in cache:
         return cache[key]
-    what = "Running the model" + (" and refining the poses on the masks" if refine_points is not None else "")
+    what = "Running the model" + (" and refining the poses on the image" if refine else "")
     with st.spinner(what + " ..."):
-        dets, dt = predict_once(predictor, image, K, threshold, refine_points)
+        dets, dt = predict_once(predictor, image, K, threshold, refine)
     if len(cache) >= 32:
         cache.pop(next(iter(cache)))
     cache[key] = (dets, dt)
@@ -131,10 +131,10 @@ def batch_pixels_refusal(files: Sequence[tuple[str, bytes]]) -> str | None:
 
 def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: IntrinsicsChoice, threshold: float,
                   options: OverlayOptions, upload_scene_id: int = 0,
-                  refine_points: Mapping[int, np.ndarray] | None = None,
+                  refine: str | None = None,
                   meshes: Mapping[int, Any] | None = None) -> list[ImageRun]:
     """Decode, predict and show each (name, bytes) file: overlay, detections table, downloads, timing.
-    ``refine_points``: see :func:`run_predictor`; ``meshes``: the model-outline layer's (:func:`overlay_meshes`).
+    ``refine``: see :func:`run_predictor`; ``meshes``: the model-outline layer's (:func:`overlay_meshes`).
 
     ``upload_scene_id``: the BOP ``scene_id`` the CSV gives an uploaded image (a bundled sample's name holds its
     own); the ``im_id`` is read from a BOP file name (``000003.png``), else the image's place in the batch."""
@@ -164,7 +164,7 @@ def predict_files(predictor: Any, files: Sequence[tuple[str, bytes]], choice: In
                     st.warning(note)
                 K, k_note = choice.resolve(predictor, image.shape[:2], im_id=uploads.im_id_from_name(name))
                 key = (hashlib.sha256(data).hexdigest(), K.tobytes(), float(threshold), id(predictor))
-                dets, dt = run_predictor(predictor, image, K, threshold, key, refine_points)
+                dets, dt = run_predictor(predictor, image, K, threshold, key, refine)
                 picked = selected_row(f"table_{i}", len(dets))
                 overlay = draw_detections(image, dets, K, predictor.models_info, highlight=picked,
                                           **options.layers())
@@ -250,7 +250,7 @@ class VideoRun:
 
 def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoice, threshold: float,
                   options: OverlayOptions, upload_scene_id: int = 0,
-                  refine_points: Mapping[int, np.ndarray] | None = None,
+                  refine: str | None = None,
                   meshes: Mapping[int, Any] | None = None) -> VideoRun | None:
     """Run the model on every frame of a short video (with a progress bar), then show the annotated video,
     each object's pose over time, and the downloads (the annotated WebM, one BOP CSV with ``im_id`` = frame).
@@ -271,7 +271,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
     cache = st.session_state.setdefault("_video_cache", {})
     one_per_object = bool(st.session_state.get("one_per_object"))
     camera = None if choice.camera_file is None else hashlib.sha256(choice.camera_file[1]).hexdigest()
-    key = (hashlib.sha256(data).hexdigest(), float(threshold), id(predictor), refine_points is not None,
+    key = (hashlib.sha256(data).hexdigest(), float(threshold), id(predictor), refine,
            choice.mode, choice.values, camera, upload_scene_id, one_per_object)
     run = cache.get(key)
     layers = (repr(options), meshes is not None)
@@ -293,7 +293,7 @@ def predict_video(predictor: Any, name: str, data: bytes, choice: IntrinsicsChoi
             def predict_frame(k: int, frame: np.ndarray) -> np.ndarray:
                 if k == 0:
                     Ks.append(choice.resolve(predictor, frame.shape[:2])[0])
-                dets, dt = predict_once(predictor, frame, Ks[0], threshold, refine_points)
+                dets, dt = predict_once(predictor, frame, Ks[0], threshold, refine)
                 dets = keep_best_per_object(list(dets)) if one_per_object else list(dets)
                 dets_all.append(dets)
                 times.append(dt)
