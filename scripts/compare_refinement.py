@@ -11,7 +11,9 @@ its detections are finished four ways (:meth:`deep6dpose.inference.predictor.Pre
 
 Each variant's report is written as ``deep6dpose-evaluate`` writes it (``<out>/<variant>/report.md``, ``.json``,
 ``results.csv``) and ``<out>/summary.json`` / ``summary.md`` hold the main columns with the time per image and per
-detection (the network's time per image is shared by all four). Run with ``OMP_NUM_THREADS=1 DEEP6DPOSE_THREADS=1``
+detection. The detections are the same for all four; the network's time per image is that of the pass each variant
+needs: at the score threshold alone (timed in a second pass where the class hypotheses ask for a lower one), or
+down to the class hypotheses' score for ``region+verify``. Run with ``OMP_NUM_THREADS=1 DEEP6DPOSE_THREADS=1``
 for times comparable between runs.
 
     .venv/bin/python scripts/compare_refinement.py --checkpoint assets/checkpoints/objects.safetensors \
@@ -72,13 +74,18 @@ def main(argv: list[str] | None = None) -> int:
     net_thr = p.network_threshold(thr, "region")
     reports = {v: DatasetReport(names=dict(p.classes)) for v in a.variants}
     times: dict[str, list[tuple[float, int]]] = {v: [] for v in a.variants}
-    network_s = []
+    network_s = []  # the network's time per image at the threshold of the variant's pass
+    own_s = []  # at the score threshold alone (the variants without class hypotheses), where that differs
     n = len(ds.images) if a.max_images is None else min(a.max_images, len(ds.images))
     for i in range(n):
         scene_id, im_id = ds.images[i]
         rgb, K, gts = ds.rgb(i), np.asarray(ds.K(i), np.float64), list(ds.gt(i))
         rgbs, K_in, converted, net = p.detect([rgb], [K], net_thr)
         network_s.append(net)
+        if net_thr < thr:  # timed alone; its detections are the low pass's above thr (the fast path's promise)
+            own_s.append(p.detect([rgb], [K], thr)[3])
+        else:
+            own_s.append(net)
         for v in a.variants:
             p.verify_options = options[v]
             refine = {"network": False, "mask": "mask", "region": "region", "region+verify": "region"}[v]
@@ -87,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             times[v].append((time.perf_counter() - t0, len(dets)))
             res = evaluate_image(dets, gts, K, ds.models_info, points, min_visib_fract=a.min_visib_fract,
                                  scene_id=int(scene_id), im_id=int(im_id))
-            res.time = net + times[v][-1][0]
+            res.time = (net if v == "region+verify" else own_s[-1]) + times[v][-1][0]
             reports[v].add_image(res)
         print(f"{i + 1}/{n}", file=sys.stderr, flush=True)
     rows = []
@@ -97,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
         ref = np.array([t for t, _ in times[v]])
         nd = np.array([k for _, k in times[v]])
         per_det = ref[nd > 0] / nd[nd > 0]
+        net_v = np.array(network_s if v == "region+verify" else own_s)
         rows.append({"variant": v, **{c: avg.get(c) for c in COLUMNS},
-                     "ms_per_image": float(np.median(np.array(network_s) + ref) * 1e3),
+                     "ms_per_image": float(np.median(net_v + ref) * 1e3),
                      "refine_ms_per_detection": float(np.median(per_det) * 1e3) if len(per_det) else 0.0,
-                     "network_ms_per_image": float(np.median(network_s) * 1e3)})
+                     "network_ms_per_image": float(np.median(net_v) * 1e3)})
     summary = {"command": " ".join(sys.argv), "images": n, "rows": rows}
     atomic_write_text(Path(a.out) / "summary.json", json.dumps(summary, indent=1))
 
@@ -108,12 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         return "" if x is None else f"{x * scale:.1f}"
 
     md = ["| variant | det F1@0.5 | 2D-pose | 5cm5deg | ADD(-S) | med re (deg) | med te (mm) | med dz (mm) "
-          "| ms / image (median) | refinement ms / detection (median) |", "|---|" + "---:|" * 9]
+          "| ms / image (median) | network ms / image (median) | refinement ms / detection (median) |",
+          "|---|" + "---:|" * 10]
     for r in rows:
         md.append(f"| {r['variant']} | {f(r['det_f1_50'], 100)} | {f(r['pose2d'])} | {f(r['cm5deg5'])} | "
                   f"{f(r['add_s'])} | {f(r['median_re_deg'])} | {f(r['median_te_mm'])} | {f(r['median_te_z_mm'])} | "
-                  f"{r['ms_per_image']:.0f} | {r['refine_ms_per_detection']:.1f} |")
-    md.append(f"\n{n} images; the network {rows[0]['network_ms_per_image']:.0f} ms per image (median).")
+                  f"{r['ms_per_image']:.0f} | {r['network_ms_per_image']:.0f} | {r['refine_ms_per_detection']:.1f} |")
+    md.append(f"\n{n} images; the network's time is that of its own pass: at the score threshold, or down to the "
+              "class hypotheses' score for region+verify.")
     atomic_write_text(Path(a.out) / "summary.md", "\n".join(md) + "\n")
     print("\n".join(md))
     return 0

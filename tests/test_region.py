@@ -107,6 +107,30 @@ def test_a_hypothesis_of_the_wrong_class_scores_worse_than_the_right_one(vms):
     assert abs(v.t[2] - T_TRUE[2]) / T_TRUE[2] < 0.02
 
 
+def test_histograms_leave_out_the_mask_rim_and_the_ring_beside_it():
+    """A 40 px square mask: red inside, a 5 px green rim, a 3 px yellow ring outside it, blue beyond. Eroding by
+    0.15 of the side keeps the rim out of the foreground; a margin of 0.1 keeps the ring out of the background."""
+    rgb = np.zeros((100, 100, 3), np.uint8)
+    rgb[:] = (0, 0, 255)
+    rgb[27:73, 27:73] = (255, 255, 0)  # the ring outside the mask
+    rgb[30:70, 30:70] = (0, 255, 0)  # the mask's rim
+    rgb[35:65, 35:65] = (255, 0, 0)
+    mask = np.zeros((100, 100), bool)
+    mask[30:70, 30:70] = True
+    box = np.array([30.0, 30.0, 69.0, 69.0])
+    img = region.ColourImage(rgb, 4)
+
+    def share(h: np.ndarray, colour: tuple[int, int, int]) -> float:
+        return float(h[0, img.index[np.all(rgb == colour, -1)][0]])
+
+    plain = region.Histograms.from_mask(img, mask, box, erode=0.0, margin=0.0)
+    tight = region.Histograms.from_mask(img, mask, box, erode=0.15, margin=0.1)
+    assert share(plain.fg, (0, 255, 0)) > 0.3 and share(tight.fg, (0, 255, 0)) < 0.01
+    assert share(tight.fg, (255, 0, 0)) > 0.97
+    assert share(plain.bg, (255, 255, 0)) > 0.05 and share(tight.bg, (255, 255, 0)) < 0.01
+    assert np.allclose(tight.fg.sum(), 1.0) and np.allclose(tight.bg.sum(), 1.0)
+
+
 # -------------------------------------------------------------------------------------------- the cache
 def test_the_viewpoint_model_is_built_once_per_model_content(tmp_path, monkeypatch):
     monkeypatch.setattr(viewpoints, "DEFAULT_VIEWS", 42)  # a coarse model: this test is about the cache

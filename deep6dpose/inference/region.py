@@ -53,6 +53,8 @@ class RegionOptions:
         min_clear: a line is used only where the silhouette stays object (background) for this fraction of the
             line's inner (outer) half.
         mask_weight: log-odds per pixel that the detection's predicted mask adds to the colours' (0: colours only).
+        hist_erode: the predicted mask is eroded by this fraction of its box's side for the foreground histogram
+            (at least one pixel); hist_margin: the background histogram starts this fraction of the side beyond it.
     """
 
     scales: Sequence[int] = (5, 2, 1)
@@ -71,6 +73,8 @@ class RegionOptions:
     min_lines: int = 20
     min_clear: float = 0.75
     mask_weight: float = 0.0
+    hist_erode: float = 0.0
+    hist_margin: float = 0.03
 
 
 class ColourImage:
@@ -99,9 +103,10 @@ class Histograms:
 
     @classmethod
     def from_mask(cls, img: ColourImage, mask: np.ndarray, box: np.ndarray, n: int = 1,
-                  ring: float = 0.25) -> "Histograms":
-        """Histograms from a (H, W) bool mask: foreground its pixels, background those of a ring around it (a
-        quarter of the box's size wide, inside the image), repeated for ``n`` hypotheses."""
+                  ring: float = 0.25, erode: float = 0.0, margin: float = 0.03) -> "Histograms":
+        """Histograms from a (H, W) bool mask: foreground its pixels (eroded by ``erode`` of the box's side, at
+        least one pixel), background those of a ring around it (a quarter of the box's size wide, inside the image)
+        beyond ``margin`` of the side from the mask (at least one pixel), repeated for ``n`` hypotheses."""
         h, w = img.shape
         x1, y1, x2, y2 = [float(v) for v in box]
         side = max(x2 - x1, y2 - y1, 4.0)
@@ -110,9 +115,12 @@ class Histograms:
         X2, Y2 = min(w, int(np.ceil(x2)) + pad + 1), min(h, int(np.ceil(y2)) + pad + 1)
         m = np.asarray(mask, bool)[Y1:Y2, X1:X2]
         idx = img.index[Y1:Y2, X1:X2]
-        k = max(3, 2 * int(round(0.03 * side)) + 1)
+        k = max(3, 2 * int(round(margin * side)) + 1)
         grown = cv2.dilate(m.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        inner = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        e = max(3, 2 * int(round(erode * side)) + 1)
+        inner = cv2.erode(m.astype(np.uint8), np.ones((e, e), np.uint8)) > 0
+        if inner.sum() < 20:  # a thin mask: its lightly eroded pixels
+            inner = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         if not inner.any():
             inner = m
         nb = img.bins ** 3

@@ -158,7 +158,7 @@ def verify_region(img: ColourImage, K: np.ndarray, hyps: Sequence[Hypothesis], v
         return None
     own_score = hyps[0].score
     starts = expand_starts(hyps, vms, o)
-    hist0 = Histograms.from_mask(img, mask, box, 1)
+    hist0 = Histograms.from_mask(img, mask, box, 1, erode=o.region.hist_erode, margin=o.region.hist_margin)
     cands: list[tuple[Hypothesis, np.ndarray, np.ndarray, bool, float]] = []
     by_obj: dict[int, list[int]] = {}
     for i, h in enumerate(starts):
