@@ -62,8 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     from deep6dpose.cli.evaluate import _region_option
 
     ds = BOPDataset(a.data, split=a.split, models=a.models)
-    p = Predictor.from_checkpoint(a.checkpoint, device="cpu", models=a.models or ds.models_dir,
+    regions = any(v.startswith("region") for v in a.variants)  # the viewpoint models are built only for these
+    p = Predictor.from_checkpoint(a.checkpoint, device="cpu", models=(a.models or ds.models_dir) if regions else None,
                                   viewpoint_cache=a.viewpoint_cache)
+    if not regions and "mask" in a.variants:  # the mask fit needs the meshes' vertices only
+        p.set_object_points({o: np.asarray(ds.model(o).vertices, np.float64) for o, _ in p.classes})
     base = region_options([_region_option(v) for v in a.region_option])
     options = {"network": base, "mask": base, "region+verify": base,
                "region": dataclasses.replace(base, class_score=0.0, keep_unrefined=False)}
