@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--region-option", action="append", default=[], metavar="NAME=JSON",
                     help="a VerifyOptions / RegionOptions field for both region variants (as deep6dpose-evaluate)")
     ap.add_argument("--viewpoint-cache", default=None)
+    ap.add_argument("--write-every", type=int, default=25, metavar="N",
+                    help="rewrite the reports and the summary every N images, so a stopped run leaves its table so "
+                         "far (0: only at the end)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from deep6dpose.cli.evaluate import _region_option
@@ -80,6 +83,39 @@ def main(argv: list[str] | None = None) -> int:
     network_s = []  # the network's time per image at the threshold of the variant's pass
     own_s = []  # at the score threshold alone (the variants without class hypotheses), where that differs
     n = len(ds.images) if a.max_images is None else min(a.max_images, len(ds.images))
+
+    def write(done: int) -> list[str]:
+        """The reports and the summary of the first ``done`` images (rewritten as the run goes on)."""
+        rows = []
+        for v in a.variants:
+            write_report(reports[v], Path(a.out) / v.replace("+", "_"))
+            avg = reports[v].average_row()
+            ref = np.array([t for t, _ in times[v]])
+            nd = np.array([k for _, k in times[v]])
+            per_det = ref[nd > 0] / nd[nd > 0]
+            net_v = np.array(network_s if v == "region+verify" else own_s)
+            rows.append({"variant": v, **{c: avg.get(c) for c in COLUMNS},
+                         "ms_per_image": float(np.median(net_v + ref) * 1e3),
+                         "refine_ms_per_detection": float(np.median(per_det) * 1e3) if len(per_det) else 0.0,
+                         "network_ms_per_image": float(np.median(net_v) * 1e3)})
+        summary = {"command": " ".join(sys.argv), "images": done, "rows": rows}
+        atomic_write_text(Path(a.out) / "summary.json", json.dumps(summary, indent=1))
+
+        def f(x, scale=1.0):
+            return "" if x is None else f"{x * scale:.1f}"
+
+        md = ["| variant | det F1@0.5 | 2D-pose | 5cm5deg | ADD(-S) | med re (deg) | med te (mm) | med dz (mm) "
+              "| ms / image (median) | network ms / image (median) | refinement ms / detection (median) |",
+              "|---|" + "---:|" * 10]
+        for r in rows:
+            cells = [f(r["det_f1_50"], 100)] + [f(r[c]) for c in COLUMNS[1:]]
+            md.append(f"| {r['variant']} | " + " | ".join(cells) + f" | {r['ms_per_image']:.0f} | "
+                      f"{r['network_ms_per_image']:.0f} | {r['refine_ms_per_detection']:.1f} |")
+        md.append(f"\n{done} images; the network's time is that of its own pass: at the score threshold, or down to "
+                  "the class hypotheses' score for region+verify.")
+        atomic_write_text(Path(a.out) / "summary.md", "\n".join(md) + "\n")
+        return md
+
     for i in range(n):
         scene_id, im_id = ds.images[i]
         rgb, K, gts = ds.rgb(i), np.asarray(ds.K(i), np.float64), list(ds.gt(i))
@@ -100,35 +136,9 @@ def main(argv: list[str] | None = None) -> int:
             res.time = (net if v == "region+verify" else own_s[-1]) + times[v][-1][0]
             reports[v].add_image(res)
         print(f"{i + 1}/{n}", file=sys.stderr, flush=True)
-    rows = []
-    for v in a.variants:
-        write_report(reports[v], Path(a.out) / v.replace("+", "_"))
-        avg = reports[v].average_row()
-        ref = np.array([t for t, _ in times[v]])
-        nd = np.array([k for _, k in times[v]])
-        per_det = ref[nd > 0] / nd[nd > 0]
-        net_v = np.array(network_s if v == "region+verify" else own_s)
-        rows.append({"variant": v, **{c: avg.get(c) for c in COLUMNS},
-                     "ms_per_image": float(np.median(net_v + ref) * 1e3),
-                     "refine_ms_per_detection": float(np.median(per_det) * 1e3) if len(per_det) else 0.0,
-                     "network_ms_per_image": float(np.median(net_v) * 1e3)})
-    summary = {"command": " ".join(sys.argv), "images": n, "rows": rows}
-    atomic_write_text(Path(a.out) / "summary.json", json.dumps(summary, indent=1))
-
-    def f(x, scale=1.0):
-        return "" if x is None else f"{x * scale:.1f}"
-
-    md = ["| variant | det F1@0.5 | 2D-pose | 5cm5deg | ADD(-S) | med re (deg) | med te (mm) | med dz (mm) "
-          "| ms / image (median) | network ms / image (median) | refinement ms / detection (median) |",
-          "|---|" + "---:|" * 10]
-    for r in rows:
-        md.append(f"| {r['variant']} | {f(r['det_f1_50'], 100)} | {f(r['pose2d'])} | {f(r['cm5deg5'])} | "
-                  f"{f(r['add_s'])} | {f(r['median_re_deg'])} | {f(r['median_te_mm'])} | {f(r['median_te_z_mm'])} | "
-                  f"{r['ms_per_image']:.0f} | {r['network_ms_per_image']:.0f} | {r['refine_ms_per_detection']:.1f} |")
-    md.append(f"\n{n} images; the network's time is that of its own pass: at the score threshold, or down to the "
-              "class hypotheses' score for region+verify.")
-    atomic_write_text(Path(a.out) / "summary.md", "\n".join(md) + "\n")
-    print("\n".join(md))
+        if a.write_every and (i + 1) % a.write_every == 0 and i + 1 < n:
+            write(i + 1)
+    print("\n".join(write(n)))
     return 0
 
 

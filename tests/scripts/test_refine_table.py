@@ -24,7 +24,7 @@ def test_refine_table_writes_the_table_the_reports_and_the_command(tmp_path):
     out = tmp_path / "table"
     env = {**os.environ, "PYTHON": sys.executable}
     proc = subprocess.run(["bash", str(REPO / "scripts" / "refine_table.sh"), str(CKPT), str(SAMPLES), "test", str(out),
-                           "--max-images", "2", "--variants", "network", "mask"],
+                           "--max-images", "2", "--variants", "network", "mask", "--write-every", "1"],
                           capture_output=True, text=True, timeout=600, cwd=REPO, env=env, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:] + (out / "progress.log").read_text()[-3000:]
     summary = json.loads((out / "summary.json").read_text())
