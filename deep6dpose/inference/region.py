@@ -73,7 +73,7 @@ class RegionOptions:
     min_lines: int = 20
     min_clear: float = 0.75
     mask_weight: float = 0.0
-    hist_erode: float = 0.0
+    hist_erode: float = 0.03
     hist_margin: float = 0.03
 
 
