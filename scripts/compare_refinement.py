@@ -45,14 +45,19 @@ VARIANTS = ("network", "mask", "region", "region+verify")
 COLUMNS = ("det_f1_50", "pose2d", "cm5deg5", "add_s", "median_re_deg", "median_te_mm", "median_te_z_mm")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_dataset_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The checkpoint, BOP split and models options shared with ``scripts/tune_region.py``; returns ``ap``."""
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split", default=None)
     ap.add_argument("--models", default=None, help="models folder (default: <data>/models)")
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--min-visib-fract", type=float, default=0.1)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = add_dataset_arguments(argparse.ArgumentParser(description=__doc__.split("\n\n")[0]))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--region-option", action="append", default=[], metavar="NAME=JSON",
                     help="a VerifyOptions / RegionOptions field for both region variants (as deep6dpose-evaluate)")

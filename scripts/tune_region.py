@@ -24,6 +24,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from compare_refinement import add_dataset_arguments  # noqa: E402
 
 from deep6dpose.cli.evaluate import _region_option, region_options  # noqa: E402
 from deep6dpose.data.bop import BOPDataset  # noqa: E402
@@ -43,13 +46,7 @@ def parse_try(text: str) -> tuple[str, list[tuple[str, object]]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default=None)
-    ap.add_argument("--models", default=None, help="models folder (default: <data>/models)")
-    ap.add_argument("--max-images", type=int, default=None)
-    ap.add_argument("--min-visib-fract", type=float, default=0.1)
+    ap = add_dataset_arguments(argparse.ArgumentParser(description=__doc__.split("\n\n")[0]))
     ap.add_argument("--try", dest="tries", action="append", default=[], metavar="'LABEL NAME=JSON ...'")
     ap.add_argument("--refiner-only", action="store_true", help="class_score=0, keep_unrefined=False (the refiner "
                     "from the network's pose alone)")

@@ -59,6 +59,16 @@ def test_the_switch_is_on_by_default_with_the_bundled_models_and_off_gives_the_n
     assert refine_calls[-1] == "region"
 
 
+def _run_evaluation(at) -> None:
+    """Click Run on the Evaluate page and wait for its background job, which must end without an error."""
+    at.button(key="eval_run").click().run()
+    job = at.session_state["_eval_job"] if "_eval_job" in at.session_state else None
+    if job is not None:
+        assert job.wait(300)
+        at.run()
+    assert not at.exception and not at.error, _texts(at.error)
+
+
 @BUNDLED
 def test_the_evaluate_page_refines_while_the_switch_is_on(monkeypatch, refine_calls):
     at = _bundled_app_on_first_sample(monkeypatch)
@@ -66,20 +76,10 @@ def test_the_evaluate_page_refines_while_the_switch_is_on(monkeypatch, refine_ca
     assert at.checkbox(key="refine").value is True
     at.number_input(key="eval_max").set_value(1).run()
     n = len(refine_calls)
-    at.button(key="eval_run").click().run()
-    job = at.session_state["_eval_job"] if "_eval_job" in at.session_state else None
-    if job is not None:
-        assert job.wait(300)
-        at.run()
-    assert not at.exception and not at.error, _texts(at.error)
+    _run_evaluation(at)
     assert refine_calls[n:] == ["region"]
     at.checkbox(key="refine").uncheck().run()
-    at.button(key="eval_run").click().run()
-    job = at.session_state["_eval_job"] if "_eval_job" in at.session_state else None
-    if job is not None:
-        assert job.wait(300)
-        at.run()
-    assert not at.exception and not at.error, _texts(at.error)
+    _run_evaluation(at)
     assert refine_calls[-1] is None
 
 
