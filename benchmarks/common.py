@@ -301,11 +301,55 @@ def streamlit_server(port: int, env: dict[str, str], flags: Sequence[str] = (), 
             out.close()
 
 
+_IDLE_JS = """() => {
+    const app = document.querySelector('[data-testid=stApp]');
+    return app !== null && app.dataset.testScriptState === 'notRunning'
+        && app.dataset.testConnectionState === 'CONNECTED'
+        && !document.querySelector('[data-testid=stStatusWidgetRunningIcon]');
+}"""
+
+
 def wait_idle(page, timeout_ms: int = 180_000) -> None:
-    """Until the app's script run has finished (Streamlit shows its running icon while a run is in progress): a
-    click during a rerun can land on an element the rerun then replaces, and be lost."""
-    page.wait_for_function("() => !document.querySelector('[data-testid=stStatusWidgetRunningIcon]')",
-                           timeout=timeout_ms)
+    """Until the app's script run has finished: the app root's script state (``data-test-script-state``, which
+    turns to ``rerunRequested`` the moment a widget changes, before any running icon shows) is ``notRunning``,
+    connected, and no running icon is drawn. A click during a rerun can land on an element the rerun then
+    replaces, and be lost."""
+    page.wait_for_function(_IDLE_JS, timeout=timeout_ms)
+
+
+def page_state(page) -> str:
+    """One line on what the page shows, for a failure message: the script state and the alerts' text."""
+    try:
+        return str(page.evaluate("""() => {
+            const app = document.querySelector('[data-testid=stApp]');
+            const alerts = [...document.querySelectorAll('[data-testid=stAlert], [data-testid=stException]')]
+                .map(e => e.innerText.slice(0, 300));
+            return JSON.stringify({script: app && app.dataset.testScriptState,
+                                   connection: app && app.dataset.testConnectionState, alerts: alerts});
+        }"""))
+    except Exception as e:  # noqa: BLE001 - a diagnostic must not hide the failure it describes
+        return f"(page state unavailable: {e})"
+
+
+def toggle_checkbox(scope, label: str, page, timeout_ms: int = 180_000) -> bool:
+    """Click the checkbox labelled ``label`` (inside the locator ``scope``) once the app is idle, and return its
+    new state once the browser shows it. A click the frontend dropped (the box unchanged after 10 s, the app idle)
+    is given once more; a box that still does not change fails with the page's state."""
+    box = scope.get_by_role("checkbox", name=label, exact=True).first
+    box.wait_for(state="attached", timeout=timeout_ms)
+    before = box.is_checked()
+    for _attempt in range(2):
+        wait_idle(page, timeout_ms)
+        scope.get_by_text(label, exact=True).first.click()
+        try:
+            page.wait_for_function("([el, b]) => el.checked !== b", arg=[box.element_handle(), before],
+                                   timeout=10_000)
+            return not before
+        except Exception:  # noqa: BLE001 - playwright's TimeoutError: look again below
+            if box.is_checked() != before:
+                return not before
+    raise AssertionError(f"the checkbox {label!r} stayed {'on' if before else 'off'} after two clicks: "
+                         f"{page_state(page)}")
 
 
 def upload_ready(page, timeout_ms: int = 180_000) -> Any:
@@ -319,8 +363,18 @@ def upload_ready(page, timeout_ms: int = 180_000) -> Any:
 
 
 def upload_when_ready(page, path: Path, timeout_ms: int = 180_000) -> None:
-    """Hand ``path`` to the Predict page's uploader once it is ready (:func:`upload_ready`)."""
-    upload_ready(page, timeout_ms).set_input_files(str(path))
+    """Hand ``path`` to the Predict page's uploader once it is ready (:func:`upload_ready`), and wait until the
+    uploader lists it; a file the uploader did not take within 30 s (it lists nothing, the app idle) is given once
+    more."""
+    name = Path(path).name
+    for attempt in range(2):
+        upload_ready(page, timeout_ms).set_input_files(str(path))
+        try:
+            page.get_by_test_id("stFileChip").filter(has_text=name).first.wait_for(timeout=30_000)
+            return
+        except Exception:  # noqa: BLE001 - playwright's TimeoutError
+            if attempt:
+                raise AssertionError(f"the uploader did not take {name} after two tries: {page_state(page)}") from None
 
 
 # ----------------------------------------------------------------------------------------------- output

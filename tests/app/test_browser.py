@@ -167,10 +167,14 @@ def test_drop_image_overlay_and_viewer(app_url):
             for label in ("Model outlines (meshes rendered at the poses)", *layers):
                 common.wait_idle(page)
                 before = page.get_by_test_id("stImage").first.locator("img").get_attribute("src")
-                page.get_by_test_id("stSidebar").get_by_text(label, exact=True).first.click()
-                page.wait_for_function(
-                    "s => { const i = document.querySelector('[data-testid=stImage] img'); return i && i.src !== s; }",
-                    arg=before, timeout=180_000)
+                common.toggle_checkbox(sidebar, label, page)
+                try:
+                    page.wait_for_function(
+                        "s => { const i = document.querySelector('[data-testid=stImage] img'); "
+                        "return i && i.src !== s; }", arg=before, timeout=180_000)
+                except Exception:  # noqa: BLE001 - playwright's TimeoutError, with what the page shows instead
+                    raise AssertionError(f"the overlay was not redrawn after {label!r}: "
+                                         f"{common.page_state(page)}") from None
             page.wait_for_timeout(1500)
             assert not page.get_by_test_id("stException").count()
             page.get_by_test_id("stImage").first.screenshot(path=str(shots / "predict_outlines.png"),
@@ -233,7 +237,10 @@ def test_drop_image_overlay_and_viewer(app_url):
             page2.goto(url, timeout=60_000)
             common.upload_when_ready(page2, image)
             link2 = page2.get_by_role("link", name="open in a new tab").first
-            link2.wait_for(timeout=300_000)
+            try:
+                link2.wait_for(timeout=300_000)
+            except Exception:  # noqa: BLE001 - playwright's TimeoutError, with what the page shows instead
+                raise AssertionError(f"no viewer link in the second session: {common.page_state(page2)}") from None
             other_url = link2.get_attribute("href")
             assert other_url != viewer_url
             other.close()
