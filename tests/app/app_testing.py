@@ -95,6 +95,18 @@ def sample_dataset(tmp_path):
     return root
 
 
+def plant_object_name(dataset: Path, name: str, obj_id: int = 2) -> None:
+    """Give object ``obj_id`` of ``dataset``'s models_info.json the name ``name`` and twice its diameter (so the
+    pages warn that the models differ from the checkpoint's, a route that shows the name)."""
+    import json
+
+    info_path = dataset / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    info[str(obj_id)]["name"] = name
+    info[str(obj_id)]["diameter"] = 2 * info[str(obj_id)]["diameter"]
+    info_path.write_text(json.dumps(info))
+
+
 @pytest.fixture
 def fake(monkeypatch, tmp_path, sample_dataset):
     """App wired to the fake predictor, a bundled-checkpoint folder with one file, the tmp sample dataset."""

@@ -4,7 +4,6 @@ text (never Markdown or HTML), folder inputs confined to the data roots."""
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -13,7 +12,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from app_testing import FakePredictor, _app, _rgb_png, _texts, _upload, fake, sample_dataset  # noqa: E402,F401
+from app_testing import FakePredictor, _app, _rgb_png, _texts, _upload, fake, plant_object_name, sample_dataset  # noqa: E402,F401
 
 from deep6dpose.app import sidebar, tables, viewer_panel  # noqa: E402
 from deep6dpose.app import support as sup  # noqa: E402
@@ -190,11 +189,7 @@ def _rendered_images(at) -> list[str]:
 
 
 def test_object_names_from_models_info_are_shown_as_text(fake, sample_dataset):
-    info_path = sample_dataset / "models" / "models_info.json"
-    info = json.loads(info_path.read_text())
-    info["2"]["name"] = PLANTED
-    info["2"]["diameter"] = 2 * info["2"]["diameter"]
-    info_path.write_text(json.dumps(info))
+    plant_object_name(sample_dataset, PLANTED)
     at = _app()
     at.switch_page("pages/ground_truth.py").run()
     assert not at.exception, at.exception

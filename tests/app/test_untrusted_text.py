@@ -10,7 +10,6 @@ autolinks looked for in the source.
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import sys
@@ -19,7 +18,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from app_testing import _app, _rgb_png, fake, sample_dataset  # noqa: E402,F401
+from app_testing import _app, _rgb_png, fake, plant_object_name, sample_dataset  # noqa: E402,F401
 
 from deep6dpose.app import sidebar, viewer_panel  # noqa: E402
 
@@ -201,11 +200,7 @@ def test_dataset_object_names_are_text(fake, sample_dataset, tmp_path, monkeypat
     from deep6dpose.app.roots import ROOTS_ENV
 
     monkeypatch.setenv(ROOTS_ENV, str(tmp_path))
-    info_path = sample_dataset / "models" / "models_info.json"
-    info = json.loads(info_path.read_text())
-    info["2"]["name"] = PLANTED
-    info["2"]["diameter"] = 2 * info["2"]["diameter"]
-    info_path.write_text(json.dumps(info))
+    plant_object_name(sample_dataset, PLANTED)
     at = _app()
     at.switch_page("pages/ground_truth.py").run()
     _assert_text(at)  # the mismatch warning
