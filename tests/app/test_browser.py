@@ -99,6 +99,11 @@ def _stops_answering(url: str, within_s: float) -> bool:
     return False
 
 
+def _for_docs(shots: Path) -> bool:
+    """Whether the screenshots go to the checkout (the README's, ``DEEP6DPOSE_SCREENSHOTS``), not to a tmp folder."""
+    return ROOT in Path(shots).resolve().parents
+
+
 def _test_image(tmp: Path) -> Path:
     """A bundled sample image when the repo has them, else a synthetic one."""
     samples = sorted(p for p in (ROOT / "assets" / "samples").glob("*/[0-9]*/rgb/*")
@@ -150,7 +155,8 @@ def test_drop_image_overlay_and_viewer(app_url):
             assert viewer_url and viewer_url.startswith("http://127.0.0.1:")
             with urllib.request.urlopen(viewer_url, timeout=10) as r:
                 assert r.status == 200
-            page.wait_for_timeout(4000)  # let the embedded scene draw
+            # Let the embedded scene draw: only the README's screenshots need it drawn in full.
+            page.wait_for_timeout(4000 if _for_docs(shots) else 500)
             assert not _wide_tables(page), ("Predict", _wide_tables(page))
             page.screenshot(path=str(shots / "predict.png"), full_page=True, timeout=180_000)
             # The rest of this session runs without the embedded viewer: software WebGL in this headless chromium
@@ -225,7 +231,8 @@ def test_drop_image_overlay_and_viewer(app_url):
             viewer.goto(viewer_url, timeout=60_000)
             viewer.locator("canvas").first.wait_for(timeout=60_000)
             viewer.get_by_text("Predicted poses").first.wait_for(timeout=60_000)  # our GUI toggles arrived
-            viewer.wait_for_timeout(15000)  # software WebGL: meshes and the frustum image fade in slowly
+            # software WebGL: meshes and the frustum image fade in slowly (the README's screenshot waits for them)
+            viewer.wait_for_timeout(15000 if _for_docs(shots) else 2000)
             # The "software WebGL rendering" notice would cover part of the scene in the screenshot.
             viewer.evaluate("document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())")
             viewer.screenshot(path=str(shots / "viewer3d.png"), timeout=180_000)
