@@ -23,7 +23,7 @@ Example:
     >>> [s.name for s in RECIPES["objects"]][:2]
     ['render-objects_train', 'render-objects_train2']
     >>> print(command_line(RECIPES["objects"][-1]))  # doctest: +NORMALIZE_WHITESPACE
-    deep6dpose-recipe-mark --checkpoint $RUNS/objects_robust_ps/calibrated.safetensors --recipe objects
+    deep6dpose-recipe-mark --checkpoint $RUNS/objects_robust2_ps/calibrated.safetensors --recipe objects
         --out $RUNS/objects.safetensors
 """
 
