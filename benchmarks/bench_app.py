@@ -83,6 +83,21 @@ def direct_predictor(checkpoint: Path) -> Any:
     return Predictor.from_checkpoint(checkpoint)
 
 
+def app_refine(at: Any, direct: Any, stem: str) -> str | None:
+    """The page's refinement, given to the direct predictor too so both calls do the same work: ``"region"``
+    when the app's "Refine poses on the image" switch is on (its default with the checkpoint's models found), the
+    direct predictor then given the models folder the app finds for the checkpoint named ``stem``; else None."""
+    from deep6dpose.app import support as sup
+
+    if direct is None or "refine" not in at.session_state or not at.session_state["refine"]:
+        return None
+    folder = sup.resolve_object_models(stem, direct.names, direct.models_info).folder
+    if folder is None:
+        return None
+    direct.set_models(folder)
+    return "region"
+
+
 def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: float, viewer: bool = False,
             direct: Any = None) -> dict[str, Any]:
     """Upload each image in turn to a running AppTest of ``app.py``; seconds per upload-to-overlay rerun, the
@@ -104,11 +119,13 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
     except KeyError:
         raise AppMissing(f"{APP}: no file uploader with key {UPLOADER_KEY!r} on the default page (Predict)") from None
     ts, dets, pred_ms, direct_ms = [], [], [], []
+    refine = app_refine(at, direct, next(ckpt_dir.glob("*.safetensors")).stem)
+
     def call_direct(rgb: np.ndarray) -> float:
         if direct is None:
             return float("nan")
         t = time.perf_counter()
-        direct(rgb)
+        direct(rgb, refine=refine) if refine else direct(rgb)
         return (time.perf_counter() - t) * 1e3
 
     for i, rgb in enumerate(images):
@@ -133,7 +150,7 @@ def run_app(images: list[np.ndarray], ckpt_dir: Path, warmup: int, timeout: floa
             dets.append(int(found[0].group(1)) if found else -1)
             pred_ms.append(float(found[0].group(2)) if found else float("nan"))
             direct_ms.append(t_direct)
-    return {"first_page_load_s": first_load, "upload_to_overlay": common.summarize(ts),
+    return {"first_page_load_s": first_load, "upload_to_overlay": common.summarize(ts), "refine": refine,
             "predictor_ms_median": float(np.nanmedian(pred_ms)) if ts else float("nan"),
             "predictor_ms": pred_ms, "direct_ms": direct_ms, "detections": dets, "uploads_timed": len(ts)}
 
@@ -202,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the bar: the app's model time within this factor of a direct call (default 1.2)")
     p.add_argument("--browser", action="store_true",
                    help="also time the uploads in a real browser (streamlit run + chromium via Playwright)")
+    p.add_argument("--browser-bar", type=float, default=1.5,
+                   help="the bar in the browser: its model time within this factor of a direct call (default 1.5)")
     p.add_argument("--out-json", default="out/bench_app.json")
     p.add_argument("--out-md", default="out/bench_app.md")
     return p
@@ -256,13 +275,19 @@ def main(argv: list[str] | None = None) -> int:
           f"| in-app / direct, each image (its direct call beside it), median / max | {np.median(ratios):.2f}x / "
           f"{ratios.max():.2f}x |",
           f"| bar: in-app model time within {a.bar:.2f}x of a direct call | {'met' if ratio <= a.bar else 'not met'} |",
-          f"| detections shown per image | {', '.join(map(str, res['detections']))} |"]
+          f"| detections shown per image | {', '.join(map(str, res['detections']))} |",
+          f"| refinement in both calls (the page's switch) | {res['refine'] or 'off'} |"]
     if "browser" in res:
         b = res["browser"]
         md += [f"| in chromium (streamlit run; file handed to the uploader -> its overlay shown), median / p90 "
                f"({b['upload_to_overlay']['n']} uploads) | {b['upload_to_overlay']['median_ms']:.0f} / "
                f"{b['upload_to_overlay']['p90_ms']:.0f} ms |",
                f"| of which the predictor call in the browser session, median | {b['predictor_ms_median']:.0f} ms |"]
+        b["ratio_of_medians"] = b["predictor_ms_median"] / direct["median_ms"]
+        b["bar"], b["within_bar"] = a.browser_bar, bool(b["ratio_of_medians"] <= a.browser_bar)
+        md += [f"| in chromium: its predictor call / the direct call (medians) | {b['ratio_of_medians']:.2f}x |",
+               f"| bar: in-browser model time within {a.browser_bar:.2f}x of a direct call | "
+               f"{'met' if b['within_bar'] else 'not met'} |"]
     common.write_outputs(rec, md, a.out_json, a.out_md)
     return 0
 

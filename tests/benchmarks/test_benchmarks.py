@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -173,6 +174,22 @@ def test_bench_app_one_upload(tmp_path):
     assert rec["ratio_per_image"][0] == pytest.approx(rec["predictor_ms"][0] / rec["direct_ms"][0])
     assert rec["bar"] == 1.2 and rec["within_bar"] == (rec["ratio_of_medians"] <= 1.2) and rec["viewer"] is False
     assert "bar: in-app model time within 1.20x of a direct call" in md
+    # random weights have no object models: the page does not refine, nor does the direct call beside it
+    assert rec["refine"] is None and "| refinement in both calls (the page's switch) | off |" in md
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+@pytest.mark.skipif(not (shutil.which("chromium") or shutil.which("chromium-browser")), reason="needs chromium")
+def test_bench_app_in_the_browser_states_its_ratio_and_bar(tmp_path):
+    rec, md, _ = _run("bench_app", tmp_path, "--images", str(SAMPLES), "--size", "96", "128", "--warmup", "0",
+                      "--iterations", "1", "--threads", "1", "--browser")
+    b = rec["browser"]
+    assert b["upload_to_overlay"]["n"] == 1 and b["predictor_ms_median"] > 0
+    assert b["ratio_of_medians"] == pytest.approx(b["predictor_ms_median"] / rec["direct_call"]["median_ms"])
+    assert b["bar"] == 1.5 and b["within_bar"] == (b["ratio_of_medians"] <= 1.5)
+    assert "in chromium: its predictor call / the direct call (medians)" in md
+    assert "bar: in-browser model time within 1.50x of a direct call" in md
 
 
 def test_bench_browse_tiny_dataset(tmp_path):
