@@ -107,6 +107,22 @@ def plant_object_name(dataset: Path, name: str, obj_id: int = 2) -> None:
     info_path.write_text(json.dumps(info))
 
 
+def plant_checkpoint(folder: Path, recipe_name: str, note: str | None = None) -> Path:
+    """A folder ``folder`` holding one small checkpoint whose summary names its recipe ``recipe_name`` (and
+    carries ``note``), for the pages' untrusted-text tests; returns the folder (the app's checkpoints folder)."""
+    from test_checkpoint import make_ckpt
+
+    from deep6dpose.model.checkpoint import save_checkpoint
+
+    ckpt = make_ckpt()
+    ckpt.summary["recipe"] = {"name": recipe_name, "commands": ["deep6dpose-train ..."]}
+    if note is not None:
+        ckpt.summary["note"] = note
+    folder.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(folder / "planted.safetensors", ckpt)
+    return folder
+
+
 @pytest.fixture
 def fake(monkeypatch, tmp_path, sample_dataset):
     """App wired to the fake predictor, a bundled-checkpoint folder with one file, the tmp sample dataset."""

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from app_testing import FakePredictor, _app, _rgb_png, _texts, _upload, fake, plant_object_name, sample_dataset  # noqa: E402,F401
+from app_testing import (FakePredictor, _app, _rgb_png, _texts, _upload, fake, plant_checkpoint,  # noqa: E402,F401
+                         plant_object_name, sample_dataset)
 
 from deep6dpose.app import sidebar, tables, viewer_panel  # noqa: E402
 from deep6dpose.app import support as sup  # noqa: E402
@@ -208,16 +209,7 @@ def test_file_names_are_shown_as_text(fake):
 
 
 def test_checkpoint_summary_fields_are_shown_as_text(fake, monkeypatch, tmp_path):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from test_checkpoint import make_ckpt
-
-    from deep6dpose.model.checkpoint import save_checkpoint
-
-    ckpt = make_ckpt()
-    ckpt.summary["recipe"] = {"name": f"x` {PLANTED} `y", "commands": ["deep6dpose-train ..."]}
-    folder = tmp_path / "planted_ckpts"
-    folder.mkdir()
-    save_checkpoint(folder / "planted.safetensors", ckpt)
+    folder = plant_checkpoint(tmp_path / "planted_ckpts", f"x` {PLANTED} `y")
     monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(folder))
     at = _app()
     at.switch_page("pages/model.py").run()

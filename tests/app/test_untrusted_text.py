@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from app_testing import _app, _rgb_png, fake, plant_object_name, sample_dataset  # noqa: E402,F401
+from app_testing import _app, _rgb_png, fake, plant_checkpoint, plant_object_name, sample_dataset  # noqa: E402,F401
 
 from deep6dpose.app import sidebar, viewer_panel  # noqa: E402
 
@@ -178,17 +178,7 @@ def test_checkpoint_class_names_are_text(fake):
 
 
 def test_checkpoint_summary_and_config_are_text(fake, monkeypatch, tmp_path):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from test_checkpoint import make_ckpt
-
-    from deep6dpose.model.checkpoint import save_checkpoint
-
-    ckpt = make_ckpt()
-    ckpt.summary["recipe"] = {"name": f"x` {PLANTED} `y", "commands": ["deep6dpose-train ..."]}
-    ckpt.summary["note"] = PLANTED
-    folder = tmp_path / "planted_ckpts"
-    folder.mkdir()
-    save_checkpoint(folder / "planted.safetensors", ckpt)
+    folder = plant_checkpoint(tmp_path / "planted_ckpts", f"x` {PLANTED} `y", note=PLANTED)
     monkeypatch.setenv(sidebar.CHECKPOINTS_ENV, str(folder))
     at = _app()
     at.switch_page("pages/model.py").run()
