@@ -277,7 +277,7 @@ class BOPDataset:
         """Number of ground-truth instances over all images (visible or not)."""
         if not self._lazy:
             return sum(len(s.gt[im]) for s in self._scenes.values() for im in s.gt)
-        return sum(len(self._load(s).gt[im]) for s in self._scene_dirs for im in self.image_ids(s))
+        return sum(len(insts) for s in self._scene_dirs for insts in self._load(s).gt.values())
 
     def _scene(self, i: int | tuple[int, int]) -> tuple[_Scene, int]:
         """The scene and im_id of image ``i``: an index into :attr:`images`, or ``(scene_id, im_id)``."""
