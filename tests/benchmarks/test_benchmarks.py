@@ -207,6 +207,34 @@ def test_bench_app_fails_clearly_without_the_app(tmp_path, monkeypatch):
         bench_app.run_app([], tmp_path, 0, 10.0)
 
 
+def test_bench_app_direct_call_refines_as_the_page_does():
+    sys.path.insert(0, str(BENCH))
+    import bench_app
+
+    from deep6dpose.model.checkpoint import read_metadata
+
+    meta = read_metadata(ROOT / "assets" / "checkpoints" / "objects.safetensors")
+
+    class Direct:  # the direct predictor's objects; set_models records the folder it is given
+        names = {int(c["obj_id"]): c["name"] for c in meta["classes"]}
+        models_info = {int(k): v for k, v in meta["models_info"].items()}
+        folder = None
+
+        def set_models(self, folder):
+            self.folder = folder
+
+    class Page:  # what bench_app reads of the AppTest: its session state
+        def __init__(self, state):
+            self.session_state = state
+
+    d = Direct()
+    assert bench_app.app_refine(Page({"refine": True}), d, "objects") == "region"
+    assert Path(d.folder).resolve() == (ROOT / "assets" / "objects").resolve()  # the bundled models, as the app
+    for state in ({"refine": False}, {}):  # the switch off, or not drawn (no models): neither call refines
+        assert bench_app.app_refine(Page(state), Direct(), "objects") is None
+    assert bench_app.app_refine(Page({"refine": True}), None, "objects") is None
+
+
 def test_variant_specs_parse_into_config_changes():
     sys.path.insert(0, str(BENCH))
     import bench_inference
